@@ -3,10 +3,7 @@ use dfuav::{Vehicle, trim::TrimTable};
 
 fn main() {
     let v = Vehicle::nominal();
-    let step = std::env::args()
-        .nth(1)
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(1.0);
+    let step = std::env::args().nth(1).and_then(|s| s.parse().ok()).unwrap_or(1.0);
     match TrimTable::compute(&v, step) {
         Ok(t) => {
             println!(

@@ -38,23 +38,14 @@ impl TailSitterAngles {
             // Gimbal lock: put the whole rotation about the vertical into φ.
             let sign = s_theta.signum();
             let roll = (sign * m[(0, 1)]).atan2(m[(1, 1)]);
-            return Self {
-                roll_rad: roll,
-                pitch_rad: pitch,
-                yaw_rad: 0.0,
-            };
+            return Self { roll_rad: roll, pitch_rad: pitch, yaw_rad: 0.0 };
         }
-        Self {
-            roll_rad: m[(2, 1)].atan2(m[(2, 2)]),
-            pitch_rad: pitch,
-            yaw_rad: m[(1, 0)].atan2(m[(0, 0)]),
-        }
+        Self { roll_rad: m[(2, 1)].atan2(m[(2, 2)]), pitch_rad: pitch, yaw_rad: m[(1, 0)].atan2(m[(0, 0)]) }
     }
 
     /// The attitude (body → NED) with these paper angles.
     pub fn to_attitude(&self) -> UnitQuaternion<f64> {
-        UnitQuaternion::from_euler_angles(self.roll_rad, self.pitch_rad, self.yaw_rad)
-            * body_from_paper().inverse()
+        UnitQuaternion::from_euler_angles(self.roll_rad, self.pitch_rad, self.yaw_rad) * body_from_paper().inverse()
     }
 }
 
@@ -85,11 +76,7 @@ mod tests {
     #[test]
     fn conversion_round_trips_away_from_the_singularity() {
         for &(r, p, y) in &[(0.1, 0.3, -2.0), (-0.5, -1.2, 0.4), (1.0, 0.087, 3.0)] {
-            let a = TailSitterAngles {
-                roll_rad: r,
-                pitch_rad: p,
-                yaw_rad: y,
-            };
+            let a = TailSitterAngles { roll_rad: r, pitch_rad: p, yaw_rad: y };
             let b = TailSitterAngles::from_attitude(&a.to_attitude());
             assert!(
                 (a.roll_rad - b.roll_rad).abs() < 1e-9

@@ -26,9 +26,7 @@ impl<T: Copy> DelayLine<T> {
     /// Pushes `x` and returns the value from `steps` pushes ago.
     pub fn push(&mut self, x: T) -> T {
         self.buf.push_back(x);
-        self.buf
-            .pop_front()
-            .expect("the line holds steps + 1 values after a push")
+        self.buf.pop_front().expect("the line holds steps + 1 values after a push")
     }
 
     /// Refills the whole line with `x` (e.g. on re-initialisation).

@@ -69,8 +69,7 @@ impl Vehicle {
         let throttle = u.throttle.max(0.0);
         let thrust = p.max_thrust_n * throttle;
         let v_ax = -va.z;
-        let exit_speed =
-            0.5 * (v_ax + (v_ax * v_ax + 4.0 * thrust / (rho * p.duct_area_m2)).sqrt());
+        let exit_speed = 0.5 * (v_ax + (v_ax * v_ax + 4.0 * thrust / (rho * p.duct_area_m2)).sqrt());
         let mut force = Vector3::new(0.0, 0.0, -thrust);
         let mut moment = Vector3::zeros();
 
@@ -89,17 +88,10 @@ impl Vehicle {
         let f_e = q_v * p.elevator_area_m2 * cl_d * u.elevator_rad;
         let f_r = q_v * p.rudder_area_m2 * cl_d * u.rudder_rad;
         force += Vector3::new(f_e, -f_a, 0.0);
-        moment += Vector3::new(
-            p.aileron_arm_m * f_a,
-            p.elevator_arm_m * f_e,
-            p.rudder_arm_m * f_r,
-        );
+        moment += Vector3::new(p.aileron_arm_m * f_a, p.elevator_arm_m * f_e, p.rudder_arm_m * f_r);
 
         // Gyroscopic moment of the rotor (fan torque balanced by the stators).
-        let h_r = f64::from(p.blade_count)
-            * p.blade_inertia_kg_m2
-            * p.max_rotor_speed_rad_s
-            * throttle.sqrt();
+        let h_r = f64::from(p.blade_count) * p.blade_inertia_kg_m2 * p.max_rotor_speed_rad_s * throttle.sqrt();
         moment -= s.omega_body_rad_s.cross(&Vector3::new(0.0, 0.0, h_r));
 
         // Body drag.
@@ -179,8 +171,7 @@ impl Vehicle {
             let normal = (g.stiffness_n_m * depth + g.damping_n_s_m * v_ned.z).max(0.0);
             let v_h = Vector3::new(v_ned.x, v_ned.y, 0.0);
             let slip = (v_h.norm_squared() + g.friction_slip_speed_m_s.powi(2)).sqrt();
-            let f_ned =
-                Vector3::new(0.0, 0.0, -normal) - v_h * (g.friction_coefficient * normal / slip);
+            let f_ned = Vector3::new(0.0, 0.0, -normal) - v_h * (g.friction_coefficient * normal / slip);
             let f_body = s.att_ned_from_body.inverse() * f_ned;
             force += f_body;
             moment += rb.cross(&f_body);
@@ -241,27 +232,20 @@ impl Vehicle {
             let body = State::from_vector(&y.fixed_rows::<13>(0).into_owned());
             let act: Vector4<f64> = y.fixed_rows::<4>(13).into_owned();
             let mut d = SVector::<f64, 17>::zeros();
-            d.fixed_rows_mut::<13>(0).copy_from(&self.state_derivative(
-                &body,
-                &Inputs::from_vector(&act),
-                wind,
-            ));
-            d.fixed_rows_mut::<4>(13)
-                .copy_from(&self.actuator_rates(&act, &cmd));
+            d.fixed_rows_mut::<13>(0).copy_from(&self.state_derivative(&body, &Inputs::from_vector(&act), wind));
+            d.fixed_rows_mut::<4>(13).copy_from(&self.actuator_rates(&act, &cmd));
             d
         };
         let mut y = SVector::<f64, 17>::zeros();
         y.fixed_rows_mut::<13>(0).copy_from(&x.body.to_vector());
-        y.fixed_rows_mut::<4>(13)
-            .copy_from(&x.actuators.to_vector());
+        y.fixed_rows_mut::<4>(13).copy_from(&x.actuators.to_vector());
         let k1 = f(&y);
         let k2 = f(&(y + k1 * (0.5 * dt)));
         let k3 = f(&(y + k2 * (0.5 * dt)));
         let k4 = f(&(y + k3 * dt));
         let y = y + (k1 + k2 * 2.0 + k3 * 2.0 + k4) * (dt / 6.0);
         let body = State::from_vector(&y.fixed_rows::<13>(0).into_owned());
-        let actuators =
-            self.clamp_command(&Inputs::from_vector(&y.fixed_rows::<4>(13).into_owned()));
+        let actuators = self.clamp_command(&Inputs::from_vector(&y.fixed_rows::<4>(13).into_owned()));
         PlantState { body, actuators }
     }
 }
@@ -276,19 +260,13 @@ mod tests {
     use super::*;
 
     fn hover_at(alt_m: f64) -> State {
-        State {
-            pos_ned_m: Vector3::new(0.0, 0.0, -alt_m),
-            ..State::default()
-        }
+        State { pos_ned_m: Vector3::new(0.0, 0.0, -alt_m), ..State::default() }
     }
 
     #[test]
     fn free_fall_at_zero_throttle_accelerates_at_g() {
         let v = Vehicle::nominal();
-        let mut x = PlantState {
-            body: hover_at(500.0),
-            actuators: Inputs::default(),
-        };
+        let mut x = PlantState { body: hover_at(500.0), actuators: Inputs::default() };
         let n = 100; // 0.1 s: drag negligible, the vehicle stays far above the ground
         for _ in 0..n {
             x = v.step(&x, &Inputs::default(), &Wind::calm(), PLANT_DT_S);
@@ -305,11 +283,7 @@ mod tests {
     #[test]
     fn torque_free_spinning_body_keeps_its_angular_momentum() {
         // Zero gravity, no air, no thrust: only Euler's equations act.
-        let mut p = crate::params::VehicleParams {
-            gravity_m_s2: 1e-9,
-            air_density_kg_m3: 1e-12,
-            ..Default::default()
-        };
+        let mut p = crate::params::VehicleParams { gravity_m_s2: 1e-9, air_density_kg_m3: 1e-12, ..Default::default() };
         p.max_thrust_n = 1.0; // must exceed m g; throttle is zero anyway
         let v = Vehicle::new(p).unwrap();
         let body = State {
@@ -318,27 +292,15 @@ mod tests {
             ..State::default()
         };
         let h0 = body.att_ned_from_body * (v.inertia * body.omega_body_rad_s);
-        let e0 = body
-            .omega_body_rad_s
-            .dot(&(v.inertia * body.omega_body_rad_s));
-        let mut x = PlantState {
-            body,
-            actuators: Inputs::default(),
-        };
+        let e0 = body.omega_body_rad_s.dot(&(v.inertia * body.omega_body_rad_s));
+        let mut x = PlantState { body, actuators: Inputs::default() };
         for _ in 0..10_000 {
             x = v.step(&x, &Inputs::default(), &Wind::calm(), PLANT_DT_S);
         }
         let h1 = x.body.att_ned_from_body * (v.inertia * x.body.omega_body_rad_s);
-        let e1 = x
-            .body
-            .omega_body_rad_s
-            .dot(&(v.inertia * x.body.omega_body_rad_s));
+        let e1 = x.body.omega_body_rad_s.dot(&(v.inertia * x.body.omega_body_rad_s));
         // RK4 global error over 10 s at 1 ms for rates of a few rad/s: ~1e-10 relative.
-        assert!(
-            (h1 - h0).norm() / h0.norm() < 1e-8,
-            "|ΔH|/|H| = {}",
-            (h1 - h0).norm() / h0.norm()
-        );
+        assert!((h1 - h0).norm() / h0.norm() < 1e-8, "|ΔH|/|H| = {}", (h1 - h0).norm() / h0.norm());
         assert!((e1 - e0).abs() / e0 < 1e-8);
         // The motion is not trivial: the body axes moved a lot.
         assert!(x.body.att_ned_from_body.angle() > 0.5);
@@ -347,52 +309,32 @@ mod tests {
     #[test]
     fn actuators_follow_a_first_order_lag_and_respect_rate_and_position_limits() {
         let v = Vehicle::nominal();
-        let mut x = PlantState {
-            body: hover_at(100.0),
-            actuators: Inputs::default(),
-        };
-        let cmd = Inputs {
-            throttle: 0.01,
-            aileron_rad: 1.0,
-            elevator_rad: -0.01,
-            rudder_rad: 0.0,
-        };
+        let mut x = PlantState { body: hover_at(100.0), actuators: Inputs::default() };
+        let cmd = Inputs { throttle: 0.01, aileron_rad: 1.0, elevator_rad: -0.01, rudder_rad: 0.0 };
         let mut prev = x.actuators;
         let lim = v.vane_limit_rad;
         for _ in 0..2000 {
             x = v.step(&x, &cmd, &Wind::calm(), PLANT_DT_S);
             let rate = (x.actuators.aileron_rad - prev.aileron_rad) / PLANT_DT_S;
-            assert!(
-                rate <= v.vane_rate_limit_rad_s * (1.0 + 1e-12),
-                "rate {rate}"
-            );
+            assert!(rate <= v.vane_rate_limit_rad_s * (1.0 + 1e-12), "rate {rate}");
             assert!(x.actuators.aileron_rad <= lim);
             prev = x.actuators;
         }
         // Aileron commanded beyond the limit saturates at the limit.
         assert!((x.actuators.aileron_rad - lim).abs() < 1e-9);
         // Small elevator step: pure lag, after 20 ms (one τ) at 1 - e^-1 of the step.
-        let mut y = PlantState {
-            body: hover_at(100.0),
-            actuators: Inputs::default(),
-        };
+        let mut y = PlantState { body: hover_at(100.0), actuators: Inputs::default() };
         for _ in 0..20 {
             y = v.step(&y, &cmd, &Wind::calm(), PLANT_DT_S);
         }
         let frac = y.actuators.elevator_rad / cmd.elevator_rad;
-        assert!(
-            (frac - (1.0 - (-1.0f64).exp())).abs() < 1e-6,
-            "fraction {frac}"
-        );
+        assert!((frac - (1.0 - (-1.0f64).exp())).abs() < 1e-6, "fraction {frac}");
     }
 
     #[test]
     fn the_vehicle_rests_on_the_ground_at_altitude_zero() {
         let v = Vehicle::nominal();
-        let mut x = PlantState {
-            body: hover_at(0.05),
-            actuators: Inputs::default(),
-        };
+        let mut x = PlantState { body: hover_at(0.05), actuators: Inputs::default() };
         for _ in 0..3000 {
             x = v.step(&x, &Inputs::default(), &Wind::calm(), PLANT_DT_S);
         }

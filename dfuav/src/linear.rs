@@ -60,12 +60,7 @@ fn right_jacobian_inv(e: &Vector3<f64>) -> Matrix3<f64> {
 
 /// The 12-state vector field about `trim`: deviations in, derivatives out (position rows are the
 /// full ξ̇, which equals the trim velocity at x = 0).
-pub fn error_dynamics(
-    v: &Vehicle,
-    trim: &Trim,
-    x: &SVector<f64, NX>,
-    u: &SVector<f64, NU>,
-) -> SVector<f64, NX> {
+pub fn error_dynamics(v: &Vehicle, trim: &Trim, x: &SVector<f64, NX>, u: &SVector<f64, NU>) -> SVector<f64, NX> {
     let e: Vector3<f64> = x.fixed_rows::<3>(6).into_owned();
     let s = State {
         pos_ned_m: trim.state.pos_ned_m + x.fixed_rows::<3>(0),
@@ -78,8 +73,7 @@ pub fn error_dynamics(
     let mut f = SVector::<f64, NX>::zeros();
     f.fixed_rows_mut::<3>(0).copy_from(&d.fixed_rows::<3>(0));
     f.fixed_rows_mut::<3>(3).copy_from(&d.fixed_rows::<3>(3));
-    f.fixed_rows_mut::<3>(6)
-        .copy_from(&(right_jacobian_inv(&e) * s.omega_body_rad_s));
+    f.fixed_rows_mut::<3>(6).copy_from(&(right_jacobian_inv(&e) * s.omega_body_rad_s));
     f.fixed_rows_mut::<3>(9).copy_from(&d.fixed_rows::<3>(10));
     f
 }
@@ -97,10 +91,7 @@ pub fn linearise(v: &Vehicle, trim: &Trim) -> LinearModel {
         let mut xm = x0;
         xp[j] += h;
         xm[j] -= h;
-        A.set_column(
-            j,
-            &((error_dynamics(v, trim, &xp, &u0) - error_dynamics(v, trim, &xm, &u0)) / (2.0 * h)),
-        );
+        A.set_column(j, &((error_dynamics(v, trim, &xp, &u0) - error_dynamics(v, trim, &xm, &u0)) / (2.0 * h)));
     }
     let u_trim = trim.inputs.to_vector();
     for j in 0..NU {
@@ -109,10 +100,7 @@ pub fn linearise(v: &Vehicle, trim: &Trim) -> LinearModel {
         let mut um = u0;
         up[j] += h;
         um[j] -= h;
-        B.set_column(
-            j,
-            &((error_dynamics(v, trim, &x0, &up) - error_dynamics(v, trim, &x0, &um)) / (2.0 * h)),
-        );
+        B.set_column(j, &((error_dynamics(v, trim, &x0, &up) - error_dynamics(v, trim, &x0, &um)) / (2.0 * h)));
     }
     LinearModel { A, B }
 }
@@ -124,10 +112,7 @@ pub fn zoh(A: &DMatrix<f64>, B: &DMatrix<f64>, ts: f64) -> (DMatrix<f64>, DMatri
     M.view_mut((0, 0), (n, n)).copy_from(&(A * ts));
     M.view_mut((0, n), (n, m)).copy_from(&(B * ts));
     let E = M.exp();
-    (
-        E.view((0, 0), (n, n)).into_owned(),
-        E.view((0, n), (n, m)).into_owned(),
-    )
+    (E.view((0, 0), (n, n)).into_owned(), E.view((0, n), (n, m)).into_owned())
 }
 
 /// Controllability figures of a pair (A, B).
@@ -164,8 +149,7 @@ impl Controllability {
             let mut M = DMatrix::<Complex<f64>>::zeros(n, n + m);
             for i in 0..n {
                 for j in 0..n {
-                    M[(i, j)] = Complex::new(A[(i, j)], 0.0)
-                        - if i == j { *lam } else { Complex::new(0.0, 0.0) };
+                    M[(i, j)] = Complex::new(A[(i, j)], 0.0) - if i == j { *lam } else { Complex::new(0.0, 0.0) };
                 }
                 for j in 0..m {
                     M[(i, n + j)] = Complex::new(B[(i, j)], 0.0);
@@ -174,11 +158,7 @@ impl Controllability {
             let s = M.svd(false, false).singular_values.min();
             pbh = pbh.min(s / scale);
         }
-        Self {
-            rank,
-            n,
-            pbh_min_sigma_rel: pbh,
-        }
+        Self { rank, n, pbh_min_sigma_rel: pbh }
     }
 
     /// True when the Kalman rank is full.
@@ -222,21 +202,15 @@ mod tests {
             let lm = linearise(&v, &t);
             // Random-looking but fixed directions, a different step than the Jacobian's.
             for k in 0..5 {
-                let dx =
-                    SVector::<f64, NX>::from_fn(|i, _| ((i * 7 + k * 13) % 11) as f64 / 11.0 - 0.5);
-                let du =
-                    SVector::<f64, NU>::from_fn(|i, _| ((i * 5 + k * 3) % 7) as f64 / 7.0 - 0.5)
-                        * 0.1;
+                let dx = SVector::<f64, NX>::from_fn(|i, _| ((i * 7 + k * 13) % 11) as f64 / 11.0 - 0.5);
+                let du = SVector::<f64, NU>::from_fn(|i, _| ((i * 5 + k * 3) % 7) as f64 / 7.0 - 0.5) * 0.1;
                 let eps = 1e-4;
                 let fd = (error_dynamics(&v, &t, &(dx * eps), &(du * eps))
                     - error_dynamics(&v, &t, &(-dx * eps), &(-du * eps)))
                     / (2.0 * eps);
                 let lin = lm.A * dx + lm.B * du;
                 let err = (fd - lin).norm() / (1.0 + lin.norm());
-                assert!(
-                    err < 1e-6,
-                    "{mode:?} direction {k}: relative error {err:.2e}"
-                );
+                assert!(err < 1e-6, "{mode:?} direction {k}: relative error {err:.2e}");
             }
         }
     }
@@ -257,13 +231,8 @@ mod tests {
         assert!((lm.A[(7, 10)] - 1.0).abs() < 1e-9);
         // Elevator: q̇ = l_e q_v S_e C_Lδ / Iyy, q_v = ½ ρ v_e², v_e² = T / (ρ S_duct) = m g / (ρ S_duct).
         let qv = 0.5 * v.weight_n() / p.duct_area_m2;
-        let dq =
-            p.elevator_arm_m * qv * p.elevator_area_m2 * p.vane_lift_slope_per_rad / p.iyy_kg_m2;
-        assert!(
-            (lm.B[(10, 2)] - dq).abs() < 1e-6 * dq,
-            "{} vs {dq}",
-            lm.B[(10, 2)]
-        );
+        let dq = p.elevator_arm_m * qv * p.elevator_area_m2 * p.vane_lift_slope_per_rad / p.iyy_kg_m2;
+        assert!((lm.B[(10, 2)] - dq).abs() < 1e-6 * dq, "{} vs {dq}", lm.B[(10, 2)]);
         // Throttle: ẇ = -T_max / m.
         assert!((lm.B[(5, 0)] + p.max_thrust_n / p.mass_kg).abs() < 1e-6);
     }
@@ -313,10 +282,7 @@ mod tests {
         let err = (&x - &pred).norm();
         let moved = (&pred - &dx).norm();
         // Second-order terms of a 1e-4 deviation: ~1e-4 of the linear increment.
-        assert!(
-            err < 1e-3 * moved,
-            "error {err:.3e} against an increment of {moved:.3e}"
-        );
+        assert!(err < 1e-3 * moved, "error {err:.3e} against an increment of {moved:.3e}");
     }
 
     #[test]

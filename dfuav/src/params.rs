@@ -188,11 +188,7 @@ pub struct FieldError {
 
 impl fmt::Display for FieldError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(
-            f,
-            "`{}` = {} is invalid: must be {}",
-            self.field, self.value, self.allowed
-        )
+        write!(f, "`{}` = {} is invalid: must be {}", self.field, self.value, self.allowed)
     }
 }
 
@@ -221,10 +217,7 @@ pub enum ParamsError {
 }
 
 fn join(errs: &[FieldError]) -> String {
-    errs.iter()
-        .map(|e| e.to_string())
-        .collect::<Vec<_>>()
-        .join("\n  ")
+    errs.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("\n  ")
 }
 
 /// Collects range violations; each check is written so that NaN fails it.
@@ -243,11 +236,7 @@ impl Checker {
     }
     fn rule(&mut self, ok: bool, field: &str, v: f64, rule: String) {
         if !ok {
-            self.0.push(FieldError {
-                field: field.to_owned(),
-                value: v,
-                allowed: rule,
-            });
+            self.0.push(FieldError { field: field.to_owned(), value: v, allowed: rule });
         }
     }
 }
@@ -261,18 +250,13 @@ impl VehicleParams {
     /// Reads, parses and validates a TOML file.
     pub fn from_toml_file(path: impl AsRef<Path>) -> Result<Self, ParamsError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| ParamsError::Io {
-            path: path.display().to_string(),
-            source,
-        })?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ParamsError::Io { path: path.display().to_string(), source })?;
         Self::parse(&text, &path.display().to_string())
     }
 
     fn parse(text: &str, origin: &str) -> Result<Self, ParamsError> {
-        let p: Self = toml::from_str(text).map_err(|source| ParamsError::Toml {
-            origin: origin.to_owned(),
-            source,
-        })?;
+        let p: Self = toml::from_str(text).map_err(|source| ParamsError::Toml { origin: origin.to_owned(), source })?;
         p.validate()?;
         Ok(p)
     }
@@ -292,7 +276,9 @@ impl VehicleParams {
             !inertia_in_range || ix + iy >= iz && iy + iz >= ix && iz + ix >= iy,
             "izz_kg_m2",
             iz,
-            format!("a physical inertia: each principal moment at most the sum of the other two (ixx = {ix}, iyy = {iy})"),
+            format!(
+                "a physical inertia: each principal moment at most the sum of the other two (ixx = {ix}, iyy = {iy})"
+            ),
         );
         c.range("air_density_kg_m3", self.air_density_kg_m3, 0.0, 10.0);
         let blades = f64::from(self.blade_count);
@@ -329,74 +315,25 @@ impl VehicleParams {
                 self.mass_kg * self.gravity_m_s2
             ),
         );
-        c.range(
-            "max_rotor_speed_rad_s",
-            self.max_rotor_speed_rad_s,
-            0.0,
-            1.0e5,
-        );
-        c.range(
-            "vane_lift_slope_per_rad",
-            self.vane_lift_slope_per_rad,
-            0.0,
-            20.0,
-        );
-        c.range(
-            "duct_lift_slope_per_rad",
-            self.duct_lift_slope_per_rad,
-            0.0,
-            20.0,
-        );
+        c.range("max_rotor_speed_rad_s", self.max_rotor_speed_rad_s, 0.0, 1.0e5);
+        c.range("vane_lift_slope_per_rad", self.vane_lift_slope_per_rad, 0.0, 20.0);
+        c.range("duct_lift_slope_per_rad", self.duct_lift_slope_per_rad, 0.0, 20.0);
         c.range("stall_angle_deg", self.stall_angle_deg, 0.0, 90.0);
         c.range("stall_sharpness", self.stall_sharpness, 0.0, 1000.0);
-        c.range(
-            "oswald_aspect_product",
-            self.oswald_aspect_product,
-            0.0,
-            100.0,
-        );
+        c.range("oswald_aspect_product", self.oswald_aspect_product, 0.0, 100.0);
         c.range("ram_drag_gain", self.ram_drag_gain, 0.0, 10.0);
         let a = &self.actuators;
         c.range("actuators.vane_limit_deg", a.vane_limit_deg, 0.0, 45.0);
-        c.range(
-            "actuators.vane_rate_limit_deg_s",
-            a.vane_rate_limit_deg_s,
-            0.0,
-            10_000.0,
-        );
-        c.range(
-            "actuators.throttle_rate_limit_per_s",
-            a.throttle_rate_limit_per_s,
-            0.0,
-            1000.0,
-        );
-        c.range(
-            "actuators.lag_time_constant_s",
-            a.lag_time_constant_s,
-            0.001,
-            1.0,
-        );
+        c.range("actuators.vane_rate_limit_deg_s", a.vane_rate_limit_deg_s, 0.0, 10_000.0);
+        c.range("actuators.throttle_rate_limit_per_s", a.throttle_rate_limit_per_s, 0.0, 1000.0);
+        c.range("actuators.lag_time_constant_s", a.lag_time_constant_s, 0.001, 1.0);
         let g = &self.ground;
         c.range("ground.lip_offset_m", g.lip_offset_m, 0.0, 10.0);
         c.range("ground.stiffness_n_m", g.stiffness_n_m, 0.0, 1.0e7);
         c.range("ground.damping_n_s_m", g.damping_n_s_m, 0.0, 1.0e6);
-        c.range(
-            "ground.friction_coefficient",
-            g.friction_coefficient,
-            0.0,
-            5.0,
-        );
-        c.range(
-            "ground.friction_slip_speed_m_s",
-            g.friction_slip_speed_m_s,
-            0.0,
-            10.0,
-        );
-        if c.0.is_empty() {
-            Ok(())
-        } else {
-            Err(ParamsError::Invalid(c.0))
-        }
+        c.range("ground.friction_coefficient", g.friction_coefficient, 0.0, 5.0);
+        c.range("ground.friction_slip_speed_m_s", g.friction_slip_speed_m_s, 0.0, 10.0);
+        if c.0.is_empty() { Ok(()) } else { Err(ParamsError::Invalid(c.0)) }
     }
 }
 
@@ -424,11 +361,8 @@ impl Vehicle {
     /// Validates `params` and derives the model constants.
     pub fn new(params: VehicleParams) -> Result<Self, ParamsError> {
         params.validate()?;
-        let inertia = Matrix3::from_diagonal(&nalgebra::Vector3::new(
-            params.ixx_kg_m2,
-            params.iyy_kg_m2,
-            params.izz_kg_m2,
-        ));
+        let inertia =
+            Matrix3::from_diagonal(&nalgebra::Vector3::new(params.ixx_kg_m2, params.iyy_kg_m2, params.izz_kg_m2));
         let inertia_inv = Matrix3::from_diagonal(&nalgebra::Vector3::new(
             1.0 / params.ixx_kg_m2,
             1.0 / params.iyy_kg_m2,
@@ -476,23 +410,14 @@ mod tests {
 
     #[test]
     fn defaults_are_valid_and_an_empty_file_gives_the_defaults() {
-        assert_eq!(
-            VehicleParams::from_toml_str("").unwrap(),
-            VehicleParams::default()
-        );
+        assert_eq!(VehicleParams::from_toml_str("").unwrap(), VehicleParams::default());
         let v = Vehicle::nominal();
-        assert!(
-            (v.lift_area_m2 - 0.2854).abs() < 1e-3,
-            "S_lift = {}",
-            v.lift_area_m2
-        );
+        assert!((v.lift_area_m2 - 0.2854).abs() < 1e-3, "S_lift = {}", v.lift_area_m2);
     }
 
     #[test]
     fn negative_mass_is_rejected_naming_the_field_and_value() {
-        let err = VehicleParams::from_toml_str("mass_kg = -4.8")
-            .unwrap_err()
-            .to_string();
+        let err = VehicleParams::from_toml_str("mass_kg = -4.8").unwrap_err().to_string();
         assert!(err.contains("`mass_kg` = -4.8"), "{err}");
         assert!(err.contains("(0, 1000]"), "{err}");
     }
@@ -505,26 +430,16 @@ mod tests {
 
     #[test]
     fn unknown_field_is_rejected_by_name() {
-        let err = VehicleParams::from_toml_str("mass_kgs = 4.8")
-            .unwrap_err()
-            .to_string();
+        let err = VehicleParams::from_toml_str("mass_kgs = 4.8").unwrap_err().to_string();
         assert!(err.contains("mass_kgs"), "{err}");
-        let err = VehicleParams::from_toml_str("[actuators]\nvane_limit = 20.0")
-            .unwrap_err()
-            .to_string();
+        let err = VehicleParams::from_toml_str("[actuators]\nvane_limit = 20.0").unwrap_err().to_string();
         assert!(err.contains("vane_limit"), "{err}");
     }
 
     #[test]
     fn out_of_range_deflection_limits_are_rejected() {
-        assert_eq!(
-            invalid_fields("[actuators]\nvane_limit_deg = 60.0"),
-            vec!["actuators.vane_limit_deg"]
-        );
-        assert_eq!(
-            invalid_fields("[actuators]\nvane_limit_deg = 0.0"),
-            vec!["actuators.vane_limit_deg"]
-        );
+        assert_eq!(invalid_fields("[actuators]\nvane_limit_deg = 60.0"), vec!["actuators.vane_limit_deg"]);
+        assert_eq!(invalid_fields("[actuators]\nvane_limit_deg = 0.0"), vec!["actuators.vane_limit_deg"]);
         assert_eq!(
             invalid_fields("[actuators]\nvane_rate_limit_deg_s = -1.0"),
             vec!["actuators.vane_rate_limit_deg_s"]
@@ -546,9 +461,7 @@ mod tests {
 
     #[test]
     fn a_missing_file_names_the_path() {
-        let err = VehicleParams::from_toml_file("/nonexistent/vehicle.toml")
-            .unwrap_err()
-            .to_string();
+        let err = VehicleParams::from_toml_file("/nonexistent/vehicle.toml").unwrap_err().to_string();
         assert!(err.contains("/nonexistent/vehicle.toml"), "{err}");
     }
 }

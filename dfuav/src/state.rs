@@ -47,9 +47,7 @@ impl State {
         Self {
             pos_ned_m: x.fixed_rows::<3>(0).into_owned(),
             vel_body_m_s: x.fixed_rows::<3>(3).into_owned(),
-            att_ned_from_body: UnitQuaternion::from_quaternion(Quaternion::new(
-                x[6], x[7], x[8], x[9],
-            )),
+            att_ned_from_body: UnitQuaternion::from_quaternion(Quaternion::new(x[6], x[7], x[8], x[9])),
             omega_body_rad_s: x.fixed_rows::<3>(10).into_owned(),
         }
     }
@@ -81,22 +79,12 @@ pub struct Inputs {
 impl Inputs {
     /// `[δ_t, δ_a, δ_e, δ_r]`.
     pub fn to_vector(&self) -> Vector4<f64> {
-        Vector4::new(
-            self.throttle,
-            self.aileron_rad,
-            self.elevator_rad,
-            self.rudder_rad,
-        )
+        Vector4::new(self.throttle, self.aileron_rad, self.elevator_rad, self.rudder_rad)
     }
 
     /// Inverse of [`Inputs::to_vector`].
     pub fn from_vector(u: &Vector4<f64>) -> Self {
-        Self {
-            throttle: u[0],
-            aileron_rad: u[1],
-            elevator_rad: u[2],
-            rudder_rad: u[3],
-        }
+        Self { throttle: u[0], aileron_rad: u[1], elevator_rad: u[2], rudder_rad: u[3] }
     }
 
     /// True when every component is finite.

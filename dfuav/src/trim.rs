@@ -34,11 +34,7 @@ pub const CRUISE_ALPHA_DEG: f64 = 5.0;
 
 impl FlightMode {
     /// All modes, in flight order.
-    pub const ALL: [FlightMode; 3] = [
-        FlightMode::Hover,
-        FlightMode::Transition,
-        FlightMode::Cruise,
-    ];
+    pub const ALL: [FlightMode; 3] = [FlightMode::Hover, FlightMode::Transition, FlightMode::Cruise];
 
     /// Lower-case name used on the command line and in files.
     pub fn name(self) -> &'static str {
@@ -56,9 +52,7 @@ impl std::str::FromStr for FlightMode {
         FlightMode::ALL
             .into_iter()
             .find(|m| m.name() == s)
-            .ok_or_else(|| {
-                format!("unknown flight mode `{s}`: expected one of hover, transition, cruise")
-            })
+            .ok_or_else(|| format!("unknown flight mode `{s}`: expected one of hover, transition, cruise"))
     }
 }
 
@@ -97,9 +91,7 @@ pub enum TrimError {
         iterations: usize,
     },
     /// The Jacobian of the trim equations was singular.
-    #[error(
-        "trim at {what}: singular trim Jacobian (the unknowns do not control the equations here)"
-    )]
+    #[error("trim at {what}: singular trim Jacobian (the unknowns do not control the equations here)")]
     Singular {
         /// The operating point asked for.
         what: String,
@@ -132,12 +124,7 @@ impl Kind {
             // Level flight north: α equals the nose elevation, nose = -z_b, so pitch = α - 90°.
             Kind::Alpha { alpha } => (z[1], alpha - std::f64::consts::FRAC_PI_2),
         };
-        let u = Inputs {
-            throttle: z[0],
-            aileron_rad: 0.0,
-            elevator_rad: z[2],
-            rudder_rad: 0.0,
-        };
+        let u = Inputs { throttle: z[0], aileron_rad: 0.0, elevator_rad: z[2], rudder_rad: 0.0 };
         (speed, pitch, level_state(speed, pitch), u)
     }
 
@@ -174,15 +161,9 @@ fn solve(v: &Vehicle, kind: Kind, guess: Vector3<f64>) -> Result<Trim, TrimError
             let mut zm = z;
             zp[j] += h;
             zm[j] -= h;
-            jac.set_column(
-                j,
-                &((equations(v, kind, &zp) - equations(v, kind, &zm)) / (2.0 * h)),
-            );
+            jac.set_column(j, &((equations(v, kind, &zp) - equations(v, kind, &zm)) / (2.0 * h)));
         }
-        let step = jac
-            .lu()
-            .solve(&(-r))
-            .ok_or_else(|| TrimError::Singular { what: kind.what() })?;
+        let step = jac.lu().solve(&(-r)).ok_or_else(|| TrimError::Singular { what: kind.what() })?;
         // Backtracking: accept the first step fraction that lowers the residual.
         let mut t = 1.0;
         loop {
@@ -199,26 +180,11 @@ fn solve(v: &Vehicle, kind: Kind, guess: Vector3<f64>) -> Result<Trim, TrimError
     let (speed, pitch, state, inputs) = kind.point(&z);
     let residual = dynamic_residual(v, &state, &inputs);
     if residual.is_nan() || residual > 1e-10 {
-        return Err(TrimError::NotConverged {
-            what: kind.what(),
-            residual,
-            iterations,
-        });
+        return Err(TrimError::NotConverged { what: kind.what(), residual, iterations });
     }
-    let alpha = if speed > 0.0 {
-        v.loads(&state, &inputs, &Wind::calm()).alpha_rad
-    } else {
-        std::f64::consts::FRAC_PI_2
-    };
-    Ok(Trim {
-        speed_m_s: speed,
-        state,
-        inputs,
-        body_pitch_rad: pitch,
-        alpha_rad: alpha,
-        residual,
-        iterations,
-    })
+    let alpha =
+        if speed > 0.0 { v.loads(&state, &inputs, &Wind::calm()).alpha_rad } else { std::f64::consts::FRAC_PI_2 };
+    Ok(Trim { speed_m_s: speed, state, inputs, body_pitch_rad: pitch, alpha_rad: alpha, residual, iterations })
 }
 
 /// Hover guess: thrust = weight, level, vanes centred.
@@ -248,10 +214,7 @@ pub fn trim_level(v: &Vehicle, speed: f64) -> Result<Trim, TrimError> {
 /// along which the branch from hover to cruise is single-valued.
 pub fn trim_alpha(v: &Vehicle, alpha: f64) -> Result<Trim, TrimError> {
     let table = TrimTable::compute_to(v, alpha, 0.5f64.to_radians())?;
-    Ok(*table
-        .points
-        .last()
-        .expect("the table ends at the requested alpha"))
+    Ok(*table.points.last().expect("the table ends at the requested alpha"))
 }
 
 /// Level trim at a fixed α with speed unknown, from an explicit guess (throttle, speed, elevator).
@@ -290,9 +253,7 @@ impl TrimTable {
         let hover = trim_mode(v, FlightMode::Hover)?;
         let mut points = vec![hover];
         let span = std::f64::consts::FRAC_PI_2 - alpha_end;
-        let n = (span / alpha_step_rad.min(0.5f64.to_radians()))
-            .ceil()
-            .max(1.0) as usize;
+        let n = (span / alpha_step_rad.min(0.5f64.to_radians())).ceil().max(1.0) as usize;
         // Start just off hover with a small speed guess.
         let mut z = Vector3::new(hover.inputs.throttle, 0.1, 0.0);
         for i in 1..=n {
@@ -304,21 +265,17 @@ impl TrimTable {
         // Keep only the requested grid (and always the last point).
         let every = (alpha_step_rad / (span / n as f64)).round().max(1.0) as usize;
         let last = points.len() - 1;
-        let points = points
-            .into_iter()
-            .enumerate()
-            .filter(|(i, _)| i % every == 0 || *i == last)
-            .map(|(_, t)| t)
-            .collect();
+        let points =
+            points.into_iter().enumerate().filter(|(i, _)| i % every == 0 || *i == last).map(|(_, t)| t).collect();
         Ok(Self { points })
     }
 
     /// The points whose trim has every actuator within its position limits.
     pub fn feasible<'a>(&'a self, v: &'a Vehicle) -> impl Iterator<Item = &'a Trim> + 'a {
         let lim = v.vane_limit_rad;
-        self.points.iter().filter(move |t| {
-            (0.0..=1.0).contains(&t.inputs.throttle) && t.inputs.elevator_rad.abs() <= lim
-        })
+        self.points
+            .iter()
+            .filter(move |t| (0.0..=1.0).contains(&t.inputs.throttle) && t.inputs.elevator_rad.abs() <= lim)
     }
 
     /// Turning points of speed along the branch: (index, speed) where speed stops rising or falling.
@@ -349,11 +306,7 @@ mod tests {
         let v = Vehicle::nominal();
         let t = trim_mode(&v, FlightMode::Hover).unwrap();
         let thrust = t.inputs.throttle * v.params().max_thrust_n;
-        assert!(
-            (thrust - v.weight_n()).abs() < 1e-9,
-            "T = {thrust}, m g = {}",
-            v.weight_n()
-        );
+        assert!((thrust - v.weight_n()).abs() < 1e-9, "T = {thrust}, m g = {}", v.weight_n());
         assert!(t.body_pitch_rad.abs() < 1e-12 && t.inputs.elevator_rad.abs() < 1e-12);
     }
 
@@ -361,23 +314,12 @@ mod tests {
     fn cruise_trim_is_at_alpha_5_degrees_and_level() {
         let v = Vehicle::nominal();
         let t = trim_mode(&v, FlightMode::Cruise).unwrap();
-        assert!(
-            (t.alpha_rad.to_degrees() - 5.0).abs() < 1e-9,
-            "alpha {}",
-            t.alpha_rad.to_degrees()
-        );
+        assert!((t.alpha_rad.to_degrees() - 5.0).abs() < 1e-9, "alpha {}", t.alpha_rad.to_degrees());
         assert!((t.body_pitch_rad.to_degrees() + 85.0).abs() < 1e-9);
         let vel = t.state.vel_ned_m_s();
-        assert!(
-            vel.z.abs() < 1e-12 && vel.y.abs() < 1e-12,
-            "velocity {vel:?}"
-        );
+        assert!(vel.z.abs() < 1e-12 && vel.y.abs() < 1e-12, "velocity {vel:?}");
         // The speed is a result of the trim, not an input; it must be a plausible cruise speed.
-        assert!(
-            t.speed_m_s > 15.0 && t.speed_m_s < 35.0,
-            "speed {}",
-            t.speed_m_s
-        );
+        assert!(t.speed_m_s > 15.0 && t.speed_m_s < 35.0, "speed {}", t.speed_m_s);
     }
 
     #[test]
@@ -390,12 +332,7 @@ mod tests {
         assert_eq!(table.points[0].speed_m_s, 0.0);
         for w in table.points.windows(2) {
             let dp = (w[1].body_pitch_rad - w[0].body_pitch_rad).abs();
-            assert!(
-                dp < 1.5f64.to_radians(),
-                "pitch jumps {dp} between {} and {}",
-                w[0].speed_m_s,
-                w[1].speed_m_s
-            );
+            assert!(dp < 1.5f64.to_radians(), "pitch jumps {dp} between {} and {}", w[0].speed_m_s, w[1].speed_m_s);
             let de = (w[1].inputs.elevator_rad - w[0].inputs.elevator_rad).abs();
             assert!(de < 2f64.to_radians(), "elevator jumps {de}");
             assert!(w[1].residual < 1e-9);
@@ -410,10 +347,7 @@ mod tests {
         let table = TrimTable::compute(&v, 0.5f64.to_radians()).unwrap();
         let folds = table.speed_folds();
         assert_eq!(folds.len(), 2, "{folds:?}");
-        assert!(
-            folds[0].1 > folds[1].1 && folds[1].1 > 10.0 && folds[0].1 < 22.0,
-            "{folds:?}"
-        );
+        assert!(folds[0].1 > folds[1].1 && folds[1].1 > 10.0 && folds[0].1 < 22.0, "{folds:?}");
     }
 
     #[test]
@@ -421,10 +355,7 @@ mod tests {
         let v = Vehicle::nominal();
         let t = trim_level(&v, TRANSITION_SPEED_M_S).unwrap();
         assert!(t.residual < 1e-9);
-        assert!(
-            t.alpha_rad > 15f64.to_radians(),
-            "the 10 m/s trim from hover is post-stall"
-        );
+        assert!(t.alpha_rad > 15f64.to_radians(), "the 10 m/s trim from hover is post-stall");
         assert!(t.inputs.elevator_rad.abs() <= v.vane_limit_rad);
     }
 }

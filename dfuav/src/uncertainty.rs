@@ -42,10 +42,7 @@ pub struct Perturbation {
 
 impl Uncertainty {
     /// Perturbs `nominal`; the result is validated like any parameter set.
-    pub fn apply(
-        &self,
-        nominal: &VehicleParams,
-    ) -> Result<(VehicleParams, Perturbation), ParamsError> {
+    pub fn apply(&self, nominal: &VehicleParams) -> Result<(VehicleParams, Perturbation), ParamsError> {
         if !(self.max_relative >= 0.0 && self.max_relative <= 0.9) {
             return Err(ParamsError::Invalid(vec![crate::params::FieldError {
                 field: "uncertainty.max_relative".into(),
@@ -95,10 +92,7 @@ mod tests {
     #[test]
     fn same_seed_gives_the_same_parameters_all_within_bounds() {
         let nominal = VehicleParams::default();
-        let u = Uncertainty {
-            max_relative: 0.3,
-            seed: 42,
-        };
+        let u = Uncertainty { max_relative: 0.3, seed: 42 };
         let (a, fa) = u.apply(&nominal).unwrap();
         let (b, _) = u.apply(&nominal).unwrap();
         assert_eq!(a, b);
@@ -117,12 +111,7 @@ mod tests {
         let nominal = VehicleParams::default();
         let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
         for seed in 0..200 {
-            let (p, _) = Uncertainty {
-                max_relative: 0.3,
-                seed,
-            }
-            .apply(&nominal)
-            .unwrap();
+            let (p, _) = Uncertainty { max_relative: 0.3, seed }.apply(&nominal).unwrap();
             let f = p.mass_kg / nominal.mass_kg;
             lo = lo.min(f);
             hi = hi.max(f);
@@ -132,15 +121,7 @@ mod tests {
 
     #[test]
     fn an_out_of_range_magnitude_is_rejected_by_name() {
-        let err = Uncertainty {
-            max_relative: 1.5,
-            seed: 0,
-        }
-        .apply(&VehicleParams::default())
-        .unwrap_err();
-        assert!(
-            err.to_string().contains("uncertainty.max_relative"),
-            "{err}"
-        );
+        let err = Uncertainty { max_relative: 1.5, seed: 0 }.apply(&VehicleParams::default()).unwrap_err();
+        assert!(err.to_string().contains("uncertainty.max_relative"), "{err}");
     }
 }

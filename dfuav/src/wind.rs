@@ -44,11 +44,7 @@ pub struct DrydenParams {
 
 impl Default for DrydenParams {
     fn default() -> Self {
-        Self {
-            w20_kt: 15.0,
-            span_m: 0.36,
-            min_airspeed_m_s: 5.0,
-        }
+        Self { w20_kt: 15.0, span_m: 0.36, min_airspeed_m_s: 5.0 }
     }
 }
 
@@ -75,11 +71,7 @@ impl DrydenParams {
         let h_ft = (altitude_m / FT).clamp(10.0, 1000.0);
         let k = 0.177 + 0.000_823 * h_ft;
         let sigma_w = 0.1 * self.w20_kt * KT;
-        let v = if airspeed_m_s.is_finite() {
-            airspeed_m_s.max(self.min_airspeed_m_s)
-        } else {
-            self.min_airspeed_m_s
-        };
+        let v = if airspeed_m_s.is_finite() { airspeed_m_s.max(self.min_airspeed_m_s) } else { self.min_airspeed_m_s };
         DrydenScales {
             airspeed_m_s: v,
             l_uv_m: h_ft / k.powf(1.2) * FT,
@@ -92,8 +84,7 @@ impl DrydenParams {
 
     /// Checks the settings, naming the field.
     pub fn validate(&self) -> Result<(), String> {
-        let bad =
-            |f: &str, v: f64, r: &str| Err(format!("`dryden.{f}` = {v} is invalid: must be {r}"));
+        let bad = |f: &str, v: f64, r: &str| Err(format!("`dryden.{f}` = {v} is invalid: must be {r}"));
         if !(self.w20_kt >= 0.0 && self.w20_kt <= 100.0) {
             return bad("w20_kt", self.w20_kt, "finite and in [0, 100] kt");
         }
@@ -101,11 +92,7 @@ impl DrydenParams {
             return bad("span_m", self.span_m, "finite and in (0, 100] m");
         }
         if !(self.min_airspeed_m_s > 0.0 && self.min_airspeed_m_s <= 100.0) {
-            return bad(
-                "min_airspeed_m_s",
-                self.min_airspeed_m_s,
-                "finite and in (0, 100] m/s",
-            );
+            return bad("min_airspeed_m_s", self.min_airspeed_m_s, "finite and in (0, 100] m/s");
         }
         Ok(())
     }
@@ -130,14 +117,8 @@ pub enum Component {
 
 impl Component {
     /// All six, in output order.
-    pub const ALL: [Component; 6] = [
-        Component::U,
-        Component::V,
-        Component::W,
-        Component::P,
-        Component::Q,
-        Component::R,
-    ];
+    pub const ALL: [Component; 6] =
+        [Component::U, Component::V, Component::W, Component::P, Component::Q, Component::R];
 }
 
 impl DrydenScales {
@@ -147,21 +128,17 @@ impl DrydenScales {
         let first = |k2: f64, tau: f64| k2 / (1.0 + (tau * omega).powi(2));
         let second = |sigma: f64, l: f64| {
             let tau = l / v;
-            sigma * sigma * l / (PI * v) * (1.0 + 3.0 * (tau * omega).powi(2))
-                / (1.0 + (tau * omega).powi(2)).powi(2)
+            sigma * sigma * l / (PI * v) * (1.0 + 3.0 * (tau * omega).powi(2)) / (1.0 + (tau * omega).powi(2)).powi(2)
         };
         let rate = |tau: f64| (omega / v).powi(2) / (1.0 + (tau * omega).powi(2));
         let b = self.span_m;
         match c {
-            Component::U => first(
-                self.sigma_uv_m_s.powi(2) * 2.0 * self.l_uv_m / (PI * v),
-                self.l_uv_m / v,
-            ),
+            Component::U => first(self.sigma_uv_m_s.powi(2) * 2.0 * self.l_uv_m / (PI * v), self.l_uv_m / v),
             Component::V => second(self.sigma_uv_m_s, self.l_uv_m),
             Component::W => second(self.sigma_w_m_s, self.l_w_m),
             Component::P => {
-                let k = self.sigma_w_m_s * (0.8 / v).sqrt() * (PI / (4.0 * b)).powf(1.0 / 6.0)
-                    / self.l_w_m.powf(1.0 / 3.0);
+                let k =
+                    self.sigma_w_m_s * (0.8 / v).sqrt() * (PI / (4.0 * b)).powf(1.0 / 6.0) / self.l_w_m.powf(1.0 / 3.0);
                 first(k * k, 4.0 * b / (PI * v))
             }
             Component::Q => rate(4.0 * b / (PI * v)) * second(self.sigma_w_m_s, self.l_w_m),
@@ -170,13 +147,7 @@ impl DrydenScales {
     }
 
     /// Continuous shaping filters: (A, G, C) with ẋ = A x + G n, y = C x, y = [u, v, w, p, q, r].
-    fn filters(
-        &self,
-    ) -> (
-        SMatrix<f64, NS, NS>,
-        SMatrix<f64, NS, NW>,
-        SMatrix<f64, 6, NS>,
-    ) {
+    fn filters(&self) -> (SMatrix<f64, NS, NS>, SMatrix<f64, NS, NW>, SMatrix<f64, 6, NS>) {
         let v = self.airspeed_m_s;
         let b = self.span_m;
         let mut A = SMatrix::<f64, NS, NS>::zeros();
@@ -190,13 +161,7 @@ impl DrydenScales {
         C[(0, 0)] = 1.0;
         // v and w: K (1 + √3 τ s)/(1 + τ s)², controllable canonical form; then the rate filters
         // r = (y - z)/(V τ_r) with ż = (y - z)/τ_r, i.e. (s/V)/(1 + τ_r s) applied to y.
-        let mut second = |i0: usize,
-                          noise: usize,
-                          out: usize,
-                          rate_out: usize,
-                          sigma: f64,
-                          l: f64,
-                          tau_r: f64| {
+        let mut second = |i0: usize, noise: usize, out: usize, rate_out: usize, sigma: f64, l: f64, tau_r: f64| {
             let tau = l / v;
             let k = sigma * (l / (PI * v)).sqrt();
             A[(i0, i0 + 1)] = 1.0;
@@ -216,20 +181,11 @@ impl DrydenScales {
             C[(rate_out, i0 + 1)] = c1 * g;
             C[(rate_out, z)] = -g;
         };
-        second(
-            1,
-            1,
-            1,
-            5,
-            self.sigma_uv_m_s,
-            self.l_uv_m,
-            3.0 * b / (PI * v),
-        );
+        second(1, 1, 1, 5, self.sigma_uv_m_s, self.l_uv_m, 3.0 * b / (PI * v));
         second(4, 2, 2, 4, self.sigma_w_m_s, self.l_w_m, 4.0 * b / (PI * v));
         // p: K/(1 + τ s), state 7.
         let tau_p = 4.0 * b / (PI * v);
-        let kp = self.sigma_w_m_s * (0.8 / v).sqrt() * (PI / (4.0 * b)).powf(1.0 / 6.0)
-            / self.l_w_m.powf(1.0 / 3.0);
+        let kp = self.sigma_w_m_s * (0.8 / v).sqrt() * (PI / (4.0 * b)).powf(1.0 / 6.0) / self.l_w_m.powf(1.0 / 3.0);
         A[(7, 7)] = -1.0 / tau_p;
         G[(7, 3)] = kp / tau_p;
         C[(3, 7)] = 1.0;
@@ -247,20 +203,11 @@ fn discretise(
     let gqg = G * G.transpose() * NOISE_INTENSITY;
     F.view_mut((0, 0), (NS, NS)).copy_from(&(-A * dt));
     F.view_mut((0, NS), (NS, NS)).copy_from(&(gqg * dt));
-    F.view_mut((NS, NS), (NS, NS))
-        .copy_from(&(A.transpose() * dt));
+    F.view_mut((NS, NS), (NS, NS)).copy_from(&(A.transpose() * dt));
     let E = F.exp();
-    let phi: SMatrix<f64, NS, NS> = E
-        .view((NS, NS), (NS, NS))
-        .transpose()
-        .into_owned()
-        .fixed_view::<NS, NS>(0, 0)
-        .into_owned();
-    let e12: SMatrix<f64, NS, NS> = E
-        .view((0, NS), (NS, NS))
-        .into_owned()
-        .fixed_view::<NS, NS>(0, 0)
-        .into_owned();
+    let phi: SMatrix<f64, NS, NS> =
+        E.view((NS, NS), (NS, NS)).transpose().into_owned().fixed_view::<NS, NS>(0, 0).into_owned();
+    let e12: SMatrix<f64, NS, NS> = E.view((0, NS), (NS, NS)).into_owned().fixed_view::<NS, NS>(0, 0).into_owned();
     let q = phi * e12;
     let q = (q + q.transpose()) * 0.5;
     // Symmetric square root: robust where Q_d is nearly singular (tiny dt).
@@ -303,12 +250,7 @@ impl Dryden {
     /// Advances by `dt` at the given altitude and airspeed; returns (linear [m/s], angular [rad/s])
     /// gusts in body axes. The discretisation is recomputed when altitude or airspeed move by more
     /// than 0.1 % (or dt changes).
-    pub fn sample(
-        &mut self,
-        altitude_m: f64,
-        airspeed_m_s: f64,
-        dt: f64,
-    ) -> (Vector3<f64>, Vector3<f64>) {
+    pub fn sample(&mut self, altitude_m: f64, airspeed_m_s: f64, dt: f64) -> (Vector3<f64>, Vector3<f64>) {
         let sc = self.params.scales(altitude_m, airspeed_m_s);
         let (kv, kl, kdt) = self.key;
         let moved = |a: f64, b: f64| {
@@ -327,10 +269,7 @@ impl Dryden {
         let xi = SVector::<f64, NS>::from_fn(|_, _| StandardNormal.sample(&mut self.rng));
         self.x = self.phi * self.x + self.chol * xi;
         let y = self.C * self.x;
-        (
-            Vector3::new(y[0], y[1], y[2]),
-            Vector3::new(y[3], y[4], y[5]),
-        )
+        (Vector3::new(y[0], y[1], y[2]), Vector3::new(y[3], y[4], y[5]))
     }
 }
 
@@ -373,11 +312,7 @@ impl WindField {
             Some(d) => d.sample(altitude_m, airspeed_m_s, dt),
             None => (Vector3::zeros(), Vector3::zeros()),
         };
-        Wind {
-            wind_ned_m_s: wind_ned,
-            gust_body_m_s: lin,
-            gust_rate_body_rad_s: ang,
-        }
+        Wind { wind_ned_m_s: wind_ned, gust_body_m_s: lin, gust_rate_body_rad_s: ang }
     }
 }
 
@@ -389,9 +324,7 @@ mod tests {
     fn same_seed_gives_the_same_sequence_and_another_seed_does_not() {
         let run = |seed| {
             let mut d = Dryden::new(DrydenParams::default(), seed);
-            (0..500)
-                .map(|_| d.sample(40.0, 8.0, 1e-3))
-                .collect::<Vec<_>>()
+            (0..500).map(|_| d.sample(40.0, 8.0, 1e-3)).collect::<Vec<_>>()
         };
         assert_eq!(run(7), run(7));
         assert_ne!(run(7), run(8));
@@ -426,11 +359,7 @@ mod tests {
                     (w0, s0) = (w1, s1);
                 }
                 let rel = (var[(i, i)] - acc).abs() / acc;
-                assert!(
-                    rel < 2e-3,
-                    "{c:?} dt {dt}: discrete {} vs analytic {acc}",
-                    var[(i, i)]
-                );
+                assert!(rel < 2e-3, "{c:?} dt {dt}: discrete {} vs analytic {acc}", var[(i, i)]);
             }
         }
     }
@@ -444,22 +373,13 @@ mod tests {
             dryden: None,
         };
         let mut w = WindField::new(p, 0);
-        assert_eq!(
-            w.sample(0.999, 40.0, 0.0, 1e-3).wind_ned_m_s,
-            Vector3::new(2.0, 0.0, 0.0)
-        );
-        assert_eq!(
-            w.sample(1.0, 40.0, 0.0, 1e-3).wind_ned_m_s,
-            Vector3::new(3.5, 1.5, 1.5)
-        );
+        assert_eq!(w.sample(0.999, 40.0, 0.0, 1e-3).wind_ned_m_s, Vector3::new(2.0, 0.0, 0.0));
+        assert_eq!(w.sample(1.0, 40.0, 0.0, 1e-3).wind_ned_m_s, Vector3::new(3.5, 1.5, 1.5));
     }
 
     #[test]
     fn invalid_turbulence_settings_name_the_field() {
-        let d = DrydenParams {
-            w20_kt: f64::NAN,
-            ..Default::default()
-        };
+        let d = DrydenParams { w20_kt: f64::NAN, ..Default::default() };
         assert!(d.validate().unwrap_err().contains("dryden.w20_kt"));
     }
 }

@@ -65,27 +65,17 @@ fn vehicle(path: &Option<PathBuf>) -> Result<Vehicle> {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Models {
-            mode,
-            format,
-            ts_s,
-            vehicle: path,
-        } => {
+        Command::Models { mode, format, ts_s, vehicle: path } => {
             let v = vehicle(&path)?;
             let report = ModeReport::compute(&v, mode, ts_s)?;
             match format {
-                Format::Json => println!(
-                    "{}",
-                    serde_json::to_string_pretty(&report.to_json(&v)).context("encoding JSON")?
-                ),
+                Format::Json => {
+                    println!("{}", serde_json::to_string_pretty(&report.to_json(&v)).context("encoding JSON")?)
+                }
                 Format::Text => print!("{}", report.to_text()),
             }
         }
-        Command::Trims {
-            step_deg,
-            format,
-            vehicle: path,
-        } => {
+        Command::Trims { step_deg, format, vehicle: path } => {
             let v = vehicle(&path)?;
             print!("{}", models::trims(&v, step_deg, format)?);
             if format == Format::Json {

@@ -19,11 +19,7 @@ pub enum Format {
 }
 
 fn rows(m: &DMatrix<f64>) -> Value {
-    json!(
-        (0..m.nrows())
-            .map(|i| m.row(i).iter().copied().collect::<Vec<f64>>())
-            .collect::<Vec<_>>()
-    )
+    json!((0..m.nrows()).map(|i| m.row(i).iter().copied().collect::<Vec<f64>>()).collect::<Vec<_>>())
 }
 
 fn trim_json(t: &Trim) -> Value {
@@ -63,20 +59,11 @@ impl ModeReport {
     /// Trims and linearises `mode`.
     pub fn compute(v: &Vehicle, mode: FlightMode, ts_s: Option<f64>) -> Result<Self> {
         if let Some(ts) = ts_s {
-            anyhow::ensure!(
-                ts > 0.0 && ts <= 1.0,
-                "--ts-s = {ts} is invalid: the sample time must be in (0, 1] s"
-            );
+            anyhow::ensure!(ts > 0.0 && ts <= 1.0, "--ts-s = {ts} is invalid: the sample time must be in (0, 1] s");
         }
-        let trim =
-            trim_mode(v, mode).with_context(|| format!("trimming the {} mode", mode.name()))?;
+        let trim = trim_mode(v, mode).with_context(|| format!("trimming the {} mode", mode.name()))?;
         let model = linearise(v, &trim);
-        Ok(Self {
-            mode,
-            trim,
-            model,
-            ts_s,
-        })
+        Ok(Self { mode, trim, model, ts_s })
     }
 
     /// The JSON document.
@@ -84,12 +71,7 @@ impl ModeReport {
         let a = self.model.a_dyn();
         let b = self.model.b_dyn();
         let ctrb = self.model.controllability();
-        let eig: Vec<[f64; 2]> = self
-            .model
-            .eigenvalues()
-            .iter()
-            .map(|c| [c.re, c.im])
-            .collect();
+        let eig: Vec<[f64; 2]> = self.model.eigenvalues().iter().map(|c| [c.re, c.im]).collect();
         let mut doc = json!({
             "format": "dfuav.models.v1",
             "mode": self.mode.name(),
@@ -132,30 +114,19 @@ impl ModeReport {
             t.residual
         );
         let c = self.model.controllability();
-        let _ = writeln!(
-            s,
-            "  controllability rank {}/{} (PBH min sigma {:.3e})",
-            c.rank, c.n, c.pbh_min_sigma_rel
-        );
+        let _ = writeln!(s, "  controllability rank {}/{} (PBH min sigma {:.3e})", c.rank, c.n, c.pbh_min_sigma_rel);
         let mut eig = self.model.eigenvalues();
         eig.sort_by(|a, b| a.re.total_cmp(&b.re).then(a.im.total_cmp(&b.im)));
-        let e: Vec<String> = eig
-            .iter()
-            .map(|c| format!("{:.3}{:+.3}i", c.re, c.im))
-            .collect();
+        let e: Vec<String> = eig.iter().map(|c| format!("{:.3}{:+.3}i", c.re, c.im)).collect();
         let _ = writeln!(s, "  eigenvalues of A: {}", e.join(", "));
         let _ = writeln!(s, "  A ({NX}x{NX}), rows {}:", STATE_NAMES.join(" "));
         for i in 0..NX {
-            let r: Vec<String> = (0..NX)
-                .map(|j| format!("{:9.4}", self.model.A[(i, j)]))
-                .collect();
+            let r: Vec<String> = (0..NX).map(|j| format!("{:9.4}", self.model.A[(i, j)])).collect();
             let _ = writeln!(s, "  {:>14} {}", STATE_NAMES[i], r.join(" "));
         }
         let _ = writeln!(s, "  B ({NX}x{NU}), columns {}:", INPUT_NAMES.join(" "));
         for i in 0..NX {
-            let r: Vec<String> = (0..NU)
-                .map(|j| format!("{:10.4}", self.model.B[(i, j)]))
-                .collect();
+            let r: Vec<String> = (0..NU).map(|j| format!("{:10.4}", self.model.B[(i, j)])).collect();
             let _ = writeln!(s, "  {:>14} {}", STATE_NAMES[i], r.join(" "));
         }
         s
@@ -169,13 +140,16 @@ pub fn trims(v: &Vehicle, step_deg: f64, format: Format) -> Result<String> {
         "--step-deg = {step_deg} is invalid: the alpha step must be in (0, 10] degrees"
     );
     let table = TrimTable::compute(v, step_deg.to_radians()).context("computing the trim table")?;
-    let folds = table.speed_folds();
+    // Folds located on a fine grid whatever the printed step.
+    let fine = TrimTable::compute(v, 0.25f64.to_radians()).context("computing the fine trim table")?;
+    let folds: Vec<(f64, f64)> =
+        fine.speed_folds().into_iter().map(|(i, sp)| (fine.points[i].alpha_rad.to_degrees(), sp)).collect();
     let feasible = table.feasible(v).count();
     Ok(match format {
         Format::Json => serde_json::to_string_pretty(&json!({
             "format": "dfuav.trims.v1",
             "points": table.points.iter().map(trim_json).collect::<Vec<_>>(),
-            "speed_folds_m_s": folds.iter().map(|f| f.1).collect::<Vec<_>>(),
+            "speed_folds": folds.iter().map(|f| json!({ "alpha_deg": f.0, "speed_m_s": f.1 })).collect::<Vec<_>>(),
             "feasible_points": feasible,
         }))?,
         Format::Text => {
@@ -197,17 +171,9 @@ pub fn trims(v: &Vehicle, step_deg: f64, format: Format) -> Result<String> {
                     t.inputs.elevator_rad.to_degrees()
                 );
             }
-            let _ = writeln!(
-                s,
-                "{feasible} of {} trims within the actuator limits",
-                table.points.len()
-            );
-            for (i, sp) in folds {
-                let _ = writeln!(
-                    s,
-                    "speed fold at alpha {:.2} deg: {sp:.3} m/s",
-                    table.points[i].alpha_rad.to_degrees()
-                );
+            let _ = writeln!(s, "{feasible} of {} trims within the actuator limits", table.points.len());
+            for (alpha_deg, sp) in folds {
+                let _ = writeln!(s, "speed fold at alpha {alpha_deg:.2} deg: {sp:.3} m/s (0.25 deg grid)");
             }
             s
         }
