@@ -255,15 +255,7 @@ mod tests {
         let t = trim_mode(&v, FlightMode::Hover).unwrap();
         let lm = linearise(&v, &t);
         let (Ad, Bd) = zoh(&lm.a_dyn(), &lm.b_dyn(), 0.01);
-        let dx = DMatrix::from_fn(NX, 1, |i, _| {
-            if i == 10 {
-                1e-4
-            } else if i == 3 {
-                1e-4
-            } else {
-                0.0
-            }
-        });
+        let dx = DMatrix::from_fn(NX, 1, |i, _| if i == 10 || i == 3 { 1e-4 } else { 0.0 });
         let du = DMatrix::from_fn(NU, 1, |i, _| if i == 1 { 1e-4 } else { 0.0 });
         let pred = &Ad * &dx + &Bd * &du;
         // Nonlinear: integrate the error dynamics with RK4 (no actuator lag here) for 10 ms.

@@ -120,14 +120,14 @@ impl ModeReport {
         let e: Vec<String> = eig.iter().map(|c| format!("{:.3}{:+.3}i", c.re, c.im)).collect();
         let _ = writeln!(s, "  eigenvalues of A: {}", e.join(", "));
         let _ = writeln!(s, "  A ({NX}x{NX}), rows {}:", STATE_NAMES.join(" "));
-        for i in 0..NX {
+        for (i, name) in STATE_NAMES.iter().enumerate() {
             let r: Vec<String> = (0..NX).map(|j| format!("{:9.4}", self.model.A[(i, j)])).collect();
-            let _ = writeln!(s, "  {:>14} {}", STATE_NAMES[i], r.join(" "));
+            let _ = writeln!(s, "  {name:>14} {}", r.join(" "));
         }
         let _ = writeln!(s, "  B ({NX}x{NU}), columns {}:", INPUT_NAMES.join(" "));
-        for i in 0..NX {
+        for (i, name) in STATE_NAMES.iter().enumerate() {
             let r: Vec<String> = (0..NU).map(|j| format!("{:10.4}", self.model.B[(i, j)])).collect();
-            let _ = writeln!(s, "  {:>14} {}", STATE_NAMES[i], r.join(" "));
+            let _ = writeln!(s, "  {name:>14} {}", r.join(" "));
         }
         s
     }
