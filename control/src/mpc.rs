@@ -1,0 +1,614 @@
+//! Condensed offset-free MPC on clarabel.
+//!
+//! $$\min_U \sum_{k=0}^{N-1} \|x_k - \bar x\|^2_Q + \|u_k - \bar u\|^2_R + \|\Delta u_k\|^2_{R_\Delta} + \|x_N - \bar x\|^2_P$$
+//! s.t. $x_{k+1} = A x_k + B u_k + w$ ($w = B_d \hat d$), $x_0 = \hat x$, box and rate bounds on u,
+//! optional box bounds on x. States are eliminated, $X = \Phi x_0 + \Gamma U + \Lambda w$, and the QP is
+//! $\min \tfrac12 U^T P U + q^T U$ s.t. $A_c U \le b$ with P and $A_c$ fixed (built once per operating
+//! point) and q, b affine in the parameters $(x_0, w, \bar x, \bar u, u_{prev}, u_{min}, u_{max})$, so a tick
+//! is two matrix-vector products, `update_q`, `update_b` and `solve`.
+//! P (terminal) is the DARE solution of (A, B, Q, R).
+#![allow(non_snake_case)]
+
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
+use nalgebra::{DMatrix, DVector};
+
+use crate::dare::{DareError, dare};
+
+/// The problem description: model, weights, horizon, constraints. Plain data.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MpcProblem {
+    /// Discrete state transition (n × n), deviations from the operating point.
+    pub A: DMatrix<f64>,
+    /// Discrete input matrix (n × m).
+    pub B: DMatrix<f64>,
+    /// State weight (n × n, symmetric PSD).
+    pub Q: DMatrix<f64>,
+    /// Input weight (m × m, SPD).
+    pub R: DMatrix<f64>,
+    /// Input-increment weight (m × m, symmetric PSD).
+    pub R_delta: DMatrix<f64>,
+    /// Horizon N (steps).
+    pub horizon: usize,
+    /// Largest |Δu| per step (m), finite and positive.
+    pub du_max: DVector<f64>,
+    /// Optional box on the predicted states x_1..x_N (lower, upper), deviations, finite.
+    pub state_bounds: Option<(DVector<f64>, DVector<f64>)>,
+}
+
+/// Why an MPC could not be built.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum MpcError {
+    /// Shapes or values do not fit.
+    #[error("MPC problem: {0}")]
+    Invalid(String),
+    /// The terminal-cost DARE failed.
+    #[error("MPC terminal cost: {0}")]
+    Terminal(#[from] DareError),
+    /// clarabel refused the problem data.
+    #[error("clarabel setup: {0}")]
+    Solver(String),
+}
+
+/// Condensed QP data, built once from an [`MpcProblem`].
+#[derive(Debug, Clone)]
+pub struct MpcQp {
+    n: usize,
+    m: usize,
+    horizon: usize,
+    /// Hessian P = 2 (Γᵀ Q̄ Γ + R̄ + Dᵀ R̄_Δ D), dense.
+    pub hessian: DMatrix<f64>,
+    fx: DMatrix<f64>,
+    fw: DMatrix<f64>,
+    fxbar: DMatrix<f64>,
+    fubar: DMatrix<f64>,
+    fup: DMatrix<f64>,
+    /// Constraint matrix A_c (rows × N m).
+    pub a_con: DMatrix<f64>,
+    phi: DMatrix<f64>,
+    lam: DMatrix<f64>,
+    du_max: DVector<f64>,
+    state_bounds: Option<(DVector<f64>, DVector<f64>)>,
+    /// Terminal cost (DARE solution).
+    pub terminal: DMatrix<f64>,
+    /// LQR gain of (A, B, Q, R) (u = -K x), the last fallback.
+    pub lqr_gain: DMatrix<f64>,
+}
+
+impl MpcQp {
+    /// Eliminates the states and builds the parametric QP.
+    pub fn condense(p: &MpcProblem) -> Result<Self, MpcError> {
+        let n = p.A.nrows();
+        let m = p.B.ncols();
+        let nh = p.horizon;
+        let bad = |s: String| Err(MpcError::Invalid(s));
+        if p.A.ncols() != n || p.B.nrows() != n {
+            return bad(format!("A is {:?} and B is {:?}", p.A.shape(), p.B.shape()));
+        }
+        if p.Q.shape() != (n, n) || p.R.shape() != (m, m) || p.R_delta.shape() != (m, m) || p.du_max.len() != m {
+            return bad(format!(
+                "weights Q {:?}, R {:?}, R_delta {:?}, du_max {} do not fit n = {n}, m = {m}",
+                p.Q.shape(),
+                p.R.shape(),
+                p.R_delta.shape(),
+                p.du_max.len()
+            ));
+        }
+        if !(1..=500).contains(&nh) {
+            return bad(format!("horizon = {nh} is invalid: must be in [1, 500]"));
+        }
+        if let Some(i) = p.du_max.iter().position(|v| !(v.is_finite() && *v > 0.0)) {
+            return bad(format!("du_max[{i}] = {} is invalid: must be finite and > 0", p.du_max[i]));
+        }
+        if let Some((lo, hi)) = &p.state_bounds {
+            if lo.len() != n || hi.len() != n {
+                return bad(format!("state bounds have {} and {} entries, need {n}", lo.len(), hi.len()));
+            }
+            if let Some(i) = (0..n).find(|&i| !(lo[i].is_finite() && hi[i].is_finite() && lo[i] < hi[i])) {
+                return bad(format!("state bound {i}: [{}, {}] must be finite with lower < upper", lo[i], hi[i]));
+            }
+        }
+        let lqr = dare(&p.A, &p.B, &p.Q, &p.R)?;
+        let terminal = lqr.x.clone();
+
+        // Prediction matrices.
+        let mut phi = DMatrix::<f64>::zeros(nh * n, n);
+        let mut gamma = DMatrix::<f64>::zeros(nh * n, nh * m);
+        let mut lam = DMatrix::<f64>::zeros(nh * n, n);
+        let mut a_pow = DMatrix::<f64>::identity(n, n); // A^k
+        let mut a_sum = DMatrix::<f64>::zeros(n, n); // Σ_{i<k} A^i
+        let mut a_pow_b = Vec::with_capacity(nh); // A^i B
+        for k in 0..nh {
+            a_pow_b.push(&a_pow * &p.B);
+            a_sum += &a_pow;
+            a_pow = &p.A * &a_pow;
+            phi.view_mut((k * n, 0), (n, n)).copy_from(&a_pow);
+            lam.view_mut((k * n, 0), (n, n)).copy_from(&a_sum);
+        }
+        for k in 0..nh {
+            for j in 0..=k {
+                gamma.view_mut((k * n, j * m), (n, m)).copy_from(&a_pow_b[k - j]);
+            }
+        }
+        // Weights.
+        let mut qbar = DMatrix::<f64>::zeros(nh * n, nh * n);
+        for k in 0..nh {
+            let w = if k + 1 == nh { &terminal } else { &p.Q };
+            qbar.view_mut((k * n, k * n), (n, n)).copy_from(w);
+        }
+        let mut rbar = DMatrix::<f64>::zeros(nh * m, nh * m);
+        let mut rdbar = DMatrix::<f64>::zeros(nh * m, nh * m);
+        let mut d = DMatrix::<f64>::identity(nh * m, nh * m);
+        for k in 0..nh {
+            rbar.view_mut((k * m, k * m), (m, m)).copy_from(&p.R);
+            rdbar.view_mut((k * m, k * m), (m, m)).copy_from(&p.R_delta);
+            if k > 0 {
+                d.view_mut((k * m, (k - 1) * m), (m, m)).copy_from(&(-DMatrix::<f64>::identity(m, m)));
+            }
+        }
+        let mut e = DMatrix::<f64>::zeros(nh * m, m);
+        e.view_mut((0, 0), (m, m)).fill_with_identity();
+        let mut ones_n = DMatrix::<f64>::zeros(nh * n, n);
+        let mut ones_m = DMatrix::<f64>::zeros(nh * m, m);
+        for k in 0..nh {
+            ones_n.view_mut((k * n, 0), (n, n)).fill_with_identity();
+            ones_m.view_mut((k * m, 0), (m, m)).fill_with_identity();
+        }
+        let gtq = gamma.transpose() * &qbar;
+        let h = &gtq * &gamma + &rbar + d.transpose() * &rdbar * &d;
+        let hessian = (&h + h.transpose()) * 1.0; // = 2 H, symmetrised
+        let fx = &gtq * &phi;
+        let fw = &gtq * &lam;
+        let fxbar = -(&gtq * &ones_n);
+        let fubar = -(&rbar * &ones_m);
+        let fup = -(d.transpose() * &rdbar * &e);
+
+        // Constraints: U ≤ u_max, -U ≤ -u_min, D U ≤ du + E u_p, -D U ≤ du - E u_p, [Γ U ≤ …, -Γ U ≤ …].
+        let nu = nh * m;
+        let rows = 4 * nu + if p.state_bounds.is_some() { 2 * nh * n } else { 0 };
+        let mut a_con = DMatrix::<f64>::zeros(rows, nu);
+        a_con.view_mut((0, 0), (nu, nu)).fill_with_identity();
+        a_con.view_mut((nu, 0), (nu, nu)).copy_from(&(-DMatrix::<f64>::identity(nu, nu)));
+        a_con.view_mut((2 * nu, 0), (nu, nu)).copy_from(&d);
+        a_con.view_mut((3 * nu, 0), (nu, nu)).copy_from(&(-&d));
+        if p.state_bounds.is_some() {
+            a_con.view_mut((4 * nu, 0), (nh * n, nu)).copy_from(&gamma);
+            a_con.view_mut((4 * nu + nh * n, 0), (nh * n, nu)).copy_from(&(-&gamma));
+        }
+        Ok(Self {
+            n,
+            m,
+            horizon: nh,
+            hessian,
+            fx,
+            fw,
+            fxbar,
+            fubar,
+            fup,
+            a_con,
+            phi,
+            lam,
+            du_max: p.du_max.clone(),
+            state_bounds: p.state_bounds.clone(),
+            terminal,
+            lqr_gain: lqr.k,
+        })
+    }
+
+    /// (n, m, N).
+    pub fn dims(&self) -> (usize, usize, usize) {
+        (self.n, self.m, self.horizon)
+    }
+
+    /// Number of constraint rows.
+    pub fn rows(&self) -> usize {
+        self.a_con.nrows()
+    }
+}
+
+/// The parameters of one solve, deviations from the operating point.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MpcParams {
+    /// Current state estimate x̂ (n).
+    pub x0: DVector<f64>,
+    /// Affine disturbance term w = B_d d̂ per step (n).
+    pub w: DVector<f64>,
+    /// Target state x̄ (n).
+    pub x_target: DVector<f64>,
+    /// Target input ū (m).
+    pub u_target: DVector<f64>,
+    /// Input applied in the previous step (m), for Δu_0.
+    pub u_prev: DVector<f64>,
+    /// Lower input bound (m), finite.
+    pub u_min: DVector<f64>,
+    /// Upper input bound (m), finite.
+    pub u_max: DVector<f64>,
+}
+
+impl MpcParams {
+    /// Zero parameters with the given bounds.
+    pub fn zeros(n: usize, m: usize, u_min: DVector<f64>, u_max: DVector<f64>) -> Self {
+        Self {
+            x0: DVector::zeros(n),
+            w: DVector::zeros(n),
+            x_target: DVector::zeros(n),
+            u_target: DVector::zeros(m),
+            u_prev: DVector::zeros(m),
+            u_min,
+            u_max,
+        }
+    }
+}
+
+/// Where the applied input came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PlanSource {
+    /// The QP solved (`Solved` or `AlmostSolved`).
+    Qp,
+    /// The QP failed: the previous plan shifted by one step.
+    ShiftedPlan,
+    /// The QP failed and no plan was left: LQR clipped to the bounds.
+    Lqr,
+}
+
+/// Settings of the solver (clarabel's, restricted to what the loops tune).
+#[derive(Debug, Clone, PartialEq)]
+pub struct MpcSettings {
+    /// Interior-point iteration cap.
+    pub max_iter: u32,
+    /// Wall-time budget [s] (realtime schedule); `None` in lockstep, where results must not depend on timing.
+    pub time_limit_s: Option<f64>,
+    /// Absolute and relative gap tolerance.
+    pub tol_gap: f64,
+    /// Feasibility tolerance.
+    pub tol_feas: f64,
+    /// Iterative refinement of the KKT solves.
+    pub iterative_refinement: bool,
+}
+
+impl Default for MpcSettings {
+    fn default() -> Self {
+        Self { max_iter: 100, time_limit_s: None, tol_gap: 1e-8, tol_feas: 1e-8, iterative_refinement: true }
+    }
+}
+
+/// Counters of an MPC instance.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct MpcCounters {
+    /// Solves attempted.
+    pub solves: u64,
+    /// Solves that ended `AlmostSolved`.
+    pub almost_solved: u64,
+    /// Solves that failed (any other status).
+    pub failures: u64,
+    /// Times the shifted previous plan was used.
+    pub shifted: u64,
+    /// Times the clipped LQR law was used.
+    pub lqr: u64,
+}
+
+/// Result of one tick.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MpcOutput {
+    /// Input to apply now (m), deviation from the operating point.
+    pub u0: DVector<f64>,
+    /// Source of `u0`.
+    pub source: PlanSource,
+    /// clarabel's status.
+    pub status: SolverStatus,
+    /// Interior-point iterations.
+    pub iterations: u32,
+    /// QP objective ½UᵀPU + qᵀU (without the constant).
+    pub objective: f64,
+}
+
+/// A solver built once, updated each tick.
+pub struct MpcSolver {
+    qp: MpcQp,
+    solver: DefaultSolver<f64>,
+    q: Vec<f64>,
+    b: Vec<f64>,
+    f: DVector<f64>,
+    free: DVector<f64>,
+    plan: Vec<f64>,
+    plan_age: usize,
+    has_plan: bool,
+    counters: MpcCounters,
+}
+
+fn dense_to_csc(m: &DMatrix<f64>, upper_only: bool) -> CscMatrix<f64> {
+    let (mut ii, mut jj, mut vv) = (Vec::new(), Vec::new(), Vec::new());
+    for j in 0..m.ncols() {
+        for i in 0..m.nrows() {
+            if upper_only && i > j {
+                continue;
+            }
+            let v = m[(i, j)];
+            if v != 0.0 {
+                ii.push(i);
+                jj.push(j);
+                vv.push(v);
+            }
+        }
+    }
+    CscMatrix::new_from_triplets(m.nrows(), m.ncols(), ii, jj, vv)
+}
+
+impl MpcSolver {
+    /// Builds the clarabel solver once for `qp`.
+    pub fn new(qp: MpcQp, settings: &MpcSettings) -> Result<Self, MpcError> {
+        let s = DefaultSettings::<f64> {
+            verbose: false,
+            presolve_enable: false, // presolve would forbid the data updates
+            max_iter: settings.max_iter,
+            time_limit: settings.time_limit_s.unwrap_or(f64::INFINITY),
+            tol_gap_abs: settings.tol_gap,
+            tol_gap_rel: settings.tol_gap,
+            tol_feas: settings.tol_feas,
+            iterative_refinement_enable: settings.iterative_refinement,
+            ..Default::default()
+        };
+        let p = dense_to_csc(&qp.hessian, true);
+        let a = dense_to_csc(&qp.a_con, false);
+        let nu = qp.horizon * qp.m;
+        let q = vec![0.0; nu];
+        // A feasible placeholder b: unit input and rate bounds, wide state bounds.
+        let mut b = vec![1.0; qp.rows()];
+        for v in b.iter_mut().skip(4 * nu) {
+            *v = 1e6;
+        }
+        let cones = [SupportedConeT::NonnegativeConeT(qp.rows())];
+        let solver = DefaultSolver::new(&p, &q, &a, &b, &cones, s).map_err(|e| MpcError::Solver(format!("{e:?}")))?;
+        let n_rows = qp.rows();
+        let nx = qp.horizon * qp.n;
+        Ok(Self {
+            solver,
+            q,
+            b: vec![0.0; n_rows],
+            f: DVector::zeros(nu),
+            free: DVector::zeros(nx),
+            plan: vec![0.0; nu],
+            plan_age: 0,
+            has_plan: false,
+            counters: MpcCounters::default(),
+            qp,
+        })
+    }
+
+    /// The QP data.
+    pub fn qp(&self) -> &MpcQp {
+        &self.qp
+    }
+
+    /// Counters so far.
+    pub fn counters(&self) -> MpcCounters {
+        self.counters
+    }
+
+    /// The current q and b (for independent checks of the same QP).
+    pub fn qp_vectors(&self) -> (&[f64], &[f64]) {
+        (&self.q, &self.b)
+    }
+
+    /// The last accepted plan U (N m), deviations.
+    pub fn plan(&self) -> &[f64] {
+        &self.plan
+    }
+
+    /// Forgets the plan (after a mode switch or re-initialisation).
+    pub fn reset(&mut self) {
+        self.has_plan = false;
+        self.plan_age = 0;
+    }
+
+    fn assemble(&mut self, p: &MpcParams) {
+        let qp = &self.qp;
+        let (m, nh) = (qp.m, qp.horizon);
+        let nu = nh * m;
+        self.f.gemv(1.0, &qp.fx, &p.x0, 0.0);
+        self.f.gemv(1.0, &qp.fw, &p.w, 1.0);
+        self.f.gemv(1.0, &qp.fxbar, &p.x_target, 1.0);
+        self.f.gemv(1.0, &qp.fubar, &p.u_target, 1.0);
+        self.f.gemv(1.0, &qp.fup, &p.u_prev, 1.0);
+        for (q, f) in self.q.iter_mut().zip(self.f.iter()) {
+            *q = 2.0 * f;
+        }
+        for k in 0..nh {
+            for i in 0..m {
+                let r = k * m + i;
+                self.b[r] = p.u_max[i];
+                self.b[nu + r] = -p.u_min[i];
+                let up = if k == 0 { p.u_prev[i] } else { 0.0 };
+                self.b[2 * nu + r] = qp.du_max[i] + up;
+                self.b[3 * nu + r] = qp.du_max[i] - up;
+            }
+        }
+        if let Some((lo, hi)) = &qp.state_bounds {
+            let n = qp.n;
+            self.free.gemv(1.0, &qp.phi, &p.x0, 0.0);
+            self.free.gemv(1.0, &qp.lam, &p.w, 1.0);
+            for k in 0..nh {
+                for i in 0..n {
+                    let r = k * n + i;
+                    self.b[4 * nu + r] = hi[i] - self.free[r];
+                    self.b[4 * nu + nh * n + r] = -lo[i] + self.free[r];
+                }
+            }
+        }
+    }
+
+    /// Clips `u` (m) to the box and to the rate bound around `u_prev`.
+    fn clip(&self, u: &mut DVector<f64>, p: &MpcParams) {
+        for i in 0..self.qp.m {
+            let du = self.qp.du_max[i];
+            let lo = p.u_min[i].max(p.u_prev[i] - du);
+            let hi = p.u_max[i].min(p.u_prev[i] + du);
+            u[i] = if lo <= hi { u[i].clamp(lo, hi) } else { u[i].clamp(p.u_min[i], p.u_max[i]) };
+        }
+    }
+
+    /// One tick: updates q and b, solves, and falls back when the solve fails.
+    pub fn solve(&mut self, p: &MpcParams) -> Result<MpcOutput, MpcError> {
+        self.assemble(p);
+        self.solver.update_q(&self.q).map_err(|e| MpcError::Solver(format!("update_q: {e:?}")))?;
+        self.solver.update_b(&self.b).map_err(|e| MpcError::Solver(format!("update_b: {e:?}")))?;
+        self.solver.solve();
+        self.counters.solves += 1;
+        let sol = &self.solver.solution;
+        let status = sol.status;
+        let iterations = sol.iterations;
+        let accepted = match status {
+            SolverStatus::Solved => true,
+            SolverStatus::AlmostSolved => {
+                self.counters.almost_solved += 1;
+                true
+            }
+            SolverStatus::Unsolved
+            | SolverStatus::PrimalInfeasible
+            | SolverStatus::DualInfeasible
+            | SolverStatus::AlmostPrimalInfeasible
+            | SolverStatus::AlmostDualInfeasible
+            | SolverStatus::MaxIterations
+            | SolverStatus::MaxTime
+            | SolverStatus::NumericalError
+            | SolverStatus::InsufficientProgress
+            | SolverStatus::CallbackTerminated => false,
+        };
+        let m = self.qp.m;
+        let nh = self.qp.horizon;
+        let mut u0 = DVector::zeros(m);
+        let source;
+        if accepted && sol.x.iter().all(|v| v.is_finite()) {
+            self.plan.copy_from_slice(&sol.x);
+            self.plan_age = 0;
+            self.has_plan = true;
+            u0.copy_from_slice(&self.plan[..m]);
+            source = PlanSource::Qp;
+        } else {
+            self.counters.failures += 1;
+            if self.has_plan && self.plan_age + 1 < nh {
+                self.plan_age += 1;
+                let k = self.plan_age;
+                u0.copy_from_slice(&self.plan[k * m..(k + 1) * m]);
+                self.counters.shifted += 1;
+                source = PlanSource::ShiftedPlan;
+            } else {
+                self.has_plan = false;
+                let dx = &p.x0 - &p.x_target;
+                u0 = &p.u_target - &self.qp.lqr_gain * dx;
+                self.counters.lqr += 1;
+                source = PlanSource::Lqr;
+            }
+            self.clip(&mut u0, p);
+        }
+        Ok(MpcOutput { u0, source, status, iterations, objective: self.solver.solution.obj_val })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) fn double_integrator_problem(n_h: usize) -> MpcProblem {
+        let ts = 0.1;
+        MpcProblem {
+            A: DMatrix::from_row_slice(2, 2, &[1.0, ts, 0.0, 1.0]),
+            B: DMatrix::from_row_slice(2, 1, &[0.5 * ts * ts, ts]),
+            Q: DMatrix::from_diagonal(&DVector::from_vec(vec![1.0, 0.1])),
+            R: DMatrix::from_element(1, 1, 0.01),
+            R_delta: DMatrix::from_element(1, 1, 0.1),
+            horizon: n_h,
+            du_max: DVector::from_element(1, 0.5),
+            state_bounds: None,
+        }
+    }
+
+    fn kkt_residuals(s: &MpcSolver) -> (f64, f64, f64) {
+        // Stationarity P U + q + A_cᵀ z = 0, primal A_c U ≤ b, complementarity z ∘ (b - A_c U) = 0.
+        let sol = &s.solver.solution;
+        let u = DVector::from_column_slice(&sol.x);
+        let z = DVector::from_column_slice(&sol.z);
+        let q = DVector::from_column_slice(&s.q);
+        let b = DVector::from_column_slice(&s.b);
+        let stat = (&s.qp.hessian * &u + &q + s.qp.a_con.transpose() * &z).norm();
+        let slack = &b - &s.qp.a_con * &u;
+        let primal = slack.iter().map(|v| (-v).max(0.0)).fold(0.0, f64::max);
+        let comp = slack.iter().zip(z.iter()).map(|(s, z)| (s * z).abs()).fold(0.0, f64::max);
+        (stat, primal, comp)
+    }
+
+    #[test]
+    fn solution_satisfies_the_kkt_conditions_with_active_bounds() {
+        let qp = MpcQp::condense(&double_integrator_problem(20)).unwrap();
+        let mut s = MpcSolver::new(qp, &MpcSettings::default()).unwrap();
+        let mut p = MpcParams::zeros(2, 1, DVector::from_element(1, -1.0), DVector::from_element(1, 1.0));
+        p.x0 = DVector::from_vec(vec![5.0, 0.0]); // far away: input and rate bounds active
+        let out = s.solve(&p).unwrap();
+        assert_eq!(out.source, PlanSource::Qp);
+        assert!(out.u0[0] <= -0.5 + 1e-7, "rate-limited first move, got {}", out.u0[0]);
+        let (stat, primal, comp) = kkt_residuals(&s);
+        assert!(stat < 1e-6 && primal < 1e-9 && comp < 1e-6, "KKT {stat:.2e} {primal:.2e} {comp:.2e}");
+        let plan = s.plan();
+        for (k, u) in plan.iter().enumerate() {
+            assert!(*u >= -1.0 - 1e-9 && *u <= 1.0 + 1e-9);
+            let prev = if k == 0 { 0.0 } else { plan[k - 1] };
+            assert!((u - prev).abs() <= 0.5 + 1e-9);
+        }
+    }
+
+    #[test]
+    fn unconstrained_solution_equals_the_lqr_law_with_a_lqr_terminal_cost() {
+        // With R_Δ = 0, no active bound and P = DARE, the first move of any horizon is the LQR move.
+        let mut prob = double_integrator_problem(5);
+        prob.R_delta = DMatrix::zeros(1, 1);
+        prob.du_max = DVector::from_element(1, 100.0);
+        let qp = MpcQp::condense(&prob).unwrap();
+        let k = qp.lqr_gain.clone();
+        let mut s = MpcSolver::new(qp, &MpcSettings::default()).unwrap();
+        let mut p = MpcParams::zeros(2, 1, DVector::from_element(1, -100.0), DVector::from_element(1, 100.0));
+        p.x0 = DVector::from_vec(vec![0.3, -0.2]);
+        let out = s.solve(&p).unwrap();
+        let lqr = -(&k * &p.x0)[0];
+        assert!((out.u0[0] - lqr).abs() < 1e-6, "MPC {} vs LQR {lqr}", out.u0[0]);
+    }
+
+    #[test]
+    fn an_infeasible_state_bound_falls_back_to_the_shifted_plan_then_lqr() {
+        let mut prob = double_integrator_problem(4);
+        prob.state_bounds = Some((DVector::from_vec(vec![-1.0, -1.0]), DVector::from_vec(vec![1.0, 1.0])));
+        let qp = MpcQp::condense(&prob).unwrap();
+        let mut s = MpcSolver::new(qp, &MpcSettings::default()).unwrap();
+        let mut p = MpcParams::zeros(2, 1, DVector::from_element(1, -1.0), DVector::from_element(1, 1.0));
+        p.x0 = DVector::from_vec(vec![0.5, 0.0]);
+        assert_eq!(s.solve(&p).unwrap().source, PlanSource::Qp);
+        // Velocity far outside its bound: no input can bring x_1 back inside, the QP is infeasible.
+        p.x0 = DVector::from_vec(vec![0.5, 5.0]);
+        let sources: Vec<PlanSource> = (0..5).map(|_| s.solve(&p).unwrap().source).collect();
+        assert_eq!(
+            sources,
+            vec![
+                PlanSource::ShiftedPlan,
+                PlanSource::ShiftedPlan,
+                PlanSource::ShiftedPlan,
+                PlanSource::Lqr,
+                PlanSource::Lqr
+            ]
+        );
+        let c = s.counters();
+        assert_eq!((c.failures, c.shifted, c.lqr), (5, 3, 2));
+        // The fallback respects the bounds too.
+        let out = s.solve(&p).unwrap();
+        assert!(out.u0[0].abs() <= 0.5 + 1e-12);
+    }
+
+    #[test]
+    fn invalid_problems_are_refused_with_the_offending_value() {
+        let mut prob = double_integrator_problem(10);
+        prob.du_max = DVector::from_element(1, f64::NAN);
+        let e = MpcQp::condense(&prob).unwrap_err().to_string();
+        assert!(e.contains("du_max[0] = NaN"), "{e}");
+        let mut prob = double_integrator_problem(0);
+        prob.horizon = 0;
+        assert!(MpcQp::condense(&prob).unwrap_err().to_string().contains("horizon = 0"));
+    }
+}
