@@ -20,3 +20,4 @@ pub mod lqti;
 pub mod mpc;
 pub mod observer;
 pub mod target;
+pub mod tracker;

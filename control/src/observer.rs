@@ -24,6 +24,8 @@ pub struct AugmentedModel {
     pub C: DMatrix<f64>,
     /// Output disturbance (p × n_d).
     pub Cd: DMatrix<f64>,
+    /// Known exogenous input (n × n_k; n × 0 when there is none).
+    pub Bk: DMatrix<f64>,
 }
 
 /// Why an observer could not be designed.
@@ -79,19 +81,21 @@ impl AugmentedModel {
             && self.B.nrows() == n
             && self.Bd.nrows() == n
             && self.C.ncols() == n
-            && self.Cd.shape() == (p, nd);
+            && self.Cd.shape() == (p, nd)
+            && self.Bk.nrows() == n;
         if ok {
             Ok(())
         } else {
             Err(ObserverError::Shape {
                 what: what.into(),
                 detail: format!(
-                    "A {:?}, B {:?}, Bd {:?}, C {:?}, Cd {:?}",
+                    "A {:?}, B {:?}, Bd {:?}, C {:?}, Cd {:?}, Bk {:?}",
                     self.A.shape(),
                     self.B.shape(),
                     self.Bd.shape(),
                     self.C.shape(),
-                    self.Cd.shape()
+                    self.Cd.shape(),
+                    self.Bk.shape()
                 ),
             })
         }
@@ -133,6 +137,7 @@ pub struct KalmanObserver {
     /// A_a, B_a, C_a.
     aa: DMatrix<f64>,
     ba: DMatrix<f64>,
+    bka: DMatrix<f64>,
     ca: DMatrix<f64>,
     /// Steady prior covariance P.
     pub p_prior: DMatrix<f64>,
@@ -180,10 +185,13 @@ impl KalmanObserver {
         if rho.is_nan() || rho >= 1.0 {
             return Err(ObserverError::Unstable { what: what.into(), rho });
         }
+        let mut bka = DMatrix::<f64>::zeros(n + nd, model.Bk.ncols());
+        bka.view_mut((0, 0), (n, model.Bk.ncols())).copy_from(&model.Bk);
         Ok(Self {
             model,
             aa,
             ba,
+            bka,
             ca,
             p_prior,
             gain,
@@ -218,6 +226,17 @@ impl KalmanObserver {
         self.z_prior.gemv(1.0, &self.ba, u, 1.0);
     }
 
+    /// Time update with the input and the known exogenous input `k` (through B_k) over the step.
+    pub fn predict_with_known(&mut self, u: &DVector<f64>, k: &DVector<f64>) {
+        self.predict(u);
+        self.z_prior.gemv(1.0, &self.bka, k, 1.0);
+    }
+
+    /// The prior [x̂; d̂] (prediction for the coming measurement).
+    pub fn prior(&self) -> &DVector<f64> {
+        &self.z_prior
+    }
+
     /// The last posterior [x̂; d̂].
     pub fn posterior(&self) -> &DVector<f64> {
         &self.z_post
@@ -235,6 +254,7 @@ mod tests {
             Bd: DMatrix::from_row_slice(2, 1, &[0.5 * ts * ts, ts]),
             C: DMatrix::from_row_slice(1, 2, &[1.0, 0.0]),
             Cd: DMatrix::zeros(1, 1),
+            Bk: DMatrix::zeros(2, 0),
         }
     }
 

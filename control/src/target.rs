@@ -1,7 +1,8 @@
 //! Target calculator: the steady state and input that put the tracked outputs on the reference.
 //!
-//! $\begin{bmatrix} A - I & B \\ H C & 0 \end{bmatrix} \begin{bmatrix} \bar x \\ \bar u \end{bmatrix} =
-//! \begin{bmatrix} -B_d \hat d \\ r - H C_d \hat d \end{bmatrix}$. Square when m equals the number of tracked
+//! $\begin{bmatrix} A - I & B \\ H & 0 \end{bmatrix} \begin{bmatrix} \bar x \\ \bar u \end{bmatrix} =
+//! \begin{bmatrix} -w \\ r \end{bmatrix}$, where w is the whole affine term of the model per step
+//! (B_d d̂ plus known and coupling inputs) and H selects the tracked states (all states measured, C_d = 0). Square when m equals the number of tracked
 //! outputs; factorised once. When the matrix is singular or not square, the minimum-norm least-squares
 //! solution (SVD pseudo-inverse, computed once) is used instead.
 #![allow(non_snake_case)]
@@ -14,8 +15,6 @@ pub struct TargetCalculator {
     n: usize,
     m: usize,
     solve: DMatrix<f64>,
-    bd: DMatrix<f64>,
-    hcd: DMatrix<f64>,
     /// True when the system is square and non-singular (exact targets).
     pub exact: bool,
     rhs: DVector<f64>,
@@ -23,37 +22,28 @@ pub struct TargetCalculator {
 }
 
 impl TargetCalculator {
-    /// Builds the solver for (A, B, B_d, C, C_d) and tracked-output selection H.
-    pub fn new(
-        A: &DMatrix<f64>,
-        B: &DMatrix<f64>,
-        Bd: &DMatrix<f64>,
-        C: &DMatrix<f64>,
-        Cd: &DMatrix<f64>,
-        H: &DMatrix<f64>,
-    ) -> Self {
+    /// Builds the solver for (A, B) and the tracked-state selection H (r × n).
+    pub fn new(A: &DMatrix<f64>, B: &DMatrix<f64>, H: &DMatrix<f64>) -> Self {
         let n = A.nrows();
         let m = B.ncols();
         let r = H.nrows();
         let mut k = DMatrix::<f64>::zeros(n + r, n + m);
         k.view_mut((0, 0), (n, n)).copy_from(&(A - DMatrix::identity(n, n)));
         k.view_mut((0, n), (n, m)).copy_from(B);
-        k.view_mut((n, 0), (r, n)).copy_from(&(H * C));
+        k.view_mut((n, 0), (r, n)).copy_from(H);
         let square = r == m;
         let (solve, exact) = match (square, k.clone().try_inverse()) {
             (true, Some(inv)) => (inv, true),
             _ => (k.pseudo_inverse(1e-10).expect("SVD of a finite matrix"), false),
         };
-        Self { n, m, solve, bd: Bd.clone(), hcd: H * Cd, exact, rhs: DVector::zeros(n + r), sol: DVector::zeros(n + m) }
+        Self { n, m, solve, exact, rhs: DVector::zeros(n + r), sol: DVector::zeros(n + m) }
     }
 
-    /// (x̄, ū) for disturbance estimate d̂ and reference r (deviation coordinates).
-    pub fn targets(&mut self, d_hat: &DVector<f64>, r: &DVector<f64>) -> (DVector<f64>, DVector<f64>) {
+    /// (x̄, ū) for the affine term `w` per step and the reference `r` of the tracked states.
+    pub fn targets(&mut self, w: &DVector<f64>, r: &DVector<f64>) -> (DVector<f64>, DVector<f64>) {
         let n = self.n;
-        self.rhs.rows_mut(0, n).gemv(-1.0, &self.bd, d_hat, 0.0);
-        let nr = r.len();
-        self.rhs.rows_mut(n, nr).copy_from(r);
-        self.rhs.rows_mut(n, nr).gemv(-1.0, &self.hcd, d_hat, 1.0);
+        self.rhs.rows_mut(0, n).copy_from(&(-w));
+        self.rhs.rows_mut(n, r.len()).copy_from(r);
         self.sol.gemv(1.0, &self.solve, &self.rhs, 0.0);
         (self.sol.rows(0, n).into_owned(), self.sol.rows(n, self.m).into_owned())
     }
@@ -69,14 +59,12 @@ mod tests {
         let a = DMatrix::from_row_slice(2, 2, &[1.0, ts, 0.0, 0.98]);
         let b = DMatrix::from_row_slice(2, 1, &[0.0, ts]);
         let bd = b.clone();
-        let c = DMatrix::identity(2, 2);
-        let cd = DMatrix::zeros(2, 1);
         let h = DMatrix::from_row_slice(1, 2, &[1.0, 0.0]);
-        let mut t = TargetCalculator::new(&a, &b, &bd, &c, &cd, &h);
+        let mut t = TargetCalculator::new(&a, &b, &h);
         assert!(t.exact);
         let d = DVector::from_element(1, 0.4);
         let r = DVector::from_element(1, 2.5);
-        let (xb, ub) = t.targets(&d, &r);
+        let (xb, ub) = t.targets(&(&bd * &d), &r);
         let next = &a * &xb + &b * &ub + &bd * &d;
         assert!((next - &xb).norm() < 1e-12);
         assert!((xb[0] - 2.5).abs() < 1e-12);

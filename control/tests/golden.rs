@@ -80,7 +80,14 @@ fn lqr_dare_of_the_hover_model_matches_scipy() {
 fn kalman_gain_of_the_augmented_hover_model_matches_scipy() {
     let g = golden();
     let (ad, bd, bdd) = hover_discrete();
-    let model = AugmentedModel { A: ad, B: bd, Bd: bdd, C: DMatrix::identity(12, 12), Cd: DMatrix::zeros(12, 6) };
+    let model = AugmentedModel {
+        A: ad,
+        B: bd,
+        Bd: bdd,
+        C: DMatrix::identity(12, 12),
+        Cd: DMatrix::zeros(12, 6),
+        Bk: DMatrix::zeros(12, 0),
+    };
     assert_eq!(model.detectability_rank(), 18);
     let obs = KalmanObserver::design(model, &diag(&g["kf_W"]), &diag(&g["kf_V"]), "hover").unwrap();
     let ep = rel(&obs.p_prior, &mat(&g["kf_P"]));

@@ -110,3 +110,12 @@ impl Wind {
         Self::default()
     }
 }
+
+/// What the sensors report at one control cycle: the full rigid-body state, with noise and delay.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Measurement {
+    /// [s] simulated time of the sample (of the state it shows, after the state delay).
+    pub t_s: f64,
+    /// The measured state.
+    pub state: State,
+}

@@ -85,7 +85,7 @@ impl DrydenParams {
     /// Checks the settings, naming the field.
     pub fn validate(&self) -> Result<(), String> {
         let bad = |f: &str, v: f64, r: &str| Err(format!("`dryden.{f}` = {v} is invalid: must be {r}"));
-        if !(self.w20_kt >= 0.0 && self.w20_kt <= 100.0) {
+        if !(0.0..=100.0).contains(&self.w20_kt) {
             return bad("w20_kt", self.w20_kt, "finite and in [0, 100] kt");
         }
         if !(self.span_m > 0.0 && self.span_m <= 100.0) {

@@ -1,7 +1,5 @@
 //! `dfuav-stack`: the supervisor and the user's command line.
 
-mod models;
-
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -10,7 +8,7 @@ use clap::{Parser, Subcommand};
 use dfuav::trim::FlightMode;
 use dfuav::{Vehicle, VehicleParams};
 
-use crate::models::{Format, ModeReport};
+use supervisor::models::{self, Format, ModeReport};
 
 /// Real-time flight-control stack for a ducted-fan VTOL UAV (offset-free MPC, after Manzoor et al. 2020).
 #[derive(Debug, Parser)]

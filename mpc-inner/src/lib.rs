@@ -1,0 +1,138 @@
+//! # mpc-inner: the attitude loop
+//!
+//! States (e, δω) of the operating point; inputs the vane deflections (δ_a, δ_e, δ_r) about the trim.
+//! Tracks e = the position loop's attitude command. Its affine term per step is the torque
+//! disturbance d̂_M and the known coupling of the velocity (ram moment) and of the throttle command.
+#![warn(missing_docs)]
+
+use control::mpc::MpcSettings;
+use control::tracker::{ControllerKind, Tracker, TrackerDesign, TrackerError, TrackerOutput};
+use dfuav::Vehicle;
+use dfuav::loops::LoopModels;
+use dfuav::trim::Trim;
+use nalgebra::{DMatrix, DVector, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// Tuning of the attitude loop `[A]` (spec/control.md's starting tuning).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct InnerConfig {
+    /// [s] sample time.
+    pub ts_s: f64,
+    /// MPC horizon (steps).
+    pub horizon: usize,
+    /// State weights (e 3, δω 3).
+    pub q: [f64; 6],
+    /// Input weights (δ_a, δ_e, δ_r).
+    pub r: [f64; 3],
+    /// Input-increment weights.
+    pub r_delta: [f64; 3],
+    /// LQTI integral weights on the attitude error.
+    pub q_int: [f64; 3],
+}
+
+impl Default for InnerConfig {
+    fn default() -> Self {
+        Self {
+            ts_s: 0.01,
+            horizon: 20,
+            q: [100.0, 100.0, 50.0, 1.0, 1.0, 0.5],
+            r: [5.0, 5.0, 5.0],
+            r_delta: [5.0, 5.0, 5.0],
+            q_int: [50.0, 50.0, 20.0],
+        }
+    }
+}
+
+fn diag(v: &[f64]) -> DMatrix<f64> {
+    DMatrix::from_diagonal(&DVector::from_column_slice(v))
+}
+
+/// The attitude loop of one operating point.
+pub struct InnerLoop {
+    tracker: Tracker,
+    bd: DMatrix<f64>,
+    bc: DMatrix<f64>,
+    u_min: DVector<f64>,
+    u_max: DVector<f64>,
+    u_prev: DVector<f64>,
+    x0: DVector<f64>,
+    w: DVector<f64>,
+    r: DVector<f64>,
+    target: Vector3<f64>,
+}
+
+impl InnerLoop {
+    /// Designs the loop for `kind` at `trim` from its loop models.
+    pub fn new(
+        kind: ControllerKind,
+        v: &Vehicle,
+        trim: &Trim,
+        models: &LoopModels,
+        cfg: &InnerConfig,
+        settings: &MpcSettings,
+    ) -> Result<Self, TrackerError> {
+        let m = &models.inner;
+        let mut h = DMatrix::<f64>::zeros(3, 6);
+        h.view_mut((0, 0), (3, 3)).fill_with_identity();
+        let step = v.vane_rate_limit_rad_s * cfg.ts_s;
+        let design = TrackerDesign {
+            A: m.A.clone(),
+            B: m.B.clone(),
+            H: h,
+            Q: diag(&cfg.q),
+            R: diag(&cfg.r),
+            R_delta: diag(&cfg.r_delta),
+            Q_int: diag(&cfg.q_int),
+            horizon: cfg.horizon,
+            du_max: DVector::from_element(3, step),
+            ts_s: cfg.ts_s,
+            settings: settings.clone(),
+        };
+        let lim = v.vane_limit_rad;
+        let t = trim.inputs;
+        let trim_vanes = [t.aileron_rad, t.elevator_rad, t.rudder_rad];
+        Ok(Self {
+            tracker: Tracker::new(kind, &design)?,
+            bd: m.Bd.clone(),
+            bc: m.Bc.clone(),
+            u_min: DVector::from_fn(3, |i, _| -lim - trim_vanes[i]),
+            u_max: DVector::from_fn(3, |i, _| lim - trim_vanes[i]),
+            u_prev: DVector::zeros(3),
+            x0: DVector::zeros(6),
+            w: DVector::zeros(6),
+            r: DVector::zeros(3),
+            target: Vector3::zeros(),
+        })
+    }
+
+    /// The law of this loop and its counters.
+    pub fn tracker(&self) -> &Tracker {
+        &self.tracker
+    }
+
+    /// The last target vanes ū (deviation), which the position loop takes as a coupling input.
+    pub fn target_vanes_dev(&self) -> Vector3<f64> {
+        self.target
+    }
+
+    /// One tick: vane deviations from the estimate and the attitude setpoint's command.
+    pub fn step(
+        &mut self,
+        x_hat: &[f64; 12],
+        d_hat: &[f64; 6],
+        throttle_dev: f64,
+        att_err_cmd_rad: &Vector3<f64>,
+    ) -> Result<(Vector3<f64>, TrackerOutput), TrackerError> {
+        self.x0.copy_from_slice(&x_hat[6..12]);
+        let d_m = DVector::from_column_slice(&d_hat[3..6]);
+        self.w.gemv(1.0, &self.bd, &d_m, 0.0);
+        let c = DVector::from_vec(vec![x_hat[3], x_hat[4], x_hat[5], throttle_dev]);
+        self.w.gemv(1.0, &self.bc, &c, 1.0);
+        self.r.copy_from_slice(att_err_cmd_rad.as_slice());
+        let out = self.tracker.step(&self.x0, &self.w, &self.r, &self.u_prev, &self.u_min, &self.u_max)?;
+        self.u_prev.copy_from(&out.u);
+        self.target = Vector3::new(out.u_target[0], out.u_target[1], out.u_target[2]);
+        Ok((Vector3::new(out.u[0], out.u[1], out.u[2]), out))
+    }
+}

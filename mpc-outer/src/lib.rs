@@ -1,0 +1,157 @@
+//! # mpc-outer: the position loop
+//!
+//! States (δξ, δV) of the operating point; inputs (δ_t, e_x, e_y): a throttle change and the tilt of
+//! the attitude about the trim's body x and y axes. Tracks δξ = 0 (the position on its reference).
+//! Its affine term per step is the force disturbance d̂_F, the known reference-velocity term and the
+//! coupling of the inner loop's target vanes (their side force) and the heading error.
+#![warn(missing_docs)]
+
+use control::mpc::MpcSettings;
+use control::tracker::{ControllerKind, Tracker, TrackerDesign, TrackerError, TrackerOutput};
+use dfuav::loops::LoopModels;
+use dfuav::trim::Trim;
+use nalgebra::{DMatrix, DVector, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// Tuning and limits of the position loop `[A]` (spec/control.md's starting tuning).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OuterConfig {
+    /// [s] sample time.
+    pub ts_s: f64,
+    /// MPC horizon (steps).
+    pub horizon: usize,
+    /// State weights (δξ 3, δV 3).
+    pub q: [f64; 6],
+    /// Input weights (δ_t, e_x, e_y).
+    pub r: [f64; 3],
+    /// Input-increment weights.
+    pub r_delta: [f64; 3],
+    /// LQTI integral weights on the position error.
+    pub q_int: [f64; 3],
+    /// [deg] largest tilt command about the trim attitude.
+    pub tilt_max_deg: f64,
+    /// [deg/s] largest tilt-command rate.
+    pub tilt_rate_max_deg_s: f64,
+    /// [-] throttle floor in flight (vane authority needs slipstream); never above half the trim throttle.
+    pub throttle_min: f64,
+    /// [-] throttle ceiling.
+    pub throttle_max: f64,
+    /// [1/s] throttle-command rate limit.
+    pub throttle_rate_max_per_s: f64,
+}
+
+impl Default for OuterConfig {
+    fn default() -> Self {
+        Self {
+            ts_s: 0.02,
+            horizon: 25,
+            q: [1.0, 1.0, 2.0, 0.5, 0.5, 0.5],
+            r: [20.0, 400.0, 400.0],
+            r_delta: [50.0, 50.0, 50.0],
+            q_int: [0.2, 0.2, 0.4],
+            tilt_max_deg: 45.0,
+            tilt_rate_max_deg_s: 90.0,
+            throttle_min: 0.3,
+            throttle_max: 1.0,
+            throttle_rate_max_per_s: 2.0,
+        }
+    }
+}
+
+/// What the position loop asks of the attitude loop.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AttitudeSetpoint {
+    /// [-] throttle deviation from the trim.
+    pub throttle_dev: f64,
+    /// [rad] attitude error command about the trim attitude (x, y from this loop; z = 0: heading
+    /// is in the reference).
+    pub att_err_cmd_rad: Vector3<f64>,
+}
+
+fn diag(v: &[f64]) -> DMatrix<f64> {
+    DMatrix::from_diagonal(&DVector::from_column_slice(v))
+}
+
+/// The position loop of one operating point.
+pub struct OuterLoop {
+    tracker: Tracker,
+    bd: DMatrix<f64>,
+    bk: DMatrix<f64>,
+    bc: DMatrix<f64>,
+    u_min: DVector<f64>,
+    u_max: DVector<f64>,
+    u_prev: DVector<f64>,
+    x0: DVector<f64>,
+    w: DVector<f64>,
+    r: DVector<f64>,
+}
+
+impl OuterLoop {
+    /// Designs the loop for `kind` at `trim` from its loop models.
+    pub fn new(
+        kind: ControllerKind,
+        trim: &Trim,
+        models: &LoopModels,
+        cfg: &OuterConfig,
+        settings: &MpcSettings,
+    ) -> Result<Self, TrackerError> {
+        let m = &models.outer;
+        let mut h = DMatrix::<f64>::zeros(3, 6);
+        h.view_mut((0, 0), (3, 3)).fill_with_identity();
+        let tilt_step = cfg.tilt_rate_max_deg_s.to_radians() * cfg.ts_s;
+        let design = TrackerDesign {
+            A: m.A.clone(),
+            B: m.B.clone(),
+            H: h,
+            Q: diag(&cfg.q),
+            R: diag(&cfg.r),
+            R_delta: diag(&cfg.r_delta),
+            Q_int: diag(&cfg.q_int),
+            horizon: cfg.horizon,
+            du_max: DVector::from_vec(vec![cfg.throttle_rate_max_per_s * cfg.ts_s, tilt_step, tilt_step]),
+            ts_s: cfg.ts_s,
+            settings: settings.clone(),
+        };
+        let tilt = cfg.tilt_max_deg.to_radians();
+        let thr = trim.inputs.throttle;
+        let floor = cfg.throttle_min.min(0.5 * thr);
+        Ok(Self {
+            tracker: Tracker::new(kind, &design)?,
+            bd: m.Bd.clone(),
+            bk: m.Bk.clone(),
+            bc: m.Bc.clone(),
+            u_min: DVector::from_vec(vec![floor - thr, -tilt, -tilt]),
+            u_max: DVector::from_vec(vec![cfg.throttle_max - thr, tilt, tilt]),
+            u_prev: DVector::zeros(3),
+            x0: DVector::zeros(6),
+            w: DVector::zeros(6),
+            r: DVector::zeros(3),
+        })
+    }
+
+    /// The law of this loop and its counters.
+    pub fn tracker(&self) -> &Tracker {
+        &self.tracker
+    }
+
+    /// One tick from the estimate (x̂ 12, d̂ 6), the known term k and the inner loop's target vanes.
+    pub fn step(
+        &mut self,
+        x_hat: &[f64; 12],
+        d_hat: &[f64; 6],
+        known: &Vector3<f64>,
+        vanes_target_dev: &Vector3<f64>,
+    ) -> Result<(AttitudeSetpoint, TrackerOutput), TrackerError> {
+        self.x0.copy_from_slice(&x_hat[0..6]);
+        let d_f = DVector::from_column_slice(&d_hat[0..3]);
+        self.w.gemv(1.0, &self.bd, &d_f, 0.0);
+        self.w.gemv(1.0, &self.bk, &DVector::from_column_slice(known.as_slice()), 1.0);
+        let c = DVector::from_vec(vec![vanes_target_dev.x, vanes_target_dev.y, vanes_target_dev.z, x_hat[8]]);
+        self.w.gemv(1.0, &self.bc, &c, 1.0);
+        let out = self.tracker.step(&self.x0, &self.w, &self.r, &self.u_prev, &self.u_min, &self.u_max)?;
+        self.u_prev.copy_from(&out.u);
+        let sp = AttitudeSetpoint { throttle_dev: out.u[0], att_err_cmd_rad: Vector3::new(out.u[1], out.u[2], 0.0) };
+        Ok((sp, out))
+    }
+}

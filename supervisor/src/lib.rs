@@ -1,0 +1,5 @@
+//! # supervisor: the in-process simulation, the model reports, and (later) the process supervisor
+#![warn(missing_docs)]
+
+pub mod cascade;
+pub mod models;
