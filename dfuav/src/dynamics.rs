@@ -29,6 +29,15 @@ pub struct Loads {
     pub airspeed_body_m_s: Vector3<f64>,
 }
 
+/// An external force and moment on the vehicle that no model knows of (test and fault injection).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Wrench {
+    /// [N] [body] force.
+    pub force_body_n: Vector3<f64>,
+    /// [N·m] [body] moment about the CG.
+    pub moment_body_n_m: Vector3<f64>,
+}
+
 /// Actuators plus rigid body: what the plant integrates.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct PlantState {
@@ -181,11 +190,16 @@ impl Vehicle {
 
     /// Time derivative of the rigid-body state as `[ξ̇, V̇, q̇, ω̇]` (see [`State::to_vector`]).
     pub fn state_derivative(&self, s: &State, u: &Inputs, wind: &Wind) -> SVector<f64, 13> {
+        self.state_derivative_with(s, u, wind, &Wrench::default())
+    }
+
+    /// [`Vehicle::state_derivative`] with an external wrench added to the loads.
+    pub fn state_derivative_with(&self, s: &State, u: &Inputs, wind: &Wind, ext: &Wrench) -> SVector<f64, 13> {
         let loads = self.loads(s, u, wind);
         let m = self.params().mass_kg;
         let w = s.omega_body_rad_s;
-        let v_dot = loads.force_body_n / m - w.cross(&s.vel_body_m_s);
-        let w_dot = self.inertia_inv * (loads.moment_body_n_m - w.cross(&(self.inertia * w)));
+        let v_dot = (loads.force_body_n + ext.force_body_n) / m - w.cross(&s.vel_body_m_s);
+        let w_dot = self.inertia_inv * (loads.moment_body_n_m + ext.moment_body_n_m - w.cross(&(self.inertia * w)));
         let xi_dot = s.att_ned_from_body * s.vel_body_m_s;
         let q_dot = s.att_ned_from_body.quaternion() * Quaternion::from_imag(w) * 0.5;
         let mut d = SVector::<f64, 13>::zeros();
@@ -227,12 +241,22 @@ impl Vehicle {
 
     /// One fixed RK4 step of `dt` seconds of rigid body and actuators, command and wind held.
     pub fn step(&self, x: &PlantState, cmd: &Inputs, wind: &Wind, dt: f64) -> PlantState {
+        self.step_with(x, cmd, wind, &Wrench::default(), dt)
+    }
+
+    /// [`Vehicle::step`] with an external wrench held over the step.
+    pub fn step_with(&self, x: &PlantState, cmd: &Inputs, wind: &Wind, ext: &Wrench, dt: f64) -> PlantState {
         let cmd = self.clamp_command(cmd).to_vector();
         let f = |y: &SVector<f64, 17>| -> SVector<f64, 17> {
             let body = State::from_vector(&y.fixed_rows::<13>(0).into_owned());
             let act: Vector4<f64> = y.fixed_rows::<4>(13).into_owned();
             let mut d = SVector::<f64, 17>::zeros();
-            d.fixed_rows_mut::<13>(0).copy_from(&self.state_derivative(&body, &Inputs::from_vector(&act), wind));
+            d.fixed_rows_mut::<13>(0).copy_from(&self.state_derivative_with(
+                &body,
+                &Inputs::from_vector(&act),
+                wind,
+                ext,
+            ));
             d.fixed_rows_mut::<4>(13).copy_from(&self.actuator_rates(&act, &cmd));
             d
         };

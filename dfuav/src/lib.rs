@@ -25,12 +25,13 @@ pub mod linear;
 pub mod loops;
 pub mod params;
 pub mod state;
+pub mod trajectory;
 pub mod trim;
 pub mod uncertainty;
 pub mod wind;
 
 pub use angles::TailSitterAngles;
 pub use delay::DelayLine;
-pub use dynamics::{Loads, PLANT_DT_S, PlantState};
+pub use dynamics::{Loads, PLANT_DT_S, PlantState, Wrench};
 pub use params::{ActuatorParams, GroundParams, ParamsError, Vehicle, VehicleParams};
 pub use state::{Inputs, Measurement, State, Wind};

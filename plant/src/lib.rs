@@ -58,6 +58,12 @@ pub struct PlantConfig {
     pub state_delay_cycles: usize,
     /// Seed of the turbulence and the sensor noise (the uncertainty has its own).
     pub seed: u64,
+    /// [N] [body] constant external force no controller model knows of (tests, model mismatch).
+    #[serde(default)]
+    pub external_force_body_n: [f64; 3],
+    /// [N·m] [body] constant external moment.
+    #[serde(default)]
+    pub external_moment_body_n_m: [f64; 3],
 }
 
 impl Default for PlantConfig {
@@ -72,6 +78,8 @@ impl Default for PlantConfig {
             input_delay_cycles: 0,
             state_delay_cycles: 0,
             seed: 0,
+            external_force_body_n: [0.0; 3],
+            external_moment_body_n_m: [0.0; 3],
         }
     }
 }
@@ -109,6 +117,7 @@ pub struct Plant {
     steps: u32,
     t_s: f64,
     last_wind: dfuav::Wind,
+    external: dfuav::Wrench,
 }
 
 impl Plant {
@@ -134,6 +143,21 @@ impl Plant {
             if v > 100 {
                 return Err(PlantError::Setting { field, value: v as f64, allowed: "at most 100 cycles" });
             }
+        }
+        if let Some(i) =
+            cfg.external_force_body_n.iter().chain(&cfg.external_moment_body_n_m).position(|v| !v.is_finite())
+        {
+            return Err(PlantError::Setting {
+                field: if i < 3 { "external_force_body_n" } else { "external_moment_body_n_m" },
+                value: cfg
+                    .external_force_body_n
+                    .iter()
+                    .chain(&cfg.external_moment_body_n_m)
+                    .nth(i)
+                    .copied()
+                    .unwrap_or(f64::NAN),
+                allowed: "finite",
+            });
         }
         let n = &cfg.noise;
         for (field, v) in [
@@ -175,6 +199,10 @@ impl Plant {
             steps: cfg.plant_steps_per_cycle,
             t_s: 0.0,
             last_wind: dfuav::Wind::calm(),
+            external: dfuav::Wrench {
+                force_body_n: Vector3::from(cfg.external_force_body_n),
+                moment_body_n_m: Vector3::from(cfg.external_moment_body_n_m),
+            },
         })
     }
 
@@ -236,7 +264,7 @@ impl Plant {
             let altitude = -b.pos_ned_m.z;
             let air = (b.vel_body_m_s - b.att_ned_from_body.inverse() * self.last_wind.wind_ned_m_s).norm();
             self.last_wind = self.wind.sample(self.t_s, altitude, air, self.dt);
-            self.x = self.truth.step(&self.x, &applied, &self.last_wind, self.dt);
+            self.x = self.truth.step_with(&self.x, &applied, &self.last_wind, &self.external, self.dt);
             self.t_s += self.dt;
         }
     }

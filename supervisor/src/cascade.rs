@@ -45,6 +45,28 @@ pub enum CascadeError {
     },
 }
 
+/// A monotonic clock the cascade reads only to time its stages (never for its results).
+pub trait Clock {
+    /// Nanoseconds since an arbitrary origin.
+    fn now_ns(&self) -> u64;
+}
+
+/// `CLOCK_MONOTONIC` through `std::time::Instant`.
+#[derive(Debug, Clone, Copy)]
+pub struct MonotonicClock(std::time::Instant);
+
+impl Default for MonotonicClock {
+    fn default() -> Self {
+        Self(std::time::Instant::now())
+    }
+}
+
+impl Clock for MonotonicClock {
+    fn now_ns(&self) -> u64 {
+        self.0.elapsed().as_nanos() as u64
+    }
+}
+
 /// Everything one cycle produced, for the log.
 #[derive(Debug, Clone)]
 pub struct CycleOutput {
@@ -58,6 +80,10 @@ pub struct CycleOutput {
     pub outer: Option<TrackerOutput>,
     /// The attitude loop's output.
     pub inner: TrackerOutput,
+    /// [ns] compute time of the position loop (0 when it did not run).
+    pub outer_ns: u64,
+    /// [ns] compute time of the attitude loop.
+    pub inner_ns: u64,
 }
 
 /// The cascade at one operating point.
@@ -117,19 +143,29 @@ impl Cascade {
     }
 
     /// One control cycle: measurement and reference in, actuator command out.
-    pub fn step(&mut self, meas: &Measurement, reference: &Reference) -> Result<CycleOutput, TrackerError> {
+    pub fn step(
+        &mut self,
+        meas: &Measurement,
+        reference: &Reference,
+        clock: &dyn Clock,
+    ) -> Result<CycleOutput, TrackerError> {
         let y = deviation(&meas.state, &self.trim, reference);
         let est = self.estimator.step(&y, &self.u_prev_dev, &self.k_prev);
         let known = known_rate(&self.trim, reference);
         let x: [f64; 12] = est.x.into();
         let d: [f64; 6] = est.d.into();
         let mut outer = None;
+        let mut outer_ns = 0;
         if self.cycle % self.outer_every == 0 {
+            let t0 = clock.now_ns();
             let (sp, out) = self.outer.step(&x, &d, &known, &self.inner.target_vanes_dev())?;
+            outer_ns = clock.now_ns().saturating_sub(t0);
             self.setpoint = sp;
             outer = Some(out);
         }
+        let t0 = clock.now_ns();
         let (vanes, inner) = self.inner.step(&x, &d, self.setpoint.throttle_dev, &self.setpoint.att_err_cmd_rad)?;
+        let inner_ns = clock.now_ns().saturating_sub(t0);
         let t = self.trim.inputs;
         let cmd = Inputs {
             throttle: t.throttle + self.setpoint.throttle_dev,
@@ -140,7 +176,7 @@ impl Cascade {
         self.u_prev_dev = SVector::<f64, 4>::new(self.setpoint.throttle_dev, vanes.x, vanes.y, vanes.z);
         self.k_prev = known;
         self.cycle += 1;
-        Ok(CycleOutput { cmd, estimate: est, setpoint: self.setpoint, outer, inner })
+        Ok(CycleOutput { cmd, estimate: est, setpoint: self.setpoint, outer, inner, outer_ns, inner_ns })
     }
 }
 
@@ -151,37 +187,66 @@ mod tests {
     use dfuav::wind::WindParams;
     use plant::{Plant, PlantConfig};
 
-    fn hover_hold(kind: ControllerKind, wind: WindParams, force: Option<(Vector3<f64>, Vector3<f64>)>) -> (f64, f64) {
+    struct Hold {
+        pos_err_m: f64,
+        att_track_err_rad: f64,
+    }
+
+    /// Hovers at 40 m for `cycles`; returns the worst errors over the last second.
+    fn hover_hold(kind: ControllerKind, cfg: PlantConfig, cycles: usize) -> Hold {
         let v = Vehicle::nominal();
         let trim = trim_mode(&v, FlightMode::Hover).unwrap();
         let mut c = Cascade::new(kind, &v, &trim, &CascadeConfig::default(), &MpcSettings::default(), "hover").unwrap();
         let mut s0 = trim.state;
         s0.pos_ned_m = Vector3::new(0.0, 0.0, -40.0);
-        let cfg = PlantConfig { wind, seed: 3, ..Default::default() };
         let mut p = Plant::new(&cfg, s0, trim.inputs).unwrap();
         let r = Reference { pos_ned_m: s0.pos_ned_m, vel_ned_m_s: Vector3::zeros(), heading_rad: 0.0 };
-        let _ = force;
-        let (mut pos_err, mut att_err) = (0.0, 0.0);
-        for k in 0..3000 {
+        let mut h = Hold { pos_err_m: 0.0, att_track_err_rad: 0.0 };
+        for k in 0..cycles {
             let m = p.measure();
-            let out = c.step(&m, &r).unwrap();
+            let out = c.step(&m, &r, &MonotonicClock::default()).unwrap();
             p.step(&out.cmd);
-            if k >= 2500 {
+            if k + 100 >= cycles {
                 let b = &p.state().body;
-                pos_err = f64::max(pos_err, (b.pos_ned_m - r.pos_ned_m).norm());
-                att_err = f64::max(att_err, b.att_ned_from_body.angle());
+                h.pos_err_m = h.pos_err_m.max((b.pos_ned_m - r.pos_ned_m).norm());
+                // Attitude error against the attitude the position loop commands.
+                let want = dfuav::loops::attitude_of(&trim, &r, &out.setpoint.att_err_cmd_rad);
+                h.att_track_err_rad = h.att_track_err_rad.max(want.angle_to(&b.att_ned_from_body));
             }
         }
-        (pos_err, att_err)
+        h
     }
 
     #[test]
     fn hover_holds_in_a_steady_wind_with_both_controllers() {
         for kind in [ControllerKind::Mpc, ControllerKind::Lqti] {
-            let wind = WindParams { mean_ned_m_s: [2.0, 1.0, 0.0], ..Default::default() };
-            let (pos, att) = hover_hold(kind, wind, None);
-            println!("{kind:?}: max position error {pos:.4} m, attitude {att:.4} rad over the last 5 s");
-            assert!(pos < 0.1, "{kind:?}: position error {pos}");
+            let cfg = PlantConfig {
+                wind: WindParams { mean_ned_m_s: [2.0, 1.0, 0.0], ..Default::default() },
+                seed: 3,
+                ..Default::default()
+            };
+            let h = hover_hold(kind, cfg, 3000);
+            println!("{kind:?}: max position error {:.4} m over the last second, with sensor noise", h.pos_err_m);
+            assert!(h.pos_err_m < 0.1, "{kind:?}: position error {}", h.pos_err_m);
+        }
+    }
+
+    #[test]
+    fn a_constant_unknown_force_and_torque_leave_no_steady_offset() {
+        for kind in [ControllerKind::Mpc, ControllerKind::Lqti] {
+            let cfg = PlantConfig {
+                noise: plant::SensorNoise { pos_m: 0.0, vel_m_s: 0.0, att_deg: 0.0, rate_deg_s: 0.0 },
+                external_force_body_n: [3.0, -2.0, 4.0],
+                external_moment_body_n_m: [0.2, -0.15, 0.05],
+                ..Default::default()
+            };
+            let h = hover_hold(kind, cfg, 6000);
+            println!(
+                "{kind:?}: steady position error {:.2e} m, attitude tracking error {:.2e} rad",
+                h.pos_err_m, h.att_track_err_rad
+            );
+            assert!(h.pos_err_m < 1e-3, "{kind:?}: position error {} m", h.pos_err_m);
+            assert!(h.att_track_err_rad < 1e-4, "{kind:?}: attitude error {} rad", h.att_track_err_rad);
         }
     }
 }

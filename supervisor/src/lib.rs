@@ -3,3 +3,4 @@
 
 pub mod cascade;
 pub mod models;
+pub mod sim;

@@ -5,10 +5,13 @@ use std::process::ExitCode;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
+use control::tracker::ControllerKind;
+use dfuav::trajectory::Scenario;
 use dfuav::trim::FlightMode;
 use dfuav::{Vehicle, VehicleParams};
 
 use supervisor::models::{self, Format, ModeReport};
+use supervisor::sim::{self, Disturbance, SimConfig};
 
 /// Real-time flight-control stack for a ducted-fan VTOL UAV (offset-free MPC, after Manzoor et al. 2020).
 #[derive(Debug, Parser)]
@@ -35,6 +38,27 @@ enum Command {
         #[arg(long)]
         vehicle: Option<PathBuf>,
     },
+    /// Fly a scenario in-process (plant, estimator and both loops in one process, lockstep).
+    Sim {
+        /// Scenario: arbitrary, adh, fb, lr, fb-paper, lr-paper, pirouette, slf.
+        #[arg(long, value_parser = parse_scenario, default_value = "fb")]
+        scenario: Scenario,
+        /// Law in both loops.
+        #[arg(long, value_parser = parse_controller, default_value = "mpc")]
+        controller: ControllerKind,
+        /// Disturbance set.
+        #[arg(long, value_enum, default_value = "wind")]
+        disturbance: Disturbance,
+        /// Seed of every random stream of the run.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Run directory [default: runs/<scenario>-<controller>-<disturbance>-s<seed>].
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Vehicle parameters (TOML); the paper's values when absent.
+        #[arg(long)]
+        vehicle: Option<PathBuf>,
+    },
     /// Level-flight trims from hover to cruise, continued in the duct angle of attack.
     Trims {
         /// Angle-of-attack step [deg].
@@ -50,6 +74,14 @@ enum Command {
 }
 
 fn parse_mode(s: &str) -> Result<FlightMode, String> {
+    s.parse()
+}
+
+fn parse_scenario(s: &str) -> Result<Scenario, String> {
+    s.parse()
+}
+
+fn parse_controller(s: &str) -> Result<ControllerKind, String> {
     s.parse()
 }
 
@@ -71,6 +103,38 @@ fn run(cli: Cli) -> Result<()> {
                     println!("{}", serde_json::to_string_pretty(&report.to_json(&v)).context("encoding JSON")?)
                 }
                 Format::Text => print!("{}", report.to_text()),
+            }
+        }
+        Command::Sim { scenario, controller, disturbance, seed, out, vehicle: path } => {
+            let v = vehicle(&path)?;
+            let cfg = SimConfig {
+                scenario,
+                controller,
+                disturbance,
+                seed,
+                vehicle: v.params().clone(),
+                cascade: Default::default(),
+            };
+            let dir = out.unwrap_or_else(|| {
+                let c = match controller {
+                    ControllerKind::Mpc => "mpc",
+                    ControllerKind::Lqti => "lqti",
+                };
+                PathBuf::from("runs").join(format!("{}-{c}-{}-s{seed}", scenario.name(), disturbance.name()))
+            });
+            let started = std::time::Instant::now();
+            let result = sim::run(&cfg)?;
+            let wall = started.elapsed().as_secs_f64();
+            result.write(&dir)?;
+            print!("{}", result.summary_md());
+            let simulated = result.summary["duration_s"].as_f64().unwrap_or(0.0);
+            println!("\n{simulated:.1} s simulated in {wall:.2} s wall ({:.1}x real time)", simulated / wall.max(1e-9));
+            println!("results in {}", dir.display());
+            if result.summary["diverged"].as_bool() == Some(true) {
+                anyhow::bail!(
+                    "the vehicle left its reference by more than 200 m: the run diverged (see {})",
+                    dir.display()
+                );
             }
         }
         Command::Trims { step_deg, format, vehicle: path } => {

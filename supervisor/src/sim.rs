@@ -1,0 +1,425 @@
+//! The in-process closed loop (`dfuav-stack sim`): scenario → plant → cascade, one control cycle at
+//! a time, logged every cycle, summarised with the paper's metrics. A pure function of the
+//! configuration and the seed.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use control::mpc::{MpcSettings, PlanSource};
+use control::tracker::ControllerKind;
+use dfuav::loops::attitude_of;
+use dfuav::trajectory::Scenario;
+use dfuav::trim::trim_mode;
+use dfuav::uncertainty::Uncertainty;
+use dfuav::wind::{DrydenParams, WindParams};
+use dfuav::{Inputs, State, Vehicle, VehicleParams};
+use hdrhistogram::Histogram;
+use nalgebra::Vector3;
+use plant::{Plant, PlantConfig};
+use serde::Serialize;
+use serde_json::json;
+
+use crate::cascade::{Cascade, CascadeConfig, MonotonicClock};
+
+/// The disturbance sets of the paper's comparisons.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Disturbance {
+    /// Still air, nominal vehicle, no delays.
+    None,
+    /// Dryden turbulence (light) plus a step gust of 1.2 m/s on each NED component at 1 s.
+    Wind,
+    /// Wind plus 30 % parametric uncertainty, input delay 2 cycles, state delay 1 cycle.
+    #[value(name = "wind+uncertainty")]
+    #[serde(rename = "wind+uncertainty")]
+    WindUncertainty,
+}
+
+impl Disturbance {
+    /// Name in files.
+    pub fn name(self) -> &'static str {
+        match self {
+            Disturbance::None => "none",
+            Disturbance::Wind => "wind",
+            Disturbance::WindUncertainty => "wind+uncertainty",
+        }
+    }
+}
+
+/// Everything a simulated run depends on.
+#[derive(Debug, Clone)]
+pub struct SimConfig {
+    /// The reference.
+    pub scenario: Scenario,
+    /// MPC or LQTI in both loops.
+    pub controller: ControllerKind,
+    /// Disturbance set.
+    pub disturbance: Disturbance,
+    /// Seed of every random stream of the run.
+    pub seed: u64,
+    /// Nominal vehicle.
+    pub vehicle: VehicleParams,
+    /// Controller tuning.
+    pub cascade: CascadeConfig,
+}
+
+impl SimConfig {
+    /// The plant of this run.
+    pub fn plant_config(&self) -> PlantConfig {
+        let wind = match self.disturbance {
+            Disturbance::None => WindParams::default(),
+            Disturbance::Wind | Disturbance::WindUncertainty => WindParams {
+                mean_ned_m_s: [0.0; 3],
+                gust_start_s: 1.0,
+                gust_ned_m_s: [1.2, 1.2, 1.2],
+                dryden: Some(DrydenParams::default()),
+            },
+        };
+        let uncertain = self.disturbance == Disturbance::WindUncertainty;
+        PlantConfig {
+            vehicle: self.vehicle.clone(),
+            uncertainty: uncertain.then_some(Uncertainty { max_relative: 0.3, seed: self.seed }),
+            wind,
+            input_delay_cycles: if uncertain { 2 } else { 0 },
+            state_delay_cycles: if uncertain { 1 } else { 0 },
+            seed: self.seed,
+            ..PlantConfig::default()
+        }
+    }
+}
+
+/// One logged control cycle.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FlightRow {
+    /// Cycle index.
+    pub cycle: u64,
+    /// [s] time.
+    pub t_s: f64,
+    /// [m] [NED] true position.
+    pub pos_ned_m: Vector3<f64>,
+    /// [m] [NED] reference position.
+    pub ref_ned_m: Vector3<f64>,
+    /// [m/s] [NED] true velocity.
+    pub vel_ned_m_s: Vector3<f64>,
+    /// [rad] attitude error against the commanded attitude, in the paper's axes (φ about the duct axis, θ, ψ).
+    pub att_err_paper_rad: Vector3<f64>,
+    /// The command sent.
+    pub cmd: Inputs,
+    /// d̂ (N, N·m, body).
+    pub d_hat: [f64; 6],
+    /// Source of the attitude loop's move (0 QP/law, 1 shifted plan, 2 LQR).
+    pub inner_source: u8,
+    /// Solver iterations of the attitude loop.
+    pub inner_iterations: u32,
+}
+
+/// Percentiles of one loop's compute time.
+#[derive(Debug, Clone, Serialize)]
+pub struct SolverStats {
+    /// Solves timed.
+    pub count: u64,
+    /// [µs] median.
+    pub p50_us: f64,
+    /// [µs] 99th percentile.
+    pub p99_us: f64,
+    /// [µs] worst.
+    pub max_us: f64,
+    /// Median interior-point iterations (0 for LQTI).
+    pub iterations_p50: u64,
+    /// QP solves that failed (fallback used).
+    pub failures: u64,
+}
+
+/// What a run produced.
+pub struct SimResult {
+    /// The run's configuration.
+    pub config: SimConfig,
+    /// Every cycle.
+    pub rows: Vec<FlightRow>,
+    /// The summary document (summary.json).
+    pub summary: serde_json::Value,
+}
+
+fn stats(h: &Histogram<u64>, iters: &Histogram<u64>, failures: u64) -> SolverStats {
+    let us = |v: u64| v as f64 / 1000.0;
+    SolverStats {
+        count: h.len(),
+        p50_us: us(h.value_at_quantile(0.5)),
+        p99_us: us(h.value_at_quantile(0.99)),
+        max_us: us(h.max()),
+        iterations_p50: iters.value_at_quantile(0.5),
+        failures,
+    }
+}
+
+/// Flies the scenario in-process.
+pub fn run(cfg: &SimConfig) -> Result<SimResult> {
+    let v = Vehicle::new(cfg.vehicle.clone()).context("nominal vehicle")?;
+    let mode = cfg.scenario.mode();
+    let trim = trim_mode(&v, mode).with_context(|| format!("trimming the {} mode", mode.name()))?;
+    let settings = MpcSettings::default();
+    let mut cascade = Cascade::new(cfg.controller, &v, &trim, &cfg.cascade, &settings, mode.name())
+        .with_context(|| format!("designing the {} cascade", mode.name()))?;
+    let speed = trim.speed_m_s;
+    let r0 = cfg.scenario.reference(0.0, speed);
+    let s0 = State {
+        pos_ned_m: r0.pos_ned_m,
+        vel_body_m_s: trim.state.vel_body_m_s,
+        att_ned_from_body: r0.trim_attitude(&trim),
+        omega_body_rad_s: Vector3::zeros(),
+    };
+    let pcfg = cfg.plant_config();
+    let mut plant = Plant::new(&pcfg, s0, trim.inputs).context("building the plant")?;
+    let ts = cfg.cascade.inner.ts_s;
+    let cycles = (cfg.scenario.duration_s() / ts).round() as u64;
+    let clock = MonotonicClock::default();
+    let mut h_outer = Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3).expect("valid bounds");
+    let mut h_inner = h_outer.clone();
+    let mut it_outer = Histogram::<u64>::new_with_bounds(1, 10_000, 3).expect("valid bounds");
+    let mut it_inner = it_outer.clone();
+    let mut rows = Vec::with_capacity(cycles as usize);
+    let mut diverged_at = None;
+    for k in 0..cycles {
+        let t = k as f64 * ts;
+        let r = cfg.scenario.reference(t, speed);
+        let meas = plant.measure();
+        let out = cascade.step(&meas, &r, &clock).with_context(|| format!("control cycle {k} (t = {t:.2} s)"))?;
+        if let Some(o) = &out.outer {
+            h_outer.record(out.outer_ns.max(1)).expect("in range");
+            it_outer.record(u64::from(o.iterations.max(1))).expect("in range");
+        }
+        h_inner.record(out.inner_ns.max(1)).expect("in range");
+        it_inner.record(u64::from(out.inner.iterations.max(1))).expect("in range");
+        plant.step(&out.cmd);
+        let b = plant.state().body;
+        let want = attitude_of(&trim, &r, &out.setpoint.att_err_cmd_rad);
+        let e = (want.inverse() * b.att_ned_from_body).scaled_axis();
+        rows.push(FlightRow {
+            cycle: k,
+            t_s: t + ts,
+            pos_ned_m: b.pos_ned_m,
+            ref_ned_m: cfg.scenario.reference(t + ts, speed).pos_ned_m,
+            vel_ned_m_s: b.vel_ned_m_s(),
+            // Paper axes: x_p = -z_b (duct axis, φ), y_p = y_b (θ), z_p = x_b (ψ).
+            att_err_paper_rad: Vector3::new(-e.z, e.y, e.x),
+            cmd: out.cmd,
+            d_hat: out.estimate.d.into(),
+            inner_source: match out.inner.source {
+                PlanSource::Qp => 0,
+                PlanSource::ShiftedPlan => 1,
+                PlanSource::Lqr => 2,
+            },
+            inner_iterations: out.inner.iterations,
+        });
+        if !b.is_finite() || (b.pos_ned_m - r.pos_ned_m).norm() > 200.0 {
+            diverged_at = Some(t);
+            break;
+        }
+    }
+    let outer_fail = cascade.outer().tracker().mpc_counters().map_or(0, |c| c.failures);
+    let inner_fail = cascade.inner().tracker().mpc_counters().map_or(0, |c| c.failures);
+    let summary = summarise(
+        cfg,
+        &v,
+        &trim,
+        &rows,
+        diverged_at,
+        (stats(&h_inner, &it_inner, inner_fail), stats(&h_outer, &it_outer, outer_fail)),
+        &plant,
+    );
+    Ok(SimResult { config: cfg.clone(), rows, summary })
+}
+
+fn summarise(
+    cfg: &SimConfig,
+    v: &Vehicle,
+    trim: &dfuav::trim::Trim,
+    rows: &[FlightRow],
+    diverged_at: Option<f64>,
+    solver: (SolverStats, SolverStats),
+    plant: &Plant,
+) -> serde_json::Value {
+    let n = rows.len().max(1) as f64;
+    let mut se = [0.0f64; 6];
+    let mut ae = [0.0f64; 6];
+    for r in rows {
+        let dp = r.pos_ned_m - r.ref_ned_m;
+        let errs = [dp.x, dp.y, dp.z, r.att_err_paper_rad.x, r.att_err_paper_rad.y, r.att_err_paper_rad.z];
+        for i in 0..6 {
+            se[i] += errs[i] * errs[i];
+            ae[i] += errs[i].abs();
+        }
+    }
+    let keys = ["n", "e", "d", "phi", "theta", "psi"];
+    let obj = |a: &[f64; 6]| -> serde_json::Map<String, serde_json::Value> {
+        keys.iter().zip(a).map(|(k, v)| ((*k).to_owned(), json!(v / n))).collect()
+    };
+    // Constraint violation of the commands: box and rate bounds the loops enforce.
+    let lim = v.vane_limit_rad;
+    let floor = cfg.cascade.outer.throttle_min.min(0.5 * trim.inputs.throttle);
+    let vane_step = v.vane_rate_limit_rad_s * cfg.cascade.inner.ts_s;
+    let thr_step = cfg.cascade.outer.throttle_rate_max_per_s * cfg.cascade.outer.ts_s;
+    let mut viol = 0.0f64;
+    let mut tv = [0.0f64; 4];
+    let mut prev: Option<Inputs> = None;
+    for r in rows {
+        let u = r.cmd;
+        viol = viol.max(floor - u.throttle).max(u.throttle - cfg.cascade.outer.throttle_max);
+        for d in [u.aileron_rad, u.elevator_rad, u.rudder_rad] {
+            viol = viol.max(d.abs() - lim);
+        }
+        if let Some(p) = prev {
+            let du = u.to_vector() - p.to_vector();
+            viol = viol.max(du[0].abs() - thr_step);
+            for i in 1..4 {
+                viol = viol.max(du[i].abs() - vane_step);
+            }
+            for i in 0..4 {
+                tv[i] += du[i].abs();
+            }
+        }
+        prev = Some(u);
+    }
+    json!({
+        "format": "dfuav.sim-summary.v1",
+        "scenario": cfg.scenario.name(),
+        "controller": match cfg.controller { ControllerKind::Mpc => "mpc", ControllerKind::Lqti => "lqti" },
+        "disturbance": cfg.disturbance.name(),
+        "seed": cfg.seed,
+        "mode": cfg.scenario.mode().name(),
+        "duration_s": rows.last().map_or(0.0, |r| r.t_s),
+        "cycles": rows.len(),
+        "diverged": diverged_at.is_some(),
+        "diverged_at_s": diverged_at,
+        "mse": obj(&se),
+        "mae": obj(&ae),
+        "units": "mse/mae: m², m and rad², rad; attitude errors against the commanded attitude, paper axes",
+        "max_constraint_violation": viol.max(0.0),
+        "input_total_variation": tv,
+        "solver": { "inner": solver.0, "outer": solver.1 },
+        "perturbation": plant.perturbation().map(|p| p.factors.iter().map(|(k, f)| json!({ "parameter": k, "factor": f })).collect::<Vec<_>>()),
+    })
+}
+
+/// TOML has no null: an absent option is an absent key.
+fn without_nulls(v: serde_json::Value) -> serde_json::Value {
+    match v {
+        serde_json::Value::Object(o) => serde_json::Value::Object(
+            o.into_iter().filter(|(_, v)| !v.is_null()).map(|(k, v)| (k, without_nulls(v))).collect(),
+        ),
+        serde_json::Value::Array(a) => serde_json::Value::Array(a.into_iter().map(without_nulls).collect()),
+        other => other,
+    }
+}
+
+impl SimResult {
+    /// The flight log as CSV (one row per control cycle, SI units, radians).
+    pub fn flight_csv(&self) -> String {
+        let mut s = String::with_capacity(self.rows.len() * 300);
+        s.push_str("cycle,t_s,mode,pos_n_m,pos_e_m,pos_d_m,ref_n_m,ref_e_m,ref_d_m,vel_n_m_s,vel_e_m_s,vel_d_m_s,");
+        s.push_str("att_err_phi_rad,att_err_theta_rad,att_err_psi_rad,throttle,aileron_rad,elevator_rad,rudder_rad,");
+        s.push_str("d_fx_n,d_fy_n,d_fz_n,d_mx_n_m,d_my_n_m,d_mz_n_m,inner_source,inner_iterations\n");
+        let mode = self.config.scenario.mode().name();
+        for r in &self.rows {
+            let _ = write!(s, "{},{},{mode}", r.cycle, r.t_s);
+            for v in r
+                .pos_ned_m
+                .iter()
+                .chain(r.ref_ned_m.iter())
+                .chain(r.vel_ned_m_s.iter())
+                .chain(r.att_err_paper_rad.iter())
+            {
+                let _ = write!(s, ",{v}");
+            }
+            for v in r.cmd.to_vector().iter().chain(r.d_hat.iter()) {
+                let _ = write!(s, ",{v}");
+            }
+            let _ = writeln!(s, ",{},{}", r.inner_source, r.inner_iterations);
+        }
+        s
+    }
+
+    /// summary.md: the run's tables for a reader.
+    pub fn summary_md(&self) -> String {
+        let j = &self.summary;
+        let mut s = String::new();
+        let _ = writeln!(
+            s,
+            "# {} / {} / {} (seed {})\n",
+            j["scenario"].as_str().unwrap_or(""),
+            j["controller"].as_str().unwrap_or(""),
+            j["disturbance"].as_str().unwrap_or(""),
+            j["seed"]
+        );
+        let _ = writeln!(
+            s,
+            "{} cycles, {:.2} s simulated, diverged: {}\n",
+            j["cycles"],
+            j["duration_s"].as_f64().unwrap_or(0.0),
+            j["diverged"]
+        );
+        let _ = writeln!(
+            s,
+            "| metric | N [m] | E [m] | D [m] | φ [deg] | θ [deg] | ψ [deg] |\n|---|---|---|---|---|---|---|"
+        );
+        for m in ["mse", "mae"] {
+            let o = &j[m];
+            let deg =
+                if m == "mse" { 180.0f64.powi(2) / std::f64::consts::PI.powi(2) } else { 180.0 / std::f64::consts::PI };
+            let _ = writeln!(
+                s,
+                "| {} | {:.4e} | {:.4e} | {:.4e} | {:.4e} | {:.4e} | {:.4e} |",
+                m.to_uppercase(),
+                o["n"].as_f64().unwrap_or(f64::NAN),
+                o["e"].as_f64().unwrap_or(f64::NAN),
+                o["d"].as_f64().unwrap_or(f64::NAN),
+                o["phi"].as_f64().unwrap_or(f64::NAN) * deg,
+                o["theta"].as_f64().unwrap_or(f64::NAN) * deg,
+                o["psi"].as_f64().unwrap_or(f64::NAN) * deg
+            );
+        }
+        let _ = writeln!(s, "\n(MSE of angles in deg², MAE in deg.)\n");
+        let _ =
+            writeln!(s, "max constraint violation: {:.3e}", j["max_constraint_violation"].as_f64().unwrap_or(f64::NAN));
+        for lp in ["inner", "outer"] {
+            let o = &j["solver"][lp];
+            let _ = writeln!(
+                s,
+                "{lp} loop: p50 {:.1} µs, p99 {:.1} µs, max {:.1} µs, iterations p50 {}, failures {}",
+                o["p50_us"].as_f64().unwrap_or(f64::NAN),
+                o["p99_us"].as_f64().unwrap_or(f64::NAN),
+                o["max_us"].as_f64().unwrap_or(f64::NAN),
+                o["iterations_p50"],
+                o["failures"]
+            );
+        }
+        s
+    }
+
+    /// Writes config.toml, flight.csv, summary.json and summary.md into `dir`.
+    pub fn write(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating the run directory {}", dir.display()))?;
+        let c = &self.config;
+        let resolved = json!({
+            "scenario": c.scenario.name(),
+            "controller": match c.controller { ControllerKind::Mpc => "mpc", ControllerKind::Lqti => "lqti" },
+            "disturbance": c.disturbance.name(),
+            "seed": c.seed,
+            "cascade": c.cascade,
+            "plant": c.plant_config(),
+        });
+        let toml_text = toml::to_string(&without_nulls(resolved)).context("encoding the resolved configuration")?;
+        let files = [
+            ("config.toml", toml_text),
+            ("flight.csv", self.flight_csv()),
+            ("summary.json", serde_json::to_string_pretty(&self.summary)? + "\n"),
+            ("summary.md", self.summary_md()),
+        ];
+        for (name, text) in files {
+            let p = dir.join(name);
+            std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))?;
+        }
+        Ok(())
+    }
+}
