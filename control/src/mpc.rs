@@ -1,11 +1,13 @@
 //! Condensed offset-free MPC on clarabel.
 //!
 //! $$\min_U \sum_{k=0}^{N-1} \|x_k - \bar x\|^2_Q + \|u_k - \bar u\|^2_R + \|\Delta u_k\|^2_{R_\Delta} + \|x_N - \bar x\|^2_P$$
-//! s.t. $x_{k+1} = A x_k + B u_k + w$ ($w = B_d \hat d$), $x_0 = \hat x$, box and rate bounds on u,
-//! optional box bounds on x. States are eliminated, $X = \Phi x_0 + \Gamma U + \Lambda w$, and the QP is
-//! $\min \tfrac12 U^T P U + q^T U$ s.t. $A_c U \le b$ with P and $A_c$ fixed (built once per operating
-//! point) and q, b affine in the parameters $(x_0, w, \bar x, \bar u, u_{prev}, u_{min}, u_{max})$, so a tick
-//! is two matrix-vector products, `update_q`, `update_b` and `solve`.
+//! s.t. $x_{k+1} = A x_k + B u_k + w_k$ ($w_k = B_d \hat d$ plus known terms, which may vary along the
+//! horizon: reference preview), $x_0 = \hat x$, box and rate bounds on u, optional box bounds on x.
+//! The targets $(\bar x_k, \bar u_k)$ may vary along the horizon too. States are eliminated,
+//! $X = \Phi x_0 + \Gamma U + \Lambda W$, and the QP is $\min \tfrac12 U^T P U + q^T U$ s.t. $A_c U \le b$
+//! with P and $A_c$ fixed (built once per operating point) and q, b affine in the parameters
+//! $(x_0, W, \bar X, \bar U, u_{prev}, u_{min}, u_{max})$, so a tick is a few matrix-vector products,
+//! `update_q`, `update_b` and `solve`.
 //! P (terminal) is the DARE solution of (A, B, Q, R).
 #![allow(non_snake_case)]
 
@@ -111,23 +113,23 @@ impl MpcQp {
         let lqr = dare(&p.A, &p.B, &p.Q, &p.R)?;
         let terminal = lqr.x.clone();
 
-        // Prediction matrices.
+        // Prediction matrices: x_{k+1} = A^{k+1} x0 + Σ_j A^{k-j} (B u_j + w_j).
         let mut phi = DMatrix::<f64>::zeros(nh * n, n);
         let mut gamma = DMatrix::<f64>::zeros(nh * n, nh * m);
-        let mut lam = DMatrix::<f64>::zeros(nh * n, n);
+        let mut lam = DMatrix::<f64>::zeros(nh * n, nh * n);
         let mut a_pow = DMatrix::<f64>::identity(n, n); // A^k
-        let mut a_sum = DMatrix::<f64>::zeros(n, n); // Σ_{i<k} A^i
+        let mut a_pows = Vec::with_capacity(nh); // A^i
         let mut a_pow_b = Vec::with_capacity(nh); // A^i B
         for k in 0..nh {
             a_pow_b.push(&a_pow * &p.B);
-            a_sum += &a_pow;
+            a_pows.push(a_pow.clone());
             a_pow = &p.A * &a_pow;
             phi.view_mut((k * n, 0), (n, n)).copy_from(&a_pow);
-            lam.view_mut((k * n, 0), (n, n)).copy_from(&a_sum);
         }
         for k in 0..nh {
             for j in 0..=k {
                 gamma.view_mut((k * n, j * m), (n, m)).copy_from(&a_pow_b[k - j]);
+                lam.view_mut((k * n, j * n), (n, n)).copy_from(&a_pows[k - j]);
             }
         }
         // Weights.
@@ -148,19 +150,13 @@ impl MpcQp {
         }
         let mut e = DMatrix::<f64>::zeros(nh * m, m);
         e.view_mut((0, 0), (m, m)).fill_with_identity();
-        let mut ones_n = DMatrix::<f64>::zeros(nh * n, n);
-        let mut ones_m = DMatrix::<f64>::zeros(nh * m, m);
-        for k in 0..nh {
-            ones_n.view_mut((k * n, 0), (n, n)).fill_with_identity();
-            ones_m.view_mut((k * m, 0), (m, m)).fill_with_identity();
-        }
         let gtq = gamma.transpose() * &qbar;
         let h = &gtq * &gamma + &rbar + d.transpose() * &rdbar * &d;
         let hessian = (&h + h.transpose()) * 1.0; // = 2 H, symmetrised
         let fx = &gtq * &phi;
         let fw = &gtq * &lam;
-        let fxbar = -(&gtq * &ones_n);
-        let fubar = -(&rbar * &ones_m);
+        let fxbar = -gtq.clone();
+        let fubar = -rbar.clone();
         let fup = -(d.transpose() * &rdbar * &e);
 
         // Constraints: U ≤ u_max, -U ≤ -u_min, D U ≤ du + E u_p, -D U ≤ du - E u_p, [Γ U ≤ …, -Γ U ≤ …].
@@ -206,16 +202,17 @@ impl MpcQp {
     }
 }
 
-/// The parameters of one solve, deviations from the operating point.
+/// The parameters of one solve, deviations from the operating point. The sequences are stacked
+/// over the horizon, step 0 first.
 #[derive(Debug, Clone, PartialEq)]
 pub struct MpcParams {
     /// Current state estimate x̂ (n).
     pub x0: DVector<f64>,
-    /// Affine disturbance term w = B_d d̂ per step (n).
+    /// Affine terms w_0..w_{N-1} (N n): B_d d̂ plus known inputs of each step.
     pub w: DVector<f64>,
-    /// Target state x̄ (n).
+    /// Target states x̄_1..x̄_N (N n) for the predicted states x_1..x_N.
     pub x_target: DVector<f64>,
-    /// Target input ū (m).
+    /// Target inputs ū_0..ū_{N-1} (N m).
     pub u_target: DVector<f64>,
     /// Input applied in the previous step (m), for Δu_0.
     pub u_prev: DVector<f64>,
@@ -226,16 +223,26 @@ pub struct MpcParams {
 }
 
 impl MpcParams {
-    /// Zero parameters with the given bounds.
-    pub fn zeros(n: usize, m: usize, u_min: DVector<f64>, u_max: DVector<f64>) -> Self {
+    /// Zero parameters for horizon `horizon` with the given bounds.
+    pub fn zeros(n: usize, m: usize, horizon: usize, u_min: DVector<f64>, u_max: DVector<f64>) -> Self {
         Self {
             x0: DVector::zeros(n),
-            w: DVector::zeros(n),
-            x_target: DVector::zeros(n),
-            u_target: DVector::zeros(m),
+            w: DVector::zeros(horizon * n),
+            x_target: DVector::zeros(horizon * n),
+            u_target: DVector::zeros(horizon * m),
             u_prev: DVector::zeros(m),
             u_min,
             u_max,
+        }
+    }
+
+    /// Sets the same affine term and targets at every step of the horizon.
+    pub fn fill_constant(&mut self, w: &DVector<f64>, x_target: &DVector<f64>, u_target: &DVector<f64>) {
+        let (n, m) = (w.len(), u_target.len());
+        for k in 0..self.w.len() / n {
+            self.w.rows_mut(k * n, n).copy_from(w);
+            self.x_target.rows_mut(k * n, n).copy_from(x_target);
+            self.u_target.rows_mut(k * m, m).copy_from(u_target);
         }
     }
 }
@@ -494,8 +501,9 @@ impl MpcSolver {
                 source = PlanSource::ShiftedPlan;
             } else {
                 self.has_plan = false;
-                let dx = &p.x0 - &p.x_target;
-                u0 = &p.u_target - &self.qp.lqr_gain * dx;
+                let n = self.qp.n;
+                let dx = &p.x0 - p.x_target.rows(0, n);
+                u0 = p.u_target.rows(0, m) - &self.qp.lqr_gain * dx;
                 self.counters.lqr += 1;
                 source = PlanSource::Lqr;
             }
@@ -541,7 +549,7 @@ mod tests {
     fn solution_satisfies_the_kkt_conditions_with_active_bounds() {
         let qp = MpcQp::condense(&double_integrator_problem(20)).unwrap();
         let mut s = MpcSolver::new(qp, &MpcSettings::default()).unwrap();
-        let mut p = MpcParams::zeros(2, 1, DVector::from_element(1, -1.0), DVector::from_element(1, 1.0));
+        let mut p = MpcParams::zeros(2, 1, 20, DVector::from_element(1, -1.0), DVector::from_element(1, 1.0));
         p.x0 = DVector::from_vec(vec![5.0, 0.0]); // far away: input and rate bounds active
         let out = s.solve(&p).unwrap();
         assert_eq!(out.source, PlanSource::Qp);
@@ -565,7 +573,7 @@ mod tests {
         let qp = MpcQp::condense(&prob).unwrap();
         let k = qp.lqr_gain.clone();
         let mut s = MpcSolver::new(qp, &MpcSettings::default()).unwrap();
-        let mut p = MpcParams::zeros(2, 1, DVector::from_element(1, -100.0), DVector::from_element(1, 100.0));
+        let mut p = MpcParams::zeros(2, 1, 5, DVector::from_element(1, -100.0), DVector::from_element(1, 100.0));
         p.x0 = DVector::from_vec(vec![0.3, -0.2]);
         let out = s.solve(&p).unwrap();
         let lqr = -(&k * &p.x0)[0];
@@ -578,7 +586,7 @@ mod tests {
         prob.state_bounds = Some((DVector::from_vec(vec![-1.0, -1.0]), DVector::from_vec(vec![1.0, 1.0])));
         let qp = MpcQp::condense(&prob).unwrap();
         let mut s = MpcSolver::new(qp, &MpcSettings::default()).unwrap();
-        let mut p = MpcParams::zeros(2, 1, DVector::from_element(1, -1.0), DVector::from_element(1, 1.0));
+        let mut p = MpcParams::zeros(2, 1, 4, DVector::from_element(1, -1.0), DVector::from_element(1, 1.0));
         p.x0 = DVector::from_vec(vec![0.5, 0.0]);
         assert_eq!(s.solve(&p).unwrap().source, PlanSource::Qp);
         // Velocity far outside its bound: no input can bring x_1 back inside, the QP is infeasible.
@@ -599,6 +607,25 @@ mod tests {
         // The fallback respects the bounds too.
         let out = s.solve(&p).unwrap();
         assert!(out.u0[0].abs() <= 0.5 + 1e-12);
+    }
+
+    #[test]
+    fn a_previewed_disturbance_moves_the_plan_before_it_arrives() {
+        // A push w that starts at step 10: with preview the optimal plan already reacts at step 0.
+        let prob = double_integrator_problem(20);
+        let qp = MpcQp::condense(&prob).unwrap();
+        let mut s = MpcSolver::new(qp, &MpcSettings::default()).unwrap();
+        let mut p = MpcParams::zeros(2, 1, 20, DVector::from_element(1, -1.0), DVector::from_element(1, 1.0));
+        let calm = s.solve(&p).unwrap();
+        assert!(calm.u0[0].abs() < 1e-7);
+        for k in 10..20 {
+            p.w[2 * k + 1] = 0.01; // velocity push
+        }
+        let ahead = s.solve(&p).unwrap();
+        assert!(ahead.u0[0].abs() > 1e-3, "the plan should react ahead of the push: {}", ahead.u0[0]);
+        // And it is the optimum of the previewed problem: the KKT conditions hold.
+        let (stat, primal, comp) = kkt_residuals(&s);
+        assert!(stat < 1e-6 && primal < 1e-9 && comp < 1e-6, "KKT {stat:.2e} {primal:.2e} {comp:.2e}");
     }
 
     #[test]

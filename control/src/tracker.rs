@@ -1,7 +1,8 @@
 //! One offset-free tracking loop: target calculator plus the MPC or the LQTI baseline.
 //!
-//! Per tick: (x̄, ū) from the target calculator for the affine term w and the reference r, ū
-//! clipped into the input box, then the MPC (or LQTI) move towards them from x̂ under the bounds.
+//! Per tick: (x̄_k, ū_k) from the target calculator for the affine term w_k of every step of the
+//! horizon (reference preview) and the reference r, ū clipped into the input box, then the MPC move
+//! towards them from x̂ under the bounds. The LQTI uses the step-0 target only.
 #![allow(non_snake_case)]
 
 use clarabel::solver::SolverStatus;
@@ -89,6 +90,9 @@ pub struct TrackerOutput {
 /// A designed loop, built once.
 pub struct Tracker {
     kind: ControllerKind,
+    n: usize,
+    m: usize,
+    horizon: usize,
     target: TargetCalculator,
     mpc: Option<MpcSolver>,
     lqti: Option<Lqti>,
@@ -133,10 +137,13 @@ impl Tracker {
         };
         Ok(Self {
             kind,
+            n,
+            m,
+            horizon: d.horizon,
             target,
             mpc,
             lqti,
-            params: MpcParams::zeros(n, m, DVector::from_element(m, -1.0), DVector::from_element(m, 1.0)),
+            params: MpcParams::zeros(n, m, d.horizon, DVector::from_element(m, -1.0), DVector::from_element(m, 1.0)),
             target_clips: 0,
         })
     }
@@ -156,7 +163,14 @@ impl Tracker {
         self.lqti.as_ref().map(|l| l.windup_holds)
     }
 
-    /// One tick from state `x0`, affine term `w`, reference `r`, previous input and bounds.
+    /// The horizon (number of affine terms `step` uses).
+    pub fn horizon(&self) -> usize {
+        self.horizon
+    }
+
+    /// One tick from state `x0`, the affine terms `w` of the coming steps (stacked, n each: one
+    /// term = constant over the horizon, fewer than the horizon = the last one held), the
+    /// reference `r`, the previous input and the bounds.
     pub fn step(
         &mut self,
         x0: &DVector<f64>,
@@ -166,12 +180,29 @@ impl Tracker {
         u_min: &DVector<f64>,
         u_max: &DVector<f64>,
     ) -> Result<TrackerOutput, TrackerError> {
-        let (x_target, mut u_target) = self.target.targets(w, r);
+        let (n, m) = (self.n, self.m);
+        let given = (w.len() / n).max(1);
+        let steps = if self.mpc.is_some() { self.horizon } else { 1 };
+        let mut first_u = DVector::zeros(m);
         let mut clipped = false;
-        for i in 0..u_target.len() {
-            let c = u_target[i].clamp(u_min[i], u_max[i]);
-            clipped |= c != u_target[i];
-            u_target[i] = c;
+        for k in 0..steps {
+            let wk = w.rows(k.min(given - 1) * n, n).into_owned();
+            let (x_t, mut u_t) = self.target.targets(&wk, r);
+            for i in 0..m {
+                let c = u_t[i].clamp(u_min[i], u_max[i]);
+                clipped |= c != u_t[i];
+                u_t[i] = c;
+            }
+            if k == 0 {
+                first_u.copy_from(&u_t);
+                if self.lqti.is_some() {
+                    self.params.x_target.rows_mut(0, n).copy_from(&x_t);
+                }
+            }
+            self.params.w.rows_mut(k * n, n).copy_from(&wk);
+            // x̄ of step k applies to the predicted state x_{k+1}.
+            self.params.x_target.rows_mut(k * n, n).copy_from(&x_t);
+            self.params.u_target.rows_mut(k * m, m).copy_from(&u_t);
         }
         if clipped {
             self.target_clips += 1;
@@ -180,24 +211,22 @@ impl Tracker {
             (Some(mpc), _) => {
                 let p = &mut self.params;
                 p.x0.copy_from(x0);
-                p.w.copy_from(w);
-                p.x_target.copy_from(&x_target);
-                p.u_target.copy_from(&u_target);
                 p.u_prev.copy_from(u_prev);
                 p.u_min.copy_from(u_min);
                 p.u_max.copy_from(u_max);
                 let out = mpc.solve(p)?;
                 Ok(TrackerOutput {
                     u: out.u0,
-                    u_target,
+                    u_target: first_u,
                     source: out.source,
                     status: Some(out.status),
                     iterations: out.iterations,
                 })
             }
             (None, Some(lqti)) => {
-                let u = lqti.step(x0, &x_target, &u_target, r, u_prev, u_min, u_max);
-                Ok(TrackerOutput { u, u_target, source: PlanSource::Qp, status: None, iterations: 0 })
+                let x_t = self.params.x_target.rows(0, n).into_owned();
+                let u = lqti.step(x0, &x_t, &first_u, r, u_prev, u_min, u_max);
+                Ok(TrackerOutput { u, u_target: first_u, source: PlanSource::Qp, status: None, iterations: 0 })
             }
             (None, None) => unreachable!("a tracker is built with one law"),
         }

@@ -117,11 +117,13 @@ fn qp_case() -> (MpcSolver, MpcParams) {
     let mut p = MpcParams::zeros(
         12,
         4,
+        10,
         DVector::from_vec(vec![0.3 - 0.5886, -lim, -lim, -lim]),
         DVector::from_vec(vec![1.0 - 0.5886, lim, lim, lim]),
     );
     p.x0 = DVector::from_vec(vec![2.0, -1.0, 0.5, 0.2, 0.0, -0.3, 0.05, -0.08, 0.1, 0.2, -0.1, 0.3]);
-    p.w = DVector::from_vec(vec![0.0, 0.0, 0.0, 1e-3, -2e-3, 5e-4, 0.0, 0.0, 0.0, 1e-3, 0.0, -1e-3]);
+    let w = DVector::from_vec(vec![0.0, 0.0, 0.0, 1e-3, -2e-3, 5e-4, 0.0, 0.0, 0.0, 1e-3, 0.0, -1e-3]);
+    p.fill_constant(&w, &DVector::zeros(12), &DVector::zeros(4));
     p.u_prev = DVector::from_vec(vec![0.01, 0.02, -0.03, 0.0]);
     (solver, p)
 }

@@ -84,6 +84,7 @@ pub struct OuterLoop {
     u_prev: DVector<f64>,
     x0: DVector<f64>,
     w: DVector<f64>,
+    w_seq: DVector<f64>,
     r: DVector<f64>,
 }
 
@@ -126,6 +127,7 @@ impl OuterLoop {
             u_prev: DVector::zeros(3),
             x0: DVector::zeros(6),
             w: DVector::zeros(6),
+            w_seq: DVector::zeros(6 * cfg.horizon.max(1)),
             r: DVector::zeros(3),
         })
     }
@@ -135,21 +137,36 @@ impl OuterLoop {
         &self.tracker
     }
 
-    /// One tick from the estimate (x̂ 12, d̂ 6), the known term k and the inner loop's target vanes.
+    /// The horizon: how many known terms `step` can use.
+    pub fn horizon(&self) -> usize {
+        self.tracker.horizon()
+    }
+
+    /// One tick from the estimate (x̂ 12, d̂ 6), the known terms k of the coming steps (reference
+    /// preview; `known[0]` is now, the last one is held to the end of the horizon) and the inner
+    /// loop's target vanes.
     pub fn step(
         &mut self,
         x_hat: &[f64; 12],
         d_hat: &[f64; 6],
-        known: &Vector3<f64>,
+        known: &[Vector3<f64>],
         vanes_target_dev: &Vector3<f64>,
     ) -> Result<(AttitudeSetpoint, TrackerOutput), TrackerError> {
+        assert!(!known.is_empty(), "at least the current known term");
         self.x0.copy_from_slice(&x_hat[0..6]);
         let d_f = DVector::from_column_slice(&d_hat[0..3]);
-        self.w.gemv(1.0, &self.bd, &d_f, 0.0);
-        self.w.gemv(1.0, &self.bk, &DVector::from_column_slice(known.as_slice()), 1.0);
         let c = DVector::from_vec(vec![vanes_target_dev.x, vanes_target_dev.y, vanes_target_dev.z, x_hat[8]]);
+        // The part of w common to every step: disturbance and coupling.
+        self.w.gemv(1.0, &self.bd, &d_f, 0.0);
         self.w.gemv(1.0, &self.bc, &c, 1.0);
-        let out = self.tracker.step(&self.x0, &self.w, &self.r, &self.u_prev, &self.u_min, &self.u_max)?;
+        let steps = self.w_seq.len() / 6;
+        for k in 0..steps {
+            let kk = known[k.min(known.len() - 1)];
+            let mut wk = self.w_seq.rows_mut(k * 6, 6);
+            wk.copy_from(&self.w);
+            wk.gemv(1.0, &self.bk, &DVector::from_column_slice(kk.as_slice()), 1.0);
+        }
+        let out = self.tracker.step(&self.x0, &self.w_seq, &self.r, &self.u_prev, &self.u_min, &self.u_max)?;
         self.u_prev.copy_from(&out.u);
         let sp = AttitudeSetpoint { throttle_dev: out.u[0], att_err_cmd_rad: Vector3::new(out.u[1], out.u[2], 0.0) };
         Ok((sp, out))

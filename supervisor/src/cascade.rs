@@ -97,6 +97,8 @@ pub struct Cascade {
     setpoint: AttitudeSetpoint,
     u_prev_dev: SVector<f64, 4>,
     k_prev: Vector3<f64>,
+    known_seq: Vec<Vector3<f64>>,
+    outer_ts_s: f64,
 }
 
 impl Cascade {
@@ -124,6 +126,8 @@ impl Cascade {
             setpoint: AttitudeSetpoint { throttle_dev: 0.0, att_err_cmd_rad: Vector3::zeros() },
             u_prev_dev: SVector::zeros(),
             k_prev: Vector3::zeros(),
+            known_seq: Vec::with_capacity(cfg.outer.horizon + 1),
+            outer_ts_s: cfg.outer.ts_s,
         })
     }
 
@@ -142,11 +146,23 @@ impl Cascade {
         &self.inner
     }
 
-    /// One control cycle: measurement and reference in, actuator command out.
+    /// The position loop's sample time [s]: the spacing of the reference preview.
+    pub fn outer_ts_s(&self) -> f64 {
+        self.outer_ts_s
+    }
+
+    /// How many preview references the position loop uses.
+    pub fn preview_len(&self) -> usize {
+        self.outer.horizon()
+    }
+
+    /// One control cycle: measurement and reference in, actuator command out. `preview[j]` is the
+    /// reference at t + j · [`Cascade::outer_ts_s`] (j = 0 is now; may be empty = the current one held).
     pub fn step(
         &mut self,
         meas: &Measurement,
         reference: &Reference,
+        preview: &[Reference],
         clock: &dyn Clock,
     ) -> Result<CycleOutput, TrackerError> {
         let y = deviation(&meas.state, &self.trim, reference);
@@ -158,7 +174,12 @@ impl Cascade {
         let mut outer_ns = 0;
         if self.cycle % self.outer_every == 0 {
             let t0 = clock.now_ns();
-            let (sp, out) = self.outer.step(&x, &d, &known, &self.inner.target_vanes_dev())?;
+            self.known_seq.clear();
+            self.known_seq.push(known);
+            let path_from_ned = reference.ned_from_path().inverse();
+            let v_trim = self.trim.state.vel_ned_m_s();
+            self.known_seq.extend(preview.iter().skip(1).map(|r| v_trim - (path_from_ned * r.vel_ned_m_s)));
+            let (sp, out) = self.outer.step(&x, &d, &self.known_seq, &self.inner.target_vanes_dev())?;
             outer_ns = clock.now_ns().saturating_sub(t0);
             self.setpoint = sp;
             outer = Some(out);
@@ -204,7 +225,7 @@ mod tests {
         let mut h = Hold { pos_err_m: 0.0, att_track_err_rad: 0.0 };
         for k in 0..cycles {
             let m = p.measure();
-            let out = c.step(&m, &r, &MonotonicClock::default()).unwrap();
+            let out = c.step(&m, &r, &[], &MonotonicClock::default()).unwrap();
             p.step(&out.cmd);
             if k + 100 >= cycles {
                 let b = &p.state().body;

@@ -2,5 +2,6 @@
 #![warn(missing_docs)]
 
 pub mod cascade;
+pub mod compare;
 pub mod models;
 pub mod sim;

@@ -58,6 +58,21 @@ enum Command {
         /// Vehicle parameters (TOML); the paper's values when absent.
         #[arg(long)]
         vehicle: Option<PathBuf>,
+        /// Controller tuning (TOML with [estimator], [outer], [inner]); spec/control.md's when absent.
+        #[arg(long)]
+        cascade: Option<PathBuf>,
+    },
+    /// MPC vs LQTI on every scenario under wind and wind+uncertainty: the paper's Tables 2-4 and claims.
+    Compare {
+        /// Output directory.
+        #[arg(long, default_value = "runs/compare")]
+        out: PathBuf,
+        /// Seed of every run.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Parallel runs (the machine has 2 cores).
+        #[arg(long, default_value_t = 2)]
+        jobs: usize,
     },
     /// Level-flight trims from hover to cruise, continued in the duct angle of attack.
     Trims {
@@ -105,16 +120,16 @@ fn run(cli: Cli) -> Result<()> {
                 Format::Text => print!("{}", report.to_text()),
             }
         }
-        Command::Sim { scenario, controller, disturbance, seed, out, vehicle: path } => {
+        Command::Sim { scenario, controller, disturbance, seed, out, vehicle: path, cascade } => {
             let v = vehicle(&path)?;
-            let cfg = SimConfig {
-                scenario,
-                controller,
-                disturbance,
-                seed,
-                vehicle: v.params().clone(),
-                cascade: Default::default(),
+            let cascade = match cascade {
+                Some(p) => {
+                    let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+                    toml::from_str(&text).with_context(|| format!("{} is not a valid cascade tuning", p.display()))?
+                }
+                None => Default::default(),
             };
+            let cfg = SimConfig { scenario, controller, disturbance, seed, vehicle: v.params().clone(), cascade };
             let dir = out.unwrap_or_else(|| {
                 let c = match controller {
                     ControllerKind::Mpc => "mpc",
@@ -136,6 +151,14 @@ fn run(cli: Cli) -> Result<()> {
                     dir.display()
                 );
             }
+        }
+        Command::Compare { out, seed, jobs } => {
+            anyhow::ensure!((1..=64).contains(&jobs), "--jobs = {jobs} is invalid: must be in [1, 64]");
+            let started = std::time::Instant::now();
+            let cells = supervisor::compare::run_matrix(&out, seed, jobs)?;
+            let md = supervisor::compare::write(&out, &cells, seed)?;
+            println!("{md}");
+            println!("{} runs in {:.1} s; tables in {}", cells.len(), started.elapsed().as_secs_f64(), out.display());
         }
         Command::Trims { step_deg, format, vehicle: path } => {
             let v = vehicle(&path)?;

@@ -180,11 +180,16 @@ pub fn run(cfg: &SimConfig) -> Result<SimResult> {
     let mut it_inner = it_outer.clone();
     let mut rows = Vec::with_capacity(cycles as usize);
     let mut diverged_at = None;
+    let mut preview = Vec::with_capacity(cascade.preview_len());
+    let (n_preview, ts_outer) = (cascade.preview_len(), cascade.outer_ts_s());
     for k in 0..cycles {
         let t = k as f64 * ts;
         let r = cfg.scenario.reference(t, speed);
+        preview.clear();
+        preview.extend((0..n_preview).map(|j| cfg.scenario.reference(t + j as f64 * ts_outer, speed)));
         let meas = plant.measure();
-        let out = cascade.step(&meas, &r, &clock).with_context(|| format!("control cycle {k} (t = {t:.2} s)"))?;
+        let out =
+            cascade.step(&meas, &r, &preview, &clock).with_context(|| format!("control cycle {k} (t = {t:.2} s)"))?;
         if let Some(o) = &out.outer {
             h_outer.record(out.outer_ns.max(1)).expect("in range");
             it_outer.record(u64::from(o.iterations.max(1))).expect("in range");
