@@ -28,6 +28,8 @@ pub struct Cell {
     pub disturbance: Disturbance,
     /// Its summary.
     pub summary: Value,
+    /// Its flight log.
+    pub rows: Vec<crate::sim::FlightRow>,
 }
 
 fn cname(c: ControllerKind) -> &'static str {
@@ -93,12 +95,12 @@ pub fn run_matrix(out: &Path, seed: u64, threads: usize) -> Result<Vec<Cell>> {
         .map(|(i, r)| {
             let (scenario, controller, disturbance) = jobs[i];
             let r = r.with_context(|| format!("{} {} {}", scenario.name(), cname(controller), disturbance.name()))?;
-            Ok(Cell { scenario, controller, disturbance, summary: r.summary })
+            Ok(Cell { scenario, controller, disturbance, summary: r.summary, rows: r.rows })
         })
         .collect()
 }
 
-fn get<'a>(cells: &'a [Cell], sc: Scenario, c: ControllerKind, d: Disturbance) -> &'a Value {
+fn get(cells: &[Cell], sc: Scenario, c: ControllerKind, d: Disturbance) -> &Value {
     &cells.iter().find(|x| x.scenario == sc && x.controller == c && x.disturbance == d).expect("every cell ran").summary
 }
 
@@ -253,6 +255,25 @@ pub fn write(out: &Path, cells: &[Cell], seed: u64) -> Result<String> {
     }
     let _ =
         writeln!(md, "Diverged runs: {}\n", if diverged.is_empty() { "none".to_owned() } else { diverged.join(", ") });
+    let figs = out.join("figures");
+    std::fs::create_dir_all(&figs).with_context(|| format!("creating {}", figs.display()))?;
+    for sc in Scenario::COMPARED {
+        for d in SETS {
+            let find =
+                |c| cells.iter().find(|x| x.scenario == sc && x.controller == c && x.disturbance == d).expect("ran");
+            let name = format!("{}_{}.png", sc.name(), d.name().replace('+', "_"));
+            crate::figures::comparison_figure(
+                &figs.join(&name),
+                &format!("{} {}: MPC vs LQTI", sc.name(), d.name()),
+                &find(ControllerKind::Mpc).rows,
+                &find(ControllerKind::Lqti).rows,
+            )?;
+        }
+    }
+    let _ = writeln!(
+        md,
+        "Figures: `figures/<scenario>_<set>.png` (position errors, MPC vs LQTI); each run's own figures under `runs/`.\n"
+    );
     let files = [
         ("comparison.md", md.clone()),
         ("table2_mse_wind.csv", c2),

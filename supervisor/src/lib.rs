@@ -3,5 +3,6 @@
 
 pub mod cascade;
 pub mod compare;
+pub mod figures;
 pub mod models;
 pub mod sim;

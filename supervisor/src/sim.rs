@@ -163,10 +163,12 @@ pub fn run(cfg: &SimConfig) -> Result<SimResult> {
         .with_context(|| format!("designing the {} cascade", mode.name()))?;
     let speed = trim.speed_m_s;
     let r0 = cfg.scenario.reference(0.0, speed);
+    // On the reference: its position and velocity, the trim attitude at its heading.
+    let att0 = r0.trim_attitude(&trim);
     let s0 = State {
         pos_ned_m: r0.pos_ned_m,
-        vel_body_m_s: trim.state.vel_body_m_s,
-        att_ned_from_body: r0.trim_attitude(&trim),
+        vel_body_m_s: att0.inverse() * r0.vel_ned_m_s,
+        att_ned_from_body: att0,
         omega_body_rad_s: Vector3::zeros(),
     };
     let pcfg = cfg.plant_config();
@@ -425,6 +427,16 @@ impl SimResult {
             let p = dir.join(name);
             std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))?;
         }
+        let title = format!(
+            "{} {} {}",
+            c.scenario.name(),
+            match c.controller {
+                ControllerKind::Mpc => "MPC",
+                ControllerKind::Lqti => "LQTI",
+            },
+            c.disturbance.name()
+        );
+        crate::figures::run_figures(&dir.join("figures"), &title, &self.rows).context("drawing the figures")?;
         Ok(())
     }
 }

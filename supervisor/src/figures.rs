@@ -1,0 +1,169 @@
+//! PNG figures of runs (plotters, bitmap backend): tracking, attitude error, inputs, 3-D path, and
+//! MPC-vs-LQTI overlays for the comparison. Angles in degrees here: this is the user interface.
+
+use std::path::Path;
+
+use anyhow::{Context, Result, anyhow};
+use plotters::prelude::*;
+
+use crate::sim::FlightRow;
+
+const W: u32 = 1200;
+const H: u32 = 900;
+const DEG: f64 = 180.0 / std::f64::consts::PI;
+
+fn range(values: impl Iterator<Item = f64>) -> (f64, f64) {
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for v in values.filter(|v| v.is_finite()) {
+        lo = lo.min(v);
+        hi = hi.max(v);
+    }
+    if !lo.is_finite() {
+        return (-1.0, 1.0);
+    }
+    let pad = ((hi - lo) * 0.08).max(1e-3);
+    (lo - pad, hi + pad)
+}
+
+/// One panel: several named series against time.
+struct Panel<'a> {
+    title: &'a str,
+    y_label: &'a str,
+    series: Vec<(String, RGBColor, Vec<(f64, f64)>)>,
+}
+
+fn draw_panels(path: &Path, caption: &str, panels: &[Panel]) -> Result<()> {
+    let root = BitMapBackend::new(path, (W, H)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    let root = root.titled(caption, ("sans-serif", 22)).map_err(|e| anyhow!("{e}"))?;
+    let areas = root.split_evenly((panels.len(), 1));
+    for (area, p) in areas.iter().zip(panels) {
+        let (x0, x1) = range(p.series.iter().flat_map(|s| s.2.iter().map(|v| v.0)));
+        let (y0, y1) = range(p.series.iter().flat_map(|s| s.2.iter().map(|v| v.1)));
+        let mut chart = ChartBuilder::on(area)
+            .caption(p.title, ("sans-serif", 16))
+            .margin(8)
+            .x_label_area_size(28)
+            .y_label_area_size(60)
+            .build_cartesian_2d(x0..x1, y0..y1)
+            .map_err(|e| anyhow!("{e}"))?;
+        chart.configure_mesh().x_desc("t [s]").y_desc(p.y_label).draw().map_err(|e| anyhow!("{e}"))?;
+        for (name, color, pts) in &p.series {
+            let c = *color;
+            chart
+                .draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))
+                .map_err(|e| anyhow!("{e}"))?
+                .label(name.as_str())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|e| anyhow!("{e}"))?;
+    }
+    root.present().map_err(|e| anyhow!("{e}"))?;
+    Ok(())
+}
+
+fn ts<F: Fn(&FlightRow) -> f64>(rows: &[FlightRow], f: F) -> Vec<(f64, f64)> {
+    // At most ~3000 points per series: plenty for a 1200 px figure.
+    let step = (rows.len() / 3000).max(1);
+    rows.iter().step_by(step).map(|r| (r.t_s, f(r))).collect()
+}
+
+/// The figures of one run: tracking_ned.png, attitude_error.png, inputs.png, path_3d.png.
+pub fn run_figures(dir: &Path, title: &str, rows: &[FlightRow]) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let ned = ["north", "east", "altitude"];
+    let sign = [1.0, 1.0, -1.0];
+    let panels: Vec<Panel> = (0..3)
+        .map(|i| Panel {
+            title: ned[i],
+            y_label: "[m]",
+            series: vec![
+                ("reference".into(), BLACK, ts(rows, |r| sign[i] * r.ref_ned_m[i])),
+                ("flown".into(), BLUE, ts(rows, |r| sign[i] * r.pos_ned_m[i])),
+            ],
+        })
+        .collect();
+    draw_panels(&dir.join("tracking_ned.png"), &format!("{title}: position"), &panels)?;
+    let names = ["phi (about the duct axis)", "theta", "psi"];
+    let panels: Vec<Panel> = (0..3)
+        .map(|i| Panel {
+            title: names[i],
+            y_label: "[deg]",
+            series: vec![("attitude error vs command".into(), RED, ts(rows, |r| r.att_err_paper_rad[i] * DEG))],
+        })
+        .collect();
+    draw_panels(&dir.join("attitude_error.png"), &format!("{title}: attitude error (paper axes)"), &panels)?;
+    let panels = vec![
+        Panel {
+            title: "throttle",
+            y_label: "[-]",
+            series: vec![("throttle".into(), BLUE, ts(rows, |r| r.cmd.throttle))],
+        },
+        Panel {
+            title: "vanes",
+            y_label: "[deg]",
+            series: vec![
+                ("aileron".into(), RED, ts(rows, |r| r.cmd.aileron_rad * DEG)),
+                ("elevator".into(), BLUE, ts(rows, |r| r.cmd.elevator_rad * DEG)),
+                ("rudder".into(), GREEN, ts(rows, |r| r.cmd.rudder_rad * DEG)),
+            ],
+        },
+    ];
+    draw_panels(&dir.join("inputs.png"), &format!("{title}: commands"), &panels)?;
+    path_3d(&dir.join("path_3d.png"), title, rows)
+}
+
+fn path_3d(path: &Path, title: &str, rows: &[FlightRow]) -> Result<()> {
+    let root = BitMapBackend::new(path, (900, 800)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    let (n0, n1) = range(rows.iter().flat_map(|r| [r.pos_ned_m.x, r.ref_ned_m.x]));
+    let (e0, e1) = range(rows.iter().flat_map(|r| [r.pos_ned_m.y, r.ref_ned_m.y]));
+    let (a0, a1) = range(rows.iter().flat_map(|r| [-r.pos_ned_m.z, -r.ref_ned_m.z]));
+    let mut chart = ChartBuilder::on(&root)
+        .caption(format!("{title}: 3-D path (east, altitude, north) [m]"), ("sans-serif", 20))
+        .margin(20)
+        .build_cartesian_3d(e0..e1, a0..a1, n0..n1)
+        .map_err(|e| anyhow!("{e}"))?;
+    chart.configure_axes().draw().map_err(|e| anyhow!("{e}"))?;
+    let step = (rows.len() / 3000).max(1);
+    chart
+        .draw_series(LineSeries::new(
+            rows.iter().step_by(step).map(|r| (r.ref_ned_m.y, -r.ref_ned_m.z, r.ref_ned_m.x)),
+            BLACK,
+        ))
+        .map_err(|e| anyhow!("{e}"))?
+        .label("reference")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], BLACK));
+    chart
+        .draw_series(LineSeries::new(
+            rows.iter().step_by(step).map(|r| (r.pos_ned_m.y, -r.pos_ned_m.z, r.pos_ned_m.x)),
+            BLUE.stroke_width(2),
+        ))
+        .map_err(|e| anyhow!("{e}"))?
+        .label("flown")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], BLUE));
+    chart.configure_series_labels().border_style(BLACK).draw().map_err(|e| anyhow!("{e}"))?;
+    root.present().map_err(|e| anyhow!("{e}"))?;
+    Ok(())
+}
+
+/// MPC against LQTI on one scenario and disturbance set: position errors over time.
+pub fn comparison_figure(path: &Path, title: &str, mpc: &[FlightRow], lqti: &[FlightRow]) -> Result<()> {
+    let axes = ["north error", "east error", "down error"];
+    let panels: Vec<Panel> = (0..3)
+        .map(|i| Panel {
+            title: axes[i],
+            y_label: "[m]",
+            series: vec![
+                ("MPC".into(), BLUE, ts(mpc, |r| r.pos_ned_m[i] - r.ref_ned_m[i])),
+                ("LQTI".into(), RED, ts(lqti, |r| r.pos_ned_m[i] - r.ref_ned_m[i])),
+            ],
+        })
+        .collect();
+    draw_panels(path, title, &panels)
+}
