@@ -25,11 +25,14 @@ fn range(values: impl Iterator<Item = f64>) -> (f64, f64) {
     (lo - pad, hi + pad)
 }
 
+/// A named, coloured line of (t, value) points.
+type Series = (String, RGBColor, Vec<(f64, f64)>);
+
 /// One panel: several named series against time.
 struct Panel<'a> {
     title: &'a str,
     y_label: &'a str,
-    series: Vec<(String, RGBColor, Vec<(f64, f64)>)>,
+    series: Vec<Series>,
 }
 
 fn draw_panels(path: &Path, caption: &str, panels: &[Panel]) -> Result<()> {
