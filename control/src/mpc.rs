@@ -259,7 +259,8 @@ pub enum PlanSource {
 }
 
 /// Settings of the solver (clarabel's, restricted to what the loops tune).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct MpcSettings {
     /// Interior-point iteration cap.
     pub max_iter: u32,
@@ -269,13 +270,15 @@ pub struct MpcSettings {
     pub tol_gap: f64,
     /// Feasibility tolerance.
     pub tol_feas: f64,
-    /// Iterative refinement of the KKT solves.
+    /// Iterative refinement of the KKT solves (clarabel's default is on; ours is off).
     pub iterative_refinement: bool,
 }
 
 impl Default for MpcSettings {
     fn default() -> Self {
-        Self { max_iter: 100, time_limit_s: None, tol_gap: 1e-8, tol_feas: 1e-8, iterative_refinement: true }
+        // Refinement off: half the solve time at the same closed-loop result on our loops
+        // (measured by `cargo bench -p supervisor --bench solver`).
+        Self { max_iter: 100, time_limit_s: None, tol_gap: 1e-8, tol_feas: 1e-8, iterative_refinement: false }
     }
 }
 

@@ -35,7 +35,9 @@ impl Default for InnerConfig {
     fn default() -> Self {
         Self {
             ts_s: 0.01,
-            horizon: 20,
+            // spec/control.md starts at N = 20; N = 10 (0.1 s with the LQR terminal cost) tracks as
+            // well in closed loop at a quarter of the QP time (`cargo bench -p supervisor --bench solver`).
+            horizon: 10,
             q: [100.0, 100.0, 50.0, 1.0, 1.0, 0.5],
             r: [5.0, 5.0, 5.0],
             r_delta: [5.0, 5.0, 5.0],

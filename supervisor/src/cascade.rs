@@ -24,6 +24,8 @@ pub struct CascadeConfig {
     pub outer: OuterConfig,
     /// Attitude loop.
     pub inner: InnerConfig,
+    /// QP solver settings of both MPCs.
+    pub solver: MpcSettings,
 }
 
 /// Why the cascade could not be built.

@@ -6,7 +6,7 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use control::mpc::{MpcSettings, PlanSource};
+use control::mpc::PlanSource;
 use control::tracker::ControllerKind;
 use dfuav::loops::attitude_of;
 use dfuav::trajectory::Scenario;
@@ -123,6 +123,8 @@ pub struct SolverStats {
     pub p50_us: f64,
     /// [µs] 99th percentile.
     pub p99_us: f64,
+    /// [µs] 99.9th percentile.
+    pub p999_us: f64,
     /// [µs] worst.
     pub max_us: f64,
     /// Median interior-point iterations (0 for LQTI).
@@ -147,6 +149,7 @@ fn stats(h: &Histogram<u64>, iters: &Histogram<u64>, failures: u64) -> SolverSta
         count: h.len(),
         p50_us: us(h.value_at_quantile(0.5)),
         p99_us: us(h.value_at_quantile(0.99)),
+        p999_us: us(h.value_at_quantile(0.999)),
         max_us: us(h.max()),
         iterations_p50: iters.value_at_quantile(0.5),
         failures,
@@ -158,8 +161,7 @@ pub fn run(cfg: &SimConfig) -> Result<SimResult> {
     let v = Vehicle::new(cfg.vehicle.clone()).context("nominal vehicle")?;
     let mode = cfg.scenario.mode();
     let trim = trim_mode(&v, mode).with_context(|| format!("trimming the {} mode", mode.name()))?;
-    let settings = MpcSettings::default();
-    let mut cascade = Cascade::new(cfg.controller, &v, &trim, &cfg.cascade, &settings, mode.name())
+    let mut cascade = Cascade::new(cfg.controller, &v, &trim, &cfg.cascade, &cfg.cascade.solver, mode.name())
         .with_context(|| format!("designing the {} cascade", mode.name()))?;
     let speed = trim.speed_m_s;
     let r0 = cfg.scenario.reference(0.0, speed);

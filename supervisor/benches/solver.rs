@@ -1,0 +1,124 @@
+//! QP solve time of both loops in closed loop, for clarabel setting variants, in one run.
+//!
+//! Each variant flies the same scenario with the same seed (fb, wind); the first variant (clarabel's
+//! default tolerances with iterative refinement) is the baseline the others are compared with.
+//! Prints p50/p99/p99.9/max from hdrhistogram, iterations, failures, the tracking error (a faster
+//! setting must not buy its speed with accuracy) and the wall time of the whole run.
+//! Run: `cargo bench -p supervisor --bench solver [-- SCENARIO]`.
+
+use std::time::Instant;
+
+use control::mpc::MpcSettings;
+use control::tracker::ControllerKind;
+use dfuav::VehicleParams;
+use dfuav::trajectory::Scenario;
+use supervisor::cascade::CascadeConfig;
+use supervisor::sim::{Disturbance, SimConfig, run};
+
+fn main() {
+    let scenario: Scenario = std::env::args()
+        .skip(1)
+        .find(|a| !a.starts_with('-'))
+        .map(|s| s.parse().unwrap_or_else(|e| panic!("{e}")))
+        .unwrap_or(Scenario::Fb);
+    if let Some(core) = core_affinity_first() {
+        println!("pinned to core {core}");
+    }
+    let off = MpcSettings { iterative_refinement: false, ..Default::default() };
+    let variants: [(&str, MpcSettings, usize, usize); 6] = [
+        (
+            "clarabel default (1e-8, refinement)",
+            MpcSettings { iterative_refinement: true, ..Default::default() },
+            20,
+            25,
+        ),
+        ("tol 1e-8, refinement off", off.clone(), 20, 25),
+        (
+            "tol 1e-6, refinement on",
+            MpcSettings { tol_gap: 1e-6, tol_feas: 1e-6, iterative_refinement: true, ..Default::default() },
+            20,
+            25,
+        ),
+        ("tol 1e-6, refinement off", MpcSettings { tol_gap: 1e-6, tol_feas: 1e-6, ..off.clone() }, 20, 25),
+        ("refinement off, inner N 10", off.clone(), 10, 25),
+        ("refinement off, inner N 10, outer N 15", off.clone(), 10, 15),
+    ];
+    println!("scenario {}, MPC, wind, seed 1", scenario.name());
+    println!(
+        "{:<36} {:>6} | {:>8} {:>8} {:>8} {:>8} {:>4} | {:>8} {:>8} {:>8} {:>8} {:>4} | {:>9} {:>7}",
+        "variant",
+        "loop",
+        "p50 us",
+        "p99 us",
+        "p99.9",
+        "max",
+        "it",
+        "p50 us",
+        "p99 us",
+        "p99.9",
+        "max",
+        "it",
+        "pos MSE",
+        "wall s"
+    );
+    let mut baseline = None;
+    for (name, settings, n_inner, n_outer) in variants {
+        let mut cascade = CascadeConfig { solver: settings, ..Default::default() };
+        cascade.inner.horizon = n_inner;
+        cascade.outer.horizon = n_outer;
+        let cfg = SimConfig {
+            scenario,
+            controller: ControllerKind::Mpc,
+            disturbance: Disturbance::Wind,
+            seed: 1,
+            vehicle: VehicleParams::default(),
+            cascade,
+        };
+        let t0 = Instant::now();
+        let r = run(&cfg).expect("the run flies");
+        let wall = t0.elapsed().as_secs_f64();
+        let s = &r.summary;
+        let f = |lp: &str, k: &str| s["solver"][lp][k].as_f64().unwrap_or(f64::NAN);
+        let mse: f64 = ["n", "e", "d"].iter().map(|k| s["mse"][*k].as_f64().unwrap()).sum();
+        println!(
+            "{:<36} {:>6} | {:>8.1} {:>8.1} {:>8.1} {:>8.1} {:>4} | {:>8.1} {:>8.1} {:>8.1} {:>8.1} {:>4} | {:>9.4} {:>7.2}",
+            name,
+            "in/out",
+            f("inner", "p50_us"),
+            f("inner", "p99_us"),
+            f("inner", "p999_us"),
+            f("inner", "max_us"),
+            f("inner", "iterations_p50"),
+            f("outer", "p50_us"),
+            f("outer", "p99_us"),
+            f("outer", "p999_us"),
+            f("outer", "max_us"),
+            f("outer", "iterations_p50"),
+            mse,
+            wall
+        );
+        let p99 = (f("inner", "p99_us"), f("outer", "p99_us"));
+        match baseline {
+            None => baseline = Some(p99),
+            Some((bi, bo)) => {
+                println!("{:<36}   p99 against the baseline: inner {:.2}x, outer {:.2}x", "", p99.0 / bi, p99.1 / bo)
+            }
+        }
+        let sim = s["duration_s"].as_f64().unwrap();
+        println!(
+            "{:<36}   {:.1} s simulated: {:.1}x real time; failures inner {} outer {}",
+            "",
+            sim,
+            sim / wall,
+            s["solver"]["inner"]["failures"],
+            s["solver"]["outer"]["failures"]
+        );
+    }
+}
+
+/// Pins the benchmark to the first core the OS offers (less migration noise), if possible.
+fn core_affinity_first() -> Option<usize> {
+    let ids = core_affinity::get_core_ids()?;
+    let id = *ids.first()?;
+    core_affinity::set_for_current(id).then_some(id.id)
+}
