@@ -29,6 +29,11 @@ impl<T: Copy> DelayLine<T> {
         self.buf.pop_front().expect("the line holds steps + 1 values after a push")
     }
 
+    /// The values in the line, oldest (next out) first.
+    pub fn iter(&self) -> impl Iterator<Item = &T> {
+        self.buf.iter()
+    }
+
     /// Refills the whole line with `x` (e.g. on re-initialisation).
     pub fn fill(&mut self, x: T) {
         self.buf.iter_mut().for_each(|v| *v = x);

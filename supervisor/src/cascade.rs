@@ -5,6 +5,7 @@
 use control::mpc::MpcSettings;
 use control::observer::ObserverError;
 use control::tracker::{ControllerKind, TrackerError, TrackerOutput};
+use dfuav::DelayLine;
 use dfuav::linear::linearise;
 use dfuav::loops::{LoopModels, Reference, deviation, known_rate};
 use dfuav::trim::Trim;
@@ -12,7 +13,7 @@ use dfuav::{Inputs, Measurement, Vehicle};
 use estimator::{Estimator, EstimatorConfig, StateEstimate};
 use mpc_inner::{InnerConfig, InnerLoop};
 use mpc_outer::{AttitudeSetpoint, OuterConfig, OuterLoop};
-use nalgebra::{SVector, Vector3};
+use nalgebra::{SMatrix, SVector, Vector3};
 
 /// Tuning of the whole cascade.
 #[derive(Debug, Clone, PartialEq, Default, serde::Serialize, serde::Deserialize)]
@@ -26,6 +27,11 @@ pub struct CascadeConfig {
     pub inner: InnerConfig,
     /// QP solver settings of both MPCs.
     pub solver: MpcSettings,
+    /// Input delay h_s the controllers know of, in cycles: the estimator predicts with the input
+    /// actually applied, and the loops act on the state predicted over the commands in flight.
+    /// Set by the run from its disturbance set (not a tuning key).
+    #[serde(skip)]
+    pub input_delay_cycles: usize,
 }
 
 /// Why the cascade could not be built.
@@ -101,6 +107,11 @@ pub struct Cascade {
     k_prev: Vector3<f64>,
     known_seq: Vec<Vector3<f64>>,
     outer_ts_s: f64,
+    in_flight: DelayLine<SVector<f64, 4>>,
+    model_a: SMatrix<f64, 12, 12>,
+    model_b: SMatrix<f64, 12, 4>,
+    model_bd: SMatrix<f64, 12, 6>,
+    model_bk: SMatrix<f64, 12, 3>,
 }
 
 impl Cascade {
@@ -118,6 +129,8 @@ impl Cascade {
             return Err(CascadeError::Rates { outer_s: cfg.outer.ts_s, inner_s: cfg.inner.ts_s });
         }
         let models = LoopModels::new(v, &linearise(v, trim), cfg.inner.ts_s, cfg.outer.ts_s);
+        let e = &models.estimator;
+        let fixed = |m: &nalgebra::DMatrix<f64>| m.iter().copied().collect::<Vec<f64>>();
         Ok(Self {
             trim: *trim,
             estimator: Estimator::new(v, &models, &cfg.estimator, what)?,
@@ -130,6 +143,11 @@ impl Cascade {
             k_prev: Vector3::zeros(),
             known_seq: Vec::with_capacity(cfg.outer.horizon + 1),
             outer_ts_s: cfg.outer.ts_s,
+            in_flight: DelayLine::new(cfg.input_delay_cycles, SVector::zeros()),
+            model_a: SMatrix::from_column_slice(&fixed(&e.A)),
+            model_b: SMatrix::from_column_slice(&fixed(&e.B)),
+            model_bd: SMatrix::from_column_slice(&fixed(&e.Bd)),
+            model_bk: SMatrix::from_column_slice(&fixed(&e.Bk)),
         })
     }
 
@@ -168,9 +186,16 @@ impl Cascade {
         clock: &dyn Clock,
     ) -> Result<CycleOutput, TrackerError> {
         let y = deviation(&meas.state, &self.trim, reference);
-        let est = self.estimator.step(&y, &self.u_prev_dev, &self.k_prev);
+        // The input applied over the last cycle is the command issued h_s cycles before it.
+        let applied = self.in_flight.push(self.u_prev_dev);
+        let est = self.estimator.step(&y, &applied, &self.k_prev);
         let known = known_rate(&self.trim, reference);
-        let x: [f64; 12] = est.x.into();
+        // Predict over the commands still in flight (oldest first): the loops act at k + h_s.
+        let mut x_pred = est.x;
+        for u in self.in_flight.iter() {
+            x_pred = self.model_a * x_pred + self.model_b * u + self.model_bd * est.d + self.model_bk * known;
+        }
+        let x: [f64; 12] = x_pred.into();
         let d: [f64; 6] = est.d.into();
         let mut outer = None;
         let mut outer_ns = 0;

@@ -6,7 +6,6 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use control::tracker::ControllerKind;
-use dfuav::VehicleParams;
 use dfuav::trajectory::Scenario;
 use dfuav::trim::FlightMode;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -62,14 +61,7 @@ pub fn run_matrix(out: &Path, seed: u64, threads: usize) -> Result<Vec<Cell>> {
                 loop {
                     let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
                     let Some(&(scenario, controller, disturbance)) = jobs.get(i) else { break };
-                    let cfg = SimConfig {
-                        scenario,
-                        controller,
-                        disturbance,
-                        seed,
-                        vehicle: VehicleParams::default(),
-                        cascade: Default::default(),
-                    };
+                    let cfg = SimConfig::new(scenario, controller, disturbance, seed);
                     let r = run(&cfg).and_then(|r| {
                         let dir = out.join("runs").join(format!(
                             "{}-{}-{}",

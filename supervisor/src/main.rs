@@ -58,9 +58,12 @@ enum Command {
         /// Vehicle parameters (TOML); the paper's values when absent.
         #[arg(long)]
         vehicle: Option<PathBuf>,
-        /// Controller tuning (TOML with [estimator], [outer], [inner]); spec/control.md's when absent.
+        /// Controller tuning (TOML with [estimator], [outer], [inner], [solver]); spec/control.md's when absent.
         #[arg(long)]
         cascade: Option<PathBuf>,
+        /// Do not tell the controllers the input delay (no prediction over the commands in flight).
+        #[arg(long)]
+        no_delay_compensation: bool,
     },
     /// MPC vs LQTI on every scenario under wind and wind+uncertainty: the paper's Tables 2-4 and claims.
     Compare {
@@ -120,15 +123,25 @@ fn run(cli: Cli) -> Result<()> {
                 Format::Text => print!("{}", report.to_text()),
             }
         }
-        Command::Sim { scenario, controller, disturbance, seed, out, vehicle: path, cascade } => {
+        Command::Sim {
+            scenario,
+            controller,
+            disturbance,
+            seed,
+            out,
+            vehicle: path,
+            cascade,
+            no_delay_compensation,
+        } => {
             let v = vehicle(&path)?;
-            let cascade = match cascade {
+            let mut cascade: supervisor::cascade::CascadeConfig = match cascade {
                 Some(p) => {
                     let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
                     toml::from_str(&text).with_context(|| format!("{} is not a valid cascade tuning", p.display()))?
                 }
                 None => Default::default(),
             };
+            cascade.input_delay_cycles = if no_delay_compensation { 0 } else { SimConfig::input_delay_of(disturbance) };
             let cfg = SimConfig { scenario, controller, disturbance, seed, vehicle: v.params().clone(), cascade };
             let dir = out.unwrap_or_else(|| {
                 let c = match controller {

@@ -65,6 +65,19 @@ pub struct SimConfig {
 }
 
 impl SimConfig {
+    /// A run with the default tuning; the controllers know the disturbance set's input delay (as
+    /// in the paper, where the delay is a known design parameter).
+    pub fn new(scenario: Scenario, controller: ControllerKind, disturbance: Disturbance, seed: u64) -> Self {
+        let mut cascade = CascadeConfig::default();
+        cascade.input_delay_cycles = Self::input_delay_of(disturbance);
+        Self { scenario, controller, disturbance, seed, vehicle: VehicleParams::default(), cascade }
+    }
+
+    /// The input delay of a disturbance set [cycles].
+    pub fn input_delay_of(d: Disturbance) -> usize {
+        if d == Disturbance::WindUncertainty { 2 } else { 0 }
+    }
+
     /// The plant of this run.
     pub fn plant_config(&self) -> PlantConfig {
         let wind = match self.disturbance {
@@ -81,7 +94,7 @@ impl SimConfig {
             vehicle: self.vehicle.clone(),
             uncertainty: uncertain.then_some(Uncertainty { max_relative: 0.3, seed: self.seed }),
             wind,
-            input_delay_cycles: if uncertain { 2 } else { 0 },
+            input_delay_cycles: Self::input_delay_of(self.disturbance),
             state_delay_cycles: if uncertain { 1 } else { 0 },
             seed: self.seed,
             ..PlantConfig::default()
@@ -161,6 +174,7 @@ pub fn run(cfg: &SimConfig) -> Result<SimResult> {
     let v = Vehicle::new(cfg.vehicle.clone()).context("nominal vehicle")?;
     let mode = cfg.scenario.mode();
     let trim = trim_mode(&v, mode).with_context(|| format!("trimming the {} mode", mode.name()))?;
+    let pcfg = cfg.plant_config();
     let mut cascade = Cascade::new(cfg.controller, &v, &trim, &cfg.cascade, &cfg.cascade.solver, mode.name())
         .with_context(|| format!("designing the {} cascade", mode.name()))?;
     let speed = trim.speed_m_s;
@@ -173,7 +187,6 @@ pub fn run(cfg: &SimConfig) -> Result<SimResult> {
         att_ned_from_body: att0,
         omega_body_rad_s: Vector3::zeros(),
     };
-    let pcfg = cfg.plant_config();
     let mut plant = Plant::new(&pcfg, s0, trim.inputs).context("building the plant")?;
     let ts = cfg.cascade.inner.ts_s;
     let cycles = (cfg.scenario.duration_s() / ts).round() as u64;

@@ -1,7 +1,6 @@
 //! The in-process closed loop: stability of every scenario under wind, bounds, determinism.
 
 use control::tracker::ControllerKind;
-use dfuav::VehicleParams;
 use dfuav::trajectory::Scenario;
 use supervisor::sim::{Disturbance, SimConfig, run};
 
