@@ -7,13 +7,13 @@
 use std::f64::consts::PI;
 
 use nalgebra::Vector3;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::loops::Reference;
 use crate::trim::FlightMode;
 
 /// A named reference trajectory.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Scenario {
     /// Hover test along a smooth 3-D curve (x = 5 sin(t/2), y = 5 (1 - cos(t/2)), altitude 40 + t) `[A]`.

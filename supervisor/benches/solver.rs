@@ -10,7 +10,6 @@ use std::time::Instant;
 
 use control::mpc::MpcSettings;
 use control::tracker::ControllerKind;
-use dfuav::VehicleParams;
 use dfuav::trajectory::Scenario;
 use supervisor::cascade::CascadeConfig;
 use supervisor::sim::{Disturbance, SimConfig, run};
@@ -66,14 +65,7 @@ fn main() {
         let mut cascade = CascadeConfig { solver: settings, ..Default::default() };
         cascade.inner.horizon = n_inner;
         cascade.outer.horizon = n_outer;
-        let cfg = SimConfig {
-            scenario,
-            controller: ControllerKind::Mpc,
-            disturbance: Disturbance::Wind,
-            seed: 1,
-            vehicle: VehicleParams::default(),
-            cascade,
-        };
+        let cfg = SimConfig { cascade, ..SimConfig::new(scenario, ControllerKind::Mpc, Disturbance::Wind, 1) };
         let t0 = Instant::now();
         let r = run(&cfg).expect("the run flies");
         let wall = t0.elapsed().as_secs_f64();

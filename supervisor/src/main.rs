@@ -39,28 +39,30 @@ enum Command {
         vehicle: Option<PathBuf>,
     },
     /// Fly a scenario in-process (plant, estimator and both loops in one process, lockstep).
+    /// Options override the run file; the run file overrides the defaults.
     Sim {
-        /// Scenario: arbitrary, adh, fb, lr, fb-paper, lr-paper, pirouette, slf.
-        #[arg(long, value_parser = parse_scenario, default_value = "fb")]
-        scenario: Scenario,
-        /// Law in both loops.
-        #[arg(long, value_parser = parse_controller, default_value = "mpc")]
-        controller: ControllerKind,
-        /// Disturbance set.
-        #[arg(long, value_enum, default_value = "wind")]
-        disturbance: Disturbance,
-        /// Seed of every random stream of the run.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
+        /// Run file (TOML: scenario, controller, disturbance, seed, delay_compensation, [vehicle],
+        /// [cascade]), e.g. scenarios/fb.toml or a run's config.toml.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Scenario: arbitrary, adh, fb, lr, fb-paper, lr-paper, pirouette, slf [default: fb].
+        #[arg(long, value_parser = parse_scenario)]
+        scenario: Option<Scenario>,
+        /// Law in both loops [default: mpc].
+        #[arg(long, value_parser = parse_controller)]
+        controller: Option<ControllerKind>,
+        /// Disturbance set [default: wind].
+        #[arg(long, value_enum)]
+        disturbance: Option<Disturbance>,
+        /// Seed of every random stream of the run [default: 1].
+        #[arg(long)]
+        seed: Option<u64>,
         /// Run directory [default: runs/<scenario>-<controller>-<disturbance>-s<seed>].
         #[arg(long)]
         out: Option<PathBuf>,
-        /// Vehicle parameters (TOML); the paper's values when absent.
+        /// Vehicle parameters (TOML), replacing the run file's.
         #[arg(long)]
         vehicle: Option<PathBuf>,
-        /// Controller tuning (TOML with [estimator], [outer], [inner], [solver]); spec/control.md's when absent.
-        #[arg(long)]
-        cascade: Option<PathBuf>,
         /// Do not tell the controllers the input delay (no prediction over the commands in flight).
         #[arg(long)]
         no_delay_compensation: bool,
@@ -123,26 +125,22 @@ fn run(cli: Cli) -> Result<()> {
                 Format::Text => print!("{}", report.to_text()),
             }
         }
-        Command::Sim {
-            scenario,
-            controller,
-            disturbance,
-            seed,
-            out,
-            vehicle: path,
-            cascade,
-            no_delay_compensation,
-        } => {
-            let v = vehicle(&path)?;
-            let mut cascade: supervisor::cascade::CascadeConfig = match cascade {
-                Some(p) => {
-                    let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
-                    toml::from_str(&text).with_context(|| format!("{} is not a valid cascade tuning", p.display()))?
-                }
-                None => Default::default(),
+        Command::Sim { config, scenario, controller, disturbance, seed, out, vehicle: path, no_delay_compensation } => {
+            let mut cfg = match &config {
+                Some(p) => SimConfig::from_toml_file(p)?,
+                None => SimConfig::new(Scenario::Fb, ControllerKind::Mpc, Disturbance::Wind, 1),
             };
-            cascade.input_delay_cycles = if no_delay_compensation { 0 } else { SimConfig::input_delay_of(disturbance) };
-            let cfg = SimConfig { scenario, controller, disturbance, seed, vehicle: v.params().clone(), cascade };
+            cfg.scenario = scenario.unwrap_or(cfg.scenario);
+            cfg.controller = controller.unwrap_or(cfg.controller);
+            cfg.disturbance = disturbance.unwrap_or(cfg.disturbance);
+            cfg.seed = seed.unwrap_or(cfg.seed);
+            if path.is_some() {
+                cfg.vehicle = vehicle(&path)?.params().clone();
+            }
+            if no_delay_compensation {
+                cfg.delay_compensation = false;
+            }
+            let (scenario, controller, disturbance, seed) = (cfg.scenario, cfg.controller, cfg.disturbance, cfg.seed);
             let dir = out.unwrap_or_else(|| {
                 let c = match controller {
                     ControllerKind::Mpc => "mpc",

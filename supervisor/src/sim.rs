@@ -17,13 +17,13 @@ use dfuav::{Inputs, State, Vehicle, VehicleParams};
 use hdrhistogram::Histogram;
 use nalgebra::Vector3;
 use plant::{Plant, PlantConfig};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use crate::cascade::{Cascade, CascadeConfig, MonotonicClock};
 
 /// The disturbance sets of the paper's comparisons.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum Disturbance {
     /// Still air, nominal vehicle, no delays.
@@ -47,30 +47,67 @@ impl Disturbance {
     }
 }
 
-/// Everything a simulated run depends on.
-#[derive(Debug, Clone)]
+/// Everything a simulated run depends on: also the run file (`sim --config`, and each run's
+/// resolved `config.toml`). Unknown keys are refused; absent keys take the defaults.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct SimConfig {
     /// The reference.
     pub scenario: Scenario,
     /// MPC or LQTI in both loops.
+    #[serde(default = "default_controller")]
     pub controller: ControllerKind,
     /// Disturbance set.
+    #[serde(default = "default_disturbance")]
     pub disturbance: Disturbance,
     /// Seed of every random stream of the run.
+    #[serde(default = "default_seed")]
     pub seed: u64,
+    /// Tell the controllers the input delay of the disturbance set (prediction over the commands
+    /// in flight), as the paper does.
+    #[serde(default = "default_true")]
+    pub delay_compensation: bool,
     /// Nominal vehicle.
+    #[serde(default)]
     pub vehicle: VehicleParams,
     /// Controller tuning.
+    #[serde(default)]
     pub cascade: CascadeConfig,
 }
 
+fn default_controller() -> ControllerKind {
+    ControllerKind::Mpc
+}
+fn default_disturbance() -> Disturbance {
+    Disturbance::Wind
+}
+fn default_seed() -> u64 {
+    1
+}
+fn default_true() -> bool {
+    true
+}
+
 impl SimConfig {
-    /// A run with the default tuning; the controllers know the disturbance set's input delay (as
-    /// in the paper, where the delay is a known design parameter).
+    /// A run with the default vehicle and tuning.
     pub fn new(scenario: Scenario, controller: ControllerKind, disturbance: Disturbance, seed: u64) -> Self {
-        let mut cascade = CascadeConfig::default();
-        cascade.input_delay_cycles = Self::input_delay_of(disturbance);
-        Self { scenario, controller, disturbance, seed, vehicle: VehicleParams::default(), cascade }
+        Self {
+            scenario,
+            controller,
+            disturbance,
+            seed,
+            delay_compensation: true,
+            vehicle: VehicleParams::default(),
+            cascade: CascadeConfig::default(),
+        }
+    }
+
+    /// Reads a run file; the vehicle parameters are validated.
+    pub fn from_toml_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading the run file {}", path.display()))?;
+        let cfg: Self = toml::from_str(&text).with_context(|| format!("{} is not a valid run file", path.display()))?;
+        cfg.vehicle.validate().with_context(|| format!("in {}", path.display()))?;
+        Ok(cfg)
     }
 
     /// The input delay of a disturbance set [cycles].
@@ -175,7 +212,9 @@ pub fn run(cfg: &SimConfig) -> Result<SimResult> {
     let mode = cfg.scenario.mode();
     let trim = trim_mode(&v, mode).with_context(|| format!("trimming the {} mode", mode.name()))?;
     let pcfg = cfg.plant_config();
-    let mut cascade = Cascade::new(cfg.controller, &v, &trim, &cfg.cascade, &cfg.cascade.solver, mode.name())
+    let mut tuning = cfg.cascade.clone();
+    tuning.input_delay_cycles = if cfg.delay_compensation { pcfg.input_delay_cycles } else { 0 };
+    let mut cascade = Cascade::new(cfg.controller, &v, &trim, &tuning, &tuning.solver, mode.name())
         .with_context(|| format!("designing the {} cascade", mode.name()))?;
     let speed = trim.speed_m_s;
     let r0 = cfg.scenario.reference(0.0, speed);
@@ -324,17 +363,6 @@ fn summarise(
     })
 }
 
-/// TOML has no null: an absent option is an absent key.
-fn without_nulls(v: serde_json::Value) -> serde_json::Value {
-    match v {
-        serde_json::Value::Object(o) => serde_json::Value::Object(
-            o.into_iter().filter(|(_, v)| !v.is_null()).map(|(k, v)| (k, without_nulls(v))).collect(),
-        ),
-        serde_json::Value::Array(a) => serde_json::Value::Array(a.into_iter().map(without_nulls).collect()),
-        other => other,
-    }
-}
-
 impl SimResult {
     /// The flight log as CSV (one row per control cycle, SI units, radians).
     pub fn flight_csv(&self) -> String {
@@ -423,15 +451,9 @@ impl SimResult {
     pub fn write(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating the run directory {}", dir.display()))?;
         let c = &self.config;
-        let resolved = json!({
-            "scenario": c.scenario.name(),
-            "controller": match c.controller { ControllerKind::Mpc => "mpc", ControllerKind::Lqti => "lqti" },
-            "disturbance": c.disturbance.name(),
-            "seed": c.seed,
-            "cascade": c.cascade,
-            "plant": c.plant_config(),
-        });
-        let toml_text = toml::to_string(&without_nulls(resolved)).context("encoding the resolved configuration")?;
+        let header =
+            "# dfuav-stack run file, fully resolved: `dfuav-stack sim --config <this file>` repeats the run.\n";
+        let toml_text = format!("{header}{}", toml::to_string(c).context("encoding the resolved configuration")?);
         let files = [
             ("config.toml", toml_text),
             ("flight.csv", self.flight_csv()),

@@ -5,14 +5,7 @@ use dfuav::trajectory::Scenario;
 use supervisor::sim::{Disturbance, SimConfig, run};
 
 fn cfg(scenario: Scenario, controller: ControllerKind, disturbance: Disturbance, seed: u64) -> SimConfig {
-    SimConfig {
-        scenario,
-        controller,
-        disturbance,
-        seed,
-        vehicle: VehicleParams::default(),
-        cascade: Default::default(),
-    }
+    SimConfig::new(scenario, controller, disturbance, seed)
 }
 
 #[test]
@@ -83,5 +76,50 @@ fn the_run_directory_holds_the_documented_files_and_summary_keys() {
     assert_eq!(c["scenario"].as_str(), Some("slf"));
     let csv = std::fs::read_to_string(dir.join("flight.csv")).unwrap();
     assert_eq!(csv.lines().count(), 1 + s["cycles"].as_u64().unwrap() as usize);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn every_shipped_run_file_parses_and_names_its_scenario() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios");
+    let mut n = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().and_then(|x| x.to_str()) != Some("toml") {
+            continue;
+        }
+        let c = SimConfig::from_toml_file(&p).unwrap_or_else(|e| panic!("{}: {e:#}", p.display()));
+        assert_eq!(format!("{}.toml", c.scenario.name()), p.file_name().unwrap().to_str().unwrap());
+        n += 1;
+    }
+    assert_eq!(n, Scenario::ALL.len(), "one run file per scenario");
+}
+
+#[test]
+fn a_run_s_config_toml_repeats_the_run_bit_for_bit() {
+    let dir = std::env::temp_dir().join(format!("dfuav-rerun-{}", std::process::id()));
+    let a = run(&cfg(Scenario::Adh, ControllerKind::Lqti, Disturbance::WindUncertainty, 9)).unwrap();
+    a.write(&dir).unwrap();
+    let again = SimConfig::from_toml_file(&dir.join("config.toml")).unwrap();
+    assert_eq!(again, a.config);
+    let b = run(&again).unwrap();
+    assert_eq!(a.flight_csv(), b.flight_csv());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_run_file_with_an_unknown_key_or_a_bad_value_is_refused_by_name() {
+    let dir = std::env::temp_dir().join(format!("dfuav-badrun-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let f = dir.join("bad.toml");
+    std::fs::write(&f, "scenario = \"fb\"\nsead = 3\n").unwrap();
+    let e = format!("{:#}", SimConfig::from_toml_file(&f).unwrap_err());
+    assert!(e.contains("sead"), "{e}");
+    std::fs::write(&f, "scenario = \"loop\"\n").unwrap();
+    let e = format!("{:#}", SimConfig::from_toml_file(&f).unwrap_err());
+    assert!(e.contains("loop"), "{e}");
+    std::fs::write(&f, "scenario = \"fb\"\n[vehicle]\nmass_kg = -2.0\n").unwrap();
+    let e = format!("{:#}", SimConfig::from_toml_file(&f).unwrap_err());
+    assert!(e.contains("mass_kg") && e.contains("-2"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
