@@ -493,6 +493,9 @@ impl MpcSolver {
             self.plan_age = 0;
             self.has_plan = true;
             u0.copy_from_slice(&self.plan[..m]);
+            // An interior-point optimum meets the bounds to the feasibility tolerance (~1e-8):
+            // project the applied move onto them so the actuators never see a violation.
+            self.clip(&mut u0, p);
             source = PlanSource::Qp;
         } else {
             self.counters.failures += 1;

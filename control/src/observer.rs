@@ -237,6 +237,15 @@ impl KalmanObserver {
         &self.z_prior
     }
 
+    /// Adds `dx` to the state part (first n entries) of the prior and the posterior.
+    pub fn shift_state(&mut self, dx: &DVector<f64>) {
+        let n = dx.len();
+        let mut p = self.z_prior.rows_mut(0, n);
+        p += dx;
+        let mut q = self.z_post.rows_mut(0, n);
+        q += dx;
+    }
+
     /// The last posterior [x̂; d̂].
     pub fn posterior(&self) -> &DVector<f64> {
         &self.z_post

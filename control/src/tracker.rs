@@ -163,6 +163,14 @@ impl Tracker {
         self.lqti.as_ref().map(|l| l.windup_holds)
     }
 
+    /// Forgets the MPC plan (after a switch of operating point); the LQTI integrator is kept, its
+    /// meaning (the integrated tracking error) being the same at every point.
+    pub fn reset(&mut self) {
+        if let Some(m) = &mut self.mpc {
+            m.reset();
+        }
+    }
+
     /// The horizon (number of affine terms `step` uses).
     pub fn horizon(&self) -> usize {
         self.horizon

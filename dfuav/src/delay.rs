@@ -34,6 +34,11 @@ impl<T: Copy> DelayLine<T> {
         self.buf.iter()
     }
 
+    /// Applies `f` to every value in the line.
+    pub fn map_in_place(&mut self, f: impl FnMut(&mut T)) {
+        self.buf.iter_mut().for_each(f);
+    }
+
     /// Refills the whole line with `x` (e.g. on re-initialisation).
     pub fn fill(&mut self, x: T) {
         self.buf.iter_mut().for_each(|v| *v = x);

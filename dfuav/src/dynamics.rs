@@ -157,18 +157,26 @@ impl Vehicle {
         self.params().ground.lip_offset_m
     }
 
-    /// Spring-damper-friction forces of the four lip contact points, body axes.
+    /// Spring-damper-friction forces of the ground contacts (feet and top lip), body axes.
     fn ground_loads(&self, s: &State) -> (Vector3<f64>, Vector3<f64>) {
         let g = &self.params().ground;
-        let r = self.duct_radius_m;
+        let r = g.gear_radius_m;
         let z_ground = self.ground_plane_z_m();
         let mut force = Vector3::zeros();
         let mut moment = Vector3::zeros();
+        // Four feet in the lip plane, and four points on the top lip of the duct (so that a vehicle
+        // that tipped over rests on its side instead of sinking through the ground).
+        let top = -g.lip_offset_m;
+        let rd = self.duct_radius_m;
         let points = [
             Vector3::new(r, 0.0, g.lip_offset_m),
             Vector3::new(-r, 0.0, g.lip_offset_m),
             Vector3::new(0.0, r, g.lip_offset_m),
             Vector3::new(0.0, -r, g.lip_offset_m),
+            Vector3::new(rd, 0.0, top),
+            Vector3::new(-rd, 0.0, top),
+            Vector3::new(0.0, rd, top),
+            Vector3::new(0.0, -rd, top),
         ];
         for rb in points {
             let p_ned = s.pos_ned_m + s.att_ned_from_body * rb;

@@ -33,6 +33,8 @@ pub struct Reference {
     pub vel_ned_m_s: Vector3<f64>,
     /// [rad] reference heading ψ_ref: the path frame is NED turned by it about the vertical.
     pub heading_rad: f64,
+    /// [m/s] scheduling variable: the level-flight speed whose trim is the operating point.
+    pub speed_m_s: f64,
 }
 
 impl Reference {
@@ -202,7 +204,12 @@ mod tests {
     fn the_trim_state_on_its_reference_has_zero_deviation() {
         let v = Vehicle::nominal();
         let t = trim_mode(&v, FlightMode::Cruise).unwrap();
-        let r = Reference { pos_ned_m: t.state.pos_ned_m, vel_ned_m_s: t.state.vel_ned_m_s(), heading_rad: 0.0 };
+        let r = Reference {
+            pos_ned_m: t.state.pos_ned_m,
+            vel_ned_m_s: t.state.vel_ned_m_s(),
+            heading_rad: 0.0,
+            speed_m_s: t.speed_m_s,
+        };
         assert!(deviation(&t.state, &t, &r).norm() < 1e-12);
         assert!(known_rate(&t, &r).norm() < 1e-12);
         // Turned west, flying west: still zero.

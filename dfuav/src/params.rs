@@ -102,6 +102,9 @@ pub struct ActuatorParams {
 pub struct GroundParams {
     /// [m] distance of the duct lip below the CG along body z (the contact ring's plane).
     pub lip_offset_m: f64,
+    /// [m] radius of the four landing-gear feet in the lip plane (wider than the duct, as on real
+    /// ducted-fan VTOLs: with the duct lip alone, 0.18 m, the vehicle tips over at touchdown drift).
+    pub gear_radius_m: f64,
     /// [N/m] normal stiffness of each of the four contact points.
     pub stiffness_n_m: f64,
     /// [N·s/m] normal damping of each contact point.
@@ -167,6 +170,7 @@ impl Default for GroundParams {
         // Four points share m g with ~1 mm compression; damping ratio ~0.7 on the heave mode.
         Self {
             lip_offset_m: 0.4,
+            gear_radius_m: 0.4,
             stiffness_n_m: 12_000.0,
             damping_n_s_m: 170.0,
             friction_coefficient: 0.5,
@@ -329,6 +333,7 @@ impl VehicleParams {
         c.range("actuators.lag_time_constant_s", a.lag_time_constant_s, 0.001, 1.0);
         let g = &self.ground;
         c.range("ground.lip_offset_m", g.lip_offset_m, 0.0, 10.0);
+        c.range("ground.gear_radius_m", g.gear_radius_m, 0.0, 10.0);
         c.range("ground.stiffness_n_m", g.stiffness_n_m, 0.0, 1.0e7);
         c.range("ground.damping_n_s_m", g.damping_n_s_m, 0.0, 1.0e6);
         c.range("ground.friction_coefficient", g.friction_coefficient, 0.0, 5.0);

@@ -1,8 +1,9 @@
 //! Reference trajectories of the paper's flight phases (spec/control.md, Scenarios).
 //!
 //! Positions NED, altitude = -z; the paper's angles only at the interface. Each scenario starts on
-//! its reference in trim. The scenarios that fly one operating point are here; the ones that cross
-//! the trim table (htol, ltoh, autonomous) need the gain schedule and come with it.
+//! its reference in trim (the autonomous mission on the ground). The reference also carries the
+//! scheduling speed: the level-flight speed whose trim is the operating point (htol, ltoh and
+//! autonomous cross the trim table's hover branch; slf flies the cruise trim).
 
 use std::f64::consts::PI;
 
@@ -32,11 +33,19 @@ pub enum Scenario {
     Pirouette,
     /// Steady level flight at 100 m, α = 5° (paper pitch 5°), cruise speed from the trim `[P]`.
     Slf,
+    /// Hover to level flight at 40 m: 2 s hover, speed 0 → 15 m/s north over 12 s (smooth step), 6 s
+    /// level; pitch follows the trim of the reference speed `[P; A: speeds, times]`.
+    Htol,
+    /// Level flight to hover: the reverse of htol `[P; A]`.
+    Ltoh,
+    /// Take off from NED (0, 0, 0), climb to 30 m, transition west to 6.25 m/s and back, hover,
+    /// descend and land at NED (0, -50, 0), heading west throughout `[P: ends; A: path]`.
+    Autonomous,
 }
 
 impl Scenario {
-    /// All scenarios available now.
-    pub const ALL: [Scenario; 8] = [
+    /// All scenarios.
+    pub const ALL: [Scenario; 11] = [
         Scenario::Arbitrary,
         Scenario::Adh,
         Scenario::Fb,
@@ -45,11 +54,23 @@ impl Scenario {
         Scenario::LrPaper,
         Scenario::Pirouette,
         Scenario::Slf,
+        Scenario::Htol,
+        Scenario::Ltoh,
+        Scenario::Autonomous,
     ];
 
     /// The scenarios of the comparison tables (the stress cases excluded).
-    pub const COMPARED: [Scenario; 6] =
-        [Scenario::Arbitrary, Scenario::Adh, Scenario::Fb, Scenario::Lr, Scenario::Pirouette, Scenario::Slf];
+    pub const COMPARED: [Scenario; 9] = [
+        Scenario::Arbitrary,
+        Scenario::Adh,
+        Scenario::Fb,
+        Scenario::Lr,
+        Scenario::Pirouette,
+        Scenario::Slf,
+        Scenario::Htol,
+        Scenario::Ltoh,
+        Scenario::Autonomous,
+    ];
 
     /// Name on the command line and in files.
     pub fn name(self) -> &'static str {
@@ -62,6 +83,9 @@ impl Scenario {
             Scenario::LrPaper => "lr-paper",
             Scenario::Pirouette => "pirouette",
             Scenario::Slf => "slf",
+            Scenario::Htol => "htol",
+            Scenario::Ltoh => "ltoh",
+            Scenario::Autonomous => "autonomous",
         }
     }
 
@@ -72,15 +96,24 @@ impl Scenario {
             Scenario::Fb | Scenario::Lr | Scenario::FbPaper | Scenario::LrPaper => 8.0 * PI,
             Scenario::Adh => 60.0,
             Scenario::Slf => 30.0,
+            Scenario::Htol | Scenario::Ltoh => 20.0,
+            Scenario::Autonomous => AUTONOMOUS_END_S,
         }
     }
 
-    /// The flight mode (operating point) the scenario flies.
+    /// The flight mode the scenario is reported under (its operating points: hover and transition
+    /// scenarios are scheduled along the hover branch of the trims, slf flies the cruise trim).
     pub fn mode(self) -> FlightMode {
         match self {
             Scenario::Slf => FlightMode::Cruise,
+            Scenario::Htol | Scenario::Ltoh => FlightMode::Transition,
             _ => FlightMode::Hover,
         }
+    }
+
+    /// True when the vehicle starts standing on the ground (altitude 0, actuators idle).
+    pub fn starts_on_ground(self) -> bool {
+        self == Scenario::Autonomous
     }
 
     /// The reference at time `t_s`; `cruise_speed_m_s` is the trim speed of the cruise mode.
@@ -90,6 +123,7 @@ impl Scenario {
             pos_ned_m: Vector3::new(n, e, -alt),
             vel_ned_m_s: Vector3::new(vn, ve, -vup),
             heading_rad: 0.0,
+            speed_m_s: 0.0,
         };
         match self {
             Scenario::Arbitrary => {
@@ -118,7 +152,20 @@ impl Scenario {
                 // Rotation about the duct axis = our body yaw in hover (the paper's roll).
                 Reference { heading_rad: 10f64.to_radians() * t.sin(), ..hover(0.0, 0.0, 40.0, 0.0, 0.0, 0.0) }
             }
-            Scenario::Slf => hover(cruise_speed_m_s * t, 0.0, 100.0, cruise_speed_m_s, 0.0, 0.0),
+            Scenario::Slf => Reference {
+                speed_m_s: cruise_speed_m_s,
+                ..hover(cruise_speed_m_s * t, 0.0, 100.0, cruise_speed_m_s, 0.0, 0.0)
+            },
+            Scenario::Htol | Scenario::Ltoh => {
+                // Speed profile v(t) and its integral (distance north).
+                let (v, d) = if self == Scenario::Htol {
+                    speed_ramp(t, 2.0, TRANSITION_RAMP_S, 0.0, TRANSITION_TOP_SPEED_M_S)
+                } else {
+                    speed_ramp(t, 2.0, TRANSITION_RAMP_S, TRANSITION_TOP_SPEED_M_S, 0.0)
+                };
+                Reference { speed_m_s: v, ..hover(d, 0.0, 40.0, v, 0.0, 0.0) }
+            }
+            Scenario::Autonomous => autonomous(t),
         }
     }
 }
@@ -128,13 +175,61 @@ impl std::str::FromStr for Scenario {
     fn from_str(s: &str) -> Result<Self, String> {
         Scenario::ALL.into_iter().find(|x| x.name() == s).ok_or_else(|| {
             let names: Vec<&str> = Scenario::ALL.iter().map(|x| x.name()).collect();
-            let later = if matches!(s, "htol" | "ltoh" | "autonomous") {
-                " (the transition scenarios need the gain schedule, not built yet)"
-            } else {
-                ""
-            };
-            format!("unknown scenario `{s}`{later}: expected one of {}", names.join(", "))
+            format!("unknown scenario `{s}`: expected one of {}", names.join(", "))
         })
+    }
+}
+
+/// [m/s] top speed of htol and ltoh `[A]` (on the hover branch, below its fold at 19.75 m/s).
+pub const TRANSITION_TOP_SPEED_M_S: f64 = 15.0;
+
+/// [s] duration of the htol/ltoh speed ramp `[A]`: with 8 s the deceleration's pitch-up demand
+/// saturated the elevator at the edge of the post-stall trims (trim elevator -21° of ±25°) for some
+/// turbulence seeds; 12 s holds for the seeds tested (docs/control.md).
+pub const TRANSITION_RAMP_S: f64 = 12.0;
+
+const AUTONOMOUS_END_S: f64 = 56.0;
+
+/// Speed v0 until t0, a smooth step to v1 over `dur` seconds, then v1; returns (speed, distance).
+fn speed_ramp(t: f64, t0: f64, dur: f64, v0: f64, v1: f64) -> (f64, f64) {
+    if t <= t0 {
+        return (v0, v0 * t);
+    }
+    let x = ((t - t0) / dur).min(1.0);
+    let (s, _) = smooth_step(x);
+    // ∫₀^x s dx = 2.5 x⁴ - 3 x⁵ + x⁶.
+    let int = 2.5 * x.powi(4) - 3.0 * x.powi(5) + x.powi(6);
+    let d_ramp = v0 * dur * x + (v1 - v0) * dur * int;
+    let after = (t - t0 - dur).max(0.0) * v1;
+    (v0 + (v1 - v0) * s, v0 * t0 + d_ramp + after)
+}
+
+/// The autonomous mission: climb 0 → 30 m over 12 s, hover 3 s, west: accelerate to 6.25 m/s over
+/// 8 s and decelerate over 8 s (50 m), hover 4 s, descend to the ground over 15 s, stand 6 s.
+fn autonomous(t: f64) -> Reference {
+    let alt_top = 30.0;
+    let (alt, vup) = if t < 12.0 {
+        let (s, ds) = smooth_step(t / 12.0);
+        (alt_top * s, alt_top * ds / 12.0)
+    } else if t < 35.0 {
+        (alt_top, 0.0)
+    } else {
+        let (s, ds) = smooth_step((t - 35.0) / 15.0);
+        (alt_top * (1.0 - s), -alt_top * ds / 15.0)
+    };
+    let v_top = 6.25;
+    let (mut v, mut west) = speed_ramp(t, 15.0, 8.0, 0.0, v_top);
+    if t > 23.0 {
+        let (v2, d2) = speed_ramp(t - 23.0, 0.0, 8.0, v_top, 0.0);
+        let (_, d1) = speed_ramp(23.0, 15.0, 8.0, 0.0, v_top);
+        v = v2;
+        west = d1 + d2;
+    }
+    Reference {
+        pos_ned_m: Vector3::new(0.0, -west, -alt),
+        vel_ned_m_s: Vector3::new(0.0, -v, -vup),
+        heading_rad: -std::f64::consts::FRAC_PI_2,
+        speed_m_s: v,
     }
 }
 
@@ -170,7 +265,30 @@ mod tests {
         }
         let e = "loop".parse::<Scenario>().unwrap_err();
         assert!(e.contains("arbitrary") && e.contains("slf"), "{e}");
-        assert!("htol".parse::<Scenario>().unwrap_err().contains("gain schedule"));
+        assert_eq!("htol".parse::<Scenario>().unwrap(), Scenario::Htol);
+    }
+
+    #[test]
+    fn the_autonomous_mission_starts_at_the_origin_and_lands_50_m_west() {
+        let a = Scenario::Autonomous;
+        let r0 = a.reference(0.0, 0.0);
+        assert!(r0.pos_ned_m.norm() < 1e-12 && r0.vel_ned_m_s.norm() < 1e-12);
+        let r1 = a.reference(a.duration_s(), 0.0);
+        assert!((r1.pos_ned_m - Vector3::new(0.0, -50.0, 0.0)).norm() < 1e-9, "{:?}", r1.pos_ned_m);
+        assert!(r1.vel_ned_m_s.norm() < 1e-12);
+        // The scheduling speed is the horizontal reference speed.
+        for k in 0..100 {
+            let r = a.reference(k as f64 * 0.56, 0.0);
+            assert!((r.speed_m_s - r.vel_ned_m_s.xy().norm()).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn htol_reaches_its_top_speed_and_ltoh_comes_back_to_hover() {
+        let h = Scenario::Htol.reference(20.0, 0.0);
+        assert!((h.speed_m_s - TRANSITION_TOP_SPEED_M_S).abs() < 1e-12);
+        assert_eq!(Scenario::Ltoh.reference(20.0, 0.0).speed_m_s, 0.0);
+        assert_eq!(Scenario::Htol.reference(1.0, 0.0).speed_m_s, 0.0);
     }
 
     #[test]

@@ -288,6 +288,77 @@ impl TrimTable {
     }
 }
 
+/// The level-flight branch from hover up to its first speed fold, interpolated in speed: the
+/// operating point of a reference speed, continuous (the prototype lost the vehicle when it switched
+/// among a few trims abruptly).
+#[derive(Debug, Clone)]
+pub struct TrimBranch {
+    points: Vec<Trim>,
+}
+
+impl TrimBranch {
+    /// The hover branch of `v`, from a table continued in α every `alpha_step_rad`, up to the fold.
+    pub fn hover_branch(v: &Vehicle, alpha_step_rad: f64) -> Result<Self, TrimError> {
+        let table = TrimTable::compute(v, alpha_step_rad)?;
+        let mut points = Vec::new();
+        for t in table.points {
+            if points.last().is_some_and(|p: &Trim| t.speed_m_s <= p.speed_m_s) {
+                break; // the first fold: beyond it the speed falls again
+            }
+            points.push(t);
+        }
+        Ok(Self { points })
+    }
+
+    /// [m/s] the highest speed on the branch.
+    pub fn max_speed_m_s(&self) -> f64 {
+        self.points.last().map_or(0.0, |t| t.speed_m_s)
+    }
+
+    /// The trims of the branch, in increasing speed.
+    pub fn points(&self) -> &[Trim] {
+        &self.points
+    }
+
+    /// The first trim at or above `speed` (a table point, for building linear models).
+    pub fn point_at(&self, speed: f64) -> &Trim {
+        self.points.iter().find(|t| t.speed_m_s >= speed).unwrap_or_else(|| self.points.last().expect("non-empty"))
+    }
+
+    /// The operating point at `speed` (clamped to the branch): pitch, throttle, elevator and body
+    /// velocity interpolated linearly between the table's neighbours. Heading 0, flying north.
+    pub fn at_speed(&self, speed: f64) -> Trim {
+        let s = speed.clamp(0.0, self.max_speed_m_s());
+        let i = self.points.partition_point(|t| t.speed_m_s < s).clamp(1, self.points.len() - 1);
+        let (a, b) = (&self.points[i - 1], &self.points[i]);
+        let w = if b.speed_m_s > a.speed_m_s { (s - a.speed_m_s) / (b.speed_m_s - a.speed_m_s) } else { 0.0 };
+        let lerp = |x: f64, y: f64| x + (y - x) * w;
+        let pitch = lerp(a.body_pitch_rad, b.body_pitch_rad);
+        let att = UnitQuaternion::from_euler_angles(0.0, pitch, 0.0);
+        let inputs = Inputs {
+            throttle: lerp(a.inputs.throttle, b.inputs.throttle),
+            aileron_rad: 0.0,
+            elevator_rad: lerp(a.inputs.elevator_rad, b.inputs.elevator_rad),
+            rudder_rad: 0.0,
+        };
+        let state = State {
+            pos_ned_m: Vector3::new(0.0, 0.0, -TRIM_ALTITUDE_M),
+            vel_body_m_s: att.inverse() * Vector3::new(s, 0.0, 0.0),
+            att_ned_from_body: att,
+            omega_body_rad_s: Vector3::zeros(),
+        };
+        Trim {
+            speed_m_s: s,
+            state,
+            inputs,
+            body_pitch_rad: pitch,
+            alpha_rad: lerp(a.alpha_rad, b.alpha_rad),
+            residual: f64::NAN, // an interpolation, not a solved trim
+            iterations: 0,
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -348,6 +419,34 @@ mod tests {
         let folds = table.speed_folds();
         assert_eq!(folds.len(), 2, "{folds:?}");
         assert!(folds[0].1 > folds[1].1 && folds[1].1 > 10.0 && folds[0].1 < 22.0, "{folds:?}");
+    }
+
+    #[test]
+    fn the_interpolated_branch_is_continuous_and_nearly_trimmed_between_points() {
+        let v = Vehicle::nominal();
+        let b = TrimBranch::hover_branch(&v, 0.5f64.to_radians()).unwrap();
+        assert!((b.max_speed_m_s() - 19.75).abs() < 0.05, "fold at {}", b.max_speed_m_s());
+        let mut prev = b.at_speed(0.0);
+        assert!(prev.body_pitch_rad.abs() < 1e-12);
+        for k in 1..=150 {
+            let t = b.at_speed(k as f64 * 0.1);
+            assert!(
+                (t.body_pitch_rad - prev.body_pitch_rad).abs() < 0.5f64.to_radians(),
+                "pitch jumps at {}",
+                t.speed_m_s
+            );
+            // Between table points the interpolated trim is close to a true trim.
+            assert!(
+                dynamic_residual(&v, &t.state, &t.inputs) < 0.05,
+                "residual {} at {}",
+                dynamic_residual(&v, &t.state, &t.inputs),
+                t.speed_m_s
+            );
+            prev = t;
+        }
+        // At a table point the interpolation is the trim itself.
+        let p = b.points()[10];
+        assert!((b.at_speed(p.speed_m_s).body_pitch_rad - p.body_pitch_rad).abs() < 1e-12);
     }
 
     #[test]

@@ -124,6 +124,12 @@ impl Estimator {
         self.initialised = true;
     }
 
+    /// Re-expresses the estimate after the operating point moved: adds `dx` (the old trim in the new
+    /// point's coordinates) to the state part of the prior and posterior.
+    pub fn shift(&mut self, dx: &SVector<f64, 12>) {
+        self.obs.shift_state(&DVector::from_column_slice(dx.as_slice()));
+    }
+
     /// One cycle: predict with the input applied over the last cycle `u_prev` (deviations) and the
     /// known term `k_prev` held over it, then update with the measurement `y` (deviations).
     /// The first call initialises the state from `y` and d̂ = 0.

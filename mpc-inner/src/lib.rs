@@ -58,6 +58,8 @@ pub struct InnerLoop {
     u_min: DVector<f64>,
     u_max: DVector<f64>,
     u_prev: DVector<f64>,
+    lim: f64,
+    trim_vanes: Vector3<f64>,
     x0: DVector<f64>,
     w: DVector<f64>,
     r: DVector<f64>,
@@ -93,7 +95,7 @@ impl InnerLoop {
         };
         let lim = v.vane_limit_rad;
         let t = trim.inputs;
-        let trim_vanes = [t.aileron_rad, t.elevator_rad, t.rudder_rad];
+        let trim_vanes = Vector3::new(t.aileron_rad, t.elevator_rad, t.rudder_rad);
         Ok(Self {
             tracker: Tracker::new(kind, &design)?,
             bd: m.Bd.clone(),
@@ -101,6 +103,8 @@ impl InnerLoop {
             u_min: DVector::from_fn(3, |i, _| -lim - trim_vanes[i]),
             u_max: DVector::from_fn(3, |i, _| lim - trim_vanes[i]),
             u_prev: DVector::zeros(3),
+            lim,
+            trim_vanes,
             x0: DVector::zeros(6),
             w: DVector::zeros(6),
             r: DVector::zeros(3),
@@ -111,6 +115,31 @@ impl InnerLoop {
     /// The law of this loop and its counters.
     pub fn tracker(&self) -> &Tracker {
         &self.tracker
+    }
+
+    /// Moves the operating point's vanes to `trim`: the bounds follow, the previous command keeps
+    /// its absolute value.
+    pub fn set_trim(&mut self, trim: &Trim) {
+        let t = trim.inputs;
+        let new = Vector3::new(t.aileron_rad, t.elevator_rad, t.rudder_rad);
+        for i in 0..3 {
+            self.u_prev[i] += self.trim_vanes[i] - new[i];
+            self.u_min[i] = -self.lim - new[i];
+            self.u_max[i] = self.lim - new[i];
+        }
+        self.trim_vanes = new;
+    }
+
+    /// The previous command (deviations), for bumpless transfer between operating points.
+    pub fn u_prev(&self) -> &DVector<f64> {
+        &self.u_prev
+    }
+
+    /// Takes over the previous command and target of the loop it replaces (same trim), and forgets the plan.
+    pub fn take_over(&mut self, u_prev: &DVector<f64>, target: &Vector3<f64>) {
+        self.u_prev.copy_from(u_prev);
+        self.target = *target;
+        self.tracker.reset();
     }
 
     /// The last target vanes ū (deviation), which the position loop takes as a coupling input.

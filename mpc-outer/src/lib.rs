@@ -82,6 +82,10 @@ pub struct OuterLoop {
     u_min: DVector<f64>,
     u_max: DVector<f64>,
     u_prev: DVector<f64>,
+    throttle_min: f64,
+    throttle_max: f64,
+    trim_throttle: f64,
+    enforced_floor: f64,
     x0: DVector<f64>,
     w: DVector<f64>,
     w_seq: DVector<f64>,
@@ -115,21 +119,54 @@ impl OuterLoop {
             settings: settings.clone(),
         };
         let tilt = cfg.tilt_max_deg.to_radians();
-        let thr = trim.inputs.throttle;
-        let floor = cfg.throttle_min.min(0.5 * thr);
-        Ok(Self {
+        let mut me = Self {
             tracker: Tracker::new(kind, &design)?,
             bd: m.Bd.clone(),
             bk: m.Bk.clone(),
             bc: m.Bc.clone(),
-            u_min: DVector::from_vec(vec![floor - thr, -tilt, -tilt]),
-            u_max: DVector::from_vec(vec![cfg.throttle_max - thr, tilt, tilt]),
+            u_min: DVector::from_vec(vec![0.0, -tilt, -tilt]),
+            u_max: DVector::from_vec(vec![0.0, tilt, tilt]),
             u_prev: DVector::zeros(3),
+            throttle_min: cfg.throttle_min,
+            throttle_max: cfg.throttle_max,
+            trim_throttle: f64::NAN,
+            enforced_floor: 0.0,
             x0: DVector::zeros(6),
             w: DVector::zeros(6),
             w_seq: DVector::zeros(6 * cfg.horizon.max(1)),
             r: DVector::zeros(3),
-        })
+        };
+        me.set_trim(trim);
+        Ok(me)
+    }
+
+    /// Moves the operating point's inputs to `trim` (the interpolated trim of the schedule): the
+    /// throttle bounds follow it; the previous throttle command keeps its absolute value.
+    pub fn set_trim(&mut self, trim: &Trim) {
+        let thr = trim.inputs.throttle;
+        let floor = self.throttle_min.min(0.5 * thr);
+        if self.trim_throttle.is_finite() {
+            self.u_prev[0] += self.trim_throttle - thr;
+        }
+        self.trim_throttle = thr;
+        self.u_min[0] = floor - thr;
+        self.u_max[0] = self.throttle_max - thr;
+    }
+
+    /// [-] the absolute throttle floor the last solve enforced (it follows the scheduled trim).
+    pub fn enforced_throttle_floor(&self) -> f64 {
+        self.enforced_floor
+    }
+
+    /// The previous command (deviations), for bumpless transfer between operating points.
+    pub fn u_prev(&self) -> &DVector<f64> {
+        &self.u_prev
+    }
+
+    /// Takes over the previous command of the loop it replaces (same trim), and forgets the plan.
+    pub fn take_over(&mut self, u_prev: &DVector<f64>) {
+        self.u_prev.copy_from(u_prev);
+        self.tracker.reset();
     }
 
     /// The law of this loop and its counters.
@@ -167,6 +204,7 @@ impl OuterLoop {
             wk.gemv(1.0, &self.bk, &DVector::from_column_slice(kk.as_slice()), 1.0);
         }
         let out = self.tracker.step(&self.x0, &self.w_seq, &self.r, &self.u_prev, &self.u_min, &self.u_max)?;
+        self.enforced_floor = self.u_min[0] + self.trim_throttle;
         self.u_prev.copy_from(&out.u);
         let sp = AttitudeSetpoint { throttle_dev: out.u[0], att_err_cmd_rad: Vector3::new(out.u[1], out.u[2], 0.0) };
         Ok((sp, out))

@@ -156,6 +156,41 @@ impl Cascade {
         &self.trim
     }
 
+    /// Moves the trim (x*, u*) the deviations are taken from, keeping every absolute quantity:
+    /// the estimate, the commands in flight and the loops' previous commands are re-expressed.
+    pub fn move_trim(&mut self, new: &Trim) {
+        let old = self.trim;
+        let mut dx = SVector::<f64, 12>::zeros();
+        let dv = old.state.vel_body_m_s - new.state.vel_body_m_s;
+        dx.fixed_rows_mut::<3>(3).copy_from(&dv);
+        let de = (new.state.att_ned_from_body.inverse() * old.state.att_ned_from_body).scaled_axis();
+        dx.fixed_rows_mut::<3>(6).copy_from(&de);
+        self.estimator.shift(&dx);
+        let du = old.inputs.to_vector() - new.inputs.to_vector();
+        self.u_prev_dev += du;
+        self.in_flight.map_in_place(|u| *u += du);
+        self.setpoint.throttle_dev += du[0];
+        self.outer.set_trim(new);
+        self.inner.set_trim(new);
+        self.trim = *new;
+    }
+
+    /// Takes over from `prev` (another operating point's cascade at the same trim): estimate,
+    /// commands in flight, previous commands and phase, so that the switch is bumpless.
+    pub fn take_over(&mut self, prev: &Cascade, last: &StateEstimate) {
+        if prev.trim != self.trim {
+            self.move_trim(&prev.trim);
+        }
+        self.estimator.reset(&last.x, &last.d);
+        self.u_prev_dev = prev.u_prev_dev;
+        self.k_prev = prev.k_prev;
+        self.in_flight = prev.in_flight.clone();
+        self.setpoint = prev.setpoint;
+        self.cycle = prev.cycle;
+        self.outer.take_over(prev.outer.u_prev());
+        self.inner.take_over(prev.inner.u_prev(), &prev.inner.target_vanes_dev());
+    }
+
     /// The position loop.
     pub fn outer(&self) -> &OuterLoop {
         &self.outer
@@ -182,9 +217,13 @@ impl Cascade {
         &mut self,
         meas: &Measurement,
         reference: &Reference,
+        trim: &Trim,
         preview: &[Reference],
         clock: &dyn Clock,
     ) -> Result<CycleOutput, TrackerError> {
+        if trim != &self.trim {
+            self.move_trim(trim);
+        }
         let y = deviation(&meas.state, &self.trim, reference);
         // The input applied over the last cycle is the command issued h_s cycles before it.
         let applied = self.in_flight.push(self.u_prev_dev);
@@ -204,8 +243,10 @@ impl Cascade {
             self.known_seq.clear();
             self.known_seq.push(known);
             let path_from_ned = reference.ned_from_path().inverse();
-            let v_trim = self.trim.state.vel_ned_m_s();
-            self.known_seq.extend(preview.iter().skip(1).map(|r| v_trim - (path_from_ned * r.vel_ned_m_s)));
+            // The trim of a previewed reference flies at its scheduling speed along the path.
+            self.known_seq.extend(
+                preview.iter().skip(1).map(|r| Vector3::new(r.speed_m_s, 0.0, 0.0) - (path_from_ned * r.vel_ned_m_s)),
+            );
             let (sp, out) = self.outer.step(&x, &d, &self.known_seq, &self.inner.target_vanes_dev())?;
             outer_ns = clock.now_ns().saturating_sub(t0);
             self.setpoint = sp;
@@ -248,11 +289,11 @@ mod tests {
         let mut s0 = trim.state;
         s0.pos_ned_m = Vector3::new(0.0, 0.0, -40.0);
         let mut p = Plant::new(&cfg, s0, trim.inputs).unwrap();
-        let r = Reference { pos_ned_m: s0.pos_ned_m, vel_ned_m_s: Vector3::zeros(), heading_rad: 0.0 };
+        let r = Reference { pos_ned_m: s0.pos_ned_m, ..Reference::default() };
         let mut h = Hold { pos_err_m: 0.0, att_track_err_rad: 0.0 };
         for k in 0..cycles {
             let m = p.measure();
-            let out = c.step(&m, &r, &[], &MonotonicClock::default()).unwrap();
+            let out = c.step(&m, &r, &trim, &[], &MonotonicClock::default()).unwrap();
             p.step(&out.cmd);
             if k + 100 >= cycles {
                 let b = &p.state().body;

@@ -154,8 +154,12 @@ fn total_variation(s: &Value) -> f64 {
 
 /// The paper's claims (spec/control.md, Metrics), each decided from the numbers.
 fn claims(cells: &[Cell]) -> String {
-    let hover: Vec<Scenario> = Scenario::COMPARED.into_iter().filter(|s| s.mode() == FlightMode::Hover).collect();
-    let cruise: Vec<Scenario> = Scenario::COMPARED.into_iter().filter(|s| s.mode() == FlightMode::Cruise).collect();
+    // The autonomous mission mixes phases: it is in the tables, not in the per-phase claims.
+    let of_mode = |m: FlightMode| -> Vec<Scenario> {
+        Scenario::COMPARED.into_iter().filter(|s| s.mode() == m && *s != Scenario::Autonomous).collect()
+    };
+    let (hover, transition, cruise) =
+        (of_mode(FlightMode::Hover), of_mode(FlightMode::Transition), of_mode(FlightMode::Cruise));
     let mut s = String::from("| claim | verdict | evidence |\n|---|---|---|\n");
     let mut row = |claim: &str, holds: Option<bool>, evidence: String| {
         let verdict = match holds {
@@ -166,24 +170,21 @@ fn claims(cells: &[Cell]) -> String {
         let _ = writeln!(s, "| {claim} | {verdict} | {evidence} |");
     };
     for d in SETS {
-        let mut ev = Vec::new();
-        let mut all = true;
-        for &sc in &hover {
-            let (m, l) =
-                (pos_mse(get(cells, sc, ControllerKind::Mpc, d)), pos_mse(get(cells, sc, ControllerKind::Lqti, d)));
-            all &= m <= l;
-            ev.push(format!("{}: {m:.3} vs {l:.3}", sc.name()));
+        for (phase, list) in [("hover", &hover), ("transition", &transition)] {
+            let mut ev = Vec::new();
+            let mut all = true;
+            for &sc in list {
+                let (m, l) =
+                    (pos_mse(get(cells, sc, ControllerKind::Mpc, d)), pos_mse(get(cells, sc, ControllerKind::Lqti, d)));
+                all &= m <= l;
+                ev.push(format!("{}: {m:.3} vs {l:.3}", sc.name()));
+            }
+            row(
+                &format!("MPC position MSE <= LQTI in {phase}, {}", d.name()),
+                Some(all),
+                ev.join("; ") + " (m², MPC vs LQTI)",
+            );
         }
-        row(
-            &format!("MPC position MSE <= LQTI in hover, {}", d.name()),
-            Some(all),
-            ev.join("; ") + " (m², MPC vs LQTI)",
-        );
-        row(
-            &format!("MPC error <= LQTI in transition, {}", d.name()),
-            None,
-            "no transition scenario yet (htol/ltoh need the gain schedule)".into(),
-        );
         let mut ev = Vec::new();
         let mut all = true;
         for &sc in &cruise {

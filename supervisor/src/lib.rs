@@ -5,4 +5,5 @@ pub mod cascade;
 pub mod compare;
 pub mod figures;
 pub mod models;
+pub mod schedule;
 pub mod sim;

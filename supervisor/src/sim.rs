@@ -10,7 +10,7 @@ use control::mpc::PlanSource;
 use control::tracker::ControllerKind;
 use dfuav::loops::attitude_of;
 use dfuav::trajectory::Scenario;
-use dfuav::trim::trim_mode;
+use dfuav::trim::{FlightMode, trim_mode};
 use dfuav::uncertainty::Uncertainty;
 use dfuav::wind::{DrydenParams, WindParams};
 use dfuav::{Inputs, State, Vehicle, VehicleParams};
@@ -20,7 +20,8 @@ use plant::{Plant, PlantConfig};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use crate::cascade::{Cascade, CascadeConfig, MonotonicClock};
+use crate::cascade::{CascadeConfig, MonotonicClock};
+use crate::schedule::ScheduledCascade;
 
 /// The disturbance sets of the paper's comparisons.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -162,6 +163,12 @@ pub struct FlightRow {
     pub inner_source: u8,
     /// Solver iterations of the attitude loop.
     pub inner_iterations: u32,
+    /// [-] the throttle floor the position loop enforced at its last solve (it follows the trim).
+    pub throttle_floor: f64,
+    /// [m/s] scheduling speed of the operating point in force.
+    pub trim_speed_m_s: f64,
+    /// False once the vehicle has landed and been disarmed (idle actuators).
+    pub armed: bool,
 }
 
 /// Percentiles of one loop's compute time.
@@ -210,23 +217,24 @@ fn stats(h: &Histogram<u64>, iters: &Histogram<u64>, failures: u64) -> SolverSta
 pub fn run(cfg: &SimConfig) -> Result<SimResult> {
     let v = Vehicle::new(cfg.vehicle.clone()).context("nominal vehicle")?;
     let mode = cfg.scenario.mode();
-    let trim = trim_mode(&v, mode).with_context(|| format!("trimming the {} mode", mode.name()))?;
     let pcfg = cfg.plant_config();
     let mut tuning = cfg.cascade.clone();
     tuning.input_delay_cycles = if cfg.delay_compensation { pcfg.input_delay_cycles } else { 0 };
-    let mut cascade = Cascade::new(cfg.controller, &v, &trim, &tuning, &tuning.solver, mode.name())
-        .with_context(|| format!("designing the {} cascade", mode.name()))?;
-    let speed = trim.speed_m_s;
+    let op_mode = if mode == FlightMode::Cruise { FlightMode::Cruise } else { FlightMode::Hover };
+    let mut cascade = ScheduledCascade::new(cfg.controller, &v, op_mode, &tuning, &tuning.solver)
+        .with_context(|| format!("designing the controllers of the {} scenario", cfg.scenario.name()))?;
+    let speed = trim_mode(&v, FlightMode::Cruise).context("trimming the cruise mode")?.speed_m_s;
     let r0 = cfg.scenario.reference(0.0, speed);
+    let trim0 = cascade.trim_for(&r0);
     // On the reference: its position and velocity, the trim attitude at its heading.
-    let att0 = r0.trim_attitude(&trim);
+    let att0 = r0.trim_attitude(&trim0);
     let s0 = State {
         pos_ned_m: r0.pos_ned_m,
         vel_body_m_s: att0.inverse() * r0.vel_ned_m_s,
         att_ned_from_body: att0,
         omega_body_rad_s: Vector3::zeros(),
     };
-    let mut plant = Plant::new(&pcfg, s0, trim.inputs).context("building the plant")?;
+    let mut plant = Plant::new(&pcfg, s0, trim0.inputs).context("building the plant")?;
     let ts = cfg.cascade.inner.ts_s;
     let cycles = (cfg.scenario.duration_s() / ts).round() as u64;
     let clock = MonotonicClock::default();
@@ -236,15 +244,45 @@ pub fn run(cfg: &SimConfig) -> Result<SimResult> {
     let mut it_inner = it_outer.clone();
     let mut rows = Vec::with_capacity(cycles as usize);
     let mut diverged_at = None;
-    let mut preview = Vec::with_capacity(cascade.preview_len());
-    let (n_preview, ts_outer) = (cascade.preview_len(), cascade.outer_ts_s());
+    let mut landed = false;
+    let mut airborne = false;
+    let mut preview = Vec::with_capacity(cascade.active().preview_len());
+    let (n_preview, ts_outer) = (cascade.active().preview_len(), cascade.active().outer_ts_s());
     for k in 0..cycles {
         let t = k as f64 * ts;
         let r = cfg.scenario.reference(t, speed);
         preview.clear();
         preview.extend((0..n_preview).map(|j| cfg.scenario.reference(t + j as f64 * ts_outer, speed)));
         let meas = plant.measure();
-        let out =
+        // Mission logic (the supervisor's): touchdown on a reference that is on the ground disarms
+        // the vehicle: idle throttle and centred vanes; the controllers are no longer stepped.
+        airborne |= meas.state.pos_ned_m.z < -1.0;
+        if airborne && !landed && r.pos_ned_m.z > -0.05 && r.vel_ned_m_s.norm() < 0.05 {
+            let s = &meas.state;
+            landed = s.pos_ned_m.z > -0.05 && s.vel_ned_m_s().z.abs() < 0.5;
+        }
+        if landed {
+            let idle = Inputs::default();
+            plant.step(&idle);
+            let b = plant.state().body;
+            rows.push(FlightRow {
+                cycle: k,
+                t_s: t + ts,
+                pos_ned_m: b.pos_ned_m,
+                ref_ned_m: cfg.scenario.reference(t + ts, speed).pos_ned_m,
+                vel_ned_m_s: b.vel_ned_m_s(),
+                att_err_paper_rad: Vector3::zeros(),
+                cmd: idle,
+                d_hat: [0.0; 6],
+                inner_source: 0,
+                inner_iterations: 0,
+                throttle_floor: 0.0,
+                trim_speed_m_s: 0.0,
+                armed: false,
+            });
+            continue;
+        }
+        let (out, trim) =
             cascade.step(&meas, &r, &preview, &clock).with_context(|| format!("control cycle {k} (t = {t:.2} s)"))?;
         if let Some(o) = &out.outer {
             h_outer.record(out.outer_ns.max(1)).expect("in range");
@@ -272,30 +310,28 @@ pub fn run(cfg: &SimConfig) -> Result<SimResult> {
                 PlanSource::Lqr => 2,
             },
             inner_iterations: out.inner.iterations,
+            throttle_floor: cascade.active().outer().enforced_throttle_floor(),
+            trim_speed_m_s: trim.speed_m_s,
+            armed: true,
         });
         if !b.is_finite() || (b.pos_ned_m - r.pos_ned_m).norm() > 200.0 {
             diverged_at = Some(t);
             break;
         }
     }
-    let outer_fail = cascade.outer().tracker().mpc_counters().map_or(0, |c| c.failures);
-    let inner_fail = cascade.inner().tracker().mpc_counters().map_or(0, |c| c.failures);
-    let summary = summarise(
-        cfg,
-        &v,
-        &trim,
-        &rows,
-        diverged_at,
-        (stats(&h_inner, &it_inner, inner_fail), stats(&h_outer, &it_outer, outer_fail)),
-        &plant,
-    );
+    let (inner_fail, outer_fail) = cascade.failures();
+    let solver = (stats(&h_inner, &it_inner, inner_fail), stats(&h_outer, &it_outer, outer_fail));
+    let mut summary = summarise(cfg, &v, &rows, diverged_at, solver, &plant);
+    summary["schedule"] = json!({
+        "operating_points_m_s": cascade.points().iter().map(|(s, _)| *s).collect::<Vec<_>>(),
+        "switches": cascade.switches,
+    });
     Ok(SimResult { config: cfg.clone(), rows, summary })
 }
 
 fn summarise(
     cfg: &SimConfig,
     v: &Vehicle,
-    trim: &dfuav::trim::Trim,
     rows: &[FlightRow],
     diverged_at: Option<f64>,
     solver: (SolverStats, SolverStats),
@@ -318,15 +354,14 @@ fn summarise(
     };
     // Constraint violation of the commands: box and rate bounds the loops enforce.
     let lim = v.vane_limit_rad;
-    let floor = cfg.cascade.outer.throttle_min.min(0.5 * trim.inputs.throttle);
     let vane_step = v.vane_rate_limit_rad_s * cfg.cascade.inner.ts_s;
     let thr_step = cfg.cascade.outer.throttle_rate_max_per_s * cfg.cascade.outer.ts_s;
     let mut viol = 0.0f64;
     let mut tv = [0.0f64; 4];
     let mut prev: Option<Inputs> = None;
-    for r in rows {
+    for r in rows.iter().filter(|r| r.armed) {
         let u = r.cmd;
-        viol = viol.max(floor - u.throttle).max(u.throttle - cfg.cascade.outer.throttle_max);
+        viol = viol.max(r.throttle_floor - u.throttle).max(u.throttle - cfg.cascade.outer.throttle_max);
         for d in [u.aileron_rad, u.elevator_rad, u.rudder_rad] {
             viol = viol.max(d.abs() - lim);
         }
@@ -353,6 +388,7 @@ fn summarise(
         "cycles": rows.len(),
         "diverged": diverged_at.is_some(),
         "diverged_at_s": diverged_at,
+        "landed_at_s": rows.iter().find(|r| !r.armed).map(|r| r.t_s),
         "mse": obj(&se),
         "mae": obj(&ae),
         "units": "mse/mae: m², m and rad², rad; attitude errors against the commanded attitude, paper axes",
@@ -369,7 +405,9 @@ impl SimResult {
         let mut s = String::with_capacity(self.rows.len() * 300);
         s.push_str("cycle,t_s,mode,pos_n_m,pos_e_m,pos_d_m,ref_n_m,ref_e_m,ref_d_m,vel_n_m_s,vel_e_m_s,vel_d_m_s,");
         s.push_str("att_err_phi_rad,att_err_theta_rad,att_err_psi_rad,throttle,aileron_rad,elevator_rad,rudder_rad,");
-        s.push_str("d_fx_n,d_fy_n,d_fz_n,d_mx_n_m,d_my_n_m,d_mz_n_m,inner_source,inner_iterations\n");
+        s.push_str(
+            "d_fx_n,d_fy_n,d_fz_n,d_mx_n_m,d_my_n_m,d_mz_n_m,inner_source,inner_iterations,trim_speed_m_s,armed\n",
+        );
         let mode = self.config.scenario.mode().name();
         for r in &self.rows {
             let _ = write!(s, "{},{},{mode}", r.cycle, r.t_s);
@@ -385,7 +423,8 @@ impl SimResult {
             for v in r.cmd.to_vector().iter().chain(r.d_hat.iter()) {
                 let _ = write!(s, ",{v}");
             }
-            let _ = writeln!(s, ",{},{}", r.inner_source, r.inner_iterations);
+            let _ =
+                writeln!(s, ",{},{},{},{}", r.inner_source, r.inner_iterations, r.trim_speed_m_s, u8::from(r.armed));
         }
         s
     }
