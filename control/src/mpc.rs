@@ -36,6 +36,9 @@ pub struct MpcProblem {
     pub du_max: DVector<f64>,
     /// Optional box on the predicted states x_1..x_N (lower, upper), deviations, finite.
     pub state_bounds: Option<(DVector<f64>, DVector<f64>)>,
+    /// Move blocking: each decision is held for this many steps (1 = none). The horizon (and so the
+    /// preview and the terminal cost) stays N; the QP has ⌈N / block⌉ m variables.
+    pub move_block: usize,
 }
 
 /// Why an MPC could not be built.
@@ -58,14 +61,16 @@ pub struct MpcQp {
     n: usize,
     m: usize,
     horizon: usize,
-    /// Hessian P = 2 (Γᵀ Q̄ Γ + R̄ + Dᵀ R̄_Δ D), dense.
+    block: usize,
+    blocks: usize,
+    /// Hessian P = 2 Tᵀ (Γᵀ Q̄ Γ + R̄ + Dᵀ R̄_Δ D) T (T the move-blocking map), dense.
     pub hessian: DMatrix<f64>,
     fx: DMatrix<f64>,
     fw: DMatrix<f64>,
     fxbar: DMatrix<f64>,
     fubar: DMatrix<f64>,
     fup: DMatrix<f64>,
-    /// Constraint matrix A_c (rows × N m).
+    /// Constraint matrix A_c (rows × ⌈N / block⌉ m).
     pub a_con: DMatrix<f64>,
     phi: DMatrix<f64>,
     lam: DMatrix<f64>,
@@ -98,6 +103,9 @@ impl MpcQp {
         }
         if !(1..=500).contains(&nh) {
             return bad(format!("horizon = {nh} is invalid: must be in [1, 500]"));
+        }
+        if !(1..=nh).contains(&p.move_block) {
+            return bad(format!("move_block = {} is invalid: must be in [1, horizon = {nh}]", p.move_block));
         }
         if let Some(i) = p.du_max.iter().position(|v| !(v.is_finite() && *v > 0.0)) {
             return bad(format!("du_max[{i}] = {} is invalid: must be finite and > 0", p.du_max[i]));
@@ -159,22 +167,40 @@ impl MpcQp {
         let fubar = -rbar.clone();
         let fup = -(d.transpose() * &rdbar * &e);
 
-        // Constraints: U ≤ u_max, -U ≤ -u_min, D U ≤ du + E u_p, -D U ≤ du - E u_p, [Γ U ≤ …, -Γ U ≤ …].
-        let nu = nh * m;
-        let rows = 4 * nu + if p.state_bounds.is_some() { 2 * nh * n } else { 0 };
-        let mut a_con = DMatrix::<f64>::zeros(rows, nu);
-        a_con.view_mut((0, 0), (nu, nu)).fill_with_identity();
-        a_con.view_mut((nu, 0), (nu, nu)).copy_from(&(-DMatrix::<f64>::identity(nu, nu)));
-        a_con.view_mut((2 * nu, 0), (nu, nu)).copy_from(&d);
-        a_con.view_mut((3 * nu, 0), (nu, nu)).copy_from(&(-&d));
+        // Move blocking: U = T V, V the held decisions (nb blocks of m).
+        let block = p.move_block;
+        let nb = nh.div_ceil(block);
+        let nv = nb * m;
+        let mut t = DMatrix::<f64>::zeros(nh * m, nv);
+        for k in 0..nh {
+            t.view_mut((k * m, (k / block) * m), (m, m)).fill_with_identity();
+        }
+        let tt = t.transpose();
+        let hessian = &tt * hessian * &t;
+        let (fx, fw, fxbar, fubar, fup) = (&tt * fx, &tt * fw, &tt * fxbar, &tt * fubar, &tt * fup);
+        // Constraints on V: V ≤ u_max, -V ≤ -u_min, D V ≤ du + E u_p, -D V ≤ du - E u_p (changes only
+        // happen at block starts), [Γ T V ≤ …, -Γ T V ≤ …].
+        let mut db = DMatrix::<f64>::identity(nv, nv);
+        for k in 1..nb {
+            db.view_mut((k * m, (k - 1) * m), (m, m)).copy_from(&(-DMatrix::<f64>::identity(m, m)));
+        }
+        let rows = 4 * nv + if p.state_bounds.is_some() { 2 * nh * n } else { 0 };
+        let mut a_con = DMatrix::<f64>::zeros(rows, nv);
+        a_con.view_mut((0, 0), (nv, nv)).fill_with_identity();
+        a_con.view_mut((nv, 0), (nv, nv)).copy_from(&(-DMatrix::<f64>::identity(nv, nv)));
+        a_con.view_mut((2 * nv, 0), (nv, nv)).copy_from(&db);
+        a_con.view_mut((3 * nv, 0), (nv, nv)).copy_from(&(-&db));
         if p.state_bounds.is_some() {
-            a_con.view_mut((4 * nu, 0), (nh * n, nu)).copy_from(&gamma);
-            a_con.view_mut((4 * nu + nh * n, 0), (nh * n, nu)).copy_from(&(-&gamma));
+            let gt = &gamma * &t;
+            a_con.view_mut((4 * nv, 0), (nh * n, nv)).copy_from(&gt);
+            a_con.view_mut((4 * nv + nh * n, 0), (nh * n, nv)).copy_from(&(-&gt));
         }
         Ok(Self {
             n,
             m,
             horizon: nh,
+            block,
+            blocks: nb,
             hessian,
             fx,
             fw,
@@ -360,11 +386,12 @@ impl MpcSolver {
         };
         let p = dense_to_csc(&qp.hessian, true);
         let a = dense_to_csc(&qp.a_con, false);
+        let nv = qp.blocks * qp.m;
         let nu = qp.horizon * qp.m;
-        let q = vec![0.0; nu];
+        let q = vec![0.0; nv];
         // A feasible placeholder b: unit input and rate bounds, wide state bounds.
         let mut b = vec![1.0; qp.rows()];
-        for v in b.iter_mut().skip(4 * nu) {
+        for v in b.iter_mut().skip(4 * nv) {
             *v = 1e6;
         }
         let cones = [SupportedConeT::NonnegativeConeT(qp.rows())];
@@ -375,7 +402,7 @@ impl MpcSolver {
             solver,
             q,
             b: vec![0.0; n_rows],
-            f: DVector::zeros(nu),
+            f: DVector::zeros(nv),
             free: DVector::zeros(nx),
             plan: vec![0.0; nu],
             plan_age: 0,
@@ -413,8 +440,8 @@ impl MpcSolver {
 
     fn assemble(&mut self, p: &MpcParams) {
         let qp = &self.qp;
-        let (m, nh) = (qp.m, qp.horizon);
-        let nu = nh * m;
+        let (m, nh, nb) = (qp.m, qp.horizon, qp.blocks);
+        let nu = nb * m;
         self.f.gemv(1.0, &qp.fx, &p.x0, 0.0);
         self.f.gemv(1.0, &qp.fw, &p.w, 1.0);
         self.f.gemv(1.0, &qp.fxbar, &p.x_target, 1.0);
@@ -423,7 +450,7 @@ impl MpcSolver {
         for (q, f) in self.q.iter_mut().zip(self.f.iter()) {
             *q = 2.0 * f;
         }
-        for k in 0..nh {
+        for k in 0..nb {
             for i in 0..m {
                 let r = k * m + i;
                 self.b[r] = p.u_max[i];
@@ -489,7 +516,11 @@ impl MpcSolver {
         let mut u0 = DVector::zeros(m);
         let source;
         if accepted && sol.x.iter().all(|v| v.is_finite()) {
-            self.plan.copy_from_slice(&sol.x);
+            let block = self.qp.block;
+            for k in 0..nh {
+                let src = (k / block) * m;
+                self.plan[k * m..(k + 1) * m].copy_from_slice(&sol.x[src..src + m]);
+            }
             self.plan_age = 0;
             self.has_plan = true;
             u0.copy_from_slice(&self.plan[..m]);
@@ -534,6 +565,7 @@ mod tests {
             horizon: n_h,
             du_max: DVector::from_element(1, 0.5),
             state_bounds: None,
+            move_block: 1,
         }
     }
 
@@ -630,6 +662,25 @@ mod tests {
         let ahead = s.solve(&p).unwrap();
         assert!(ahead.u0[0].abs() > 1e-3, "the plan should react ahead of the push: {}", ahead.u0[0]);
         // And it is the optimum of the previewed problem: the KKT conditions hold.
+        let (stat, primal, comp) = kkt_residuals(&s);
+        assert!(stat < 1e-6 && primal < 1e-9 && comp < 1e-6, "KKT {stat:.2e} {primal:.2e} {comp:.2e}");
+    }
+
+    #[test]
+    fn move_blocking_holds_each_decision_and_keeps_the_bounds() {
+        let mut prob = double_integrator_problem(20);
+        prob.move_block = 3;
+        let qp = MpcQp::condense(&prob).unwrap();
+        assert_eq!(qp.hessian.nrows(), 7); // ⌈20 / 3⌉ blocks of one input
+        let mut s = MpcSolver::new(qp, &MpcSettings::default()).unwrap();
+        let mut p = MpcParams::zeros(2, 1, 20, DVector::from_element(1, -1.0), DVector::from_element(1, 1.0));
+        p.x0 = DVector::from_vec(vec![5.0, 0.0]);
+        assert_eq!(s.solve(&p).unwrap().source, PlanSource::Qp);
+        let plan = s.plan().to_vec();
+        for k in 0..20 {
+            assert_eq!(plan[k], plan[(k / 3) * 3], "step {k} is not held");
+            assert!(plan[k].abs() <= 1.0 + 1e-9);
+        }
         let (stat, primal, comp) = kkt_residuals(&s);
         assert!(stat < 1e-6 && primal < 1e-9 && comp < 1e-6, "KKT {stat:.2e} {primal:.2e} {comp:.2e}");
     }

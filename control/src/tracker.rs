@@ -53,6 +53,8 @@ pub struct TrackerDesign {
     pub Q_int: DMatrix<f64>,
     /// MPC horizon.
     pub horizon: usize,
+    /// MPC move blocking (steps each decision is held; 1 = none).
+    pub move_block: usize,
     /// Largest |Δu| per step.
     pub du_max: DVector<f64>,
     /// Sample time [s].
@@ -118,6 +120,7 @@ impl Tracker {
                     horizon: d.horizon,
                     du_max: d.du_max.clone(),
                     state_bounds: None,
+                    move_block: d.move_block,
                 })?;
                 (Some(MpcSolver::new(qp, &d.settings)?), None)
             }

@@ -21,6 +21,8 @@ pub struct InnerConfig {
     pub ts_s: f64,
     /// MPC horizon (steps).
     pub horizon: usize,
+    /// MPC move blocking: each decision held for this many steps (1 = none).
+    pub move_block: usize,
     /// State weights (e 3, δω 3).
     pub q: [f64; 6],
     /// Input weights (δ_a, δ_e, δ_r).
@@ -38,6 +40,7 @@ impl Default for InnerConfig {
             // spec/control.md starts at N = 20; N = 10 (0.1 s with the LQR terminal cost) tracks as
             // well in closed loop at a quarter of the QP time (`cargo bench -p supervisor --bench solver`).
             horizon: 10,
+            move_block: 1,
             q: [100.0, 100.0, 50.0, 1.0, 1.0, 0.5],
             r: [5.0, 5.0, 5.0],
             r_delta: [5.0, 5.0, 5.0],
@@ -89,6 +92,7 @@ impl InnerLoop {
             R_delta: diag(&cfg.r_delta),
             Q_int: diag(&cfg.q_int),
             horizon: cfg.horizon,
+            move_block: cfg.move_block,
             du_max: DVector::from_element(3, step),
             ts_s: cfg.ts_s,
             settings: settings.clone(),

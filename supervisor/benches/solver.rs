@@ -24,23 +24,18 @@ fn main() {
         println!("pinned to core {core}");
     }
     let off = MpcSettings { iterative_refinement: false, ..Default::default() };
-    let variants: [(&str, MpcSettings, usize, usize); 6] = [
-        (
-            "clarabel default (1e-8, refinement)",
-            MpcSettings { iterative_refinement: true, ..Default::default() },
-            20,
-            25,
-        ),
-        ("tol 1e-8, refinement off", off.clone(), 20, 25),
-        (
-            "tol 1e-6, refinement on",
-            MpcSettings { tol_gap: 1e-6, tol_feas: 1e-6, iterative_refinement: true, ..Default::default() },
-            20,
-            25,
-        ),
-        ("tol 1e-6, refinement off", MpcSettings { tol_gap: 1e-6, tol_feas: 1e-6, ..off.clone() }, 20, 25),
-        ("refinement off, inner N 10", off.clone(), 10, 25),
-        ("refinement off, inner N 10, outer N 15", off.clone(), 10, 15),
+    let on = MpcSettings { iterative_refinement: true, ..Default::default() };
+    let loose = |r: bool| MpcSettings { tol_gap: 1e-6, tol_feas: 1e-6, iterative_refinement: r, ..Default::default() };
+    // (name, settings, inner N, outer N, outer move block)
+    let variants: [(&str, MpcSettings, usize, usize, usize); 8] = [
+        ("clarabel default (1e-8, refinement)", on, 20, 25, 1),
+        ("tol 1e-8, refinement off", off.clone(), 20, 25, 1),
+        ("tol 1e-6, refinement on", loose(true), 20, 25, 1),
+        ("tol 1e-6, refinement off", loose(false), 20, 25, 1),
+        ("refinement off, inner N 10", off.clone(), 10, 25, 1),
+        ("refinement off, inner N 10, outer N 15", off.clone(), 10, 15, 1),
+        ("inner N 10, outer N 25 in blocks of 2", off.clone(), 10, 25, 2),
+        ("inner N 10, outer N 25 in blocks of 3", off.clone(), 10, 25, 3),
     ];
     println!("scenario {}, MPC, wind, seed 1", scenario.name());
     println!(
@@ -61,10 +56,11 @@ fn main() {
         "wall s"
     );
     let mut baseline = None;
-    for (name, settings, n_inner, n_outer) in variants {
+    for (name, settings, n_inner, n_outer, block) in variants {
         let mut cascade = CascadeConfig { solver: settings, ..Default::default() };
         cascade.inner.horizon = n_inner;
         cascade.outer.horizon = n_outer;
+        cascade.outer.move_block = block;
         let cfg = SimConfig { cascade, ..SimConfig::new(scenario, ControllerKind::Mpc, Disturbance::Wind, 1) };
         let t0 = Instant::now();
         let r = run(&cfg).expect("the run flies");
