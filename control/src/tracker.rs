@@ -101,6 +101,9 @@ pub struct Tracker {
     params: MpcParams,
     /// Ticks whose target input lay outside the box (clipped).
     pub target_clips: u64,
+    /// Spectral radius of the unconstrained closed loop: A - B K_LQR for the MPC (its terminal law
+    /// and last fallback), the augmented A_I - B_I K for the LQTI.
+    pub closed_loop_spectral_radius: f64,
 }
 
 impl Tracker {
@@ -138,7 +141,13 @@ impl Tracker {
                 (None, Some(l))
             }
         };
+        let closed_loop_spectral_radius = match (&mpc, &lqti) {
+            (Some(s), _) => crate::dare::spectral_radius(&(&d.A - &d.B * &s.qp().lqr_gain)),
+            (_, Some(l)) => l.closed_loop_spectral_radius,
+            (None, None) => unreachable!("one law is built"),
+        };
         Ok(Self {
+            closed_loop_spectral_radius,
             kind,
             n,
             m,

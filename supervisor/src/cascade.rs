@@ -191,6 +191,11 @@ impl Cascade {
         self.inner.take_over(prev.inner.u_prev(), &prev.inner.target_vanes_dev());
     }
 
+    /// Spectral radius of the observer's error dynamics.
+    pub fn estimator_spectral_radius(&self) -> f64 {
+        self.estimator.error_spectral_radius()
+    }
+
     /// The position loop.
     pub fn outer(&self) -> &OuterLoop {
         &self.outer
@@ -304,6 +309,24 @@ mod tests {
             }
         }
         h
+    }
+
+    #[test]
+    fn every_mode_has_a_detectable_observer_and_stable_loops_with_both_laws() {
+        let v = Vehicle::nominal();
+        for mode in FlightMode::ALL {
+            let trim = trim_mode(&v, mode).unwrap();
+            for kind in [ControllerKind::Mpc, ControllerKind::Lqti] {
+                // Cascade::new refuses a mode whose augmented model fails the rank test.
+                let c = Cascade::new(kind, &v, &trim, &CascadeConfig::default(), &MpcSettings::default(), mode.name())
+                    .unwrap();
+                let rho_e = c.estimator_spectral_radius();
+                let rho_o = c.outer().tracker().closed_loop_spectral_radius;
+                let rho_i = c.inner().tracker().closed_loop_spectral_radius;
+                println!("{mode:?} {kind:?}: observer {rho_e:.5}, outer loop {rho_o:.5}, inner loop {rho_i:.5}");
+                assert!(rho_e < 1.0 && rho_o < 1.0 && rho_i < 1.0, "{mode:?} {kind:?}: {rho_e} {rho_o} {rho_i}");
+            }
+        }
     }
 
     #[test]
