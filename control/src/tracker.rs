@@ -63,6 +63,57 @@ pub struct TrackerDesign {
     pub settings: MpcSettings,
 }
 
+/// Diagonal weights of a loop, one entry per state or input.
+#[derive(Debug, Clone, Copy)]
+pub struct LoopWeights<'a> {
+    /// State weights.
+    pub q: &'a [f64],
+    /// Input weights.
+    pub r: &'a [f64],
+    /// Input-increment weights (MPC).
+    pub r_delta: &'a [f64],
+    /// Integral weights on the tracked states (LQTI).
+    pub q_int: &'a [f64],
+}
+
+/// A diagonal matrix.
+pub fn diag(v: &[f64]) -> DMatrix<f64> {
+    DMatrix::from_diagonal(&DVector::from_column_slice(v))
+}
+
+impl TrackerDesign {
+    /// A loop that tracks its first `w.q_int.len()` states, with diagonal weights.
+    #[allow(clippy::too_many_arguments)]
+    pub fn tracking_leading_states(
+        A: &DMatrix<f64>,
+        B: &DMatrix<f64>,
+        w: LoopWeights,
+        horizon: usize,
+        move_block: usize,
+        du_max: DVector<f64>,
+        ts_s: f64,
+        settings: &MpcSettings,
+    ) -> Self {
+        let tracked = w.q_int.len();
+        let mut H = DMatrix::<f64>::zeros(tracked, A.nrows());
+        H.view_mut((0, 0), (tracked, tracked)).fill_with_identity();
+        Self {
+            A: A.clone(),
+            B: B.clone(),
+            H,
+            Q: diag(w.q),
+            R: diag(w.r),
+            R_delta: diag(w.r_delta),
+            Q_int: diag(w.q_int),
+            horizon,
+            move_block,
+            du_max,
+            ts_s,
+            settings: settings.clone(),
+        }
+    }
+}
+
 /// Why a loop could not be designed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum TrackerError {

@@ -6,7 +6,7 @@
 #![warn(missing_docs)]
 
 use control::mpc::MpcSettings;
-use control::tracker::{ControllerKind, Tracker, TrackerDesign, TrackerError, TrackerOutput};
+use control::tracker::{ControllerKind, LoopWeights, Tracker, TrackerDesign, TrackerError, TrackerOutput};
 use dfuav::Vehicle;
 use dfuav::loops::LoopModels;
 use dfuav::trim::Trim;
@@ -49,10 +49,6 @@ impl Default for InnerConfig {
     }
 }
 
-fn diag(v: &[f64]) -> DMatrix<f64> {
-    DMatrix::from_diagonal(&DVector::from_column_slice(v))
-}
-
 /// The attitude loop of one operating point.
 pub struct InnerLoop {
     tracker: Tracker,
@@ -80,23 +76,19 @@ impl InnerLoop {
         settings: &MpcSettings,
     ) -> Result<Self, TrackerError> {
         let m = &models.inner;
-        let mut h = DMatrix::<f64>::zeros(3, 6);
-        h.view_mut((0, 0), (3, 3)).fill_with_identity();
         let step = v.vane_rate_limit_rad_s * cfg.ts_s;
-        let design = TrackerDesign {
-            A: m.A.clone(),
-            B: m.B.clone(),
-            H: h,
-            Q: diag(&cfg.q),
-            R: diag(&cfg.r),
-            R_delta: diag(&cfg.r_delta),
-            Q_int: diag(&cfg.q_int),
-            horizon: cfg.horizon,
-            move_block: cfg.move_block,
-            du_max: DVector::from_element(3, step),
-            ts_s: cfg.ts_s,
-            settings: settings.clone(),
-        };
+        let w = LoopWeights { q: &cfg.q, r: &cfg.r, r_delta: &cfg.r_delta, q_int: &cfg.q_int };
+        let du_max = DVector::from_element(3, step);
+        let design = TrackerDesign::tracking_leading_states(
+            &m.A,
+            &m.B,
+            w,
+            cfg.horizon,
+            cfg.move_block,
+            du_max,
+            cfg.ts_s,
+            settings,
+        );
         let lim = v.vane_limit_rad;
         let t = trim.inputs;
         let trim_vanes = Vector3::new(t.aileron_rad, t.elevator_rad, t.rudder_rad);

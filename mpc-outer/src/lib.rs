@@ -7,7 +7,7 @@
 #![warn(missing_docs)]
 
 use control::mpc::MpcSettings;
-use control::tracker::{ControllerKind, Tracker, TrackerDesign, TrackerError, TrackerOutput};
+use control::tracker::{ControllerKind, LoopWeights, Tracker, TrackerDesign, TrackerError, TrackerOutput};
 use dfuav::loops::LoopModels;
 use dfuav::trim::Trim;
 use nalgebra::{DMatrix, DVector, Vector3};
@@ -74,10 +74,6 @@ pub struct AttitudeSetpoint {
     pub att_err_cmd_rad: Vector3<f64>,
 }
 
-fn diag(v: &[f64]) -> DMatrix<f64> {
-    DMatrix::from_diagonal(&DVector::from_column_slice(v))
-}
-
 /// The position loop of one operating point.
 pub struct OuterLoop {
     tracker: Tracker,
@@ -107,23 +103,19 @@ impl OuterLoop {
         settings: &MpcSettings,
     ) -> Result<Self, TrackerError> {
         let m = &models.outer;
-        let mut h = DMatrix::<f64>::zeros(3, 6);
-        h.view_mut((0, 0), (3, 3)).fill_with_identity();
         let tilt_step = cfg.tilt_rate_max_deg_s.to_radians() * cfg.ts_s;
-        let design = TrackerDesign {
-            A: m.A.clone(),
-            B: m.B.clone(),
-            H: h,
-            Q: diag(&cfg.q),
-            R: diag(&cfg.r),
-            R_delta: diag(&cfg.r_delta),
-            Q_int: diag(&cfg.q_int),
-            horizon: cfg.horizon,
-            move_block: cfg.move_block,
-            du_max: DVector::from_vec(vec![cfg.throttle_rate_max_per_s * cfg.ts_s, tilt_step, tilt_step]),
-            ts_s: cfg.ts_s,
-            settings: settings.clone(),
-        };
+        let w = LoopWeights { q: &cfg.q, r: &cfg.r, r_delta: &cfg.r_delta, q_int: &cfg.q_int };
+        let du_max = DVector::from_vec(vec![cfg.throttle_rate_max_per_s * cfg.ts_s, tilt_step, tilt_step]);
+        let design = TrackerDesign::tracking_leading_states(
+            &m.A,
+            &m.B,
+            w,
+            cfg.horizon,
+            cfg.move_block,
+            du_max,
+            cfg.ts_s,
+            settings,
+        );
         let tilt = cfg.tilt_max_deg.to_radians();
         let mut me = Self {
             tracker: Tracker::new(kind, &design)?,

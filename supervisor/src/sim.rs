@@ -261,59 +261,57 @@ pub fn run(cfg: &SimConfig) -> Result<SimResult> {
             let s = &meas.state;
             landed = s.pos_ned_m.z > -0.05 && s.vel_ned_m_s().z.abs() < 0.5;
         }
-        if landed {
-            let idle = Inputs::default();
-            plant.step(&idle);
-            let b = plant.state().body;
-            rows.push(FlightRow {
-                cycle: k,
-                t_s: t + ts,
-                pos_ned_m: b.pos_ned_m,
-                ref_ned_m: cfg.scenario.reference(t + ts, speed).pos_ned_m,
-                vel_ned_m_s: b.vel_ned_m_s(),
-                att_err_paper_rad: Vector3::zeros(),
-                cmd: idle,
-                d_hat: [0.0; 6],
-                inner_source: 0,
-                inner_iterations: 0,
-                throttle_floor: 0.0,
-                trim_speed_m_s: 0.0,
-                armed: false,
-            });
-            continue;
-        }
-        let (out, trim) =
-            cascade.step(&meas, &r, &preview, &clock).with_context(|| format!("control cycle {k} (t = {t:.2} s)"))?;
-        if let Some(o) = &out.outer {
-            h_outer.record(out.outer_ns.max(1)).expect("in range");
-            it_outer.record(u64::from(o.iterations.max(1))).expect("in range");
-        }
-        h_inner.record(out.inner_ns.max(1)).expect("in range");
-        it_inner.record(u64::from(out.inner.iterations.max(1))).expect("in range");
-        plant.step(&out.cmd);
+        // (command, what the controllers reported) of this cycle.
+        let mut report = None;
+        let cmd = if landed {
+            Inputs::default()
+        } else {
+            let (out, trim) = cascade
+                .step(&meas, &r, &preview, &clock)
+                .with_context(|| format!("control cycle {k} (t = {t:.2} s)"))?;
+            if let Some(o) = &out.outer {
+                h_outer.record(out.outer_ns.max(1)).expect("in range");
+                it_outer.record(u64::from(o.iterations.max(1))).expect("in range");
+            }
+            h_inner.record(out.inner_ns.max(1)).expect("in range");
+            it_inner.record(u64::from(out.inner.iterations.max(1))).expect("in range");
+            let cmd = out.cmd;
+            report = Some((out, trim));
+            cmd
+        };
+        plant.step(&cmd);
         let b = plant.state().body;
-        let want = attitude_of(&trim, &r, &out.setpoint.att_err_cmd_rad);
-        let e = (want.inverse() * b.att_ned_from_body).scaled_axis();
-        rows.push(FlightRow {
+        let mut row = FlightRow {
             cycle: k,
             t_s: t + ts,
             pos_ned_m: b.pos_ned_m,
             ref_ned_m: cfg.scenario.reference(t + ts, speed).pos_ned_m,
             vel_ned_m_s: b.vel_ned_m_s(),
+            att_err_paper_rad: Vector3::zeros(),
+            cmd,
+            d_hat: [0.0; 6],
+            inner_source: 0,
+            inner_iterations: 0,
+            throttle_floor: 0.0,
+            trim_speed_m_s: 0.0,
+            armed: !landed,
+        };
+        if let Some((out, trim)) = report {
+            let want = attitude_of(&trim, &r, &out.setpoint.att_err_cmd_rad);
+            let e = (want.inverse() * b.att_ned_from_body).scaled_axis();
             // Paper axes: x_p = -z_b (duct axis, φ), y_p = y_b (θ), z_p = x_b (ψ).
-            att_err_paper_rad: Vector3::new(-e.z, e.y, e.x),
-            cmd: out.cmd,
-            d_hat: out.estimate.d.into(),
-            inner_source: match out.inner.source {
+            row.att_err_paper_rad = Vector3::new(-e.z, e.y, e.x);
+            row.d_hat = out.estimate.d.into();
+            row.inner_source = match out.inner.source {
                 PlanSource::Qp => 0,
                 PlanSource::ShiftedPlan => 1,
                 PlanSource::Lqr => 2,
-            },
-            inner_iterations: out.inner.iterations,
-            throttle_floor: cascade.active().outer().enforced_throttle_floor(),
-            trim_speed_m_s: trim.speed_m_s,
-            armed: true,
-        });
+            };
+            row.inner_iterations = out.inner.iterations;
+            row.throttle_floor = cascade.active().outer().enforced_throttle_floor();
+            row.trim_speed_m_s = trim.speed_m_s;
+        }
+        rows.push(row);
         if !b.is_finite() || (b.pos_ned_m - r.pos_ned_m).norm() > 200.0 {
             diverged_at = Some(t);
             break;
