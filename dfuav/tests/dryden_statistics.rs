@@ -99,25 +99,19 @@ fn all_six_components_have_the_specified_sigma_and_psd() {
     println!("{report}");
 }
 
+fn short_run(seed: u64) -> Vec<[f64; 6]> {
+    let mut d = Dryden::new(DrydenParams::default(), seed);
+    (0..20_000)
+        .map(|_| {
+            let (l, r) = d.sample(50.0, 12.0, 1e-3);
+            [l.x, l.y, l.z, r.x, r.y, r.z]
+        })
+        .collect()
+}
+
 #[test]
 fn the_same_seed_reproduces_the_run_bit_for_bit() {
-    let a: Vec<[f64; 6]> = {
-        let mut d = Dryden::new(DrydenParams::default(), 99);
-        (0..20_000)
-            .map(|_| {
-                let (l, r) = d.sample(50.0, 12.0, 1e-3);
-                [l.x, l.y, l.z, r.x, r.y, r.z]
-            })
-            .collect()
-    };
-    let b: Vec<[f64; 6]> = {
-        let mut d = Dryden::new(DrydenParams::default(), 99);
-        (0..20_000)
-            .map(|_| {
-                let (l, r) = d.sample(50.0, 12.0, 1e-3);
-                [l.x, l.y, l.z, r.x, r.y, r.z]
-            })
-            .collect()
-    };
+    let (a, b) = (short_run(99), short_run(99));
     assert!(a.iter().zip(&b).all(|(x, y)| x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits())));
+    assert_ne!(short_run(99), short_run(100));
 }
