@@ -157,10 +157,10 @@ fn run(cli: Cli) -> Result<()> {
             println!("\n{simulated:.1} s simulated in {wall:.2} s wall ({:.1}x real time)", simulated / wall.max(1e-9));
             println!("results in {}", dir.display());
             if result.summary["diverged"].as_bool() == Some(true) {
-                anyhow::bail!(
+                return Err(anyhow::Error::new(FlightFailed).context(format!(
                     "the vehicle left its reference by more than 200 m: the run diverged (see {})",
                     dir.display()
-                );
+                )));
             }
         }
         Command::Compare { out, seed, jobs } => {
@@ -182,13 +182,19 @@ fn run(cli: Cli) -> Result<()> {
     Ok(())
 }
 
+/// A run that completed but failed in flight (diverged): exit 1, unlike bad input (exit 2).
+#[derive(Debug, thiserror::Error)]
+#[error("the flight failed")]
+struct FlightFailed;
+
 fn main() -> ExitCode {
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("dfuav-stack: error: {e:#}");
-            // Every failure here is bad input (parameters, options); exit 2 like a usage error.
-            ExitCode::from(2)
+            // Bad input (parameters, options, run files) exits 2 like a usage error; a flight that
+            // diverged exits 1.
+            ExitCode::from(if e.downcast_ref::<FlightFailed>().is_some() { 1 } else { 2 })
         }
     }
 }

@@ -84,3 +84,28 @@ fn trims_table_reports_the_speed_folds() {
     let pts = doc["points"].as_array().unwrap();
     assert_eq!(pts[0]["speed_m_s"], 0.0);
 }
+
+#[test]
+fn sim_with_an_unknown_scenario_or_a_missing_run_file_fails_with_exit_2() {
+    let o = dfuav_stack(&["sim", "--scenario", "loop"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("autonomous"), "{}", stderr(&o));
+    let o = dfuav_stack(&["sim", "--config", "/nonexistent/run.toml"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("/nonexistent/run.toml"), "{}", stderr(&o));
+}
+
+#[test]
+fn sim_writes_its_run_directory_and_says_where() {
+    let dir = std::env::temp_dir().join(format!("dfuav-cli-sim-{}", std::process::id()));
+    let o = dfuav_stack(&["sim", "--scenario", "pirouette", "--controller", "lqti", "--out", dir.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(out.contains(&format!("results in {}", dir.display())), "{out}");
+    for f in
+        ["config.toml", "flight.csv", "summary.json", "summary.md", "figures/tracking_ned.png", "figures/path_3d.png"]
+    {
+        assert!(dir.join(f).is_file(), "{f} missing");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
