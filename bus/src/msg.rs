@@ -1,0 +1,307 @@
+//! Every message of the stack (DESIGN.md §4): `#[repr(C)]`, `Copy`, fixed size, SI units, a common
+//! [`Header`] first, an explicit versioned iceoryx2 type name, and a compile-time layout assert.
+//! Receivers check them with [`Validate`] before use.
+
+use iceoryx2::prelude::*;
+
+/// Layout version of every message; part of every topic name and type name.
+pub const LAYOUT_VERSION: u32 = 1;
+
+/// First field of every message.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+pub struct Header {
+    /// Control cycle the message belongs to.
+    pub cycle: u64,
+    /// Per-publisher sequence number, +1 per message.
+    pub seq: u64,
+    /// [ns] simulated time of the sample.
+    pub sim_time_ns: u64,
+    /// [ns] CLOCK_MONOTONIC publish time of the Measurement this result depends on.
+    pub origin_ns: u64,
+    /// [ns] CLOCK_MONOTONIC publish time of this message.
+    pub publish_ns: u64,
+    /// Publishing process ([`Source`] as u32).
+    pub source: u32,
+    /// Bit flags ([`flags`]).
+    pub flags: u32,
+}
+const _: () = assert!(core::mem::size_of::<Header>() == 48 && core::mem::align_of::<Header>() == 8);
+
+/// Header flag bits.
+pub mod flags {
+    /// The publisher is running its fallback law.
+    pub const FALLBACK: u32 = 1 << 0;
+    /// The value is held from an earlier cycle (missed deadline).
+    pub const HELD: u32 = 1 << 1;
+    /// The vehicle is disarmed (idle actuators).
+    pub const DISARMED: u32 = 1 << 2;
+}
+
+/// Who published a message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum Source {
+    /// The supervisor.
+    Supervisor = 1,
+    /// The plant.
+    Plant = 2,
+    /// The estimator.
+    Estimator = 3,
+    /// The position loop.
+    MpcOuter = 4,
+    /// The attitude loop.
+    MpcInner = 5,
+}
+
+/// Scheduling tick (supervisor → all).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("dfuav.Tick.v1")]
+#[repr(C)]
+pub struct Tick {
+    /// Common header.
+    pub header: Header,
+    /// 0 lockstep, 1 realtime.
+    pub schedule: u32,
+    /// 1 = every process shuts down cleanly.
+    pub shutdown: u32,
+}
+const _: () = assert!(core::mem::size_of::<Tick>() == 56);
+
+/// The reference of a cycle (supervisor → estimator, mpc-outer, mpc-inner).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("dfuav.Reference.v1")]
+#[repr(C)]
+pub struct Reference {
+    /// Common header.
+    pub header: Header,
+    /// Flight-mode label: 0 hover, 1 transition, 2 cruise.
+    pub flight_mode: u32,
+    /// Explicit padding (0).
+    pub _pad: u32,
+    /// [m] [NED] reference position.
+    pub pos_ned_m: [f64; 3],
+    /// [m/s] [NED] reference velocity.
+    pub vel_ned_m_s: [f64; 3],
+    /// [rad] [-π, π] reference heading.
+    pub heading_rad: f64,
+    /// [m/s] [0, 50] scheduling speed (the trim's level-flight speed).
+    pub speed_m_s: f64,
+}
+const _: () = assert!(core::mem::size_of::<Reference>() == 120);
+
+/// Sensor data (plant → estimator, supervisor).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("dfuav.Measurement.v1")]
+#[repr(C)]
+pub struct Measurement {
+    /// Common header.
+    pub header: Header,
+    /// [m] [NED] position.
+    pub pos_ned_m: [f64; 3],
+    /// [m/s] [body] velocity.
+    pub vel_body_m_s: [f64; 3],
+    /// [-] unit quaternion body → NED (w, x, y, z).
+    pub att_ned_from_body_wxyz: [f64; 4],
+    /// [rad/s] [body] rates.
+    pub omega_body_rad_s: [f64; 3],
+}
+const _: () = assert!(core::mem::size_of::<Measurement>() == 152);
+
+/// The estimate (estimator → mpc-outer, mpc-inner).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("dfuav.StateEstimate.v1")]
+#[repr(C)]
+pub struct StateEstimate {
+    /// Common header.
+    pub header: Header,
+    /// x̂ = [δξ (m), δV (m/s), e (rad), δω (rad/s)] about the operating point.
+    pub x: [f64; 12],
+    /// d̂ = [d_F (N, body), d_M (N·m, body)].
+    pub d: [f64; 6],
+    /// Trace of the filter's prior covariance.
+    pub cov_trace: f64,
+}
+const _: () = assert!(core::mem::size_of::<StateEstimate>() == 200);
+
+/// What the position loop asks of the attitude loop (mpc-outer → mpc-inner).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("dfuav.AttitudeSetpoint.v1")]
+#[repr(C)]
+pub struct AttitudeSetpoint {
+    /// Common header.
+    pub header: Header,
+    /// [-] [-1, 1] throttle deviation from the trim.
+    pub throttle_dev: f64,
+    /// [rad] [±π/2] attitude error command about the trim attitude.
+    pub att_err_cmd_rad: [f64; 3],
+}
+const _: () = assert!(core::mem::size_of::<AttitudeSetpoint>() == 80);
+
+/// Actuator command (mpc-inner → plant).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("dfuav.ActuatorCmd.v1")]
+#[repr(C)]
+pub struct ActuatorCmd {
+    /// Common header.
+    pub header: Header,
+    /// [-] [0, 1] throttle δ_t.
+    pub throttle: f64,
+    /// [rad] [body] [-0.785, 0.785] aileron vanes.
+    pub aileron_rad: f64,
+    /// [rad] [body] [-0.785, 0.785] elevator vanes.
+    pub elevator_rad: f64,
+    /// [rad] [body] [-0.785, 0.785] rudder vanes.
+    pub rudder_rad: f64,
+}
+const _: () = assert!(core::mem::size_of::<ActuatorCmd>() == 80);
+
+/// Why a received message was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum Reject {
+    /// A field is NaN or infinite.
+    #[error("field `{0}` is not finite")]
+    NotFinite(&'static str),
+    /// A field is outside its documented range.
+    #[error("field `{0}` is out of range")]
+    OutOfRange(&'static str),
+    /// The sequence number did not increase.
+    #[error("sequence number {seq} after {last}")]
+    Sequence {
+        /// Received.
+        seq: u64,
+        /// Last accepted.
+        last: u64,
+    },
+}
+
+/// Receive-side checks of a payload (the header's sequence is checked by the port).
+pub trait Validate {
+    /// The header.
+    fn header(&self) -> &Header;
+    /// Finite values and documented ranges.
+    fn check(&self) -> Result<(), Reject>;
+}
+
+fn finite(name: &'static str, v: &[f64]) -> Result<(), Reject> {
+    if v.iter().all(|x| x.is_finite()) { Ok(()) } else { Err(Reject::NotFinite(name)) }
+}
+
+fn within(name: &'static str, v: f64, lo: f64, hi: f64) -> Result<(), Reject> {
+    if (lo..=hi).contains(&v) { Ok(()) } else { Err(Reject::OutOfRange(name)) }
+}
+
+impl Validate for Tick {
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn check(&self) -> Result<(), Reject> {
+        if self.schedule > 1 {
+            return Err(Reject::OutOfRange("schedule"));
+        }
+        if self.shutdown > 1 {
+            return Err(Reject::OutOfRange("shutdown"));
+        }
+        Ok(())
+    }
+}
+
+impl Validate for Reference {
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn check(&self) -> Result<(), Reject> {
+        finite("pos_ned_m", &self.pos_ned_m)?;
+        finite("vel_ned_m_s", &self.vel_ned_m_s)?;
+        finite("heading_rad", &[self.heading_rad])?;
+        finite("speed_m_s", &[self.speed_m_s])?;
+        within("heading_rad", self.heading_rad, -std::f64::consts::PI, std::f64::consts::PI)?;
+        within("speed_m_s", self.speed_m_s, 0.0, 50.0)?;
+        if self.flight_mode > 2 {
+            return Err(Reject::OutOfRange("flight_mode"));
+        }
+        Ok(())
+    }
+}
+
+impl Validate for Measurement {
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn check(&self) -> Result<(), Reject> {
+        finite("pos_ned_m", &self.pos_ned_m)?;
+        finite("vel_body_m_s", &self.vel_body_m_s)?;
+        finite("att_ned_from_body_wxyz", &self.att_ned_from_body_wxyz)?;
+        finite("omega_body_rad_s", &self.omega_body_rad_s)?;
+        let norm: f64 = self.att_ned_from_body_wxyz.iter().map(|q| q * q).sum::<f64>().sqrt();
+        within("att_ned_from_body_wxyz", norm, 0.99, 1.01)
+    }
+}
+
+impl Validate for StateEstimate {
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn check(&self) -> Result<(), Reject> {
+        finite("x", &self.x)?;
+        finite("d", &self.d)?;
+        finite("cov_trace", &[self.cov_trace])
+    }
+}
+
+impl Validate for AttitudeSetpoint {
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn check(&self) -> Result<(), Reject> {
+        finite("throttle_dev", &[self.throttle_dev])?;
+        finite("att_err_cmd_rad", &self.att_err_cmd_rad)?;
+        within("throttle_dev", self.throttle_dev, -1.0, 1.0)?;
+        for v in self.att_err_cmd_rad {
+            within("att_err_cmd_rad", v, -std::f64::consts::FRAC_PI_2, std::f64::consts::FRAC_PI_2)?;
+        }
+        Ok(())
+    }
+}
+
+impl Validate for ActuatorCmd {
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn check(&self) -> Result<(), Reject> {
+        finite("throttle", &[self.throttle])?;
+        finite("aileron_rad", &[self.aileron_rad])?;
+        finite("elevator_rad", &[self.elevator_rad])?;
+        finite("rudder_rad", &[self.rudder_rad])?;
+        within("throttle", self.throttle, 0.0, 1.0)?;
+        let lim = std::f64::consts::FRAC_PI_4;
+        within("aileron_rad", self.aileron_rad, -lim, lim)?;
+        within("elevator_rad", self.elevator_rad, -lim, lim)?;
+        within("rudder_rad", self.rudder_rad, -lim, lim)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn non_finite_and_out_of_range_values_are_rejected_by_field() {
+        let ok = ActuatorCmd { throttle: 0.5, ..Default::default() };
+        assert_eq!(ok.check(), Ok(()));
+        assert_eq!(ActuatorCmd { elevator_rad: f64::NAN, ..ok }.check(), Err(Reject::NotFinite("elevator_rad")));
+        assert_eq!(ActuatorCmd { throttle: 1.5, ..ok }.check(), Err(Reject::OutOfRange("throttle")));
+        let m = Measurement { att_ned_from_body_wxyz: [1.0, 0.0, 0.0, 0.0], ..Default::default() };
+        assert_eq!(m.check(), Ok(()));
+        assert_eq!(
+            Measurement { att_ned_from_body_wxyz: [2.0, 0.0, 0.0, 0.0], ..m }.check(),
+            Err(Reject::OutOfRange("att_ned_from_body_wxyz"))
+        );
+        assert_eq!(
+            Measurement { omega_body_rad_s: [0.0, f64::INFINITY, 0.0], ..m }.check(),
+            Err(Reject::NotFinite("omega_body_rad_s"))
+        );
+        let r = Reference { speed_m_s: 60.0, ..Default::default() };
+        assert_eq!(r.check(), Err(Reject::OutOfRange("speed_m_s")));
+    }
+}

@@ -1,0 +1,217 @@
+//! Typed, event-driven ports: publisher + notifier, subscriber + listener.
+
+use std::fmt::Debug;
+use std::time::Duration;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher as IoxPublisher;
+use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
+use iceoryx2::prelude::*;
+
+use crate::msg::{
+    ActuatorCmd, AttitudeSetpoint, Header, Measurement, Reference, Reject, StateEstimate, Tick, Validate,
+};
+use crate::qos;
+use crate::topic::{Topic, check_run_id};
+
+type PubSubFactory<T> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>;
+type EventFactory = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
+
+/// A payload that can travel on the bus.
+pub trait Message: Validate + Copy + Debug + ZeroCopySend + 'static {
+    /// The header, for the port to stamp.
+    fn header_mut(&mut self) -> &mut Header;
+}
+
+macro_rules! message {
+    ($($t:ty),*) => {$(
+        impl Message for $t {
+            fn header_mut(&mut self) -> &mut Header {
+                &mut self.header
+            }
+        }
+    )*};
+}
+message!(Tick, Reference, Measurement, StateEstimate, AttitudeSetpoint, ActuatorCmd);
+
+/// A bus operation that failed: what was attempted, on which topic, and iceoryx2's reason.
+#[derive(Debug, thiserror::Error)]
+#[error("{what} `{topic}`: {reason}")]
+pub struct BusError {
+    /// The operation.
+    pub what: &'static str,
+    /// The service (or node) name.
+    pub topic: String,
+    /// The underlying error.
+    pub reason: String,
+}
+
+fn bus_err(what: &'static str, topic: &str, e: impl Debug) -> BusError {
+    BusError { what, topic: topic.to_owned(), reason: format!("{e:?}") }
+}
+
+/// A process's handle on one stack: an iceoryx2 node and the run id.
+pub struct Node {
+    node: iceoryx2::node::Node<ipc::Service>,
+    run_id: String,
+}
+
+impl Node {
+    /// A node named `name` in stack `run_id`.
+    pub fn new(name: &str, run_id: &str) -> Result<Self, BusError> {
+        check_run_id(run_id).map_err(|reason| BusError { what: "run id", topic: run_id.to_owned(), reason })?;
+        let full = format!("dfuav-{run_id}-{name}");
+        let node_name: NodeName = full.as_str().try_into().map_err(|e| bus_err("node name", &full, e))?;
+        let node = NodeBuilder::new()
+            .name(&node_name)
+            .create::<ipc::Service>()
+            .map_err(|e| bus_err("create node", &full, e))?;
+        Ok(Self { node, run_id: run_id.to_owned() })
+    }
+
+    /// The run id.
+    pub fn run_id(&self) -> &str {
+        &self.run_id
+    }
+
+    fn services<T: Message>(&self, topic: &Topic<T>) -> Result<(PubSubFactory<T>, EventFactory, String), BusError> {
+        let name = topic.service_name(&self.run_id);
+        let service_name: ServiceName = name.as_str().try_into().map_err(|e| bus_err("service name", &name, e))?;
+        let ps = self
+            .node
+            .service_builder(&service_name)
+            .publish_subscribe::<T>()
+            .max_publishers(qos::MAX_PUBLISHERS)
+            .max_subscribers(qos::MAX_SUBSCRIBERS)
+            .max_nodes(qos::MAX_NODES)
+            .history_size(0)
+            .subscriber_max_buffer_size(qos::SUBSCRIBER_BUFFER)
+            .subscriber_max_borrowed_samples(1)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| bus_err("open publish-subscribe service", &name, e))?;
+        let ev = self
+            .node
+            .service_builder(&service_name)
+            .event()
+            .max_notifiers(qos::MAX_EVENT_PORTS)
+            .max_listeners(qos::MAX_EVENT_PORTS)
+            .max_nodes(qos::MAX_NODES)
+            .open_or_create()
+            .map_err(|e| bus_err("open event service", &name, e))?;
+        Ok((ps, ev, name))
+    }
+
+    /// A publisher (with its notifier) on `topic`.
+    pub fn publisher<T: Message>(&self, topic: &Topic<T>) -> Result<Publisher<T>, BusError> {
+        let (ps, ev, name) = self.services(topic)?;
+        let publisher = ps.publisher_builder().create().map_err(|e| bus_err("create publisher", &name, e))?;
+        let notifier = ev.notifier_builder().create().map_err(|e| bus_err("create notifier", &name, e))?;
+        Ok(Publisher { publisher, notifier, ps, seq: 0, name })
+    }
+
+    /// A subscriber (with its listener) on `topic`.
+    pub fn subscriber<T: Message>(&self, topic: &Topic<T>) -> Result<Subscriber<T>, BusError> {
+        let (ps, ev, name) = self.services(topic)?;
+        let subscriber = ps.subscriber_builder().create().map_err(|e| bus_err("create subscriber", &name, e))?;
+        let listener = ev.listener_builder().create().map_err(|e| bus_err("create listener", &name, e))?;
+        Ok(Subscriber { subscriber, listener, last_seq: 0, rejects: Rejects::default(), name })
+    }
+}
+
+/// Sends `T` zero-copy and wakes the listeners.
+pub struct Publisher<T: Message> {
+    publisher: IoxPublisher<ipc::Service, T, ()>,
+    notifier: Notifier<ipc::Service>,
+    ps: PubSubFactory<T>,
+    seq: u64,
+    name: String,
+}
+
+impl<T: Message> Publisher<T> {
+    /// Subscribers connected now (wait for them before the first send: history is 0).
+    pub fn subscribers(&self) -> usize {
+        self.ps.dynamic_config().number_of_subscribers()
+    }
+
+    /// Stamps the sequence number, writes `msg` into a loaned sample, sends it and notifies.
+    /// Returns how many subscribers received it.
+    pub fn send(&mut self, mut msg: T) -> Result<usize, BusError> {
+        self.seq += 1;
+        msg.header_mut().seq = self.seq;
+        let sample = self.publisher.loan_uninit().map_err(|e| bus_err("loan", &self.name, e))?;
+        let delivered = sample.write_payload(msg).send().map_err(|e| bus_err("send", &self.name, e))?;
+        self.notifier.notify().map_err(|e| bus_err("notify", &self.name, e))?;
+        Ok(delivered)
+    }
+}
+
+/// Counts of refused messages, by reason.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Rejects {
+    /// NaN or infinite fields.
+    pub not_finite: u64,
+    /// Out-of-range fields.
+    pub out_of_range: u64,
+    /// Sequence numbers that did not increase.
+    pub sequence: u64,
+    /// Sequence gaps seen (messages lost or overwritten).
+    pub gaps: u64,
+}
+
+/// Receives `T`, validates it and counts what it refuses.
+pub struct Subscriber<T: Message> {
+    subscriber: IoxSubscriber<ipc::Service, T, ()>,
+    listener: Listener<ipc::Service>,
+    last_seq: u64,
+    rejects: Rejects,
+    name: String,
+}
+
+impl<T: Message> Subscriber<T> {
+    /// Refusals so far.
+    pub fn rejects(&self) -> Rejects {
+        self.rejects
+    }
+
+    /// Blocks until a notification arrives or `timeout` passes (no busy-polling).
+    pub fn wait(&self, timeout: Duration) -> Result<(), BusError> {
+        self.listener.timed_wait(|_| {}, timeout).map_err(|e| bus_err("wait", &self.name, e))?;
+        Ok(())
+    }
+
+    /// Drains pending notifications and samples; calls `f` with each valid message, in order.
+    /// Returns the number accepted.
+    pub fn drain(&mut self, mut f: impl FnMut(&T)) -> Result<usize, BusError> {
+        self.listener.try_wait(|_| {}).map_err(|e| bus_err("drain listener", &self.name, e))?;
+        let mut accepted = 0;
+        while let Some(sample) = self.subscriber.receive().map_err(|e| bus_err("receive", &self.name, e))? {
+            let msg: T = *sample;
+            drop(sample); // return the chunk to the publisher at once
+            let seq = msg.header().seq;
+            let verdict =
+                if seq <= self.last_seq { Err(Reject::Sequence { seq, last: self.last_seq }) } else { msg.check() };
+            match verdict {
+                Ok(()) => {
+                    if seq > self.last_seq + 1 {
+                        self.rejects.gaps += seq - self.last_seq - 1;
+                    }
+                    self.last_seq = seq;
+                    accepted += 1;
+                    f(&msg);
+                }
+                Err(Reject::NotFinite(_)) => {
+                    self.rejects.not_finite += 1;
+                    self.last_seq = seq;
+                }
+                Err(Reject::OutOfRange(_)) => {
+                    self.rejects.out_of_range += 1;
+                    self.last_seq = seq;
+                }
+                Err(Reject::Sequence { .. }) => self.rejects.sequence += 1,
+            }
+        }
+        Ok(accepted)
+    }
+}

@@ -1,0 +1,76 @@
+//! Ports over real iceoryx2 shared memory: delivery in order, validation on receive, isolation by
+//! run id. Each test uses its own run id.
+
+use std::time::Duration;
+
+use bus::msg::{ActuatorCmd, Header};
+use bus::port::Node;
+use bus::topic::ACTUATOR_CMD;
+
+fn run_id(tag: &str) -> String {
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().subsec_nanos();
+    format!("test-{tag}-{}-{nanos}", std::process::id())
+}
+
+fn cmd(cycle: u64, throttle: f64) -> ActuatorCmd {
+    ActuatorCmd { header: Header { cycle, ..Default::default() }, throttle, ..Default::default() }
+}
+
+#[test]
+fn messages_arrive_in_order_with_increasing_sequence_numbers() {
+    let id = run_id("order");
+    let a = Node::new("inner", &id).unwrap();
+    let b = Node::new("plant", &id).unwrap();
+    let mut sub = b.subscriber(&ACTUATOR_CMD).unwrap();
+    let mut publ = a.publisher(&ACTUATOR_CMD).unwrap();
+    assert_eq!(publ.subscribers(), 1);
+    let mut got = Vec::new();
+    for k in 0..200u64 {
+        assert_eq!(publ.send(cmd(k, 0.5)).unwrap(), 1);
+        sub.wait(Duration::from_secs(1)).unwrap();
+        sub.drain(|m| got.push((m.header.cycle, m.header.seq))).unwrap();
+    }
+    assert_eq!(got.len(), 200);
+    for (k, (cycle, seq)) in got.iter().enumerate() {
+        assert_eq!((*cycle, *seq), (k as u64, k as u64 + 1));
+    }
+    assert_eq!(sub.rejects(), Default::default());
+}
+
+#[test]
+fn nan_and_out_of_range_payloads_are_rejected_and_counted() {
+    let id = run_id("reject");
+    let n = Node::new("both", &id).unwrap();
+    let mut sub = n.subscriber(&ACTUATOR_CMD).unwrap();
+    let mut publ = n.publisher(&ACTUATOR_CMD).unwrap();
+    let mut accepted = Vec::new();
+    for m in [cmd(0, 0.5), cmd(1, f64::NAN), cmd(2, 1.7), cmd(3, 0.6)] {
+        publ.send(m).unwrap();
+        sub.drain(|m| accepted.push(m.header.cycle)).unwrap();
+    }
+    assert_eq!(accepted, vec![0, 3]);
+    let r = sub.rejects();
+    assert_eq!((r.not_finite, r.out_of_range, r.gaps), (1, 1, 0));
+}
+
+#[test]
+fn two_stacks_with_different_run_ids_do_not_see_each_other() {
+    let (id1, id2) = (run_id("iso1"), run_id("iso2"));
+    let n1 = Node::new("a", &id1).unwrap();
+    let n2 = Node::new("a", &id2).unwrap();
+    let mut sub1 = n1.subscriber(&ACTUATOR_CMD).unwrap();
+    let mut sub2 = n2.subscriber(&ACTUATOR_CMD).unwrap();
+    let mut pub1 = n1.publisher(&ACTUATOR_CMD).unwrap();
+    assert_eq!(pub1.send(cmd(7, 0.4)).unwrap(), 1);
+    let mut seen1 = 0;
+    let mut seen2 = 0;
+    sub1.drain(|_| seen1 += 1).unwrap();
+    sub2.drain(|_| seen2 += 1).unwrap();
+    assert_eq!((seen1, seen2), (1, 0));
+}
+
+#[test]
+fn a_bad_run_id_is_refused_by_name() {
+    let e = Node::new("x", "a/b").err().expect("refused").to_string();
+    assert!(e.contains("a/b") && e.contains("A-Za-z0-9"), "{e}");
+}
