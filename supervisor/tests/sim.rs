@@ -90,6 +90,19 @@ fn the_autonomous_mission_takes_off_reaches_the_landing_site_and_touches_down() 
 }
 
 #[test]
+fn in_still_air_the_autonomous_mission_lands_upright_on_its_site_with_both_laws() {
+    for c in [ControllerKind::Mpc, ControllerKind::Lqti] {
+        for seed in [1, 2] {
+            let r = run(&cfg(Scenario::Autonomous, c, Disturbance::None, seed)).unwrap();
+            let last = r.rows.last().unwrap();
+            let site = nalgebra::Vector3::new(0.0, -50.0, 0.0);
+            assert!((last.pos_ned_m - site).norm() < 0.1, "{c:?} seed {seed} ends at {:?}", last.pos_ned_m);
+            assert!(!last.armed, "{c:?} seed {seed} did not disarm");
+        }
+    }
+}
+
+#[test]
 fn the_vehicle_never_goes_through_the_ground() {
     // Whatever happens at touchdown, the contacts hold the CG above the ground plane.
     for seed in [2, 4] {
