@@ -156,6 +156,46 @@ pub struct ActuatorCmd {
 }
 const _: () = assert!(core::mem::size_of::<ActuatorCmd>() == 80);
 
+/// Health and cost of one process's last cycle (every process → supervisor).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("dfuav.Status.v1")]
+#[repr(C)]
+pub struct Status {
+    /// Common header (`source` names the process).
+    pub header: Header,
+    /// 0 starting, 1 running, 2 running its fallback law, 3 stopping.
+    pub state: u32,
+    /// Solver status of the last solve (0 solved, 1 almost solved, 2 failed; 0 without a solver).
+    pub solver_status: u32,
+    /// [ns] compute time of the stage's step.
+    pub compute_ns: u64,
+    /// Interior-point iterations of the last solve.
+    pub solver_iterations: u64,
+    /// Messages this process rejected so far (all reasons).
+    pub rejects: u64,
+}
+const _: () = assert!(core::mem::size_of::<Status>() == 80);
+
+/// A fault the supervisor injects (supervisor → one process).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("dfuav.Fault.v1")]
+#[repr(C)]
+pub struct Fault {
+    /// Common header.
+    pub header: Header,
+    /// 0 clear, 1 transport delay, 2 compute stall, 3 drop messages, 4 corrupt payloads, 5 model mismatch.
+    pub kind: u32,
+    /// The process it targets ([`Source`] as u32).
+    pub target: u32,
+    /// [µs] delay or stall duration (kinds 1, 2).
+    pub duration_us: u64,
+    /// Messages affected (kinds 3, 4).
+    pub count: u64,
+    /// Kind-specific value (kind 5: relative parameter error).
+    pub value: f64,
+}
+const _: () = assert!(core::mem::size_of::<Fault>() == 80);
+
 /// Why a received message was refused.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum Reject {
@@ -278,6 +318,37 @@ impl Validate for ActuatorCmd {
         within("aileron_rad", self.aileron_rad, -lim, lim)?;
         within("elevator_rad", self.elevator_rad, -lim, lim)?;
         within("rudder_rad", self.rudder_rad, -lim, lim)
+    }
+}
+
+impl Validate for Status {
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn check(&self) -> Result<(), Reject> {
+        if self.state > 3 {
+            return Err(Reject::OutOfRange("state"));
+        }
+        if self.solver_status > 2 {
+            return Err(Reject::OutOfRange("solver_status"));
+        }
+        Ok(())
+    }
+}
+
+impl Validate for Fault {
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn check(&self) -> Result<(), Reject> {
+        finite("value", &[self.value])?;
+        if self.kind > 5 {
+            return Err(Reject::OutOfRange("kind"));
+        }
+        if !(1..=5).contains(&self.target) {
+            return Err(Reject::OutOfRange("target"));
+        }
+        Ok(())
     }
 }
 

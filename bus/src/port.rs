@@ -10,7 +10,7 @@ use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
 use iceoryx2::prelude::*;
 
 use crate::msg::{
-    ActuatorCmd, AttitudeSetpoint, Header, Measurement, Reference, Reject, StateEstimate, Tick, Validate,
+    ActuatorCmd, AttitudeSetpoint, Fault, Header, Measurement, Reference, Reject, StateEstimate, Status, Tick, Validate,
 };
 use crate::qos;
 use crate::topic::{Topic, check_run_id};
@@ -33,7 +33,7 @@ macro_rules! message {
         }
     )*};
 }
-message!(Tick, Reference, Measurement, StateEstimate, AttitudeSetpoint, ActuatorCmd);
+message!(Tick, Reference, Measurement, StateEstimate, AttitudeSetpoint, ActuatorCmd, Status, Fault);
 
 /// A bus operation that failed: what was attempted, on which topic, and iceoryx2's reason.
 #[derive(Debug, thiserror::Error)]

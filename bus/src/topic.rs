@@ -2,7 +2,9 @@
 
 use std::marker::PhantomData;
 
-use crate::msg::{ActuatorCmd, AttitudeSetpoint, LAYOUT_VERSION, Measurement, Reference, StateEstimate, Tick};
+use crate::msg::{
+    ActuatorCmd, AttitudeSetpoint, Fault, LAYOUT_VERSION, Measurement, Reference, StateEstimate, Status, Tick,
+};
 
 /// A topic carrying messages of type `T`.
 #[derive(Debug)]
@@ -37,9 +39,22 @@ pub const ATTITUDE_SETPOINT: Topic<AttitudeSetpoint> = Topic::new("attitude_setp
 /// Actuator command (mpc-inner → plant).
 pub const ACTUATOR_CMD: Topic<ActuatorCmd> = Topic::new("actuator_cmd");
 
+/// Health and cost of every process (all → supervisor).
+pub const STATUS: Topic<Status> = Topic::new("status");
+/// Injected faults (supervisor → a process).
+pub const FAULT: Topic<Fault> = Topic::new("fault");
+
 /// Every topic name, for listing and validation of user input.
-pub const ALL: [&str; 6] =
-    [TICK.name, REFERENCE.name, MEASUREMENT.name, STATE_ESTIMATE.name, ATTITUDE_SETPOINT.name, ACTUATOR_CMD.name];
+pub const ALL: [&str; 8] = [
+    TICK.name,
+    REFERENCE.name,
+    MEASUREMENT.name,
+    STATE_ESTIMATE.name,
+    ATTITUDE_SETPOINT.name,
+    ACTUATOR_CMD.name,
+    STATUS.name,
+    FAULT.name,
+];
 
 /// Checks a user-given topic name, naming the valid ones.
 pub fn check_name(name: &str) -> Result<&'static str, String> {
