@@ -25,3 +25,9 @@ pub mod qos {
     /// Nodes that may open one service.
     pub const MAX_NODES: usize = 12;
 }
+
+/// Sets iceoryx2's log level from `IOX2_LOG_LEVEL`, or to errors only: its default warns on every
+/// start when no iceoryx2 config file exists, which is our normal case.
+pub fn init_logging() {
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
+}

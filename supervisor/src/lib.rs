@@ -4,6 +4,7 @@
 pub mod cascade;
 pub mod compare;
 pub mod figures;
+pub mod inspect;
 pub mod models;
 pub mod schedule;
 pub mod sim;

@@ -79,6 +79,33 @@ enum Command {
         #[arg(long, default_value_t = 2)]
         jobs: usize,
     },
+    /// List the topics of the stacks running on this machine.
+    Topics,
+    /// Print decoded messages of a topic of a running stack.
+    Echo {
+        /// Topic: tick, reference, measurement, state_estimate, attitude_setpoint, actuator_cmd, status, fault.
+        topic: String,
+        /// Stack to inspect [default: the only one running].
+        #[arg(long)]
+        run_id: Option<String>,
+        /// Stop after this many messages.
+        #[arg(long)]
+        count: Option<u64>,
+        /// Stop after this many seconds.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+    },
+    /// Measure the message rate of a topic of a running stack.
+    Hz {
+        /// Topic name (as for echo).
+        topic: String,
+        /// Stack to inspect [default: the only one running].
+        #[arg(long)]
+        run_id: Option<String>,
+        /// Measurement window [s].
+        #[arg(long, default_value_t = 2.0)]
+        seconds: f64,
+    },
     /// Level-flight trims from hover to cruise, continued in the duct angle of attack.
     Trims {
         /// Angle-of-attack step [deg].
@@ -103,6 +130,11 @@ fn parse_scenario(s: &str) -> Result<Scenario, String> {
 
 fn parse_controller(s: &str) -> Result<ControllerKind, String> {
     s.parse()
+}
+
+fn seconds_arg(s: f64) -> Result<std::time::Duration> {
+    anyhow::ensure!(s > 0.0 && s <= 3600.0, "--seconds = {s} is invalid: must be in (0, 3600]");
+    Ok(std::time::Duration::from_secs_f64(s))
 }
 
 fn vehicle(path: &Option<PathBuf>) -> Result<Vehicle> {
@@ -171,6 +203,20 @@ fn run(cli: Cli) -> Result<()> {
             println!("{md}");
             println!("{} runs in {:.1} s; tables in {}", cells.len(), started.elapsed().as_secs_f64(), out.display());
         }
+        Command::Topics => print!("{}", supervisor::inspect::topics()?),
+        Command::Echo { topic, run_id, count, seconds } => {
+            let window = seconds_arg(seconds)?;
+            bus::topic::check_name(&topic).map_err(anyhow::Error::msg)?;
+            let id = supervisor::inspect::resolve_run_id(run_id)?;
+            let n = supervisor::inspect::echo(&topic, &id, window, count)?;
+            eprintln!("{n} messages");
+        }
+        Command::Hz { topic, run_id, seconds } => {
+            let window = seconds_arg(seconds)?;
+            bus::topic::check_name(&topic).map_err(anyhow::Error::msg)?;
+            let id = supervisor::inspect::resolve_run_id(run_id)?;
+            print!("{}", supervisor::inspect::hz(&topic, &id, window)?);
+        }
         Command::Trims { step_deg, format, vehicle: path } => {
             let v = vehicle(&path)?;
             print!("{}", models::trims(&v, step_deg, format)?);
@@ -188,6 +234,7 @@ fn run(cli: Cli) -> Result<()> {
 struct FlightFailed;
 
 fn main() -> ExitCode {
+    bus::init_logging();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
