@@ -121,16 +121,15 @@ impl Cascade {
         v: &Vehicle,
         trim: &Trim,
         cfg: &CascadeConfig,
-        settings: &MpcSettings,
         what: &str,
     ) -> Result<Self, CascadeError> {
+        let settings = &cfg.solver;
         let ratio = cfg.outer.ts_s / cfg.inner.ts_s;
         if !(ratio >= 1.0 && (ratio - ratio.round()).abs() < 1e-9) {
             return Err(CascadeError::Rates { outer_s: cfg.outer.ts_s, inner_s: cfg.inner.ts_s });
         }
         let models = LoopModels::new(v, &linearise(v, trim), cfg.inner.ts_s, cfg.outer.ts_s);
         let e = &models.estimator;
-        let fixed = |m: &nalgebra::DMatrix<f64>| m.iter().copied().collect::<Vec<f64>>();
         Ok(Self {
             trim: *trim,
             estimator: Estimator::new(v, &models, &cfg.estimator, what)?,
@@ -144,10 +143,10 @@ impl Cascade {
             known_seq: Vec::with_capacity(cfg.outer.horizon + 1),
             outer_ts_s: cfg.outer.ts_s,
             in_flight: DelayLine::new(cfg.input_delay_cycles, SVector::zeros()),
-            model_a: SMatrix::from_column_slice(&fixed(&e.A)),
-            model_b: SMatrix::from_column_slice(&fixed(&e.B)),
-            model_bd: SMatrix::from_column_slice(&fixed(&e.Bd)),
-            model_bk: SMatrix::from_column_slice(&fixed(&e.Bk)),
+            model_a: SMatrix::from_column_slice(e.A.as_slice()),
+            model_b: SMatrix::from_column_slice(e.B.as_slice()),
+            model_bd: SMatrix::from_column_slice(e.Bd.as_slice()),
+            model_bk: SMatrix::from_column_slice(e.Bk.as_slice()),
         })
     }
 
@@ -290,7 +289,7 @@ mod tests {
     fn hover_hold(kind: ControllerKind, cfg: PlantConfig, cycles: usize) -> Hold {
         let v = Vehicle::nominal();
         let trim = trim_mode(&v, FlightMode::Hover).unwrap();
-        let mut c = Cascade::new(kind, &v, &trim, &CascadeConfig::default(), &MpcSettings::default(), "hover").unwrap();
+        let mut c = Cascade::new(kind, &v, &trim, &CascadeConfig::default(), "hover").unwrap();
         let mut s0 = trim.state;
         s0.pos_ned_m = Vector3::new(0.0, 0.0, -40.0);
         let mut p = Plant::new(&cfg, s0, trim.inputs).unwrap();
@@ -318,8 +317,7 @@ mod tests {
             let trim = trim_mode(&v, mode).unwrap();
             for kind in [ControllerKind::Mpc, ControllerKind::Lqti] {
                 // Cascade::new refuses a mode whose augmented model fails the rank test.
-                let c = Cascade::new(kind, &v, &trim, &CascadeConfig::default(), &MpcSettings::default(), mode.name())
-                    .unwrap();
+                let c = Cascade::new(kind, &v, &trim, &CascadeConfig::default(), mode.name()).unwrap();
                 let rho_e = c.estimator_spectral_radius();
                 let rho_o = c.outer().tracker().closed_loop_spectral_radius;
                 let rho_i = c.inner().tracker().closed_loop_spectral_radius;

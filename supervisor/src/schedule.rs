@@ -3,7 +3,6 @@
 //! speed; the linear models switched at the nearest point with bumpless transfer (estimate, d̂,
 //! commands in flight and previous commands carried over).
 
-use control::mpc::MpcSettings;
 use control::tracker::{ControllerKind, TrackerError};
 use dfuav::Vehicle;
 use dfuav::loops::Reference;
@@ -50,11 +49,10 @@ impl ScheduledCascade {
         v: &Vehicle,
         mode: FlightMode,
         cfg: &CascadeConfig,
-        settings: &MpcSettings,
     ) -> Result<Self, ScheduleError> {
         let build = |t: &Trim| {
             let what = format!("{} m/s operating point", t.speed_m_s);
-            Cascade::new(kind, v, t, cfg, settings, &what)
+            Cascade::new(kind, v, t, cfg, &what)
                 .map_err(|source| ScheduleError::Cascade { speed_m_s: t.speed_m_s, source })
         };
         if mode == FlightMode::Cruise {

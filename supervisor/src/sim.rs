@@ -221,7 +221,7 @@ pub fn run(cfg: &SimConfig) -> Result<SimResult> {
     let mut tuning = cfg.cascade.clone();
     tuning.input_delay_cycles = if cfg.delay_compensation { pcfg.input_delay_cycles } else { 0 };
     let op_mode = if mode == FlightMode::Cruise { FlightMode::Cruise } else { FlightMode::Hover };
-    let mut cascade = ScheduledCascade::new(cfg.controller, &v, op_mode, &tuning, &tuning.solver)
+    let mut cascade = ScheduledCascade::new(cfg.controller, &v, op_mode, &tuning)
         .with_context(|| format!("designing the controllers of the {} scenario", cfg.scenario.name()))?;
     let speed = trim_mode(&v, FlightMode::Cruise).context("trimming the cruise mode")?.speed_m_s;
     let r0 = cfg.scenario.reference(0.0, speed);
