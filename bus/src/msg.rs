@@ -2,10 +2,15 @@
 //! [`Header`] first, an explicit versioned iceoryx2 type name, and a compile-time layout assert.
 //! Receivers check them with [`Validate`] before use.
 
+use dfuav::{Inputs, State};
 use iceoryx2::prelude::*;
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 /// Layout version of every message; part of every topic name and type name.
-pub const LAYOUT_VERSION: u32 = 1;
+pub const LAYOUT_VERSION: u32 = 2;
+
+/// Preview points a [`Reference`] carries (the position loop's horizon must not exceed it).
+pub const MAX_PREVIEW: usize = 32;
 
 /// First field of every message.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
@@ -27,6 +32,27 @@ pub struct Header {
     pub flags: u32,
 }
 const _: () = assert!(core::mem::size_of::<Header>() == 48 && core::mem::align_of::<Header>() == 8);
+
+impl Header {
+    /// The header of a message computed from one with header `self`: same cycle, simulated time and
+    /// origin, published by `source` (sequence and publish time are stamped by the publisher).
+    pub fn answer(&self, source: Source) -> Header {
+        Header {
+            cycle: self.cycle,
+            seq: 0,
+            sim_time_ns: self.sim_time_ns,
+            origin_ns: self.origin_ns,
+            publish_ns: 0,
+            source: source as u32,
+            flags: self.flags & flags::DISARMED,
+        }
+    }
+
+    /// True when the vehicle is disarmed.
+    pub fn disarmed(&self) -> bool {
+        self.flags & flags::DISARMED != 0
+    }
+}
 
 /// Header flag bits.
 pub mod flags {
@@ -56,7 +82,7 @@ pub enum Source {
 
 /// Scheduling tick (supervisor → all).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Tick.v1")]
+#[type_name("dfuav.Tick.v2")]
 #[repr(C)]
 pub struct Tick {
     /// Common header.
@@ -68,17 +94,10 @@ pub struct Tick {
 }
 const _: () = assert!(core::mem::size_of::<Tick>() == 56);
 
-/// The reference of a cycle (supervisor → estimator, mpc-outer, mpc-inner).
+/// One previewed reference point (no header: part of [`Reference`]).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Reference.v1")]
 #[repr(C)]
-pub struct Reference {
-    /// Common header.
-    pub header: Header,
-    /// Flight-mode label: 0 hover, 1 transition, 2 cruise.
-    pub flight_mode: u32,
-    /// Explicit padding (0).
-    pub _pad: u32,
+pub struct PreviewPoint {
     /// [m] [NED] reference position.
     pub pos_ned_m: [f64; 3],
     /// [m/s] [NED] reference velocity.
@@ -88,11 +107,30 @@ pub struct Reference {
     /// [m/s] [0, 50] scheduling speed (the trim's level-flight speed).
     pub speed_m_s: f64,
 }
-const _: () = assert!(core::mem::size_of::<Reference>() == 120);
+const _: () = assert!(core::mem::size_of::<PreviewPoint>() == 64);
+
+/// The reference of a cycle (supervisor → estimator, mpc-outer, mpc-inner). The header's
+/// [`flags::DISARMED`] tells the controllers the vehicle has landed (idle actuators, no steps).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("dfuav.Reference.v2")]
+#[repr(C)]
+pub struct Reference {
+    /// Common header.
+    pub header: Header,
+    /// Flight-mode label: 0 hover, 1 transition, 2 cruise.
+    pub flight_mode: u32,
+    /// Valid entries of `preview` (≤ [`MAX_PREVIEW`]).
+    pub preview_len: u32,
+    /// The reference now.
+    pub now: PreviewPoint,
+    /// `preview[j]` is the reference at t + j · (position-loop period); j = 0 is now.
+    pub preview: [PreviewPoint; MAX_PREVIEW],
+}
+const _: () = assert!(core::mem::size_of::<Reference>() == 56 + 64 * (1 + MAX_PREVIEW));
 
 /// Sensor data (plant → estimator, supervisor).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Measurement.v1")]
+#[type_name("dfuav.Measurement.v2")]
 #[repr(C)]
 pub struct Measurement {
     /// Common header.
@@ -108,9 +146,28 @@ pub struct Measurement {
 }
 const _: () = assert!(core::mem::size_of::<Measurement>() == 152);
 
+/// The true state after the plant's step of a cycle (plant → supervisor; a simulator's ground
+/// truth, for the flight log and the metrics; no controller reads it).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("dfuav.GroundTruth.v2")]
+#[repr(C)]
+pub struct GroundTruth {
+    /// Common header.
+    pub header: Header,
+    /// [m] [NED] position.
+    pub pos_ned_m: [f64; 3],
+    /// [m/s] [body] velocity.
+    pub vel_body_m_s: [f64; 3],
+    /// [-] unit quaternion body → NED (w, x, y, z).
+    pub att_ned_from_body_wxyz: [f64; 4],
+    /// [rad/s] [body] rates.
+    pub omega_body_rad_s: [f64; 3],
+}
+const _: () = assert!(core::mem::size_of::<GroundTruth>() == 152);
+
 /// The estimate (estimator → mpc-outer, mpc-inner).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.StateEstimate.v1")]
+#[type_name("dfuav.StateEstimate.v2")]
 #[repr(C)]
 pub struct StateEstimate {
     /// Common header.
@@ -126,7 +183,7 @@ const _: () = assert!(core::mem::size_of::<StateEstimate>() == 200);
 
 /// What the position loop asks of the attitude loop (mpc-outer → mpc-inner).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.AttitudeSetpoint.v1")]
+#[type_name("dfuav.AttitudeSetpoint.v2")]
 #[repr(C)]
 pub struct AttitudeSetpoint {
     /// Common header.
@@ -135,12 +192,14 @@ pub struct AttitudeSetpoint {
     pub throttle_dev: f64,
     /// [rad] [±π/2] attitude error command about the trim attitude.
     pub att_err_cmd_rad: [f64; 3],
+    /// [-] [0, 1] the throttle floor the loop enforced at its last solve (it follows the trim).
+    pub throttle_floor: f64,
 }
-const _: () = assert!(core::mem::size_of::<AttitudeSetpoint>() == 80);
+const _: () = assert!(core::mem::size_of::<AttitudeSetpoint>() == 88);
 
 /// Actuator command (mpc-inner → plant).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.ActuatorCmd.v1")]
+#[type_name("dfuav.ActuatorCmd.v2")]
 #[repr(C)]
 pub struct ActuatorCmd {
     /// Common header.
@@ -153,12 +212,18 @@ pub struct ActuatorCmd {
     pub elevator_rad: f64,
     /// [rad] [body] [-0.785, 0.785] rudder vanes.
     pub rudder_rad: f64,
+    /// [-, rad] the same command as a deviation from the operating point's trim (δ_t, δ_a, δ_e, δ_r):
+    /// what the estimator's model was given.
+    pub dev: [f64; 4],
+    /// [rad] [±π/2] the attitude loop's steady-state vane target about the trim (the position loop's
+    /// coupling term).
+    pub vanes_target_dev_rad: [f64; 3],
 }
-const _: () = assert!(core::mem::size_of::<ActuatorCmd>() == 80);
+const _: () = assert!(core::mem::size_of::<ActuatorCmd>() == 136);
 
 /// Health and cost of one process's last cycle (every process → supervisor).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Status.v1")]
+#[type_name("dfuav.Status.v2")]
 #[repr(C)]
 pub struct Status {
     /// Common header (`source` names the process).
@@ -167,18 +232,24 @@ pub struct Status {
     pub state: u32,
     /// Solver status of the last solve (0 solved, 1 almost solved, 2 failed; 0 without a solver).
     pub solver_status: u32,
-    /// [ns] compute time of the stage's step.
+    /// Where the stage's move came from: 0 the QP (or the law), 1 the shifted plan, 2 the LQR.
+    pub plan_source: u32,
+    /// 1 when the stage solved this cycle (the position loop solves every M-th cycle).
+    pub solved: u32,
+    /// [ns] compute time of the stage's solve (0 when it did not solve).
     pub compute_ns: u64,
     /// Interior-point iterations of the last solve.
     pub solver_iterations: u64,
+    /// QP solves that failed so far (a fallback was used).
+    pub solver_failures: u64,
     /// Messages this process rejected so far (all reasons).
     pub rejects: u64,
 }
-const _: () = assert!(core::mem::size_of::<Status>() == 80);
+const _: () = assert!(core::mem::size_of::<Status>() == 96);
 
 /// A fault the supervisor injects (supervisor → one process).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Fault.v1")]
+#[type_name("dfuav.Fault.v2")]
 #[repr(C)]
 pub struct Fault {
     /// Common header.
@@ -195,6 +266,101 @@ pub struct Fault {
     pub value: f64,
 }
 const _: () = assert!(core::mem::size_of::<Fault>() == 80);
+
+/// [ns] `CLOCK_MONOTONIC` now: the one clock of every timestamp, comparable across processes.
+pub fn monotonic_ns() -> u64 {
+    let t = nix::time::clock_gettime(nix::time::ClockId::CLOCK_MONOTONIC).expect("CLOCK_MONOTONIC is always readable");
+    t.tv_sec() as u64 * 1_000_000_000 + t.tv_nsec() as u64
+}
+
+fn quat_wxyz(q: &UnitQuaternion<f64>) -> [f64; 4] {
+    [q.w, q.i, q.j, q.k]
+}
+
+fn quat_of(wxyz: &[f64; 4]) -> UnitQuaternion<f64> {
+    // Exact: the quaternion was unit when it was written.
+    UnitQuaternion::new_unchecked(Quaternion::new(wxyz[0], wxyz[1], wxyz[2], wxyz[3]))
+}
+
+impl Measurement {
+    /// The message of a model measurement (the header is left to the caller).
+    pub fn from_state(s: &State) -> Self {
+        Self {
+            header: Header::default(),
+            pos_ned_m: s.pos_ned_m.into(),
+            vel_body_m_s: s.vel_body_m_s.into(),
+            att_ned_from_body_wxyz: quat_wxyz(&s.att_ned_from_body),
+            omega_body_rad_s: s.omega_body_rad_s.into(),
+        }
+    }
+    /// The measured state, bit for bit what was written.
+    pub fn state(&self) -> State {
+        State {
+            pos_ned_m: Vector3::from(self.pos_ned_m),
+            vel_body_m_s: Vector3::from(self.vel_body_m_s),
+            att_ned_from_body: quat_of(&self.att_ned_from_body_wxyz),
+            omega_body_rad_s: Vector3::from(self.omega_body_rad_s),
+        }
+    }
+}
+
+impl GroundTruth {
+    /// The message of a true state (the header is left to the caller).
+    pub fn from_state(s: &State) -> Self {
+        let m = Measurement::from_state(s);
+        Self {
+            header: m.header,
+            pos_ned_m: m.pos_ned_m,
+            vel_body_m_s: m.vel_body_m_s,
+            att_ned_from_body_wxyz: m.att_ned_from_body_wxyz,
+            omega_body_rad_s: m.omega_body_rad_s,
+        }
+    }
+    /// The true state, bit for bit what was written.
+    pub fn state(&self) -> State {
+        Measurement {
+            header: self.header,
+            pos_ned_m: self.pos_ned_m,
+            vel_body_m_s: self.vel_body_m_s,
+            att_ned_from_body_wxyz: self.att_ned_from_body_wxyz,
+            omega_body_rad_s: self.omega_body_rad_s,
+        }
+        .state()
+    }
+}
+
+impl PreviewPoint {
+    /// The point of a model reference.
+    pub fn from_reference(r: &dfuav::loops::Reference) -> Self {
+        Self {
+            pos_ned_m: r.pos_ned_m.into(),
+            vel_ned_m_s: r.vel_ned_m_s.into(),
+            heading_rad: r.heading_rad,
+            speed_m_s: r.speed_m_s,
+        }
+    }
+    /// The model reference, bit for bit what was written.
+    pub fn reference(&self) -> dfuav::loops::Reference {
+        dfuav::loops::Reference {
+            pos_ned_m: Vector3::from(self.pos_ned_m),
+            vel_ned_m_s: Vector3::from(self.vel_ned_m_s),
+            heading_rad: self.heading_rad,
+            speed_m_s: self.speed_m_s,
+        }
+    }
+}
+
+impl ActuatorCmd {
+    /// The absolute command.
+    pub fn inputs(&self) -> Inputs {
+        Inputs {
+            throttle: self.throttle,
+            aileron_rad: self.aileron_rad,
+            elevator_rad: self.elevator_rad,
+            rudder_rad: self.rudder_rad,
+        }
+    }
+}
 
 /// Why a received message was refused.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
@@ -246,22 +412,38 @@ impl Validate for Tick {
     }
 }
 
+fn check_point(p: &PreviewPoint) -> Result<(), Reject> {
+    finite("pos_ned_m", &p.pos_ned_m)?;
+    finite("vel_ned_m_s", &p.vel_ned_m_s)?;
+    finite("heading_rad", &[p.heading_rad])?;
+    finite("speed_m_s", &[p.speed_m_s])?;
+    within("heading_rad", p.heading_rad, -std::f64::consts::PI, std::f64::consts::PI)?;
+    within("speed_m_s", p.speed_m_s, 0.0, 50.0)
+}
+
 impl Validate for Reference {
     fn header(&self) -> &Header {
         &self.header
     }
     fn check(&self) -> Result<(), Reject> {
-        finite("pos_ned_m", &self.pos_ned_m)?;
-        finite("vel_ned_m_s", &self.vel_ned_m_s)?;
-        finite("heading_rad", &[self.heading_rad])?;
-        finite("speed_m_s", &[self.speed_m_s])?;
-        within("heading_rad", self.heading_rad, -std::f64::consts::PI, std::f64::consts::PI)?;
-        within("speed_m_s", self.speed_m_s, 0.0, 50.0)?;
         if self.flight_mode > 2 {
             return Err(Reject::OutOfRange("flight_mode"));
         }
-        Ok(())
+        if self.preview_len as usize > MAX_PREVIEW {
+            return Err(Reject::OutOfRange("preview_len"));
+        }
+        check_point(&self.now)?;
+        self.preview[..self.preview_len as usize].iter().try_for_each(check_point)
     }
+}
+
+fn check_state(pos: &[f64; 3], vel: &[f64; 3], att: &[f64; 4], omega: &[f64; 3]) -> Result<(), Reject> {
+    finite("pos_ned_m", pos)?;
+    finite("vel_body_m_s", vel)?;
+    finite("att_ned_from_body_wxyz", att)?;
+    finite("omega_body_rad_s", omega)?;
+    let norm: f64 = att.iter().map(|q| q * q).sum::<f64>().sqrt();
+    within("att_ned_from_body_wxyz", norm, 0.99, 1.01)
 }
 
 impl Validate for Measurement {
@@ -269,12 +451,16 @@ impl Validate for Measurement {
         &self.header
     }
     fn check(&self) -> Result<(), Reject> {
-        finite("pos_ned_m", &self.pos_ned_m)?;
-        finite("vel_body_m_s", &self.vel_body_m_s)?;
-        finite("att_ned_from_body_wxyz", &self.att_ned_from_body_wxyz)?;
-        finite("omega_body_rad_s", &self.omega_body_rad_s)?;
-        let norm: f64 = self.att_ned_from_body_wxyz.iter().map(|q| q * q).sum::<f64>().sqrt();
-        within("att_ned_from_body_wxyz", norm, 0.99, 1.01)
+        check_state(&self.pos_ned_m, &self.vel_body_m_s, &self.att_ned_from_body_wxyz, &self.omega_body_rad_s)
+    }
+}
+
+impl Validate for GroundTruth {
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn check(&self) -> Result<(), Reject> {
+        check_state(&self.pos_ned_m, &self.vel_body_m_s, &self.att_ned_from_body_wxyz, &self.omega_body_rad_s)
     }
 }
 
@@ -296,7 +482,9 @@ impl Validate for AttitudeSetpoint {
     fn check(&self) -> Result<(), Reject> {
         finite("throttle_dev", &[self.throttle_dev])?;
         finite("att_err_cmd_rad", &self.att_err_cmd_rad)?;
+        finite("throttle_floor", &[self.throttle_floor])?;
         within("throttle_dev", self.throttle_dev, -1.0, 1.0)?;
+        within("throttle_floor", self.throttle_floor, 0.0, 1.0)?;
         for v in self.att_err_cmd_rad {
             within("att_err_cmd_rad", v, -std::f64::consts::FRAC_PI_2, std::f64::consts::FRAC_PI_2)?;
         }
@@ -313,7 +501,12 @@ impl Validate for ActuatorCmd {
         finite("aileron_rad", &[self.aileron_rad])?;
         finite("elevator_rad", &[self.elevator_rad])?;
         finite("rudder_rad", &[self.rudder_rad])?;
+        finite("dev", &self.dev)?;
+        finite("vanes_target_dev_rad", &self.vanes_target_dev_rad)?;
         within("throttle", self.throttle, 0.0, 1.0)?;
+        for v in self.vanes_target_dev_rad {
+            within("vanes_target_dev_rad", v, -std::f64::consts::FRAC_PI_2, std::f64::consts::FRAC_PI_2)?;
+        }
         let lim = std::f64::consts::FRAC_PI_4;
         within("aileron_rad", self.aileron_rad, -lim, lim)?;
         within("elevator_rad", self.elevator_rad, -lim, lim)?;
@@ -331,6 +524,12 @@ impl Validate for Status {
         }
         if self.solver_status > 2 {
             return Err(Reject::OutOfRange("solver_status"));
+        }
+        if self.plan_source > 2 {
+            return Err(Reject::OutOfRange("plan_source"));
+        }
+        if self.solved > 1 {
+            return Err(Reject::OutOfRange("solved"));
         }
         Ok(())
     }
@@ -372,7 +571,14 @@ mod tests {
             Measurement { omega_body_rad_s: [0.0, f64::INFINITY, 0.0], ..m }.check(),
             Err(Reject::NotFinite("omega_body_rad_s"))
         );
-        let r = Reference { speed_m_s: 60.0, ..Default::default() };
+        let mut r = Reference::default();
+        assert_eq!(r.check(), Ok(()));
+        r.preview_len = 2;
+        r.preview[1].speed_m_s = 60.0;
         assert_eq!(r.check(), Err(Reject::OutOfRange("speed_m_s")));
+        r.preview_len = 1;
+        assert_eq!(r.check(), Ok(()), "entries past preview_len are not read");
+        r.preview_len = 33;
+        assert_eq!(r.check(), Err(Reject::OutOfRange("preview_len")));
     }
 }

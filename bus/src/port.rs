@@ -10,7 +10,8 @@ use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
 use iceoryx2::prelude::*;
 
 use crate::msg::{
-    ActuatorCmd, AttitudeSetpoint, Fault, Header, Measurement, Reference, Reject, StateEstimate, Status, Tick, Validate,
+    ActuatorCmd, AttitudeSetpoint, Fault, GroundTruth, Header, Measurement, Reference, Reject, StateEstimate, Status,
+    Tick, Validate,
 };
 use crate::qos;
 use crate::topic::{Topic, check_run_id};
@@ -33,7 +34,7 @@ macro_rules! message {
         }
     )*};
 }
-message!(Tick, Reference, Measurement, StateEstimate, AttitudeSetpoint, ActuatorCmd, Status, Fault);
+message!(Tick, Reference, Measurement, GroundTruth, StateEstimate, AttitudeSetpoint, ActuatorCmd, Status, Fault);
 
 /// A bus operation that failed: what was attempted, on which topic, and iceoryx2's reason.
 #[derive(Debug, thiserror::Error)]
@@ -135,11 +136,12 @@ impl<T: Message> Publisher<T> {
         self.ps.dynamic_config().number_of_subscribers()
     }
 
-    /// Stamps the sequence number, writes `msg` into a loaned sample, sends it and notifies.
+    /// Stamps the sequence number and the publish time, writes `msg` into a loaned sample, sends it and notifies.
     /// Returns how many subscribers received it.
     pub fn send(&mut self, mut msg: T) -> Result<usize, BusError> {
         self.seq += 1;
         msg.header_mut().seq = self.seq;
+        msg.header_mut().publish_ns = crate::msg::monotonic_ns();
         let sample = self.publisher.loan_uninit().map_err(|e| bus_err("loan", &self.name, e))?;
         let delivered = sample.write_payload(msg).send().map_err(|e| bus_err("send", &self.name, e))?;
         self.notifier.notify().map_err(|e| bus_err("notify", &self.name, e))?;

@@ -3,7 +3,8 @@
 use std::marker::PhantomData;
 
 use crate::msg::{
-    ActuatorCmd, AttitudeSetpoint, Fault, LAYOUT_VERSION, Measurement, Reference, StateEstimate, Status, Tick,
+    ActuatorCmd, AttitudeSetpoint, Fault, GroundTruth, LAYOUT_VERSION, Measurement, Reference, StateEstimate, Status,
+    Tick,
 };
 
 /// A topic carrying messages of type `T`.
@@ -32,6 +33,8 @@ pub const TICK: Topic<Tick> = Topic::new("tick");
 pub const REFERENCE: Topic<Reference> = Topic::new("reference");
 /// Sensor data (plant → estimator, supervisor).
 pub const MEASUREMENT: Topic<Measurement> = Topic::new("measurement");
+/// True state after each plant step (plant → supervisor).
+pub const GROUND_TRUTH: Topic<GroundTruth> = Topic::new("ground_truth");
 /// Estimate (estimator → mpc-outer, mpc-inner).
 pub const STATE_ESTIMATE: Topic<StateEstimate> = Topic::new("state_estimate");
 /// Attitude setpoint (mpc-outer → mpc-inner).
@@ -45,10 +48,11 @@ pub const STATUS: Topic<Status> = Topic::new("status");
 pub const FAULT: Topic<Fault> = Topic::new("fault");
 
 /// Every topic name, for listing and validation of user input.
-pub const ALL: [&str; 8] = [
+pub const ALL: [&str; 9] = [
     TICK.name,
     REFERENCE.name,
     MEASUREMENT.name,
+    GROUND_TRUTH.name,
     STATE_ESTIMATE.name,
     ATTITUDE_SETPOINT.name,
     ACTUATOR_CMD.name,

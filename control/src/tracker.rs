@@ -140,6 +140,27 @@ pub struct TrackerOutput {
     pub iterations: u32,
 }
 
+impl TrackerOutput {
+    /// Where the move came from, as a number for messages: 0 the QP (or the law), 1 the shifted
+    /// plan, 2 the LQR.
+    pub fn source_code(&self) -> u32 {
+        match self.source {
+            PlanSource::Qp => 0,
+            PlanSource::ShiftedPlan => 1,
+            PlanSource::Lqr => 2,
+        }
+    }
+
+    /// The solver status as a number for messages: 0 solved (or no solver), 1 almost solved, 2 failed.
+    pub fn status_code(&self) -> u32 {
+        match self.status {
+            None | Some(SolverStatus::Solved) => 0,
+            Some(SolverStatus::AlmostSolved) => 1,
+            Some(_) => 2,
+        }
+    }
+}
+
 /// A designed loop, built once.
 pub struct Tracker {
     kind: ControllerKind,

@@ -24,6 +24,7 @@ pub mod dynamics;
 pub mod linear;
 pub mod loops;
 pub mod params;
+pub mod schedule;
 pub mod state;
 pub mod trajectory;
 pub mod trim;

@@ -6,6 +6,8 @@
 //! measurement (deviation coordinates, [`dfuav::loops::deviation`]).
 #![warn(missing_docs)]
 
+pub mod stage;
+
 use control::observer::{AugmentedModel, KalmanObserver, ObserverError};
 use dfuav::Vehicle;
 use dfuav::loops::LoopModels;

@@ -5,6 +5,8 @@
 //! disturbance d̂_M and the known coupling of the velocity (ram moment) and of the throttle command.
 #![warn(missing_docs)]
 
+pub mod stage;
+
 use control::mpc::MpcSettings;
 use control::tracker::{ControllerKind, LoopWeights, Tracker, TrackerDesign, TrackerError, TrackerOutput};
 use dfuav::Vehicle;

@@ -6,6 +6,8 @@
 //! coupling of the inner loop's target vanes (their side force) and the heading error.
 #![warn(missing_docs)]
 
+pub mod stage;
+
 use control::mpc::MpcSettings;
 use control::tracker::{ControllerKind, LoopWeights, Tracker, TrackerDesign, TrackerError, TrackerOutput};
 use dfuav::loops::LoopModels;

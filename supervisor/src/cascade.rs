@@ -1,19 +1,18 @@
-//! The controllers of one operating point, wired as the cascade of the paper:
-//! estimator → position loop (every `outer_every` cycles) → attitude loop.
-//! The same code runs in the in-process simulation and (later) in the processes.
+//! The controllers of the paper wired in-process as the cascade: estimator → position loop (every
+//! M-th cycle) → attitude loop, each a gain-scheduled stage exchanging bus messages. The processes
+//! of the stack run the very same stages, one per process, so the two agree bit for bit.
 
+use bus::msg;
 use control::mpc::MpcSettings;
-use control::observer::ObserverError;
-use control::tracker::{ControllerKind, TrackerError, TrackerOutput};
-use dfuav::DelayLine;
-use dfuav::linear::linearise;
-use dfuav::loops::{LoopModels, Reference, deviation, known_rate};
-use dfuav::trim::Trim;
-use dfuav::{Inputs, Measurement, Vehicle};
-use estimator::{Estimator, EstimatorConfig, StateEstimate};
-use mpc_inner::{InnerConfig, InnerLoop};
-use mpc_outer::{AttitudeSetpoint, OuterConfig, OuterLoop};
-use nalgebra::{SMatrix, SVector, Vector3};
+use control::tracker::ControllerKind;
+use dfuav::Vehicle;
+use dfuav::trim::FlightMode;
+use estimator::EstimatorConfig;
+use estimator::stage::{EstimatorStage, Rates};
+use mpc_inner::InnerConfig;
+use mpc_inner::stage::InnerStage;
+use mpc_outer::OuterConfig;
+use mpc_outer::stage::OuterStage;
 
 /// Tuning of the whole cascade.
 #[derive(Debug, Clone, PartialEq, Default, serde::Serialize, serde::Deserialize)]
@@ -34,250 +33,92 @@ pub struct CascadeConfig {
     pub input_delay_cycles: usize,
 }
 
-/// Why the cascade could not be built.
+/// Why the cascade could not be built or stepped.
 #[derive(Debug, thiserror::Error)]
 pub enum CascadeError {
-    /// The observer design failed.
-    #[error(transparent)]
-    Observer(#[from] ObserverError),
-    /// A loop design failed.
-    #[error(transparent)]
-    Loop(#[from] TrackerError),
-    /// The sample times do not fit together.
-    #[error("outer sample time {outer_s} s must be a whole multiple of the inner {inner_s} s")]
-    Rates {
-        /// Outer.
-        outer_s: f64,
-        /// Inner.
-        inner_s: f64,
-    },
+    /// The estimator stage.
+    #[error("estimator: {0}")]
+    Estimator(#[from] estimator::stage::StageError),
+    /// The position-loop stage.
+    #[error("position loop: {0}")]
+    Outer(#[from] mpc_outer::stage::StageError),
+    /// The attitude-loop stage.
+    #[error("attitude loop: {0}")]
+    Inner(#[from] mpc_inner::stage::StageError),
 }
 
-/// A monotonic clock the cascade reads only to time its stages (never for its results).
-pub trait Clock {
-    /// Nanoseconds since an arbitrary origin.
-    fn now_ns(&self) -> u64;
+impl CascadeConfig {
+    /// The estimator stage of this tuning.
+    pub fn estimator_stage(&self, v: &Vehicle, mode: FlightMode) -> Result<EstimatorStage, CascadeError> {
+        let rates = Rates { inner_ts_s: self.inner.ts_s, outer_ts_s: self.outer.ts_s };
+        Ok(EstimatorStage::new(v, mode, &self.estimator, rates, self.input_delay_cycles)?)
+    }
+
+    /// The position-loop stage of this tuning.
+    pub fn outer_stage(&self, kind: ControllerKind, v: &Vehicle, mode: FlightMode) -> Result<OuterStage, CascadeError> {
+        Ok(OuterStage::new(kind, v, mode, &self.outer, self.inner.ts_s, &self.solver)?)
+    }
+
+    /// The attitude-loop stage of this tuning.
+    pub fn inner_stage(&self, kind: ControllerKind, v: &Vehicle, mode: FlightMode) -> Result<InnerStage, CascadeError> {
+        Ok(InnerStage::new(kind, v, mode, &self.inner, self.outer.ts_s, &self.solver)?)
+    }
 }
 
-/// `CLOCK_MONOTONIC` through `std::time::Instant`.
+/// Everything one cycle produced: the messages the stages would have published.
 #[derive(Debug, Clone, Copy)]
-pub struct MonotonicClock(std::time::Instant);
-
-impl Default for MonotonicClock {
-    fn default() -> Self {
-        Self(std::time::Instant::now())
-    }
-}
-
-impl Clock for MonotonicClock {
-    fn now_ns(&self) -> u64 {
-        self.0.elapsed().as_nanos() as u64
-    }
-}
-
-/// Everything one cycle produced, for the log.
-#[derive(Debug, Clone)]
-pub struct CycleOutput {
-    /// The command for the plant (absolute).
-    pub cmd: Inputs,
+pub struct CycleMsgs {
     /// The estimate.
-    pub estimate: StateEstimate,
+    pub estimate: msg::StateEstimate,
     /// The attitude setpoint in force.
-    pub setpoint: AttitudeSetpoint,
-    /// The position loop's output, when it ran this cycle.
-    pub outer: Option<TrackerOutput>,
-    /// The attitude loop's output.
-    pub inner: TrackerOutput,
-    /// [ns] compute time of the position loop (0 when it did not run).
-    pub outer_ns: u64,
-    /// [ns] compute time of the attitude loop.
-    pub inner_ns: u64,
+    pub setpoint: msg::AttitudeSetpoint,
+    /// The command for the plant.
+    pub cmd: msg::ActuatorCmd,
+    /// The position loop's status.
+    pub outer: msg::Status,
+    /// The attitude loop's status.
+    pub inner: msg::Status,
 }
 
-/// The cascade at one operating point.
+/// The three controller stages in one process, in the order the stack runs them.
 pub struct Cascade {
-    trim: Trim,
-    estimator: Estimator,
-    outer: OuterLoop,
-    inner: InnerLoop,
-    outer_every: u64,
-    cycle: u64,
-    setpoint: AttitudeSetpoint,
-    u_prev_dev: SVector<f64, 4>,
-    k_prev: Vector3<f64>,
-    known_seq: Vec<Vector3<f64>>,
-    outer_ts_s: f64,
-    in_flight: DelayLine<SVector<f64, 4>>,
-    model_a: SMatrix<f64, 12, 12>,
-    model_b: SMatrix<f64, 12, 4>,
-    model_bd: SMatrix<f64, 12, 6>,
-    model_bk: SMatrix<f64, 12, 3>,
+    /// Estimator.
+    pub estimator: EstimatorStage,
+    /// Position loop.
+    pub outer: OuterStage,
+    /// Attitude loop.
+    pub inner: InnerStage,
 }
 
 impl Cascade {
-    /// Designs estimator and loops for `kind` at `trim` of the nominal vehicle `v`.
-    pub fn new(
-        kind: ControllerKind,
-        v: &Vehicle,
-        trim: &Trim,
-        cfg: &CascadeConfig,
-        what: &str,
-    ) -> Result<Self, CascadeError> {
-        let settings = &cfg.solver;
-        let ratio = cfg.outer.ts_s / cfg.inner.ts_s;
-        if !(ratio >= 1.0 && (ratio - ratio.round()).abs() < 1e-9) {
-            return Err(CascadeError::Rates { outer_s: cfg.outer.ts_s, inner_s: cfg.inner.ts_s });
-        }
-        let models = LoopModels::new(v, &linearise(v, trim), cfg.inner.ts_s, cfg.outer.ts_s);
-        let e = &models.estimator;
+    /// Designs every stage for `kind` over the operating points of a `mode` run of the nominal vehicle.
+    pub fn new(kind: ControllerKind, v: &Vehicle, mode: FlightMode, cfg: &CascadeConfig) -> Result<Self, CascadeError> {
         Ok(Self {
-            trim: *trim,
-            estimator: Estimator::new(v, &models, &cfg.estimator, what)?,
-            outer: OuterLoop::new(kind, trim, &models, &cfg.outer, settings)?,
-            inner: InnerLoop::new(kind, v, trim, &models, &cfg.inner, settings)?,
-            outer_every: ratio.round() as u64,
-            cycle: 0,
-            setpoint: AttitudeSetpoint { throttle_dev: 0.0, att_err_cmd_rad: Vector3::zeros() },
-            u_prev_dev: SVector::zeros(),
-            k_prev: Vector3::zeros(),
-            known_seq: Vec::with_capacity(cfg.outer.horizon + 1),
-            outer_ts_s: cfg.outer.ts_s,
-            in_flight: DelayLine::new(cfg.input_delay_cycles, SVector::zeros()),
-            model_a: SMatrix::from_column_slice(e.A.as_slice()),
-            model_b: SMatrix::from_column_slice(e.B.as_slice()),
-            model_bd: SMatrix::from_column_slice(e.Bd.as_slice()),
-            model_bk: SMatrix::from_column_slice(e.Bk.as_slice()),
+            estimator: cfg.estimator_stage(v, mode)?,
+            outer: cfg.outer_stage(kind, v, mode)?,
+            inner: cfg.inner_stage(kind, v, mode)?,
         })
     }
 
-    /// The operating point.
-    pub fn trim(&self) -> &Trim {
-        &self.trim
-    }
-
-    /// Moves the trim (x*, u*) the deviations are taken from, keeping every absolute quantity:
-    /// the estimate, the commands in flight and the loops' previous commands are re-expressed.
-    pub fn move_trim(&mut self, new: &Trim) {
-        let old = self.trim;
-        let mut dx = SVector::<f64, 12>::zeros();
-        let dv = old.state.vel_body_m_s - new.state.vel_body_m_s;
-        dx.fixed_rows_mut::<3>(3).copy_from(&dv);
-        let de = (new.state.att_ned_from_body.inverse() * old.state.att_ned_from_body).scaled_axis();
-        dx.fixed_rows_mut::<3>(6).copy_from(&de);
-        self.estimator.shift(&dx);
-        let du = old.inputs.to_vector() - new.inputs.to_vector();
-        self.u_prev_dev += du;
-        self.in_flight.map_in_place(|u| *u += du);
-        self.setpoint.throttle_dev += du[0];
-        self.outer.set_trim(new);
-        self.inner.set_trim(new);
-        self.trim = *new;
-    }
-
-    /// Takes over from `prev` (another operating point's cascade at the same trim): estimate,
-    /// commands in flight, previous commands and phase, so that the switch is bumpless.
-    pub fn take_over(&mut self, prev: &Cascade, last: &StateEstimate) {
-        if prev.trim != self.trim {
-            self.move_trim(&prev.trim);
-        }
-        self.estimator.reset(&last.x, &last.d);
-        self.u_prev_dev = prev.u_prev_dev;
-        self.k_prev = prev.k_prev;
-        self.in_flight = prev.in_flight.clone();
-        self.setpoint = prev.setpoint;
-        self.cycle = prev.cycle;
-        self.outer.take_over(prev.outer.u_prev());
-        self.inner.take_over(prev.inner.u_prev(), &prev.inner.target_vanes_dev());
-    }
-
-    /// Spectral radius of the observer's error dynamics.
-    pub fn estimator_spectral_radius(&self) -> f64 {
-        self.estimator.error_spectral_radius()
-    }
-
-    /// The position loop.
-    pub fn outer(&self) -> &OuterLoop {
-        &self.outer
-    }
-
-    /// The attitude loop.
-    pub fn inner(&self) -> &InnerLoop {
-        &self.inner
-    }
-
-    /// The position loop's sample time [s]: the spacing of the reference preview.
-    pub fn outer_ts_s(&self) -> f64 {
-        self.outer_ts_s
-    }
-
-    /// How many preview references the position loop uses.
-    pub fn preview_len(&self) -> usize {
-        self.outer.horizon()
-    }
-
-    /// One control cycle: measurement and reference in, actuator command out. `preview[j]` is the
-    /// reference at t + j · [`Cascade::outer_ts_s`] (j = 0 is now; may be empty = the current one held).
-    pub fn step(
-        &mut self,
-        meas: &Measurement,
-        reference: &Reference,
-        trim: &Trim,
-        preview: &[Reference],
-        clock: &dyn Clock,
-    ) -> Result<CycleOutput, TrackerError> {
-        if trim != &self.trim {
-            self.move_trim(trim);
-        }
-        let y = deviation(&meas.state, &self.trim, reference);
-        // The input applied over the last cycle is the command issued h_s cycles before it.
-        let applied = self.in_flight.push(self.u_prev_dev);
-        let est = self.estimator.step(&y, &applied, &self.k_prev);
-        let known = known_rate(&self.trim, reference);
-        // Predict over the commands still in flight (oldest first): the loops act at k + h_s.
-        let mut x_pred = est.x;
-        for u in self.in_flight.iter() {
-            x_pred = self.model_a * x_pred + self.model_b * u + self.model_bd * est.d + self.model_bk * known;
-        }
-        let x: [f64; 12] = x_pred.into();
-        let d: [f64; 6] = est.d.into();
-        let mut outer = None;
-        let mut outer_ns = 0;
-        if self.cycle % self.outer_every == 0 {
-            let t0 = clock.now_ns();
-            self.known_seq.clear();
-            self.known_seq.push(known);
-            let path_from_ned = reference.ned_from_path().inverse();
-            // The trim of a previewed reference flies at its scheduling speed along the path.
-            self.known_seq.extend(
-                preview.iter().skip(1).map(|r| Vector3::new(r.speed_m_s, 0.0, 0.0) - (path_from_ned * r.vel_ned_m_s)),
-            );
-            let (sp, out) = self.outer.step(&x, &d, &self.known_seq, &self.inner.target_vanes_dev())?;
-            outer_ns = clock.now_ns().saturating_sub(t0);
-            self.setpoint = sp;
-            outer = Some(out);
-        }
-        let t0 = clock.now_ns();
-        let (vanes, inner) = self.inner.step(&x, &d, self.setpoint.throttle_dev, &self.setpoint.att_err_cmd_rad)?;
-        let inner_ns = clock.now_ns().saturating_sub(t0);
-        let t = self.trim.inputs;
-        let cmd = Inputs {
-            throttle: t.throttle + self.setpoint.throttle_dev,
-            aileron_rad: t.aileron_rad + vanes.x,
-            elevator_rad: t.elevator_rad + vanes.y,
-            rudder_rad: t.rudder_rad + vanes.z,
-        };
-        self.u_prev_dev = SVector::<f64, 4>::new(self.setpoint.throttle_dev, vanes.x, vanes.y, vanes.z);
-        self.k_prev = known;
-        self.cycle += 1;
-        Ok(CycleOutput { cmd, estimate: est, setpoint: self.setpoint, outer, inner, outer_ns, inner_ns })
+    /// One control cycle: measurement and reference in, actuator command out; the command is fed
+    /// back to the estimator and the position loop as the processes receive it.
+    pub fn step(&mut self, meas: &msg::Measurement, r: &msg::Reference) -> Result<CycleMsgs, CascadeError> {
+        let estimate = self.estimator.step(meas, r);
+        let (setpoint, outer) = self.outer.step(&estimate, r)?;
+        let (cmd, inner) = self.inner.step(&estimate, &setpoint, r)?;
+        self.estimator.on_command(&cmd);
+        self.outer.on_command(&cmd);
+        Ok(CycleMsgs { estimate, setpoint, cmd, outer, inner })
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use dfuav::loops::Reference;
     use dfuav::trim::{FlightMode, trim_mode};
     use dfuav::wind::WindParams;
+    use nalgebra::Vector3;
     use plant::{Plant, PlantConfig};
 
     struct Hold {
@@ -289,21 +130,25 @@ mod tests {
     fn hover_hold(kind: ControllerKind, cfg: PlantConfig, cycles: usize) -> Hold {
         let v = Vehicle::nominal();
         let trim = trim_mode(&v, FlightMode::Hover).unwrap();
-        let mut c = Cascade::new(kind, &v, &trim, &CascadeConfig::default(), "hover").unwrap();
+        let mut c = Cascade::new(kind, &v, FlightMode::Hover, &CascadeConfig::default()).unwrap();
         let mut s0 = trim.state;
         s0.pos_ned_m = Vector3::new(0.0, 0.0, -40.0);
         let mut p = Plant::new(&cfg, s0, trim.inputs).unwrap();
         let r = Reference { pos_ned_m: s0.pos_ned_m, ..Reference::default() };
+        let mut r_msg = msg::Reference { now: msg::PreviewPoint::from_reference(&r), ..Default::default() };
         let mut h = Hold { pos_err_m: 0.0, att_track_err_rad: 0.0 };
         for k in 0..cycles {
-            let m = p.measure();
-            let out = c.step(&m, &r, &trim, &[], &MonotonicClock::default()).unwrap();
-            p.step(&out.cmd);
+            r_msg.header.cycle = k as u64;
+            let tick = msg::Tick { header: r_msg.header, ..Default::default() };
+            let m = p.measure_msg(&tick);
+            let out = c.step(&m, &r_msg).unwrap();
+            p.apply(&out.cmd);
             if k + 100 >= cycles {
                 let b = &p.state().body;
                 h.pos_err_m = h.pos_err_m.max((b.pos_ned_m - r.pos_ned_m).norm());
                 // Attitude error against the attitude the position loop commands.
-                let want = dfuav::loops::attitude_of(&trim, &r, &out.setpoint.att_err_cmd_rad);
+                let cmd = Vector3::from(out.setpoint.att_err_cmd_rad);
+                let want = dfuav::loops::attitude_of(&trim, &r, &cmd);
                 h.att_track_err_rad = h.att_track_err_rad.max(want.angle_to(&b.att_ned_from_body));
             }
         }
@@ -311,18 +156,23 @@ mod tests {
     }
 
     #[test]
-    fn every_mode_has_a_detectable_observer_and_stable_loops_with_both_laws() {
+    fn every_operating_point_has_a_detectable_observer_and_stable_loops_with_both_laws() {
         let v = Vehicle::nominal();
-        for mode in FlightMode::ALL {
-            let trim = trim_mode(&v, mode).unwrap();
+        // The hover branch's points (0 to 17.5 m/s, the transition mode's 10 m/s among them) and cruise.
+        for mode in [FlightMode::Hover, FlightMode::Cruise] {
             for kind in [ControllerKind::Mpc, ControllerKind::Lqti] {
-                // Cascade::new refuses a mode whose augmented model fails the rank test.
-                let c = Cascade::new(kind, &v, &trim, &CascadeConfig::default(), mode.name()).unwrap();
-                let rho_e = c.estimator_spectral_radius();
-                let rho_o = c.outer().tracker().closed_loop_spectral_radius;
-                let rho_i = c.inner().tracker().closed_loop_spectral_radius;
-                println!("{mode:?} {kind:?}: observer {rho_e:.5}, outer loop {rho_o:.5}, inner loop {rho_i:.5}");
-                assert!(rho_e < 1.0 && rho_o < 1.0 && rho_i < 1.0, "{mode:?} {kind:?}: {rho_e} {rho_o} {rho_i}");
+                // Building a stage refuses a point whose augmented model fails the rank test.
+                let c = Cascade::new(kind, &v, mode, &CascadeConfig::default()).unwrap();
+                let rho_e = c.estimator.spectral_radii();
+                let rho_o: Vec<f64> =
+                    c.outer.points().iter().map(|p| p.tracker().closed_loop_spectral_radius).collect();
+                let rho_i: Vec<f64> =
+                    c.inner.points().iter().map(|p| p.tracker().closed_loop_spectral_radius).collect();
+                println!("{mode:?} {kind:?}: observer {rho_e:.5?}, outer loop {rho_o:.5?}, inner loop {rho_i:.5?}");
+                assert!(!rho_e.is_empty() && rho_e.len() == rho_o.len() && rho_o.len() == rho_i.len());
+                for r in rho_e.iter().chain(&rho_o).chain(&rho_i) {
+                    assert!(*r < 1.0, "{mode:?} {kind:?}: {rho_e:?} {rho_o:?} {rho_i:?}");
+                }
             }
         }
     }

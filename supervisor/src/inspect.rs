@@ -79,6 +79,7 @@ macro_rules! dispatch {
             "tick" => $f(&topic::TICK, $($args),*),
             "reference" => $f(&topic::REFERENCE, $($args),*),
             "measurement" => $f(&topic::MEASUREMENT, $($args),*),
+            "ground_truth" => $f(&topic::GROUND_TRUTH, $($args),*),
             "state_estimate" => $f(&topic::STATE_ESTIMATE, $($args),*),
             "attitude_setpoint" => $f(&topic::ATTITUDE_SETPOINT, $($args),*),
             "actuator_cmd" => $f(&topic::ACTUATOR_CMD, $($args),*),

@@ -5,6 +5,6 @@ pub mod cascade;
 pub mod compare;
 pub mod figures;
 pub mod inspect;
+pub mod mission;
 pub mod models;
-pub mod schedule;
 pub mod sim;

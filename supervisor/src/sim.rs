@@ -6,12 +6,12 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use control::mpc::PlanSource;
+use bus::msg::Validate;
 use control::tracker::ControllerKind;
-use dfuav::loops::attitude_of;
+use dfuav::schedule::Schedule;
 use dfuav::trajectory::Scenario;
 use dfuav::trim::{FlightMode, trim_mode};
-use dfuav::uncertainty::Uncertainty;
+use dfuav::uncertainty::{Perturbation, Uncertainty};
 use dfuav::wind::{DrydenParams, WindParams};
 use dfuav::{Inputs, State, Vehicle, VehicleParams};
 use hdrhistogram::Histogram;
@@ -20,8 +20,8 @@ use plant::{Plant, PlantConfig};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use crate::cascade::{CascadeConfig, MonotonicClock};
-use crate::schedule::ScheduledCascade;
+use crate::cascade::{Cascade, CascadeConfig};
+use crate::mission::{Mission, Recorder};
 
 /// The disturbance sets of the paper's comparisons.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -116,6 +116,39 @@ impl SimConfig {
         if d == Disturbance::WindUncertainty { 2 } else { 0 }
     }
 
+    /// The tuning the stages are built with: the run's, told the input delay when compensated.
+    pub fn tuning(&self) -> CascadeConfig {
+        let mut t = self.cascade.clone();
+        t.input_delay_cycles = if self.delay_compensation { Self::input_delay_of(self.disturbance) } else { 0 };
+        t
+    }
+
+    /// The schedule of the run: the cruise point alone, or the hover branch.
+    pub fn schedule_mode(&self) -> FlightMode {
+        if self.scenario.mode() == FlightMode::Cruise { FlightMode::Cruise } else { FlightMode::Hover }
+    }
+
+    /// [m/s] the cruise speed the scenario's references use.
+    pub fn cruise_speed(&self, v: &Vehicle) -> Result<f64> {
+        Ok(trim_mode(v, FlightMode::Cruise).context("trimming the cruise mode")?.speed_m_s)
+    }
+
+    /// The plant of the run, on the reference at t = 0: its position and velocity, the trim
+    /// attitude at its heading, the actuators at the trim.
+    pub fn plant(&self, v: &Vehicle) -> Result<Plant> {
+        let schedule = Schedule::new(v, self.schedule_mode()).context("the operating points of the run")?;
+        let r0 = self.scenario.reference(0.0, self.cruise_speed(v)?);
+        let trim0 = schedule.trim_for(&r0);
+        let att0 = r0.trim_attitude(&trim0);
+        let s0 = State {
+            pos_ned_m: r0.pos_ned_m,
+            vel_body_m_s: att0.inverse() * r0.vel_ned_m_s,
+            att_ned_from_body: att0,
+            omega_body_rad_s: Vector3::zeros(),
+        };
+        Plant::new(&self.plant_config(), s0, trim0.inputs).context("building the plant")
+    }
+
     /// The plant of this run.
     pub fn plant_config(&self) -> PlantConfig {
         let wind = match self.disturbance {
@@ -200,140 +233,53 @@ pub struct SimResult {
     pub summary: serde_json::Value,
 }
 
-fn stats(h: &Histogram<u64>, iters: &Histogram<u64>, failures: u64) -> SolverStats {
-    let us = |v: u64| v as f64 / 1000.0;
-    SolverStats {
-        count: h.len(),
-        p50_us: us(h.value_at_quantile(0.5)),
-        p99_us: us(h.value_at_quantile(0.99)),
-        p999_us: us(h.value_at_quantile(0.999)),
-        max_us: us(h.max()),
-        iterations_p50: iters.value_at_quantile(0.5),
-        failures,
+impl SolverStats {
+    /// The statistics of compute times `h` [ns] and iterations `iters`.
+    pub fn of(h: &Histogram<u64>, iters: &Histogram<u64>, failures: u64) -> Self {
+        let us = |v: u64| v as f64 / 1000.0;
+        Self {
+            count: h.len(),
+            p50_us: us(h.value_at_quantile(0.5)),
+            p99_us: us(h.value_at_quantile(0.99)),
+            p999_us: us(h.value_at_quantile(0.999)),
+            max_us: us(h.max()),
+            iterations_p50: iters.value_at_quantile(0.5),
+            failures,
+        }
     }
 }
 
-/// Flies the scenario in-process.
+/// Flies the scenario in-process: the same stages, mission and recorder as the multi-process
+/// stack, called in the order the stack's lockstep schedule runs them.
 pub fn run(cfg: &SimConfig) -> Result<SimResult> {
     let v = Vehicle::new(cfg.vehicle.clone()).context("nominal vehicle")?;
-    let mode = cfg.scenario.mode();
-    let pcfg = cfg.plant_config();
-    let mut tuning = cfg.cascade.clone();
-    tuning.input_delay_cycles = if cfg.delay_compensation { pcfg.input_delay_cycles } else { 0 };
-    let op_mode = if mode == FlightMode::Cruise { FlightMode::Cruise } else { FlightMode::Hover };
-    let mut cascade = ScheduledCascade::new(cfg.controller, &v, op_mode, &tuning)
+    let mut cascade = Cascade::new(cfg.controller, &v, cfg.schedule_mode(), &cfg.tuning())
         .with_context(|| format!("designing the controllers of the {} scenario", cfg.scenario.name()))?;
-    let speed = trim_mode(&v, FlightMode::Cruise).context("trimming the cruise mode")?.speed_m_s;
-    let r0 = cfg.scenario.reference(0.0, speed);
-    let trim0 = cascade.trim_for(&r0);
-    // On the reference: its position and velocity, the trim attitude at its heading.
-    let att0 = r0.trim_attitude(&trim0);
-    let s0 = State {
-        pos_ned_m: r0.pos_ned_m,
-        vel_body_m_s: att0.inverse() * r0.vel_ned_m_s,
-        att_ned_from_body: att0,
-        omega_body_rad_s: Vector3::zeros(),
-    };
-    let mut plant = Plant::new(&pcfg, s0, trim0.inputs).context("building the plant")?;
-    let ts = cfg.cascade.inner.ts_s;
-    let cycles = (cfg.scenario.duration_s() / ts).round() as u64;
-    let clock = MonotonicClock::default();
-    let mut h_outer = Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3).expect("valid bounds");
-    let mut h_inner = h_outer.clone();
-    let mut it_outer = Histogram::<u64>::new_with_bounds(1, 10_000, 3).expect("valid bounds");
-    let mut it_inner = it_outer.clone();
-    let mut rows = Vec::with_capacity(cycles as usize);
-    let mut diverged_at = None;
-    let mut landed = false;
-    let mut airborne = false;
-    let mut preview = Vec::with_capacity(cascade.active().preview_len());
-    let (n_preview, ts_outer) = (cascade.active().preview_len(), cascade.active().outer_ts_s());
-    for k in 0..cycles {
-        let t = k as f64 * ts;
-        let r = cfg.scenario.reference(t, speed);
-        preview.clear();
-        preview.extend((0..n_preview).map(|j| cfg.scenario.reference(t + j as f64 * ts_outer, speed)));
-        let meas = plant.measure();
-        // Mission logic (the supervisor's): touchdown on a reference that is on the ground disarms
-        // the vehicle: idle throttle and centred vanes; the controllers are no longer stepped.
-        airborne |= meas.state.pos_ned_m.z < -1.0;
-        if airborne && !landed && r.pos_ned_m.z > -0.05 && r.vel_ned_m_s.norm() < 0.05 {
-            let s = &meas.state;
-            landed = s.pos_ned_m.z > -0.05 && s.vel_ned_m_s().z.abs() < 0.5;
-        }
-        // (command, what the controllers reported) of this cycle.
-        let mut report = None;
-        let cmd = if landed {
-            Inputs::default()
-        } else {
-            let (out, trim) = cascade
-                .step(&meas, &r, &preview, &clock)
-                .with_context(|| format!("control cycle {k} (t = {t:.2} s)"))?;
-            if let Some(o) = &out.outer {
-                h_outer.record(out.outer_ns.max(1)).expect("in range");
-                it_outer.record(u64::from(o.iterations.max(1))).expect("in range");
-            }
-            h_inner.record(out.inner_ns.max(1)).expect("in range");
-            it_inner.record(u64::from(out.inner.iterations.max(1))).expect("in range");
-            let cmd = out.cmd;
-            report = Some((out, trim));
-            cmd
-        };
-        plant.step(&cmd);
-        let b = plant.state().body;
-        let mut row = FlightRow {
-            cycle: k,
-            t_s: t + ts,
-            pos_ned_m: b.pos_ned_m,
-            ref_ned_m: cfg.scenario.reference(t + ts, speed).pos_ned_m,
-            vel_ned_m_s: b.vel_ned_m_s(),
-            att_err_paper_rad: Vector3::zeros(),
-            cmd,
-            d_hat: [0.0; 6],
-            inner_source: 0,
-            inner_iterations: 0,
-            throttle_floor: 0.0,
-            trim_speed_m_s: 0.0,
-            armed: !landed,
-        };
-        if let Some((out, trim)) = report {
-            let want = attitude_of(&trim, &r, &out.setpoint.att_err_cmd_rad);
-            let e = (want.inverse() * b.att_ned_from_body).scaled_axis();
-            // Paper axes: x_p = -z_b (duct axis, φ), y_p = y_b (θ), z_p = x_b (ψ).
-            row.att_err_paper_rad = Vector3::new(-e.z, e.y, e.x);
-            row.d_hat = out.estimate.d.into();
-            row.inner_source = match out.inner.source {
-                PlanSource::Qp => 0,
-                PlanSource::ShiftedPlan => 1,
-                PlanSource::Lqr => 2,
-            };
-            row.inner_iterations = out.inner.iterations;
-            row.throttle_floor = cascade.active().outer().enforced_throttle_floor();
-            row.trim_speed_m_s = trim.speed_m_s;
-        }
-        rows.push(row);
-        if !b.is_finite() || (b.pos_ned_m - r.pos_ned_m).norm() > 200.0 {
-            diverged_at = Some(t);
+    let mut plant = cfg.plant(&v)?;
+    let mut mission = Mission::new(cfg, &v)?;
+    let mut rec = Recorder::new(cfg, &v)?;
+    for k in 0..mission.cycles() {
+        let r = mission.reference(k)?;
+        let m = plant.measure_msg(&mission.tick(k, false));
+        let c = cascade
+            .step(&m, &r)
+            .with_context(|| format!("control cycle {k} (t = {:.2} s)", k as f64 * plant.cycle_s()))?;
+        let truth = plant.apply(&c.cmd);
+        mission.observe(&m, &r);
+        if !rec.record(&r, &c, truth.check().is_ok().then_some(&truth)) {
             break;
         }
     }
-    let (inner_fail, outer_fail) = cascade.failures();
-    let solver = (stats(&h_inner, &it_inner, inner_fail), stats(&h_outer, &it_outer, outer_fail));
-    let mut summary = summarise(cfg, &v, &rows, diverged_at, solver, &plant);
-    summary["schedule"] = json!({
-        "operating_points_m_s": cascade.points().iter().map(|(s, _)| *s).collect::<Vec<_>>(),
-        "switches": cascade.switches,
-    });
-    Ok(SimResult { config: cfg.clone(), rows, summary })
+    rec.finish()
 }
 
-fn summarise(
+pub(crate) fn summarise(
     cfg: &SimConfig,
     v: &Vehicle,
     rows: &[FlightRow],
     diverged_at: Option<f64>,
     solver: (SolverStats, SolverStats),
-    plant: &Plant,
+    perturbation: Option<&Perturbation>,
 ) -> serde_json::Value {
     let n = rows.len().max(1) as f64;
     let mut se = [0.0f64; 6];
@@ -393,7 +339,7 @@ fn summarise(
         "max_constraint_violation": viol.max(0.0),
         "input_total_variation": tv,
         "solver": { "inner": solver.0, "outer": solver.1 },
-        "perturbation": plant.perturbation().map(|p| p.factors.iter().map(|(k, f)| json!({ "parameter": k, "factor": f })).collect::<Vec<_>>()),
+        "perturbation": perturbation.map(|p| p.factors.iter().map(|(k, f)| json!({ "parameter": k, "factor": f })).collect::<Vec<_>>()),
     })
 }
 

@@ -1,0 +1,116 @@
+//! Gain scheduling over the trim table, shared by every stage: the trim (x*, u*) interpolated
+//! continuously in the reference's scheduling speed, and the operating point (whose linear models a
+//! stage uses) switched to the nearest one with hysteresis. Every stage runs its own copy on the
+//! same sequence of references, so all of them agree on the operating point without talking.
+
+use crate::Vehicle;
+use crate::loops::Reference;
+use crate::trim::{FlightMode, Trim, TrimBranch, TrimError, trim_mode};
+
+/// [m/s] speeds of the operating points on the hover branch `[A]` (spec/control.md asks for at
+/// least 0, 3, 5, 8, 10, 15 m/s; this grid is finer and stays below the branch's fold at 19.75 m/s).
+pub const HOVER_BRANCH_SPEEDS_M_S: [f64; 8] = [0.0, 2.5, 5.0, 7.5, 10.0, 12.5, 15.0, 17.5];
+
+/// [m/s] hysteresis of a switch: the active point is left only for one nearer by this much.
+pub const SWITCH_HYSTERESIS_M_S: f64 = 0.25;
+
+/// The operating points of a run and the one in force.
+#[derive(Debug, Clone)]
+pub struct Schedule {
+    branch: Option<TrimBranch>,
+    fixed: Trim,
+    points: Vec<Trim>,
+    active: usize,
+    /// Switches of operating point so far.
+    pub switches: u64,
+}
+
+/// A change of operating point.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Switch {
+    /// Index of the point left.
+    pub from: usize,
+    /// Index of the point taken.
+    pub to: usize,
+}
+
+impl Schedule {
+    /// The hover branch (hover and transition scenarios) or the single cruise point (`mode` cruise).
+    pub fn new(v: &Vehicle, mode: FlightMode) -> Result<Self, TrimError> {
+        if mode == FlightMode::Cruise {
+            let t = trim_mode(v, FlightMode::Cruise)?;
+            return Ok(Self { branch: None, fixed: t, points: vec![t], active: 0, switches: 0 });
+        }
+        let branch = TrimBranch::hover_branch(v, 0.5f64.to_radians())?;
+        let hover = trim_mode(v, FlightMode::Hover)?;
+        let points = HOVER_BRANCH_SPEEDS_M_S
+            .into_iter()
+            .filter(|s| *s <= branch.max_speed_m_s())
+            .map(|s| if s == 0.0 { hover } else { *branch.point_at(s) })
+            .collect();
+        Ok(Self { branch: Some(branch), fixed: hover, points, active: 0, switches: 0 })
+    }
+
+    /// The trim for a reference: interpolated on the branch, or the fixed cruise trim.
+    pub fn trim_for(&self, r: &Reference) -> Trim {
+        match &self.branch {
+            Some(b) => b.at_speed(r.speed_m_s),
+            None => self.fixed,
+        }
+    }
+
+    /// The operating points' trims.
+    pub fn points(&self) -> &[Trim] {
+        &self.points
+    }
+
+    /// Index of the point in force.
+    pub fn active(&self) -> usize {
+        self.active
+    }
+
+    fn nearest(&self, speed: f64) -> usize {
+        let cur = self.points[self.active].speed_m_s;
+        let mut best = self.active;
+        for (i, p) in self.points.iter().enumerate() {
+            let best_d = (self.points[best].speed_m_s - speed).abs().min((cur - speed).abs());
+            if (p.speed_m_s - speed).abs() + SWITCH_HYSTERESIS_M_S < best_d {
+                best = i;
+            }
+        }
+        best
+    }
+
+    /// The cycle's trim for `r`, and the switch of operating point it causes, if any.
+    pub fn select(&mut self, r: &Reference) -> (Trim, Option<Switch>) {
+        let trim = self.trim_for(r);
+        let next = self.nearest(trim.speed_m_s);
+        if next == self.active {
+            return (trim, None);
+        }
+        let s = Switch { from: self.active, to: next };
+        self.active = next;
+        self.switches += 1;
+        (trim, Some(s))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_point_follows_the_speed_with_hysteresis() {
+        let v = Vehicle::nominal();
+        let mut s = Schedule::new(&v, FlightMode::Hover).unwrap();
+        assert_eq!(s.points().len(), HOVER_BRANCH_SPEEDS_M_S.len());
+        let at = |speed: f64| Reference { speed_m_s: speed, ..Reference::default() };
+        assert_eq!(s.select(&at(1.2)).1, None, "1.2 m/s is nearer 0 than 2.5 by less than the hysteresis");
+        assert_eq!(s.select(&at(1.6)).1, Some(Switch { from: 0, to: 1 }));
+        assert_eq!(s.select(&at(1.2)).1, None, "back within the hysteresis band");
+        assert_eq!(s.select(&at(0.5)).1, Some(Switch { from: 1, to: 0 }));
+        let (t, _) = s.select(&at(6.0));
+        assert!((t.speed_m_s - 6.0).abs() < 1e-9, "the trim is interpolated: {}", t.speed_m_s);
+        assert_eq!(s.switches, 3);
+    }
+}

@@ -1,0 +1,167 @@
+//! The position-loop stage: what the mpc-outer process runs each cycle, and what the in-process
+//! simulation runs in its place. Solves every M-th cycle and republishes its setpoint in between.
+
+use bus::msg::{self, MAX_PREVIEW, Source};
+use control::mpc::MpcSettings;
+use control::tracker::{ControllerKind, TrackerError};
+use dfuav::Vehicle;
+use dfuav::linear::linearise;
+use dfuav::loops::{LoopModels, known_rate};
+use dfuav::schedule::Schedule;
+use dfuav::trim::{FlightMode, Trim, TrimError};
+use nalgebra::Vector3;
+
+use crate::{AttitudeSetpoint, OuterConfig, OuterLoop};
+
+/// Why the stage could not be built or stepped.
+#[derive(Debug, thiserror::Error)]
+pub enum StageError {
+    /// A trim of the schedule failed.
+    #[error(transparent)]
+    Trim(#[from] TrimError),
+    /// A loop design or solve failed.
+    #[error(transparent)]
+    Loop(#[from] TrackerError),
+    /// A setting does not fit.
+    #[error("`{field}` = {value} is invalid: {fix}")]
+    Setting {
+        /// The key.
+        field: &'static str,
+        /// Its value.
+        value: String,
+        /// What to do.
+        fix: String,
+    },
+}
+
+/// The scheduled position loop.
+pub struct OuterStage {
+    schedule: Schedule,
+    points: Vec<OuterLoop>,
+    trim: Trim,
+    setpoint: AttitudeSetpoint,
+    throttle_floor: f64,
+    cycle: u64,
+    every: u64,
+    known_seq: Vec<Vector3<f64>>,
+    vanes_target: Vector3<f64>,
+    failures: u64,
+}
+
+impl OuterStage {
+    /// One loop per operating point of the nominal vehicle `v` for a `mode` run; the loop solves
+    /// every `cfg.ts_s / inner_ts_s` cycles.
+    pub fn new(
+        kind: ControllerKind,
+        v: &Vehicle,
+        mode: FlightMode,
+        cfg: &OuterConfig,
+        inner_ts_s: f64,
+        settings: &MpcSettings,
+    ) -> Result<Self, StageError> {
+        let ratio = cfg.ts_s / inner_ts_s;
+        if !(ratio >= 1.0 && (ratio - ratio.round()).abs() < 1e-9) {
+            return Err(StageError::Setting {
+                field: "cascade.outer.ts_s",
+                value: cfg.ts_s.to_string(),
+                fix: format!("use a whole multiple of the attitude loop's period {inner_ts_s} s"),
+            });
+        }
+        if cfg.horizon > MAX_PREVIEW {
+            return Err(StageError::Setting {
+                field: "cascade.outer.horizon",
+                value: cfg.horizon.to_string(),
+                fix: format!("the reference message previews {MAX_PREVIEW} points: use at most {MAX_PREVIEW}"),
+            });
+        }
+        let schedule = Schedule::new(v, mode)?;
+        let mut points = Vec::with_capacity(schedule.points().len());
+        for t in schedule.points() {
+            let models = LoopModels::new(v, &linearise(v, t), inner_ts_s, cfg.ts_s);
+            points.push(OuterLoop::new(kind, t, &models, cfg, settings)?);
+        }
+        let trim = schedule.points()[0];
+        Ok(Self {
+            schedule,
+            points,
+            trim,
+            setpoint: AttitudeSetpoint { throttle_dev: 0.0, att_err_cmd_rad: Vector3::zeros() },
+            throttle_floor: 0.0,
+            cycle: 0,
+            every: ratio.round() as u64,
+            known_seq: Vec::with_capacity(cfg.horizon + 1),
+            vanes_target: Vector3::zeros(),
+            failures: 0,
+        })
+    }
+
+    /// The loop of each operating point.
+    pub fn points(&self) -> &[OuterLoop] {
+        &self.points
+    }
+
+    /// The attitude loop's last command: its steady-state vane target enters this loop's coupling term.
+    pub fn on_command(&mut self, cmd: &msg::ActuatorCmd) {
+        self.vanes_target = Vector3::from(cmd.vanes_target_dev_rad);
+    }
+
+    /// One cycle: the attitude setpoint for estimate `est` under reference `r`, and the stage's
+    /// status. A disarmed reference passes through without stepping the loop.
+    pub fn step(
+        &mut self,
+        est: &msg::StateEstimate,
+        r: &msg::Reference,
+    ) -> Result<(msg::AttitudeSetpoint, msg::Status), StageError> {
+        let header = est.header.answer(Source::MpcOuter);
+        let mut status = msg::Status { header, state: 1, ..Default::default() };
+        if r.header.disarmed() {
+            return Ok((msg::AttitudeSetpoint { header, ..Default::default() }, status));
+        }
+        let reference = r.now.reference();
+        let (trim, switch) = self.schedule.select(&reference);
+        if let Some(sw) = switch.filter(|_| self.cycle > 0) {
+            let u_prev = self.points[sw.from].u_prev().clone();
+            let to = &mut self.points[sw.to];
+            to.set_trim(&self.trim);
+            to.take_over(&u_prev);
+        }
+        let active = self.schedule.active();
+        if trim != self.trim {
+            // Keep the absolute throttle of the held setpoint.
+            self.setpoint.throttle_dev += self.trim.inputs.throttle - trim.inputs.throttle;
+            self.points[active].set_trim(&trim);
+            self.trim = trim;
+        }
+        if self.cycle % self.every == 0 {
+            let t0 = msg::monotonic_ns();
+            let known = known_rate(&self.trim, &reference);
+            self.known_seq.clear();
+            self.known_seq.push(known);
+            let path_from_ned = reference.ned_from_path().inverse();
+            // The trim of a previewed reference flies at its scheduling speed along the path.
+            self.known_seq.extend(r.preview[..r.preview_len as usize].iter().skip(1).map(|p| {
+                let p = p.reference();
+                Vector3::new(p.speed_m_s, 0.0, 0.0) - (path_from_ned * p.vel_ned_m_s)
+            }));
+            let lp = &mut self.points[active];
+            let (sp, out) = lp.step(&est.x, &est.d, &self.known_seq, &self.vanes_target)?;
+            status.compute_ns = msg::monotonic_ns().saturating_sub(t0);
+            self.setpoint = sp;
+            self.throttle_floor = lp.enforced_throttle_floor();
+            self.failures = self.points.iter().map(|p| p.tracker().mpc_counters().map_or(0, |c| c.failures)).sum();
+            status.solved = 1;
+            status.solver_status = out.status_code();
+            status.plan_source = out.source_code();
+            status.solver_iterations = u64::from(out.iterations);
+        }
+        status.solver_failures = self.failures;
+        self.cycle += 1;
+        let sp = msg::AttitudeSetpoint {
+            header,
+            throttle_dev: self.setpoint.throttle_dev,
+            att_err_cmd_rad: self.setpoint.att_err_cmd_rad.into(),
+            throttle_floor: self.throttle_floor,
+        };
+        Ok((sp, status))
+    }
+}

@@ -1,0 +1,241 @@
+//! The supervisor's own part of every cycle, shared by `sim` and the multi-process `run`: the
+//! mission (references with their preview, touchdown and disarm) and the recorder that turns the
+//! cycle's messages into the flight log and the summary.
+
+use anyhow::{Context, Result, bail};
+use bus::msg::{self, MAX_PREVIEW, Source, Validate};
+use dfuav::Vehicle;
+use dfuav::loops::attitude_of;
+use dfuav::schedule::Schedule;
+use dfuav::trajectory::Scenario;
+use hdrhistogram::Histogram;
+use nalgebra::Vector3;
+use serde_json::json;
+
+use crate::cascade::CycleMsgs;
+use crate::sim::{FlightRow, SimConfig, SimResult, SolverStats, summarise};
+
+/// [ns] simulated time of cycle `k` at period `ts_s`.
+pub fn sim_time_ns(k: u64, ts_s: f64) -> u64 {
+    (k as f64 * ts_s * 1e9).round() as u64
+}
+
+/// The reference trajectory and the mission logic.
+#[derive(Debug, Clone)]
+pub struct Mission {
+    scenario: Scenario,
+    speed: f64,
+    ts_s: f64,
+    outer_ts_s: f64,
+    n_preview: usize,
+    cycles: u64,
+    airborne: bool,
+    landed: bool,
+}
+
+impl Mission {
+    /// The mission of a run.
+    pub fn new(cfg: &SimConfig, v: &Vehicle) -> Result<Self> {
+        let ts_s = cfg.cascade.inner.ts_s;
+        let n_preview = cfg.cascade.outer.horizon;
+        if n_preview > MAX_PREVIEW {
+            bail!(
+                "`cascade.outer.horizon` = {n_preview} is invalid: the reference message previews {MAX_PREVIEW} points; use at most {MAX_PREVIEW}"
+            );
+        }
+        Ok(Self {
+            scenario: cfg.scenario,
+            speed: cfg.cruise_speed(v)?,
+            ts_s,
+            outer_ts_s: cfg.cascade.outer.ts_s,
+            n_preview,
+            cycles: (cfg.scenario.duration_s() / ts_s).round() as u64,
+            airborne: false,
+            landed: false,
+        })
+    }
+
+    /// Control cycles of the whole scenario.
+    pub fn cycles(&self) -> u64 {
+        self.cycles
+    }
+
+    /// The vehicle has touched down and is disarmed.
+    pub fn landed(&self) -> bool {
+        self.landed
+    }
+
+    fn header(&self, k: u64) -> msg::Header {
+        msg::Header {
+            cycle: k,
+            sim_time_ns: sim_time_ns(k, self.ts_s),
+            source: Source::Supervisor as u32,
+            flags: if self.landed { msg::flags::DISARMED } else { 0 },
+            ..Default::default()
+        }
+    }
+
+    /// The plant's tick of cycle `k`; `shutdown` ends every process of the stack.
+    pub fn tick(&self, k: u64, shutdown: bool) -> msg::Tick {
+        msg::Tick { header: self.header(k), schedule: 0, shutdown: u32::from(shutdown) }
+    }
+
+    /// The reference of cycle `k` with its preview (disarmed once landed). A reference the bus would
+    /// refuse is an error of the scenario, named here rather than lost on the way.
+    pub fn reference(&self, k: u64) -> Result<msg::Reference> {
+        let t = k as f64 * self.ts_s;
+        let at = |s: f64| msg::PreviewPoint::from_reference(&self.scenario.reference(s, self.speed));
+        let mut r = msg::Reference {
+            header: self.header(k),
+            flight_mode: self.scenario.mode() as u32,
+            preview_len: self.n_preview as u32,
+            now: at(t),
+            ..Default::default()
+        };
+        for (j, p) in r.preview.iter_mut().take(self.n_preview).enumerate() {
+            *p = at(t + j as f64 * self.outer_ts_s);
+        }
+        r.check().map_err(|e| {
+            anyhow::anyhow!("the {} reference at t = {t} s is not a valid message: {e}", self.scenario.name())
+        })?;
+        Ok(r)
+    }
+
+    /// Mission logic after cycle `r.header.cycle` with its measurement `meas`: a touchdown on a
+    /// reference that is on the ground disarms the vehicle from the next cycle (idle throttle, centred
+    /// vanes; the controllers are no longer stepped).
+    pub fn observe(&mut self, meas: &msg::Measurement, r: &msg::Reference) {
+        let s = meas.state();
+        self.airborne |= s.pos_ned_m.z < -1.0;
+        let (rp, rv) = (Vector3::from(r.now.pos_ned_m), Vector3::from(r.now.vel_ned_m_s));
+        if self.airborne && !self.landed && rp.z > -0.05 && rv.norm() < 0.05 {
+            self.landed = s.pos_ned_m.z > -0.05 && s.vel_ned_m_s().z.abs() < 0.5;
+        }
+    }
+}
+
+fn histogram(max: u64) -> Histogram<u64> {
+    Histogram::<u64>::new_with_bounds(1, max, 3).expect("valid bounds")
+}
+
+/// Builds the flight log and the summary from the messages of each cycle.
+pub struct Recorder {
+    cfg: SimConfig,
+    v: Vehicle,
+    schedule: Schedule,
+    speed: f64,
+    ts_s: f64,
+    rows: Vec<FlightRow>,
+    h_outer: Histogram<u64>,
+    h_inner: Histogram<u64>,
+    it_outer: Histogram<u64>,
+    it_inner: Histogram<u64>,
+    failures: (u64, u64),
+    diverged_at: Option<f64>,
+}
+
+impl Recorder {
+    /// A recorder for a run.
+    pub fn new(cfg: &SimConfig, v: &Vehicle) -> Result<Self> {
+        let schedule = Schedule::new(v, cfg.schedule_mode()).context("the operating points of the run")?;
+        let cycles = (cfg.scenario.duration_s() / cfg.cascade.inner.ts_s).round() as usize;
+        Ok(Self {
+            cfg: cfg.clone(),
+            v: v.clone(),
+            schedule,
+            speed: cfg.cruise_speed(v)?,
+            ts_s: cfg.cascade.inner.ts_s,
+            rows: Vec::with_capacity(cycles),
+            h_outer: histogram(10_000_000_000),
+            h_inner: histogram(10_000_000_000),
+            it_outer: histogram(10_000),
+            it_inner: histogram(10_000),
+            failures: (0, 0),
+            diverged_at: None,
+        })
+    }
+
+    /// Records cycle `r.header.cycle`: its reference, the stages' messages and the true state after
+    /// the plant's step (`None`: not a valid state, the flight diverged). Returns false when the
+    /// flight has diverged and the run must end.
+    pub fn record(&mut self, r: &msg::Reference, c: &CycleMsgs, truth: Option<&msg::GroundTruth>) -> bool {
+        let k = r.header.cycle;
+        let t = k as f64 * self.ts_s;
+        let Some(truth) = truth else {
+            self.diverged_at = Some(t);
+            return false;
+        };
+        let b = truth.state();
+        let armed = !r.header.disarmed();
+        let mut row = FlightRow {
+            cycle: k,
+            t_s: t + self.ts_s,
+            pos_ned_m: b.pos_ned_m,
+            ref_ned_m: self.cfg.scenario.reference(t + self.ts_s, self.speed).pos_ned_m,
+            vel_ned_m_s: b.vel_ned_m_s(),
+            att_err_paper_rad: Vector3::zeros(),
+            cmd: c.cmd.inputs(),
+            d_hat: [0.0; 6],
+            inner_source: 0,
+            inner_iterations: 0,
+            throttle_floor: 0.0,
+            trim_speed_m_s: 0.0,
+            armed,
+        };
+        if armed {
+            let reference = r.now.reference();
+            let (trim, _) = self.schedule.select(&reference);
+            let want = attitude_of(&trim, &reference, &Vector3::from(c.setpoint.att_err_cmd_rad));
+            let e = (want.inverse() * b.att_ned_from_body).scaled_axis();
+            // Paper axes: x_p = -z_b (duct axis, φ), y_p = y_b (θ), z_p = x_b (ψ).
+            row.att_err_paper_rad = Vector3::new(-e.z, e.y, e.x);
+            row.d_hat = c.estimate.d;
+            row.inner_source = c.inner.plan_source as u8;
+            row.inner_iterations = c.inner.solver_iterations as u32;
+            row.throttle_floor = c.setpoint.throttle_floor;
+            row.trim_speed_m_s = trim.speed_m_s;
+            if c.outer.solved == 1 {
+                self.h_outer.record(c.outer.compute_ns.max(1)).expect("in range");
+                self.it_outer.record(c.outer.solver_iterations.clamp(1, 10_000)).expect("in range");
+            }
+            self.h_inner.record(c.inner.compute_ns.max(1)).expect("in range");
+            self.it_inner.record(c.inner.solver_iterations.clamp(1, 10_000)).expect("in range");
+            self.failures = (c.inner.solver_failures, c.outer.solver_failures);
+        }
+        self.rows.push(row);
+        if (b.pos_ned_m - Vector3::from(r.now.pos_ned_m)).norm() > 200.0 {
+            self.diverged_at = Some(t);
+            return false;
+        }
+        true
+    }
+
+    /// Cycles recorded so far.
+    pub fn len(&self) -> usize {
+        self.rows.len()
+    }
+
+    /// No cycle recorded yet.
+    pub fn is_empty(&self) -> bool {
+        self.rows.is_empty()
+    }
+
+    /// The run's result: rows and summary.
+    pub fn finish(self) -> Result<SimResult> {
+        let stats = |h: &Histogram<u64>, it: &Histogram<u64>, failures| SolverStats::of(h, it, failures);
+        let solver = (
+            stats(&self.h_inner, &self.it_inner, self.failures.0),
+            stats(&self.h_outer, &self.it_outer, self.failures.1),
+        );
+        let perturbation = match self.cfg.plant_config().uncertainty {
+            Some(u) => Some(u.vehicle(&self.cfg.vehicle).context("the perturbed vehicle")?.1),
+            None => None,
+        };
+        let mut summary = summarise(&self.cfg, &self.v, &self.rows, self.diverged_at, solver, perturbation.as_ref());
+        summary["schedule"] = json!({
+            "operating_points_m_s": self.schedule.points().iter().map(|t| t.speed_m_s).collect::<Vec<_>>(),
+            "switches": self.schedule.switches,
+        });
+        Ok(SimResult { config: self.cfg, rows: self.rows, summary })
+    }
+}
