@@ -14,12 +14,13 @@ pub mod topic;
 
 /// QoS of every service, the same in every process (values on open are minimum requirements).
 pub mod qos {
-    /// Publishers per topic: the live one plus its restarted successor before cleanup.
-    pub const MAX_PUBLISHERS: usize = 2;
+    /// Publishers per topic: status has one per process (4), plus each one's restarted successor
+    /// before the dead one is cleaned up.
+    pub const MAX_PUBLISHERS: usize = 8;
     /// Subscribers per topic: consumers, the supervisor, an inspector, restarts.
     pub const MAX_SUBSCRIBERS: usize = 8;
-    /// Samples a subscriber buffers (lockstep consumes one per cycle).
-    pub const SUBSCRIBER_BUFFER: usize = 4;
+    /// Samples a subscriber buffers (lockstep consumes one per cycle; status carries three per cycle).
+    pub const SUBSCRIBER_BUFFER: usize = 8;
     /// Notifiers and listeners per topic's event service.
     pub const MAX_EVENT_PORTS: usize = 10;
     /// Nodes that may open one service.

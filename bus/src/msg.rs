@@ -80,7 +80,7 @@ pub enum Source {
     MpcInner = 5,
 }
 
-/// Scheduling tick (supervisor → all).
+/// Schedule and shutdown (supervisor → all). Not sent per cycle: the Reference starts a lockstep cycle.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[type_name("dfuav.Tick.v2")]
 #[repr(C)]
@@ -109,7 +109,8 @@ pub struct PreviewPoint {
 }
 const _: () = assert!(core::mem::size_of::<PreviewPoint>() == 64);
 
-/// The reference of a cycle (supervisor → estimator, mpc-outer, mpc-inner). The header's
+/// The reference of a cycle (supervisor → plant, estimator, mpc-outer, mpc-inner); it starts the
+/// lockstep cycle (the plant measures on it). The header's
 /// [`flags::DISARMED`] tells the controllers the vehicle has landed (idle actuators, no steps).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[type_name("dfuav.Reference.v2")]

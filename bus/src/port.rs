@@ -1,5 +1,6 @@
 //! Typed, event-driven ports: publisher + notifier, subscriber + listener.
 
+use std::cell::Cell;
 use std::fmt::Debug;
 use std::time::Duration;
 
@@ -71,6 +72,11 @@ impl Node {
         Ok(Self { node, run_id: run_id.to_owned() })
     }
 
+    /// Sleeps for `d` (not busy); false when SIGTERM or SIGINT arrived: shut down cleanly.
+    pub fn sleep(&self, d: Duration) -> bool {
+        !matches!(self.node.wait(d), Err(iceoryx2::node::NodeWaitFailure::TerminationRequest))
+    }
+
     /// The run id.
     pub fn run_id(&self) -> &str {
         &self.run_id
@@ -117,7 +123,13 @@ impl Node {
         let (ps, ev, name) = self.services(topic)?;
         let subscriber = ps.subscriber_builder().create().map_err(|e| bus_err("create subscriber", &name, e))?;
         let listener = ev.listener_builder().create().map_err(|e| bus_err("create listener", &name, e))?;
-        Ok(Subscriber { subscriber, listener, last_seq: 0, rejects: Rejects::default(), name })
+        Ok(Subscriber {
+            subscriber,
+            listener,
+            last_seq: Cell::new([0; SOURCES]),
+            rejects: Cell::new(Rejects::default()),
+            name,
+        })
     }
 }
 
@@ -166,15 +178,25 @@ pub struct Rejects {
 pub struct Subscriber<T: Message> {
     subscriber: IoxSubscriber<ipc::Service, T, ()>,
     listener: Listener<ipc::Service>,
-    last_seq: u64,
-    rejects: Rejects,
+    /// Last accepted sequence number per publishing process (`header.source`, 0 for unknown).
+    last_seq: Cell<[u64; SOURCES]>,
+    rejects: Cell<Rejects>,
     name: String,
 }
+
+/// Distinct `header.source` values a subscriber tracks sequences for (a topic such as status has
+/// one publisher per process).
+const SOURCES: usize = 8;
 
 impl<T: Message> Subscriber<T> {
     /// Refusals so far.
     pub fn rejects(&self) -> Rejects {
-        self.rejects
+        self.rejects.get()
+    }
+
+    /// The service name.
+    pub fn name(&self) -> &str {
+        &self.name
     }
 
     /// Blocks until a notification arrives or `timeout` passes (no busy-polling).
@@ -184,36 +206,115 @@ impl<T: Message> Subscriber<T> {
     }
 
     /// Drains pending notifications and samples; calls `f` with each valid message, in order.
-    /// Returns the number accepted.
-    pub fn drain(&mut self, mut f: impl FnMut(&T)) -> Result<usize, BusError> {
+    /// Returns the number accepted. (Takes `&self` so that the subscriber can stay attached to a
+    /// [`Waiter`] while it is drained.)
+    pub fn drain(&self, mut f: impl FnMut(&T)) -> Result<usize, BusError> {
         self.listener.try_wait(|_| {}).map_err(|e| bus_err("drain listener", &self.name, e))?;
         let mut accepted = 0;
+        let mut rejects = self.rejects.get();
+        let mut seqs = self.last_seq.get();
         while let Some(sample) = self.subscriber.receive().map_err(|e| bus_err("receive", &self.name, e))? {
             let msg: T = *sample;
             drop(sample); // return the chunk to the publisher at once
             let seq = msg.header().seq;
-            let verdict =
-                if seq <= self.last_seq { Err(Reject::Sequence { seq, last: self.last_seq }) } else { msg.check() };
+            let src = msg.header().source as usize;
+            let last_seq = &mut seqs[if src < SOURCES { src } else { 0 }];
+            let last = *last_seq;
+            let verdict = if seq <= last { Err(Reject::Sequence { seq, last }) } else { msg.check() };
             match verdict {
                 Ok(()) => {
-                    if seq > self.last_seq + 1 {
-                        self.rejects.gaps += seq - self.last_seq - 1;
+                    if seq > last + 1 {
+                        rejects.gaps += seq - last - 1;
                     }
-                    self.last_seq = seq;
+                    *last_seq = seq;
                     accepted += 1;
                     f(&msg);
                 }
                 Err(Reject::NotFinite(_)) => {
-                    self.rejects.not_finite += 1;
-                    self.last_seq = seq;
+                    rejects.not_finite += 1;
+                    *last_seq = seq;
                 }
                 Err(Reject::OutOfRange(_)) => {
-                    self.rejects.out_of_range += 1;
-                    self.last_seq = seq;
+                    rejects.out_of_range += 1;
+                    *last_seq = seq;
                 }
-                Err(Reject::Sequence { .. }) => self.rejects.sequence += 1,
+                Err(Reject::Sequence { .. }) => rejects.sequence += 1,
             }
         }
+        self.rejects.set(rejects);
+        self.last_seq.set(seqs);
         Ok(accepted)
     }
+}
+
+/// Why [`Waiter::wait`] returned.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wake {
+    /// At least one attached subscriber was notified.
+    Notified,
+    /// The timeout passed without a notification.
+    Timeout,
+    /// SIGTERM or SIGINT arrived: shut down cleanly.
+    Terminate,
+}
+
+/// Event-driven waiting on several subscribers at once (an iceoryx2 WaitSet: epoll, no polling).
+pub struct Waiter {
+    ws: WaitSet<ipc::Service>,
+}
+
+/// Keeps a subscriber attached to a [`Waiter`]; detaches on drop.
+pub type Attachment<'w, 'a> = iceoryx2::waitset::WaitSetGuard<'w, 'a, ipc::Service>;
+
+impl Waiter {
+    /// An empty waiter.
+    pub fn new() -> Result<Self, BusError> {
+        let ws = WaitSetBuilder::new().create::<ipc::Service>().map_err(|e| bus_err("create waitset", "-", e))?;
+        Ok(Self { ws })
+    }
+
+    /// Wakes this waiter when `sub` is notified.
+    pub fn attach<'w, 'a, T: Message>(&'w self, sub: &'a Subscriber<T>) -> Result<Attachment<'w, 'a>, BusError> {
+        self.ws.attach_notification(&sub.listener).map_err(|e| bus_err("attach to waitset", &sub.name, e))
+    }
+
+    /// Blocks until a notification, `timeout`, or a termination signal. The caller then drains its
+    /// subscribers (which also clears their notifications: the WaitSet is level-triggered).
+    pub fn wait(&self, timeout: Duration) -> Result<Wake, BusError> {
+        let mut notified = false;
+        let r = self
+            .ws
+            .wait_and_process_once_with_timeout(
+                |_| {
+                    notified = true;
+                    CallbackProgression::Continue
+                },
+                timeout,
+            )
+            .map_err(|e| bus_err("wait on waitset", "-", e))?;
+        // A signal interrupts the wait (`Interrupt`); the next wait reports the termination request.
+        Ok(match r {
+            iceoryx2::waitset::WaitSetRunResult::TerminationRequest => Wake::Terminate,
+            _ if notified => Wake::Notified,
+            _ => Wake::Timeout,
+        })
+    }
+}
+
+/// Removes what dead nodes of any stack left in shared memory (a crashed or killed process).
+/// Returns how many dead nodes were cleaned.
+pub fn cleanup_dead_nodes() -> Result<usize, BusError> {
+    use iceoryx2::node::NodeView;
+    let mut cleaned = 0;
+    iceoryx2::node::Node::<ipc::Service>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(view) = state {
+            let name = view.details().as_ref().map(|d| d.name().as_str().to_owned()).unwrap_or_default();
+            if name.starts_with("dfuav-") && view.try_remove_stale_resources().is_ok() {
+                cleaned += 1;
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| bus_err("list nodes", "dfuav-*", e))?;
+    Ok(cleaned)
 }

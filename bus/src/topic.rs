@@ -27,9 +27,9 @@ impl<T> Topic<T> {
     }
 }
 
-/// Scheduling ticks (supervisor → all).
+/// Schedule changes and shutdown (supervisor → all).
 pub const TICK: Topic<Tick> = Topic::new("tick");
-/// Reference (supervisor → estimator, mpc-outer, mpc-inner).
+/// Reference of each cycle; also starts the cycle (supervisor → plant, estimator, mpc-outer, mpc-inner).
 pub const REFERENCE: Topic<Reference> = Topic::new("reference");
 /// Sensor data (plant → estimator, supervisor).
 pub const MEASUREMENT: Topic<Measurement> = Topic::new("measurement");

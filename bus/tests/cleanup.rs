@@ -28,7 +28,7 @@ fn dropping_the_ports_and_nodes_leaves_only_iceoryx2_s_global_management_file() 
     let id = format!("test-clean-{}", std::process::id());
     let during = {
         let n = Node::new("clean", &id).unwrap();
-        let mut sub = n.subscriber(&ACTUATOR_CMD).unwrap();
+        let sub = n.subscriber(&ACTUATOR_CMD).unwrap();
         let mut publ = n.publisher(&ACTUATOR_CMD).unwrap();
         let _m = n.subscriber(&MEASUREMENT).unwrap();
         publ.send(ActuatorCmd { throttle: 0.5, ..Default::default() }).unwrap();

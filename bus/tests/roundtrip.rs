@@ -21,7 +21,7 @@ fn messages_arrive_in_order_with_increasing_sequence_numbers() {
     let id = run_id("order");
     let a = Node::new("inner", &id).unwrap();
     let b = Node::new("plant", &id).unwrap();
-    let mut sub = b.subscriber(&ACTUATOR_CMD).unwrap();
+    let sub = b.subscriber(&ACTUATOR_CMD).unwrap();
     let mut publ = a.publisher(&ACTUATOR_CMD).unwrap();
     assert_eq!(publ.subscribers(), 1);
     let mut got = Vec::new();
@@ -41,7 +41,7 @@ fn messages_arrive_in_order_with_increasing_sequence_numbers() {
 fn nan_and_out_of_range_payloads_are_rejected_and_counted() {
     let id = run_id("reject");
     let n = Node::new("both", &id).unwrap();
-    let mut sub = n.subscriber(&ACTUATOR_CMD).unwrap();
+    let sub = n.subscriber(&ACTUATOR_CMD).unwrap();
     let mut publ = n.publisher(&ACTUATOR_CMD).unwrap();
     let mut accepted = Vec::new();
     for m in [cmd(0, 0.5), cmd(1, f64::NAN), cmd(2, 1.7), cmd(3, 0.6)] {
@@ -58,8 +58,8 @@ fn two_stacks_with_different_run_ids_do_not_see_each_other() {
     let (id1, id2) = (run_id("iso1"), run_id("iso2"));
     let n1 = Node::new("a", &id1).unwrap();
     let n2 = Node::new("a", &id2).unwrap();
-    let mut sub1 = n1.subscriber(&ACTUATOR_CMD).unwrap();
-    let mut sub2 = n2.subscriber(&ACTUATOR_CMD).unwrap();
+    let sub1 = n1.subscriber(&ACTUATOR_CMD).unwrap();
+    let sub2 = n2.subscriber(&ACTUATOR_CMD).unwrap();
     let mut pub1 = n1.publisher(&ACTUATOR_CMD).unwrap();
     assert_eq!(pub1.send(cmd(7, 0.4)).unwrap(), 1);
     let mut seen1 = 0;

@@ -273,13 +273,14 @@ impl Plant {
 /// The plant stage: what the plant process runs, and what the in-process simulation runs in its
 /// place (bus layouts in and out).
 impl Plant {
-    /// The measurement of cycle `tick.header.cycle`, as a message whose origin time is now.
-    pub fn measure_msg(&mut self, tick: &bus::msg::Tick) -> bus::msg::Measurement {
+    /// The measurement of the cycle of `reference` (its Reference message), as a message whose
+    /// origin time is now.
+    pub fn measure_msg(&mut self, reference: &bus::msg::Reference) -> bus::msg::Measurement {
         let m = self.measure();
         let mut msg = bus::msg::Measurement::from_state(&m.state);
         msg.header = bus::msg::Header {
-            cycle: tick.header.cycle,
-            sim_time_ns: tick.header.sim_time_ns,
+            cycle: reference.header.cycle,
+            sim_time_ns: reference.header.sim_time_ns,
             origin_ns: bus::msg::monotonic_ns(),
             source: bus::msg::Source::Plant as u32,
             ..Default::default()

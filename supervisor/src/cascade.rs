@@ -139,8 +139,7 @@ mod tests {
         let mut h = Hold { pos_err_m: 0.0, att_track_err_rad: 0.0 };
         for k in 0..cycles {
             r_msg.header.cycle = k as u64;
-            let tick = msg::Tick { header: r_msg.header, ..Default::default() };
-            let m = p.measure_msg(&tick);
+            let m = p.measure_msg(&r_msg);
             let out = c.step(&m, &r_msg).unwrap();
             p.apply(&out.cmd);
             if k + 100 >= cycles {

@@ -51,7 +51,7 @@ fn follow<T: Message>(
     mut each: impl FnMut(&T),
 ) -> Result<(u64, Duration)> {
     let node = Node::new(&format!("inspect-{}", std::process::id()), run_id)?;
-    let mut sub = node.subscriber(topic)?;
+    let sub = node.subscriber(topic)?;
     let start = Instant::now();
     let mut n = 0u64;
     while start.elapsed() < window && count.is_none_or(|c| n < c) {

@@ -1,4 +1,4 @@
-//! # supervisor: the in-process simulation, the model reports, and (later) the process supervisor
+//! # supervisor: the in-process simulation, the model reports, the process roles and the supervisor of the multi-process stack
 #![warn(missing_docs)]
 
 pub mod cascade;
@@ -7,4 +7,6 @@ pub mod figures;
 pub mod inspect;
 pub mod mission;
 pub mod models;
+pub mod roles;
 pub mod sim;
+pub mod stack;

@@ -11,6 +11,7 @@ use dfuav::trim::FlightMode;
 use dfuav::{Vehicle, VehicleParams};
 
 use supervisor::models::{self, Format, ModeReport};
+use supervisor::roles::{Role, RoleArgs};
 use supervisor::sim::{self, Disturbance, SimConfig};
 
 /// Real-time flight-control stack for a ducted-fan VTOL UAV (offset-free MPC, after Manzoor et al. 2020).
@@ -19,6 +20,85 @@ use supervisor::sim::{self, Disturbance, SimConfig};
 struct Cli {
     #[command(subcommand)]
     command: Command,
+}
+
+/// What a flight runs: a run file and the options that override it.
+#[derive(Debug, clap::Args)]
+struct FlightArgs {
+    /// Run file (TOML: scenario, controller, disturbance, seed, delay_compensation, [vehicle],
+    /// [cascade]), e.g. scenarios/fb.toml or a run's config.toml.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Scenario: arbitrary, adh, fb, lr, fb-paper, lr-paper, pirouette, htol, ltoh, slf, autonomous
+    /// [default: fb for sim, autonomous for run].
+    #[arg(long, value_parser = parse_scenario)]
+    scenario: Option<Scenario>,
+    /// Law in both loops [default: mpc].
+    #[arg(long, value_parser = parse_controller)]
+    controller: Option<ControllerKind>,
+    /// Disturbance set [default: wind].
+    #[arg(long, value_enum)]
+    disturbance: Option<Disturbance>,
+    /// Seed of every random stream of the run [default: 1].
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Run directory [default: runs/<scenario>-<controller>-<disturbance>-s<seed>, with -stack for run].
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Vehicle parameters (TOML), replacing the run file's.
+    #[arg(long)]
+    vehicle: Option<PathBuf>,
+    /// Do not tell the controllers the input delay (no prediction over the commands in flight).
+    #[arg(long)]
+    no_delay_compensation: bool,
+}
+
+impl FlightArgs {
+    /// The resolved run configuration and its run directory.
+    fn resolve(self, default_scenario: Scenario, dir_suffix: &str) -> Result<(SimConfig, PathBuf)> {
+        let mut cfg = match &self.config {
+            Some(p) => SimConfig::from_toml_file(p)?,
+            None => SimConfig::new(default_scenario, ControllerKind::Mpc, Disturbance::Wind, 1),
+        };
+        cfg.scenario = self.scenario.unwrap_or(cfg.scenario);
+        cfg.controller = self.controller.unwrap_or(cfg.controller);
+        cfg.disturbance = self.disturbance.unwrap_or(cfg.disturbance);
+        cfg.seed = self.seed.unwrap_or(cfg.seed);
+        if self.vehicle.is_some() {
+            cfg.vehicle = vehicle(&self.vehicle)?.params().clone();
+        }
+        if self.no_delay_compensation {
+            cfg.delay_compensation = false;
+        }
+        let dir = self.out.unwrap_or_else(|| {
+            let c = match cfg.controller {
+                ControllerKind::Mpc => "mpc",
+                ControllerKind::Lqti => "lqti",
+            };
+            PathBuf::from("runs").join(format!(
+                "{}-{c}-{}-s{}{dir_suffix}",
+                cfg.scenario.name(),
+                cfg.disturbance.name(),
+                cfg.seed
+            ))
+        });
+        Ok((cfg, dir))
+    }
+}
+
+/// Prints what a flight produced; a diverged flight is an error (exit 1).
+fn report_flight(result: &sim::SimResult, dir: &std::path::Path, wall: f64) -> Result<()> {
+    print!("{}", result.summary_md());
+    let simulated = result.summary["duration_s"].as_f64().unwrap_or(0.0);
+    println!("\n{simulated:.1} s simulated in {wall:.2} s wall ({:.1}x real time)", simulated / wall.max(1e-9));
+    println!("results in {}", dir.display());
+    if result.summary["diverged"].as_bool() == Some(true) {
+        return Err(anyhow::Error::new(FlightFailed).context(format!(
+            "the vehicle left its reference by more than 200 m: the run diverged (see {})",
+            dir.display()
+        )));
+    }
+    Ok(())
 }
 
 #[derive(Debug, Subcommand)]
@@ -41,31 +121,30 @@ enum Command {
     /// Fly a scenario in-process (plant, estimator and both loops in one process, lockstep).
     /// Options override the run file; the run file overrides the defaults.
     Sim {
-        /// Run file (TOML: scenario, controller, disturbance, seed, delay_compensation, [vehicle],
-        /// [cascade]), e.g. scenarios/fb.toml or a run's config.toml.
+        #[command(flatten)]
+        flight: FlightArgs,
+    },
+    /// Fly a scenario through the multi-process stack: the supervisor starts plant, estimator,
+    /// mpc-outer and mpc-inner as processes over iceoryx2 shared memory and drives them in lockstep.
+    /// The flight log equals `sim`'s bit for bit. Default: the autonomous mission, MPC, wind.
+    Run {
+        #[command(flatten)]
+        flight: FlightArgs,
+        /// Run id of the stack (isolates its topics from other stacks) [default: r<pid>].
         #[arg(long)]
-        config: Option<PathBuf>,
-        /// Scenario: arbitrary, adh, fb, lr, fb-paper, lr-paper, pirouette, slf [default: fb].
-        #[arg(long, value_parser = parse_scenario)]
-        scenario: Option<Scenario>,
-        /// Law in both loops [default: mpc].
-        #[arg(long, value_parser = parse_controller)]
-        controller: Option<ControllerKind>,
-        /// Disturbance set [default: wind].
-        #[arg(long, value_enum)]
-        disturbance: Option<Disturbance>,
-        /// Seed of every random stream of the run [default: 1].
+        run_id: Option<String>,
+        /// Core for every process of the stack, or `none` to let the OS place them [default: the last core].
         #[arg(long)]
-        seed: Option<u64>,
-        /// Run directory [default: runs/<scenario>-<controller>-<disturbance>-s<seed>].
-        #[arg(long)]
-        out: Option<PathBuf>,
-        /// Vehicle parameters (TOML), replacing the run file's.
-        #[arg(long)]
-        vehicle: Option<PathBuf>,
-        /// Do not tell the controllers the input delay (no prediction over the commands in flight).
-        #[arg(long)]
-        no_delay_compensation: bool,
+        pin: Option<String>,
+    },
+    /// One process of the stack (started by `run`; not for direct use).
+    #[command(hide = true)]
+    Role {
+        /// Which process.
+        #[arg(value_enum)]
+        role: Role,
+        #[command(flatten)]
+        args: RoleArgs,
     },
     /// MPC vs LQTI on every scenario under wind and wind+uncertainty: the paper's Tables 2-4 and claims.
     Compare {
@@ -157,44 +236,45 @@ fn run(cli: Cli) -> Result<()> {
                 Format::Text => print!("{}", report.to_text()),
             }
         }
-        Command::Sim { config, scenario, controller, disturbance, seed, out, vehicle: path, no_delay_compensation } => {
-            let mut cfg = match &config {
-                Some(p) => SimConfig::from_toml_file(p)?,
-                None => SimConfig::new(Scenario::Fb, ControllerKind::Mpc, Disturbance::Wind, 1),
-            };
-            cfg.scenario = scenario.unwrap_or(cfg.scenario);
-            cfg.controller = controller.unwrap_or(cfg.controller);
-            cfg.disturbance = disturbance.unwrap_or(cfg.disturbance);
-            cfg.seed = seed.unwrap_or(cfg.seed);
-            if path.is_some() {
-                cfg.vehicle = vehicle(&path)?.params().clone();
-            }
-            if no_delay_compensation {
-                cfg.delay_compensation = false;
-            }
-            let (scenario, controller, disturbance, seed) = (cfg.scenario, cfg.controller, cfg.disturbance, cfg.seed);
-            let dir = out.unwrap_or_else(|| {
-                let c = match controller {
-                    ControllerKind::Mpc => "mpc",
-                    ControllerKind::Lqti => "lqti",
-                };
-                PathBuf::from("runs").join(format!("{}-{c}-{}-s{seed}", scenario.name(), disturbance.name()))
-            });
+        Command::Sim { flight } => {
+            let (cfg, dir) = flight.resolve(Scenario::Fb, "")?;
             let started = std::time::Instant::now();
             let result = sim::run(&cfg)?;
             let wall = started.elapsed().as_secs_f64();
             result.write(&dir)?;
-            print!("{}", result.summary_md());
-            let simulated = result.summary["duration_s"].as_f64().unwrap_or(0.0);
-            println!("\n{simulated:.1} s simulated in {wall:.2} s wall ({:.1}x real time)", simulated / wall.max(1e-9));
-            println!("results in {}", dir.display());
-            if result.summary["diverged"].as_bool() == Some(true) {
-                return Err(anyhow::Error::new(FlightFailed).context(format!(
-                    "the vehicle left its reference by more than 200 m: the run diverged (see {})",
-                    dir.display()
-                )));
-            }
+            report_flight(&result, &dir, wall)?;
         }
+        Command::Run { flight, run_id, pin } => {
+            let pin =
+                match pin.as_deref() {
+                    None => supervisor::stack::default_pin(),
+                    Some("none") => None,
+                    Some(p) => Some(p.parse::<usize>().map_err(|_| {
+                        anyhow::anyhow!("--pin `{p}` is invalid: give a core number (e.g. 1) or `none`")
+                    })?),
+                };
+            let (cfg, out) = flight.resolve(Scenario::Autonomous, "-stack")?;
+            let run_id = run_id.unwrap_or_else(|| format!("r{}", std::process::id()));
+            bus::topic::check_run_id(&run_id).map_err(anyhow::Error::msg)?;
+            let exe = std::env::current_exe().context("locating the dfuav-stack executable")?;
+            supervisor::stack::check(&cfg)?;
+            let opts = supervisor::stack::StackOptions { cfg, out: out.clone(), run_id, exe, pin };
+            let started = std::time::Instant::now();
+            let (result, report) = supervisor::stack::run(&opts).map_err(|e| e.context(StackFailed))?;
+            let wall = started.elapsed().as_secs_f64();
+            println!(
+                "stack {}: {} processes, started in {:.2} s, {} cycles at {:.0} cycles/s; measurement → actuator_cmd p50 {:.1} µs, p99 {:.1} µs",
+                report.run_id,
+                report.processes,
+                report.startup_s,
+                report.cycles,
+                report.cycles_per_s,
+                report.e2e.p50_us,
+                report.e2e.p99_us
+            );
+            report_flight(&result, &out, wall)?;
+        }
+        Command::Role { role, args } => supervisor::roles::run_role(role, &args)?,
         Command::Compare { out, seed, jobs } => {
             anyhow::ensure!((1..=64).contains(&jobs), "--jobs = {jobs} is invalid: must be in [1, 64]");
             let started = std::time::Instant::now();
@@ -233,6 +313,11 @@ fn run(cli: Cli) -> Result<()> {
 #[error("the flight failed")]
 struct FlightFailed;
 
+/// The stack failed while running (a process died or stalled): exit 1, unlike bad input (exit 2).
+#[derive(Debug, thiserror::Error)]
+#[error("the stack failed")]
+struct StackFailed;
+
 fn main() -> ExitCode {
     bus::init_logging();
     match run(Cli::parse()) {
@@ -241,7 +326,8 @@ fn main() -> ExitCode {
             eprintln!("dfuav-stack: error: {e:#}");
             // Bad input (parameters, options, run files) exits 2 like a usage error; a flight that
             // diverged exits 1.
-            ExitCode::from(if e.downcast_ref::<FlightFailed>().is_some() { 1 } else { 2 })
+            let runtime = e.downcast_ref::<FlightFailed>().is_some() || e.downcast_ref::<StackFailed>().is_some();
+            ExitCode::from(if runtime { 1 } else { 2 })
         }
     }
 }

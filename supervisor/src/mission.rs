@@ -75,9 +75,9 @@ impl Mission {
         }
     }
 
-    /// The plant's tick of cycle `k`; `shutdown` ends every process of the stack.
-    pub fn tick(&self, k: u64, shutdown: bool) -> msg::Tick {
-        msg::Tick { header: self.header(k), schedule: 0, shutdown: u32::from(shutdown) }
+    /// The tick that ends every process of the stack, after cycle `k`.
+    pub fn shutdown_tick(&self, k: u64) -> msg::Tick {
+        msg::Tick { header: self.header(k), schedule: 0, shutdown: 1 }
     }
 
     /// The reference of cycle `k` with its preview (disarmed once landed). A reference the bus would

@@ -260,7 +260,7 @@ pub fn run(cfg: &SimConfig) -> Result<SimResult> {
     let mut rec = Recorder::new(cfg, &v)?;
     for k in 0..mission.cycles() {
         let r = mission.reference(k)?;
-        let m = plant.measure_msg(&mission.tick(k, false));
+        let m = plant.measure_msg(&r);
         let c = cascade
             .step(&m, &r)
             .with_context(|| format!("control cycle {k} (t = {:.2} s)", k as f64 * plant.cycle_s()))?;
@@ -341,6 +341,13 @@ pub(crate) fn summarise(
         "solver": { "inner": solver.0, "outer": solver.1 },
         "perturbation": perturbation.map(|p| p.factors.iter().map(|(k, f)| json!({ "parameter": k, "factor": f })).collect::<Vec<_>>()),
     })
+}
+
+/// Writes `cfg` as a fully resolved run file.
+pub fn write_run_file(cfg: &SimConfig, path: &Path) -> Result<()> {
+    let header = "# dfuav-stack run file, fully resolved: `dfuav-stack sim --config <this file>` repeats the run.\n";
+    let text = format!("{header}{}", toml::to_string(cfg).context("encoding the resolved configuration")?);
+    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
 }
 
 impl SimResult {
@@ -434,11 +441,8 @@ impl SimResult {
     pub fn write(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating the run directory {}", dir.display()))?;
         let c = &self.config;
-        let header =
-            "# dfuav-stack run file, fully resolved: `dfuav-stack sim --config <this file>` repeats the run.\n";
-        let toml_text = format!("{header}{}", toml::to_string(c).context("encoding the resolved configuration")?);
+        write_run_file(c, &dir.join("config.toml"))?;
         let files = [
-            ("config.toml", toml_text),
             ("flight.csv", self.flight_csv()),
             ("summary.json", serde_json::to_string_pretty(&self.summary)? + "\n"),
             ("summary.md", self.summary_md()),

@@ -1,0 +1,335 @@
+//! The process loops of the stack: plant, estimator, mpc-outer and mpc-inner, each started by the
+//! supervisor as `dfuav-stack role <name>`. Thin event-driven loops over the same stages `sim` calls
+//! in-process: wait on a WaitSet (never poll), drain every subscriber, step the stage when the
+//! cycle's inputs are all there, publish. Each process waits on the input that completes its cycle
+//! (the last one in causal order) and the shutdown tick only; the other inputs of the cycle were
+//! sent before it and are drained on that wake, so a cycle costs one wake per stage (two for the
+//! plant). A 50 ms timeout re-drains everything, should that order ever not hold. SIGTERM/SIGINT end the loop so that every port is dropped
+//! cleanly; `PR_SET_PDEATHSIG` delivers SIGTERM when the supervisor dies.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use bus::msg::{self, Source};
+use bus::port::{BusError, Message, Node, Publisher, Subscriber, Waiter, Wake};
+use bus::topic::{self, Topic};
+use dfuav::Vehicle;
+
+use crate::sim::SimConfig;
+
+/// The four processes the supervisor starts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Role {
+    /// The nonlinear vehicle with wind, uncertainty, delays and sensors.
+    Plant,
+    /// The offset-free Kalman observer.
+    Estimator,
+    /// The position loop.
+    MpcOuter,
+    /// The attitude loop.
+    MpcInner,
+}
+
+impl Role {
+    /// Every role, in start order.
+    pub const ALL: [Role; 4] = [Role::Plant, Role::Estimator, Role::MpcOuter, Role::MpcInner];
+
+    /// Process and node name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Role::Plant => "plant",
+            Role::Estimator => "estimator",
+            Role::MpcOuter => "mpc-outer",
+            Role::MpcInner => "mpc-inner",
+        }
+    }
+
+    /// The `source` of its messages.
+    pub fn source(self) -> Source {
+        match self {
+            Role::Plant => Source::Plant,
+            Role::Estimator => Source::Estimator,
+            Role::MpcOuter => Source::MpcOuter,
+            Role::MpcInner => Source::MpcInner,
+        }
+    }
+}
+
+/// Subscribers each topic has in a complete stack (the supervisor's included): every publisher
+/// waits for them before its first send, since the services keep no history.
+pub fn expected_subscribers(name: &str) -> usize {
+    match name {
+        "tick" | "reference" | "actuator_cmd" => 4,
+        "state_estimate" => 3,
+        "measurement" | "attitude_setpoint" => 2,
+        _ => 1,
+    }
+}
+
+/// [s] how long a process waits for its peers to connect.
+pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(60);
+
+/// What the supervisor passes to a role process.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RoleArgs {
+    /// Run id of the stack (isolates its topics).
+    #[arg(long)]
+    pub run_id: String,
+    /// The resolved run file.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Pid of the supervisor: the process exits when it is gone.
+    #[arg(long)]
+    pub parent: u32,
+}
+
+/// Waits until `p` has every subscriber of a complete stack.
+pub fn connect<T: Message>(node: &Node, p: &Publisher<T>, t: &Topic<T>) -> Result<()> {
+    let want = expected_subscribers(t.name);
+    let start = Instant::now();
+    while p.subscribers() < want {
+        if !node.sleep(Duration::from_millis(1)) {
+            bail!("terminated while waiting for the subscribers of `{}`", t.name);
+        }
+        if start.elapsed() > CONNECT_TIMEOUT {
+            bail!(
+                "`{}` has {} of its {want} subscribers after {} s: a process of the stack did not start",
+                t.name,
+                p.subscribers(),
+                CONNECT_TIMEOUT.as_secs()
+            );
+        }
+    }
+    Ok(())
+}
+
+fn parent_alive(parent: u32) -> bool {
+    nix::unistd::getppid().as_raw() as u32 == parent
+}
+
+/// Remembers the first error of a send made inside a drain callback.
+#[derive(Default)]
+struct FirstError(Option<BusError>);
+
+impl FirstError {
+    fn keep(&mut self, r: Result<usize, BusError>) {
+        if let (None, Err(e)) = (&self.0, r) {
+            self.0 = Some(e);
+        }
+    }
+    fn check(&mut self) -> Result<()> {
+        match self.0.take() {
+            Some(e) => Err(e.into()),
+            None => Ok(()),
+        }
+    }
+}
+
+/// Runs `role` until the supervisor's shutdown tick, a termination signal, or the supervisor's death.
+pub fn run_role(role: Role, args: &RoleArgs) -> Result<()> {
+    nix::sys::prctl::set_pdeathsig(nix::sys::signal::Signal::SIGTERM).context("PR_SET_PDEATHSIG")?;
+    if !parent_alive(args.parent) {
+        bail!("the supervisor (pid {}) is already gone", args.parent);
+    }
+    let cfg = SimConfig::from_toml_file(&args.config)?;
+    let v = Vehicle::new(cfg.vehicle.clone()).context("nominal vehicle")?;
+    let node = Node::new(role.name(), &args.run_id)?;
+    let ticks = node.subscriber(&topic::TICK)?;
+    let mut status = node.publisher(&topic::STATUS)?;
+    let r = match role {
+        Role::Plant => plant(&node, &cfg, &v, &ticks, &mut status, args.parent),
+        Role::Estimator => estimator(&node, &cfg, &v, &ticks, &mut status, args.parent),
+        Role::MpcOuter => mpc_outer(&node, &cfg, &v, &ticks, &mut status, args.parent),
+        Role::MpcInner => mpc_inner(&node, &cfg, &v, &ticks, &mut status, args.parent),
+    };
+    r.with_context(|| format!("{} process", role.name()))
+}
+
+/// Announces that every port of `role` is connected (Status, state 0).
+fn announce(node: &Node, status: &mut Publisher<msg::Status>, role: Role) -> Result<()> {
+    connect(node, status, &topic::STATUS)?;
+    let header = msg::Header { source: role.source() as u32, ..Default::default() };
+    status.send(msg::Status { header, state: 0, ..Default::default() })?;
+    Ok(())
+}
+
+/// The event loop shared by every role: wait, then `on_wake`; returns when `on_wake` says the
+/// shutdown tick came, on SIGTERM/SIGINT, or when the supervisor is gone.
+fn event_loop(waiter: &Waiter, parent: u32, mut on_wake: impl FnMut() -> Result<bool>) -> Result<()> {
+    loop {
+        match waiter.wait(Duration::from_millis(50))? {
+            Wake::Terminate => return Ok(()),
+            Wake::Timeout if !parent_alive(parent) => bail!("the supervisor (pid {parent}) is gone"),
+            Wake::Timeout | Wake::Notified => {}
+        }
+        if on_wake()? {
+            return Ok(());
+        }
+    }
+}
+
+fn shutdown_requested(ticks: &Subscriber<msg::Tick>, mut each: impl FnMut(&msg::Tick)) -> Result<bool> {
+    let mut stop = false;
+    ticks.drain(|t| {
+        if t.shutdown == 1 {
+            stop = true;
+        } else {
+            each(t);
+        }
+    })?;
+    Ok(stop)
+}
+
+fn plant(
+    node: &Node,
+    cfg: &SimConfig,
+    v: &Vehicle,
+    ticks: &Subscriber<msg::Tick>,
+    status: &mut Publisher<msg::Status>,
+    parent: u32,
+) -> Result<()> {
+    let refs = node.subscriber(&topic::REFERENCE)?;
+    let cmds = node.subscriber(&topic::ACTUATOR_CMD)?;
+    let mut meas = node.publisher(&topic::MEASUREMENT)?;
+    let mut truth = node.publisher(&topic::GROUND_TRUTH)?;
+    let mut plant = cfg.plant(v)?;
+    connect(node, &meas, &topic::MEASUREMENT)?;
+    connect(node, &truth, &topic::GROUND_TRUTH)?;
+    announce(node, status, Role::Plant)?;
+    let waiter = Waiter::new()?;
+    let _attached = (waiter.attach(ticks)?, waiter.attach(&refs)?, waiter.attach(&cmds)?);
+    let mut err = FirstError::default();
+    event_loop(&waiter, parent, || {
+        let stop = shutdown_requested(ticks, |_| {})?;
+        // The reference of cycle k starts it: measure; the command of cycle k ends it: step.
+        refs.drain(|r| err.keep(meas.send(plant.measure_msg(r))))?;
+        cmds.drain(|c| err.keep(truth.send(plant.apply(c))))?;
+        err.check()?;
+        Ok(stop)
+    })
+}
+
+fn estimator(
+    node: &Node,
+    cfg: &SimConfig,
+    v: &Vehicle,
+    ticks: &Subscriber<msg::Tick>,
+    status: &mut Publisher<msg::Status>,
+    parent: u32,
+) -> Result<()> {
+    let refs = node.subscriber(&topic::REFERENCE)?;
+    let meass = node.subscriber(&topic::MEASUREMENT)?;
+    let cmds = node.subscriber(&topic::ACTUATOR_CMD)?;
+    let mut est = node.publisher(&topic::STATE_ESTIMATE)?;
+    let mut stage = cfg.tuning().estimator_stage(v, cfg.schedule_mode())?;
+    connect(node, &est, &topic::STATE_ESTIMATE)?;
+    announce(node, status, Role::Estimator)?;
+    let waiter = Waiter::new()?;
+    // Command k-1 and reference k precede measurement k.
+    let _attached = (waiter.attach(ticks)?, waiter.attach(&meass)?);
+    let (mut r_k, mut m_k, mut last_cmd) = (None::<msg::Reference>, None::<msg::Measurement>, None::<u64>);
+    event_loop(&waiter, parent, || {
+        let stop = shutdown_requested(ticks, |_| {})?;
+        cmds.drain(|c| {
+            stage.on_command(c);
+            last_cmd = Some(c.header.cycle);
+        })?;
+        refs.drain(|r| r_k = Some(*r))?;
+        meass.drain(|m| m_k = Some(*m))?;
+        if let (Some(r), Some(m)) = (r_k, m_k) {
+            let k = r.header.cycle;
+            // Lockstep: cycle k also needs the command of cycle k - 1 (the input the filter predicts with).
+            if m.header.cycle == k && (k == 0 || last_cmd == Some(k - 1)) {
+                let t0 = msg::monotonic_ns();
+                let e = stage.step(&m, &r);
+                let compute_ns = msg::monotonic_ns().saturating_sub(t0);
+                let solved = u32::from(!r.header.disarmed());
+                // Status first: the supervisor wakes on the cycle's last message only.
+                status.send(msg::Status { header: e.header, state: 1, solved, compute_ns, ..Default::default() })?;
+                est.send(e)?;
+                (r_k, m_k) = (None, None);
+            }
+        }
+        Ok(stop)
+    })
+}
+
+fn mpc_outer(
+    node: &Node,
+    cfg: &SimConfig,
+    v: &Vehicle,
+    ticks: &Subscriber<msg::Tick>,
+    status: &mut Publisher<msg::Status>,
+    parent: u32,
+) -> Result<()> {
+    let refs = node.subscriber(&topic::REFERENCE)?;
+    let ests = node.subscriber(&topic::STATE_ESTIMATE)?;
+    let cmds = node.subscriber(&topic::ACTUATOR_CMD)?;
+    let mut sp_pub = node.publisher(&topic::ATTITUDE_SETPOINT)?;
+    let mut stage = cfg.tuning().outer_stage(cfg.controller, v, cfg.schedule_mode())?;
+    connect(node, &sp_pub, &topic::ATTITUDE_SETPOINT)?;
+    announce(node, status, Role::MpcOuter)?;
+    let waiter = Waiter::new()?;
+    // Command k-1 and reference k precede estimate k.
+    let _attached = (waiter.attach(ticks)?, waiter.attach(&ests)?);
+    let (mut r_k, mut e_k, mut last_cmd) = (None::<msg::Reference>, None::<msg::StateEstimate>, None::<u64>);
+    event_loop(&waiter, parent, || {
+        let stop = shutdown_requested(ticks, |_| {})?;
+        cmds.drain(|c| {
+            stage.on_command(c);
+            last_cmd = Some(c.header.cycle);
+        })?;
+        refs.drain(|r| r_k = Some(*r))?;
+        ests.drain(|e| e_k = Some(*e))?;
+        if let (Some(r), Some(e)) = (r_k, e_k) {
+            let k = r.header.cycle;
+            // Lockstep: cycle k also needs the attitude loop's vane target of cycle k - 1.
+            if e.header.cycle == k && (k == 0 || last_cmd == Some(k - 1)) {
+                let (sp, st) = stage.step(&e, &r).with_context(|| format!("cycle {k}"))?;
+                status.send(st)?;
+                sp_pub.send(sp)?;
+                (r_k, e_k) = (None, None);
+            }
+        }
+        Ok(stop)
+    })
+}
+
+fn mpc_inner(
+    node: &Node,
+    cfg: &SimConfig,
+    v: &Vehicle,
+    ticks: &Subscriber<msg::Tick>,
+    status: &mut Publisher<msg::Status>,
+    parent: u32,
+) -> Result<()> {
+    let refs = node.subscriber(&topic::REFERENCE)?;
+    let ests = node.subscriber(&topic::STATE_ESTIMATE)?;
+    let sps = node.subscriber(&topic::ATTITUDE_SETPOINT)?;
+    let mut cmd_pub = node.publisher(&topic::ACTUATOR_CMD)?;
+    let mut stage = cfg.tuning().inner_stage(cfg.controller, v, cfg.schedule_mode())?;
+    connect(node, &cmd_pub, &topic::ACTUATOR_CMD)?;
+    announce(node, status, Role::MpcInner)?;
+    let waiter = Waiter::new()?;
+    // Reference k and estimate k precede setpoint k.
+    let _attached = (waiter.attach(ticks)?, waiter.attach(&sps)?);
+    let (mut r_k, mut e_k, mut sp_k) =
+        (None::<msg::Reference>, None::<msg::StateEstimate>, None::<msg::AttitudeSetpoint>);
+    event_loop(&waiter, parent, || {
+        let stop = shutdown_requested(ticks, |_| {})?;
+        refs.drain(|r| r_k = Some(*r))?;
+        ests.drain(|e| e_k = Some(*e))?;
+        sps.drain(|s| sp_k = Some(*s))?;
+        if let (Some(r), Some(e), Some(sp)) = (r_k, e_k, sp_k) {
+            let k = r.header.cycle;
+            if e.header.cycle == k && sp.header.cycle == k {
+                let (cmd, st) = stage.step(&e, &sp, &r).with_context(|| format!("cycle {k}"))?;
+                status.send(st)?;
+                cmd_pub.send(cmd)?;
+                (r_k, e_k, sp_k) = (None, None, None);
+            }
+        }
+        Ok(stop)
+    })
+}

@@ -1,0 +1,485 @@
+//! `dfuav-stack run`: the multi-process stack under the supervisor, lockstep schedule.
+//!
+//! The supervisor cleans what dead nodes left, writes the resolved run file, starts the four role
+//! processes, waits until every port is connected, then drives cycle k: Reference(k) out; Measurement, StateEstimate, AttitudeSetpoint, ActuatorCmd, GroundTruth and three Status
+//! messages of cycle k in; the same [`Mission`] and [`Recorder`] as `sim`. Cycle k+1 starts only
+//! when cycle k is complete, so the flight is a pure function of the run file and equals `sim`.
+
+use std::cell::{Cell, RefCell};
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, anyhow, bail};
+use bus::msg::{self, Source};
+use bus::port::{Message, Node, Subscriber, Waiter, Wake};
+use bus::topic;
+use dfuav::Vehicle;
+use hdrhistogram::Histogram;
+use serde::Serialize;
+use serde_json::json;
+
+use crate::cascade::CycleMsgs;
+use crate::mission::{Mission, Recorder};
+use crate::roles::{Role, connect};
+use crate::sim::{SimConfig, SimResult};
+
+/// [s] longest a cycle may take before the stack is declared stalled.
+pub const STALL_TIMEOUT: Duration = Duration::from_secs(20);
+
+/// Latency percentiles of one hop.
+#[derive(Debug, Clone, Serialize)]
+pub struct Percentiles {
+    /// Samples.
+    pub count: u64,
+    /// [µs] median.
+    pub p50_us: f64,
+    /// [µs] 99th percentile.
+    pub p99_us: f64,
+    /// [µs] 99.9th percentile.
+    pub p999_us: f64,
+    /// [µs] worst.
+    pub max_us: f64,
+}
+
+impl Percentiles {
+    /// Of a histogram in ns.
+    pub fn of(h: &Histogram<u64>) -> Self {
+        let us = |v: u64| v as f64 / 1000.0;
+        Self {
+            count: h.len(),
+            p50_us: us(h.value_at_quantile(0.5)),
+            p99_us: us(h.value_at_quantile(0.99)),
+            p999_us: us(h.value_at_quantile(0.999)),
+            max_us: us(h.max()),
+        }
+    }
+}
+
+/// What a stack run measured about itself (stack.json).
+#[derive(Debug, Clone, Serialize)]
+pub struct StackReport {
+    /// Run id of the stack.
+    pub run_id: String,
+    /// Core the stack was pinned to.
+    pub pinned_core: Option<usize>,
+    /// Cycles flown.
+    pub cycles: u64,
+    /// [s] wall time of the cycles (start-up and shutdown excluded).
+    pub wall_s: f64,
+    /// Lockstep cycles per second.
+    pub cycles_per_s: f64,
+    /// [s] from the first spawn until every port was connected.
+    pub startup_s: f64,
+    /// Per topic, publish → the supervisor's receipt.
+    pub hops: BTreeMap<String, Percentiles>,
+    /// Measurement publish → ActuatorCmd receipt by the supervisor.
+    pub e2e: Percentiles,
+    /// Per topic the supervisor subscribes: messages received, sequence gaps and rejects.
+    pub topics: BTreeMap<String, serde_json::Value>,
+    /// Processes of the stack during the run, the supervisor included.
+    pub processes: usize,
+    /// Exit status of each role process.
+    pub exits: BTreeMap<String, String>,
+}
+
+/// Options of a stack run.
+#[derive(Debug, Clone)]
+pub struct StackOptions {
+    /// The run file.
+    pub cfg: SimConfig,
+    /// Run directory.
+    pub out: PathBuf,
+    /// Run id (topic isolation).
+    pub run_id: String,
+    /// The executable of the roles (this binary).
+    pub exe: PathBuf,
+    /// Core every process of the stack runs on (the children inherit the supervisor's affinity);
+    /// `None`: the OS places them. In lockstep one stage runs at a time, and a wake-up on the same
+    /// core avoids the cross-core wake-up: measured ~1.6x more cycles/s than unpinned on 2 cores.
+    pub pin: Option<usize>,
+}
+
+/// The default core of a lockstep stack: the last one (core 0 takes most device interrupts).
+pub fn default_pin() -> Option<usize> {
+    core_affinity::get_core_ids().and_then(|ids| ids.last().map(|c| c.id))
+}
+
+struct Children {
+    procs: Vec<(Role, Child)>,
+}
+
+impl Children {
+    fn spawn(opts: &StackOptions, config: &Path, logs: &Path) -> Result<Self> {
+        let mut procs = Vec::new();
+        for role in Role::ALL {
+            let log = File::create(logs.join(format!("{}.log", role.name())))
+                .with_context(|| format!("creating the log of {}", role.name()))?;
+            let child = Command::new(&opts.exe)
+                .args(["role", role.name(), "--run-id", &opts.run_id, "--parent"])
+                .arg(std::process::id().to_string())
+                .arg("--config")
+                .arg(config)
+                .stdin(Stdio::null())
+                .stdout(log.try_clone()?)
+                .stderr(log)
+                .spawn()
+                .with_context(|| format!("starting the {} process ({})", role.name(), opts.exe.display()))?;
+            procs.push((role, child));
+        }
+        Ok(Self { procs })
+    }
+
+    /// An error naming every role process that has exited, with its log's last lines.
+    fn check_alive(&mut self, logs: &Path) -> Result<()> {
+        let mut dead = Vec::new();
+        for (role, child) in &mut self.procs {
+            if let Some(status) = child.try_wait()? {
+                let log = std::fs::read_to_string(logs.join(format!("{}.log", role.name()))).unwrap_or_default();
+                let tail: Vec<&str> = log.lines().rev().take(5).collect();
+                let tail: Vec<&str> = tail.into_iter().rev().collect();
+                dead.push(format!("{} exited ({status}): {}", role.name(), tail.join(" | ")));
+            }
+        }
+        if dead.is_empty() { Ok(()) } else { Err(anyhow!("{}", dead.join("; "))) }
+    }
+
+    /// Waits up to `grace` for every process to exit, then kills what is left.
+    fn reap(&mut self, grace: Duration) -> BTreeMap<String, String> {
+        let start = Instant::now();
+        let mut exits = BTreeMap::new();
+        for (role, child) in &mut self.procs {
+            let status = loop {
+                match child.try_wait() {
+                    Ok(Some(s)) => break s.to_string(),
+                    Ok(None) if start.elapsed() < grace => std::thread::sleep(Duration::from_millis(5)),
+                    _ => {
+                        let _ = child.kill();
+                        break child.wait().map_or_else(|e| e.to_string(), |s| format!("killed after {grace:?}: {s}"));
+                    }
+                }
+            };
+            exits.insert(role.name().to_owned(), status);
+        }
+        exits
+    }
+}
+
+impl Drop for Children {
+    fn drop(&mut self) {
+        for (_, child) in &mut self.procs {
+            if matches!(child.try_wait(), Ok(None)) {
+                let _ = child.kill();
+                let _ = child.wait();
+            }
+        }
+    }
+}
+
+/// A topic the supervisor follows: the subscriber, the hop latency, the cycle's message.
+struct Follow<T: Message> {
+    sub: Subscriber<T>,
+    hop: RefCell<Histogram<u64>>,
+    received: Cell<u64>,
+}
+
+impl<T: Message> Follow<T> {
+    fn new(node: &Node, t: &topic::Topic<T>) -> Result<Self> {
+        Ok(Self {
+            sub: node.subscriber(t)?,
+            hop: RefCell::new(Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("valid bounds")),
+            received: Cell::new(0),
+        })
+    }
+
+    /// Drains into `f`, recording publish → now for each message.
+    fn drain(&self, mut f: impl FnMut(&T)) -> Result<()> {
+        let mut hop = self.hop.borrow_mut();
+        self.sub.drain(|m| {
+            let now = msg::monotonic_ns();
+            let _ = hop.record(now.saturating_sub(m.header().publish_ns).max(1));
+            self.received.set(self.received.get() + 1);
+            f(m);
+        })?;
+        Ok(())
+    }
+
+    fn percentiles(&self) -> Percentiles {
+        Percentiles::of(&self.hop.borrow())
+    }
+
+    fn report(&self) -> serde_json::Value {
+        let r = self.sub.rejects();
+        json!({
+            "received": self.received.get(), "gaps": r.gaps, "not_finite": r.not_finite,
+            "out_of_range": r.out_of_range, "out_of_sequence": r.sequence,
+        })
+    }
+}
+
+/// The messages of the cycle being collected.
+#[derive(Default)]
+struct Collect {
+    meas: Option<msg::Measurement>,
+    est: Option<msg::StateEstimate>,
+    sp: Option<msg::AttitudeSetpoint>,
+    cmd: Option<msg::ActuatorCmd>,
+    truth: Option<msg::GroundTruth>,
+    outer: Option<msg::Status>,
+    inner: Option<msg::Status>,
+    estimator_status: bool,
+}
+
+impl Collect {
+    fn complete(&self) -> bool {
+        self.meas.is_some()
+            && self.est.is_some()
+            && self.sp.is_some()
+            && self.cmd.is_some()
+            && self.truth.is_some()
+            && self.outer.is_some()
+            && self.inner.is_some()
+            && self.estimator_status
+    }
+
+    fn missing(&self) -> String {
+        let mut m = Vec::new();
+        for (name, have) in [
+            ("measurement", self.meas.is_some()),
+            ("state_estimate", self.est.is_some()),
+            ("attitude_setpoint", self.sp.is_some()),
+            ("actuator_cmd", self.cmd.is_some()),
+            ("ground_truth", self.truth.is_some()),
+            ("status of mpc-outer", self.outer.is_some()),
+            ("status of mpc-inner", self.inner.is_some()),
+            ("status of the estimator", self.estimator_status),
+        ] {
+            if !have {
+                m.push(name);
+            }
+        }
+        m.join(", ")
+    }
+}
+
+/// Nodes of stack `run_id` alive now.
+pub fn live_nodes(run_id: &str) -> Result<usize> {
+    use iceoryx2::node::NodeView;
+    use iceoryx2::prelude::*;
+    let prefix = format!("dfuav-{run_id}-");
+    let mut n = 0;
+    iceoryx2::node::Node::<ipc::Service>::list(Config::global_config(), |s| {
+        if let NodeState::Alive(v) = s {
+            if v.details().as_ref().is_some_and(|d| d.name().as_str().starts_with(&prefix)) {
+                n += 1;
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| anyhow!("listing iceoryx2 nodes: {e:?}"))?;
+    Ok(n)
+}
+
+/// Refuses a configuration the stack cannot fly, before any process starts (bad input: the
+/// error names the key, the value and the fix).
+pub fn check(cfg: &SimConfig) -> Result<()> {
+    let v = Vehicle::new(cfg.vehicle.clone()).context("nominal vehicle")?;
+    Mission::new(cfg, &v)?;
+    cfg.tuning().outer_stage(cfg.controller, &v, cfg.schedule_mode()).context("the position loop")?;
+    Ok(())
+}
+
+/// Flies the run through the multi-process stack; writes the run directory (the files of `sim`
+/// plus stack.json and the processes' logs).
+pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
+    let cfg = &opts.cfg;
+    let v = Vehicle::new(cfg.vehicle.clone()).context("nominal vehicle")?;
+    // Everything that can refuse the configuration does so before a process starts.
+    let mut mission = Mission::new(cfg, &v)?;
+    let mut rec = Recorder::new(cfg, &v)?;
+    let cleaned = bus::port::cleanup_dead_nodes()?;
+    if cleaned > 0 {
+        eprintln!("removed the resources of {cleaned} dead dfuav-stack node(s)");
+    }
+    let logs = opts.out.join("logs");
+    std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
+    let config = opts.out.join("config.toml");
+    crate::sim::write_run_file(cfg, &config)?;
+    let config = config.canonicalize().with_context(|| format!("resolving {}", config.display()))?;
+
+    let node = Node::new("supervisor", &opts.run_id)?;
+    let mut tick_pub = node.publisher(&topic::TICK)?;
+    let mut ref_pub = node.publisher(&topic::REFERENCE)?;
+    let meas = Follow::new(&node, &topic::MEASUREMENT)?;
+    let est = Follow::new(&node, &topic::STATE_ESTIMATE)?;
+    let sp = Follow::new(&node, &topic::ATTITUDE_SETPOINT)?;
+    let cmd = Follow::new(&node, &topic::ACTUATOR_CMD)?;
+    let truth = Follow::new(&node, &topic::GROUND_TRUTH)?;
+    let status = Follow::new(&node, &topic::STATUS)?;
+    if let Some(core) = opts.pin {
+        let ids = core_affinity::get_core_ids().unwrap_or_default();
+        let id = ids.iter().find(|c| c.id == core).ok_or_else(|| {
+            anyhow!(
+                "--pin {core} is invalid: this machine has cores {:?}",
+                ids.iter().map(|c| c.id).collect::<Vec<_>>()
+            )
+        })?;
+        if !core_affinity::set_for_current(*id) {
+            eprintln!("warning: could not pin the stack to core {core}; running unpinned");
+        }
+    }
+    let started = Instant::now();
+    let mut children = Children::spawn(opts, &config, &logs)?;
+
+    // Start-up: every role announces (Status state 0) once its ports are connected.
+    let startup = Waiter::new()?;
+    let on_status = startup.attach(&status.sub)?;
+    let mut ready = Vec::new();
+    while ready.len() < Role::ALL.len() {
+        match startup.wait(Duration::from_millis(200))? {
+            Wake::Terminate => bail!("terminated during start-up"),
+            Wake::Timeout | Wake::Notified => {}
+        }
+        status.drain(|s| {
+            if s.state == 0 && !ready.contains(&s.header.source) {
+                ready.push(s.header.source);
+            }
+        })?;
+        children.check_alive(&logs).context("a process of the stack failed to start")?;
+        if started.elapsed() > crate::roles::CONNECT_TIMEOUT {
+            bail!(
+                "the stack did not start within {} s ({} of 4 processes ready)",
+                crate::roles::CONNECT_TIMEOUT.as_secs(),
+                ready.len()
+            );
+        }
+    }
+    drop(on_status);
+    // Per cycle the supervisor wakes once, on the ground truth: every other message of the cycle
+    // was sent before it (each stage publishes its status before its result), so it is queued.
+    let waiter = Waiter::new()?;
+    let attached = waiter.attach(&truth.sub)?;
+    connect(&node, &tick_pub, &topic::TICK)?;
+    connect(&node, &ref_pub, &topic::REFERENCE)?;
+    let startup_s = started.elapsed().as_secs_f64();
+    let processes = live_nodes(&opts.run_id)?;
+
+    let mut e2e = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3).expect("valid bounds");
+    let t0 = Instant::now();
+    let mut flown = 0;
+    let truth_rejects = |s: &Subscriber<msg::GroundTruth>| s.rejects().not_finite + s.rejects().out_of_range;
+    'cycles: for k in 0..mission.cycles() {
+        let r = mission.reference(k)?;
+        ref_pub.send(r)?;
+        let mut c = Collect::default();
+        let mut last_progress = Instant::now();
+        let rejects_before = truth_rejects(&truth.sub);
+        while !c.complete() {
+            match waiter.wait(Duration::from_millis(50))? {
+                Wake::Terminate => bail!("terminated at cycle {k}"),
+                Wake::Timeout | Wake::Notified => {}
+            }
+            let before = c.missing();
+            let at = |h: &msg::Header| h.cycle == k;
+            meas.drain(|m| c.meas = c.meas.or(at(&m.header).then_some(*m)))?;
+            est.drain(|m| c.est = c.est.or(at(&m.header).then_some(*m)))?;
+            sp.drain(|m| c.sp = c.sp.or(at(&m.header).then_some(*m)))?;
+            cmd.drain(|m| {
+                if at(&m.header) {
+                    let _ = e2e.record(msg::monotonic_ns().saturating_sub(m.header.origin_ns).max(1));
+                    c.cmd = Some(*m);
+                }
+            })?;
+            truth.drain(|m| c.truth = c.truth.or(at(&m.header).then_some(*m)))?;
+            status.drain(|s| {
+                if at(&s.header) && s.state != 0 {
+                    match s.header.source {
+                        x if x == Source::MpcOuter as u32 => c.outer = Some(*s),
+                        x if x == Source::MpcInner as u32 => c.inner = Some(*s),
+                        x if x == Source::Estimator as u32 => c.estimator_status = true,
+                        _ => {}
+                    }
+                }
+            })?;
+            if truth_rejects(&truth.sub) > rejects_before {
+                // The plant's state is no longer a valid message: the flight diverged.
+                rec.record(&r, &placeholder(&c), None);
+                break 'cycles;
+            }
+            if c.missing() != before {
+                last_progress = Instant::now();
+            } else if last_progress.elapsed() > STALL_TIMEOUT {
+                children.check_alive(&logs).with_context(|| format!("the stack stopped at cycle {k}"))?;
+                bail!("the stack stalled at cycle {k}: no {} within {} s", c.missing(), STALL_TIMEOUT.as_secs());
+            }
+        }
+        flown += 1;
+        let m = c.meas.expect("complete");
+        mission.observe(&m, &r);
+        let msgs = CycleMsgs {
+            estimate: c.est.expect("complete"),
+            setpoint: c.sp.expect("complete"),
+            cmd: c.cmd.expect("complete"),
+            outer: c.outer.expect("complete"),
+            inner: c.inner.expect("complete"),
+        };
+        if !rec.record(&r, &msgs, c.truth.as_ref()) {
+            break;
+        }
+    }
+    let wall_s = t0.elapsed().as_secs_f64();
+    // Shutdown: every role leaves its loop on this tick and drops its ports.
+    tick_pub.send(mission.shutdown_tick(mission.cycles()))?;
+    let exits = children.reap(Duration::from_secs(5));
+    drop(attached);
+    let mut hops = BTreeMap::new();
+    hops.insert("measurement".to_owned(), meas.percentiles());
+    hops.insert("state_estimate".to_owned(), est.percentiles());
+    hops.insert("attitude_setpoint".to_owned(), sp.percentiles());
+    hops.insert("actuator_cmd".to_owned(), cmd.percentiles());
+    hops.insert("ground_truth".to_owned(), truth.percentiles());
+    hops.insert("status".to_owned(), status.percentiles());
+    let mut topics = BTreeMap::new();
+    topics.insert("measurement".to_owned(), meas.report());
+    topics.insert("state_estimate".to_owned(), est.report());
+    topics.insert("attitude_setpoint".to_owned(), sp.report());
+    topics.insert("actuator_cmd".to_owned(), cmd.report());
+    topics.insert("ground_truth".to_owned(), truth.report());
+    topics.insert("status".to_owned(), status.report());
+    let report = StackReport {
+        run_id: opts.run_id.clone(),
+        pinned_core: opts.pin,
+        cycles: flown,
+        wall_s,
+        cycles_per_s: flown as f64 / wall_s.max(1e-9),
+        startup_s,
+        hops,
+        e2e: Percentiles::of(&e2e),
+        topics,
+        processes,
+        exits,
+    };
+    let failed: Vec<String> =
+        report.exits.iter().filter(|(_, s)| s.as_str() != "exit status: 0").map(|(r, s)| format!("{r}: {s}")).collect();
+    if !failed.is_empty() {
+        bail!("processes of the stack did not exit cleanly: {} (logs in {})", failed.join(", "), logs.display());
+    }
+    let result = rec.finish()?;
+    result.write(&opts.out)?;
+    let text = serde_json::to_string_pretty(&report)? + "\n";
+    std::fs::write(opts.out.join("stack.json"), text).context("writing stack.json")?;
+    Ok((result, report))
+}
+
+/// Messages for a cycle whose plant state was refused (only the reference is used then).
+fn placeholder(c: &Collect) -> CycleMsgs {
+    CycleMsgs {
+        estimate: c.est.unwrap_or_default(),
+        setpoint: c.sp.unwrap_or_default(),
+        cmd: c.cmd.unwrap_or_default(),
+        outer: c.outer.unwrap_or_default(),
+        inner: c.inner.unwrap_or_default(),
+    }
+}
