@@ -2,6 +2,7 @@
 #![warn(missing_docs)]
 
 pub mod cascade;
+pub mod cli;
 pub mod compare;
 pub mod figures;
 pub mod inspect;

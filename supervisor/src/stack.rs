@@ -102,6 +102,14 @@ pub struct StackOptions {
     pub pin: Option<usize>,
 }
 
+/// The core `core` of this machine, or an error naming the cores there are.
+pub fn core_id(core: usize) -> Result<core_affinity::CoreId> {
+    let ids = core_affinity::get_core_ids().unwrap_or_default();
+    ids.iter().copied().find(|c| c.id == core).ok_or_else(|| {
+        anyhow!("--pin {core} is invalid: this machine has cores {:?}", ids.iter().map(|c| c.id).collect::<Vec<_>>())
+    })
+}
+
 /// The default core of a lockstep stack: the last one (core 0 takes most device interrupts).
 pub fn default_pin() -> Option<usize> {
     core_affinity::get_core_ids().and_then(|ids| ids.last().map(|c| c.id))

@@ -1,0 +1,337 @@
+//! The `dfuav-stack` command line (the binary is a one-line call of [`main`]).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use control::tracker::ControllerKind;
+use dfuav::trajectory::Scenario;
+use dfuav::trim::FlightMode;
+use dfuav::{Vehicle, VehicleParams};
+
+use crate::models::{self, Format, ModeReport};
+use crate::roles::{Role, RoleArgs};
+use crate::sim::{self, Disturbance, SimConfig};
+
+/// Real-time flight-control stack for a ducted-fan VTOL UAV (offset-free MPC, after Manzoor et al. 2020).
+#[derive(Debug, Parser)]
+#[command(name = "dfuav-stack", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+/// What a flight runs: a run file and the options that override it.
+#[derive(Debug, clap::Args)]
+struct FlightArgs {
+    /// Run file (TOML: scenario, controller, disturbance, seed, delay_compensation, [vehicle],
+    /// [cascade]), e.g. scenarios/fb.toml or a run's config.toml.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Scenario: arbitrary, adh, fb, lr, fb-paper, lr-paper, pirouette, htol, ltoh, slf, autonomous
+    /// [default: fb for sim, autonomous for run].
+    #[arg(long, value_parser = parse_scenario)]
+    scenario: Option<Scenario>,
+    /// Law in both loops [default: mpc].
+    #[arg(long, value_parser = parse_controller)]
+    controller: Option<ControllerKind>,
+    /// Disturbance set [default: wind].
+    #[arg(long, value_enum)]
+    disturbance: Option<Disturbance>,
+    /// Seed of every random stream of the run [default: 1].
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Run directory [default: runs/<scenario>-<controller>-<disturbance>-s<seed>, with -stack for run].
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Vehicle parameters (TOML), replacing the run file's.
+    #[arg(long)]
+    vehicle: Option<PathBuf>,
+    /// Do not tell the controllers the input delay (no prediction over the commands in flight).
+    #[arg(long)]
+    no_delay_compensation: bool,
+}
+
+impl FlightArgs {
+    /// The resolved run configuration and its run directory.
+    fn resolve(self, default_scenario: Scenario, dir_suffix: &str) -> Result<(SimConfig, PathBuf)> {
+        let mut cfg = match &self.config {
+            Some(p) => SimConfig::from_toml_file(p)?,
+            None => SimConfig::new(default_scenario, ControllerKind::Mpc, Disturbance::Wind, 1),
+        };
+        cfg.scenario = self.scenario.unwrap_or(cfg.scenario);
+        cfg.controller = self.controller.unwrap_or(cfg.controller);
+        cfg.disturbance = self.disturbance.unwrap_or(cfg.disturbance);
+        cfg.seed = self.seed.unwrap_or(cfg.seed);
+        if self.vehicle.is_some() {
+            cfg.vehicle = vehicle(&self.vehicle)?.params().clone();
+        }
+        if self.no_delay_compensation {
+            cfg.delay_compensation = false;
+        }
+        let dir = self.out.unwrap_or_else(|| {
+            let c = match cfg.controller {
+                ControllerKind::Mpc => "mpc",
+                ControllerKind::Lqti => "lqti",
+            };
+            PathBuf::from("runs").join(format!(
+                "{}-{c}-{}-s{}{dir_suffix}",
+                cfg.scenario.name(),
+                cfg.disturbance.name(),
+                cfg.seed
+            ))
+        });
+        Ok((cfg, dir))
+    }
+}
+
+/// Prints what a flight produced; a diverged flight is an error (exit 1).
+fn report_flight(result: &sim::SimResult, dir: &std::path::Path, wall: f64) -> Result<()> {
+    print!("{}", result.summary_md());
+    let simulated = result.summary["duration_s"].as_f64().unwrap_or(0.0);
+    println!("\n{simulated:.1} s simulated in {wall:.2} s wall ({:.1}x real time)", simulated / wall.max(1e-9));
+    println!("results in {}", dir.display());
+    if result.summary["diverged"].as_bool() == Some(true) {
+        return Err(anyhow::Error::new(FlightFailed).context(format!(
+            "the vehicle left its reference by more than 200 m: the run diverged (see {})",
+            dir.display()
+        )));
+    }
+    Ok(())
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Trim state and input, continuous A and B, eigenvalues and controllability of a flight mode.
+    Models {
+        /// Flight mode: hover (0 m/s), transition (level 10 m/s), cruise (level, alpha = 5 deg).
+        #[arg(long, value_parser = parse_mode, default_value = "hover")]
+        mode: FlightMode,
+        /// Output format.
+        #[arg(long, value_enum, default_value = "text")]
+        format: Format,
+        /// Also print the exact ZOH discretisation at this sample time [s].
+        #[arg(long)]
+        ts_s: Option<f64>,
+        /// Vehicle parameters (TOML); the paper's values when absent.
+        #[arg(long)]
+        vehicle: Option<PathBuf>,
+    },
+    /// Fly a scenario in-process (plant, estimator and both loops in one process, lockstep).
+    /// Options override the run file; the run file overrides the defaults.
+    Sim {
+        #[command(flatten)]
+        flight: FlightArgs,
+    },
+    /// Fly a scenario through the multi-process stack: the supervisor starts plant, estimator,
+    /// mpc-outer and mpc-inner as processes over iceoryx2 shared memory and drives them in lockstep.
+    /// The flight log equals `sim`'s bit for bit. Default: the autonomous mission, MPC, wind.
+    Run {
+        #[command(flatten)]
+        flight: FlightArgs,
+        /// Run id of the stack (isolates its topics from other stacks) [default: r<pid>].
+        #[arg(long)]
+        run_id: Option<String>,
+        /// Core for every process of the stack, or `none` to let the OS place them [default: the last core].
+        #[arg(long)]
+        pin: Option<String>,
+    },
+    /// One process of the stack (started by `run`; not for direct use).
+    #[command(hide = true)]
+    Role {
+        /// Which process.
+        #[arg(value_enum)]
+        role: Role,
+        #[command(flatten)]
+        args: RoleArgs,
+    },
+    /// MPC vs LQTI on every scenario under wind and wind+uncertainty: the paper's Tables 2-4 and claims.
+    Compare {
+        /// Output directory.
+        #[arg(long, default_value = "runs/compare")]
+        out: PathBuf,
+        /// Seed of every run.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Parallel runs (the machine has 2 cores).
+        #[arg(long, default_value_t = 2)]
+        jobs: usize,
+    },
+    /// List the topics of the stacks running on this machine.
+    Topics,
+    /// Print decoded messages of a topic of a running stack.
+    Echo {
+        /// Topic: tick, reference, measurement, state_estimate, attitude_setpoint, actuator_cmd, status, fault.
+        topic: String,
+        /// Stack to inspect [default: the only one running].
+        #[arg(long)]
+        run_id: Option<String>,
+        /// Stop after this many messages.
+        #[arg(long)]
+        count: Option<u64>,
+        /// Stop after this many seconds.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+    },
+    /// Measure the message rate of a topic of a running stack.
+    Hz {
+        /// Topic name (as for echo).
+        topic: String,
+        /// Stack to inspect [default: the only one running].
+        #[arg(long)]
+        run_id: Option<String>,
+        /// Measurement window [s].
+        #[arg(long, default_value_t = 2.0)]
+        seconds: f64,
+    },
+    /// Level-flight trims from hover to cruise, continued in the duct angle of attack.
+    Trims {
+        /// Angle-of-attack step [deg].
+        #[arg(long, default_value_t = 1.0)]
+        step_deg: f64,
+        /// Output format.
+        #[arg(long, value_enum, default_value = "text")]
+        format: Format,
+        /// Vehicle parameters (TOML); the paper's values when absent.
+        #[arg(long)]
+        vehicle: Option<PathBuf>,
+    },
+}
+
+fn parse_mode(s: &str) -> Result<FlightMode, String> {
+    s.parse()
+}
+
+fn parse_scenario(s: &str) -> Result<Scenario, String> {
+    s.parse()
+}
+
+fn parse_controller(s: &str) -> Result<ControllerKind, String> {
+    s.parse()
+}
+
+fn seconds_arg(s: f64) -> Result<std::time::Duration> {
+    anyhow::ensure!(s > 0.0 && s <= 3600.0, "--seconds = {s} is invalid: must be in (0, 3600]");
+    Ok(std::time::Duration::from_secs_f64(s))
+}
+
+fn vehicle(path: &Option<PathBuf>) -> Result<Vehicle> {
+    let params = match path {
+        Some(p) => VehicleParams::from_toml_file(p)?,
+        None => VehicleParams::default(),
+    };
+    Ok(Vehicle::new(params)?)
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Models { mode, format, ts_s, vehicle: path } => {
+            let v = vehicle(&path)?;
+            let report = ModeReport::compute(&v, mode, ts_s)?;
+            match format {
+                Format::Json => {
+                    println!("{}", serde_json::to_string_pretty(&report.to_json(&v)).context("encoding JSON")?)
+                }
+                Format::Text => print!("{}", report.to_text()),
+            }
+        }
+        Command::Sim { flight } => {
+            let (cfg, dir) = flight.resolve(Scenario::Fb, "")?;
+            let started = std::time::Instant::now();
+            let result = sim::run(&cfg)?;
+            let wall = started.elapsed().as_secs_f64();
+            result.write(&dir)?;
+            report_flight(&result, &dir, wall)?;
+        }
+        Command::Run { flight, run_id, pin } => {
+            let pin =
+                match pin.as_deref() {
+                    None => crate::stack::default_pin(),
+                    Some("none") => None,
+                    Some(p) => Some(p.parse::<usize>().map_err(|_| {
+                        anyhow::anyhow!("--pin `{p}` is invalid: give a core number (e.g. 1) or `none`")
+                    })?),
+                };
+            let (cfg, out) = flight.resolve(Scenario::Autonomous, "-stack")?;
+            let run_id = run_id.unwrap_or_else(|| format!("r{}", std::process::id()));
+            bus::topic::check_run_id(&run_id).map_err(anyhow::Error::msg)?;
+            let exe = std::env::current_exe().context("locating the dfuav-stack executable")?;
+            crate::stack::check(&cfg)?;
+            if let Some(core) = pin {
+                crate::stack::core_id(core)?;
+            }
+            let opts = crate::stack::StackOptions { cfg, out: out.clone(), run_id, exe, pin };
+            let started = std::time::Instant::now();
+            let (result, report) = crate::stack::run(&opts).map_err(|e| e.context(StackFailed))?;
+            let wall = started.elapsed().as_secs_f64();
+            println!(
+                "stack {}: {} processes, started in {:.2} s, {} cycles at {:.0} cycles/s; measurement → actuator_cmd p50 {:.1} µs, p99 {:.1} µs",
+                report.run_id,
+                report.processes,
+                report.startup_s,
+                report.cycles,
+                report.cycles_per_s,
+                report.e2e.p50_us,
+                report.e2e.p99_us
+            );
+            report_flight(&result, &out, wall)?;
+        }
+        Command::Role { role, args } => crate::roles::run_role(role, &args)?,
+        Command::Compare { out, seed, jobs } => {
+            anyhow::ensure!((1..=64).contains(&jobs), "--jobs = {jobs} is invalid: must be in [1, 64]");
+            let started = std::time::Instant::now();
+            let cells = crate::compare::run_matrix(&out, seed, jobs)?;
+            let md = crate::compare::write(&out, &cells, seed)?;
+            println!("{md}");
+            println!("{} runs in {:.1} s; tables in {}", cells.len(), started.elapsed().as_secs_f64(), out.display());
+        }
+        Command::Topics => print!("{}", crate::inspect::topics()?),
+        Command::Echo { topic, run_id, count, seconds } => {
+            let window = seconds_arg(seconds)?;
+            bus::topic::check_name(&topic).map_err(anyhow::Error::msg)?;
+            let id = crate::inspect::resolve_run_id(run_id)?;
+            let n = crate::inspect::echo(&topic, &id, window, count)?;
+            eprintln!("{n} messages");
+        }
+        Command::Hz { topic, run_id, seconds } => {
+            let window = seconds_arg(seconds)?;
+            bus::topic::check_name(&topic).map_err(anyhow::Error::msg)?;
+            let id = crate::inspect::resolve_run_id(run_id)?;
+            print!("{}", crate::inspect::hz(&topic, &id, window)?);
+        }
+        Command::Trims { step_deg, format, vehicle: path } => {
+            let v = vehicle(&path)?;
+            print!("{}", models::trims(&v, step_deg, format)?);
+            if format == Format::Json {
+                println!();
+            }
+        }
+    }
+    Ok(())
+}
+
+/// A run that completed but failed in flight (diverged): exit 1, unlike bad input (exit 2).
+#[derive(Debug, thiserror::Error)]
+#[error("the flight failed")]
+struct FlightFailed;
+
+/// The stack failed while running (a process died or stalled): exit 1, unlike bad input (exit 2).
+#[derive(Debug, thiserror::Error)]
+#[error("the stack failed")]
+struct StackFailed;
+
+/// Runs the command line; the exit code says what went wrong (2 bad input, 1 a failed flight or stack).
+pub fn main() -> ExitCode {
+    bus::init_logging();
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("dfuav-stack: error: {e:#}");
+            // Bad input (parameters, options, run files) exits 2 like a usage error; a flight that
+            // diverged exits 1.
+            let runtime = e.downcast_ref::<FlightFailed>().is_some() || e.downcast_ref::<StackFailed>().is_some();
+            ExitCode::from(if runtime { 1 } else { 2 })
+        }
+    }
+}

@@ -1,0 +1,46 @@
+//! Helpers of the end-to-end tests: fly a configuration through `sim` and through the stack, and
+//! compare what they wrote.
+
+use std::path::{Path, PathBuf};
+
+use control::tracker::ControllerKind;
+use dfuav::trajectory::Scenario;
+use supervisor::sim::{Disturbance, SimConfig, SimResult};
+use supervisor::stack::{StackOptions, StackReport};
+
+/// A run configuration with the default vehicle and tuning.
+pub fn config(scenario: Scenario, controller: ControllerKind, disturbance: Disturbance, seed: u64) -> SimConfig {
+    SimConfig::new(scenario, controller, disturbance, seed)
+}
+
+/// A fresh directory `name` under `base` (a test's `CARGO_TARGET_TMPDIR`).
+pub fn scratch_in(base: &Path, name: &str) -> PathBuf {
+    let d = base.join(name);
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("scratch directory");
+    d
+}
+
+/// Flies `cfg` through the multi-process stack (this test process is the supervisor; `exe` the
+/// role binary) into `out`.
+pub fn fly_stack(cfg: &SimConfig, exe: &Path, run_id: &str, out: &Path) -> (SimResult, StackReport) {
+    let opts = StackOptions { cfg: cfg.clone(), out: out.to_owned(), run_id: run_id.to_owned(), exe: exe.to_owned(), pin: None };
+    supervisor::stack::run(&opts).unwrap_or_else(|e| panic!("stack {run_id}: {e:#}"))
+}
+
+/// The summary without its wall-clock figures (compute-time percentiles), which no two runs share.
+pub fn deterministic_summary(s: &serde_json::Value) -> serde_json::Value {
+    let mut s = s.clone();
+    for lp in ["inner", "outer"] {
+        if let Some(o) = s["solver"][lp].as_object_mut() {
+            for k in ["p50_us", "p99_us", "p999_us", "max_us"] {
+                o.remove(k);
+            }
+        }
+    }
+    s
+}
+
+/// The scenarios the equivalence tests fly: a hover manoeuvre, a transition across the operating
+/// points, and cruise.
+pub const EQUIVALENCE_SCENARIOS: [Scenario; 3] = [Scenario::Arbitrary, Scenario::Htol, Scenario::Slf];
