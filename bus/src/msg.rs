@@ -163,8 +163,10 @@ pub struct GroundTruth {
     pub att_ned_from_body_wxyz: [f64; 4],
     /// [rad/s] [body] rates.
     pub omega_body_rad_s: [f64; 3],
+    /// [ns] CLOCK_MONOTONIC time the plant received the command it applied (0 in-process).
+    pub cmd_received_ns: u64,
 }
-const _: () = assert!(core::mem::size_of::<GroundTruth>() == 152);
+const _: () = assert!(core::mem::size_of::<GroundTruth>() == 160);
 
 /// The estimate (estimator → mpc-outer, mpc-inner).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
@@ -245,8 +247,10 @@ pub struct Status {
     pub solver_failures: u64,
     /// Messages this process rejected so far (all reasons).
     pub rejects: u64,
+    /// [ns] latency of the input that completed this cycle: its receipt here − its publish time.
+    pub input_latency_ns: u64,
 }
-const _: () = assert!(core::mem::size_of::<Status>() == 96);
+const _: () = assert!(core::mem::size_of::<Status>() == 104);
 
 /// A fault the supervisor injects (supervisor → one process).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
@@ -315,6 +319,7 @@ impl GroundTruth {
             vel_body_m_s: m.vel_body_m_s,
             att_ned_from_body_wxyz: m.att_ned_from_body_wxyz,
             omega_body_rad_s: m.omega_body_rad_s,
+            cmd_received_ns: 0,
         }
     }
     /// The true state, bit for bit what was written.

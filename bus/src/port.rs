@@ -65,8 +65,17 @@ impl Node {
         check_run_id(run_id).map_err(|reason| BusError { what: "run id", topic: run_id.to_owned(), reason })?;
         let full = format!("dfuav-{run_id}-{name}");
         let node_name: NodeName = full.as_str().try_into().map_err(|e| bus_err("node name", &full, e))?;
+        // No implicit dead-node clean-up: when a stack stops, its processes drop their nodes at the
+        // same moment and would each "clean" siblings that are half-way through their own drop,
+        // leaving half-removed nodes nobody can remove (measured: 2 per SIGKILL of the supervisor).
+        // The supervisor cleans dead nodes once, at start-up, alone ([`cleanup_dead_nodes`]).
+        let mut config = Config::global_config().clone();
+        config.global.node.cleanup_dead_nodes_on_creation = false;
+        config.global.node.cleanup_dead_nodes_on_destruction = false;
+        config.global.service.cleanup_dead_nodes_on_open = false;
         let node = NodeBuilder::new()
             .name(&node_name)
+            .config(&config)
             .create::<ipc::Service>()
             .map_err(|e| bus_err("create node", &full, e))?;
         Ok(Self { node, run_id: run_id.to_owned() })
@@ -120,9 +129,23 @@ impl Node {
 
     /// A subscriber (with its listener) on `topic`.
     pub fn subscriber<T: Message>(&self, topic: &Topic<T>) -> Result<Subscriber<T>, BusError> {
+        self.subscriber_with(topic, true)
+    }
+
+    /// A subscriber without a listener: it never wakes its process (and costs the publisher no
+    /// notification); it is drained when the process wakes for another input that follows it.
+    pub fn quiet_subscriber<T: Message>(&self, topic: &Topic<T>) -> Result<Subscriber<T>, BusError> {
+        self.subscriber_with(topic, false)
+    }
+
+    fn subscriber_with<T: Message>(&self, topic: &Topic<T>, listen: bool) -> Result<Subscriber<T>, BusError> {
         let (ps, ev, name) = self.services(topic)?;
         let subscriber = ps.subscriber_builder().create().map_err(|e| bus_err("create subscriber", &name, e))?;
-        let listener = ev.listener_builder().create().map_err(|e| bus_err("create listener", &name, e))?;
+        let listener = if listen {
+            Some(ev.listener_builder().create().map_err(|e| bus_err("create listener", &name, e))?)
+        } else {
+            None
+        };
         Ok(Subscriber {
             subscriber,
             listener,
@@ -177,7 +200,7 @@ pub struct Rejects {
 /// Receives `T`, validates it and counts what it refuses.
 pub struct Subscriber<T: Message> {
     subscriber: IoxSubscriber<ipc::Service, T, ()>,
-    listener: Listener<ipc::Service>,
+    listener: Option<Listener<ipc::Service>>,
     /// Last accepted sequence number per publishing process (`header.source`, 0 for unknown).
     last_seq: Cell<[u64; SOURCES]>,
     rejects: Cell<Rejects>,
@@ -201,7 +224,12 @@ impl<T: Message> Subscriber<T> {
 
     /// Blocks until a notification arrives or `timeout` passes (no busy-polling).
     pub fn wait(&self, timeout: Duration) -> Result<(), BusError> {
-        self.listener.timed_wait(|_| {}, timeout).map_err(|e| bus_err("wait", &self.name, e))?;
+        match &self.listener {
+            Some(l) => {
+                l.timed_wait(|_| {}, timeout).map_err(|e| bus_err("wait", &self.name, e))?;
+            }
+            None => std::thread::sleep(timeout),
+        }
         Ok(())
     }
 
@@ -209,7 +237,9 @@ impl<T: Message> Subscriber<T> {
     /// Returns the number accepted. (Takes `&self` so that the subscriber can stay attached to a
     /// [`Waiter`] while it is drained.)
     pub fn drain(&self, mut f: impl FnMut(&T)) -> Result<usize, BusError> {
-        self.listener.try_wait(|_| {}).map_err(|e| bus_err("drain listener", &self.name, e))?;
+        if let Some(l) = &self.listener {
+            l.try_wait(|_| {}).map_err(|e| bus_err("drain listener", &self.name, e))?;
+        }
         let mut accepted = 0;
         let mut rejects = self.rejects.get();
         let mut seqs = self.last_seq.get();
@@ -275,7 +305,14 @@ impl Waiter {
 
     /// Wakes this waiter when `sub` is notified.
     pub fn attach<'w, 'a, T: Message>(&'w self, sub: &'a Subscriber<T>) -> Result<Attachment<'w, 'a>, BusError> {
-        self.ws.attach_notification(&sub.listener).map_err(|e| bus_err("attach to waitset", &sub.name, e))
+        let Some(l) = &sub.listener else {
+            return Err(BusError {
+                what: "attach to waitset",
+                topic: sub.name.clone(),
+                reason: "a quiet subscriber has no listener: create it with Node::subscriber".into(),
+            });
+        };
+        self.ws.attach_notification(l).map_err(|e| bus_err("attach to waitset", &sub.name, e))
     }
 
     /// Blocks until a notification, `timeout`, or a termination signal. The caller then drains its
@@ -301,20 +338,26 @@ impl Waiter {
     }
 }
 
-/// Removes what dead nodes of any stack left in shared memory (a crashed or killed process).
-/// Returns how many dead nodes were cleaned.
-pub fn cleanup_dead_nodes() -> Result<usize, BusError> {
+/// Removes what dead nodes of any stack left in shared memory (a crashed or killed process), and
+/// dead nodes whose details are no longer readable (a process killed while it created its node).
+/// Returns how many dead nodes were cleaned, and why the others could not be.
+pub fn cleanup_dead_nodes() -> Result<(usize, Vec<String>), BusError> {
     use iceoryx2::node::NodeView;
     let mut cleaned = 0;
+    let mut failed = Vec::new();
     iceoryx2::node::Node::<ipc::Service>::list(Config::global_config(), |state| {
         if let NodeState::Dead(view) = state {
-            let name = view.details().as_ref().map(|d| d.name().as_str().to_owned()).unwrap_or_default();
-            if name.starts_with("dfuav-") && view.try_remove_stale_resources().is_ok() {
-                cleaned += 1;
+            let ours = view.details().as_ref().is_none_or(|d| d.name().as_str().starts_with("dfuav-"));
+            if ours {
+                let id = format!("{:?}", view.id());
+                match view.try_remove_stale_resources() {
+                    Ok(()) => cleaned += 1,
+                    Err(e) => failed.push(format!("node {id}: {e:?}")),
+                }
             }
         }
         CallbackProgression::Continue
     })
     .map_err(|e| bus_err("list nodes", "dfuav-*", e))?;
-    Ok(cleaned)
+    Ok((cleaned, failed))
 }

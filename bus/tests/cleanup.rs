@@ -26,6 +26,9 @@ fn iceoryx2_files() -> Vec<String> {
 #[test]
 fn dropping_the_ports_and_nodes_leaves_only_iceoryx2_s_global_management_file() {
     let id = format!("test-clean-{}", std::process::id());
+    // Other users of iceoryx2 on the machine (a stack that runs, a dead node not yet cleaned)
+    // have files of their own: only what appears with this test's ports counts.
+    let before = iceoryx2_files();
     let during = {
         let n = Node::new("clean", &id).unwrap();
         let sub = n.subscriber(&ACTUATOR_CMD).unwrap();
@@ -35,7 +38,7 @@ fn dropping_the_ports_and_nodes_leaves_only_iceoryx2_s_global_management_file() 
         sub.drain(|_| {}).unwrap();
         iceoryx2_files()
     };
-    let created: Vec<&String> = during.iter().filter(|f| !f.ends_with(".global_mgmt")).collect();
+    let created: Vec<&String> = during.iter().filter(|f| !f.ends_with(".global_mgmt") && !before.contains(f)).collect();
     assert!(!created.is_empty(), "the ports created no resources: {during:?}");
     let after = iceoryx2_files();
     let left: Vec<&&String> = created.iter().filter(|f| after.contains(f)).collect();

@@ -133,7 +133,7 @@ enum Command {
         /// Run id of the stack (isolates its topics from other stacks) [default: r<pid>].
         #[arg(long)]
         run_id: Option<String>,
-        /// Core for every process of the stack, or `none` to let the OS place them [default: the last core].
+        /// Core for every process of the stack, or `none` to let the OS place them [default: none].
         #[arg(long)]
         pin: Option<String>,
     },
@@ -247,8 +247,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Run { flight, run_id, pin } => {
             let pin =
                 match pin.as_deref() {
-                    None => crate::stack::default_pin(),
-                    Some("none") => None,
+                    None | Some("none") => None,
                     Some(p) => Some(p.parse::<usize>().map_err(|_| {
                         anyhow::anyhow!("--pin `{p}` is invalid: give a core number (e.g. 1) or `none`")
                     })?),

@@ -236,6 +236,6 @@ impl Recorder {
             "operating_points_m_s": self.schedule.points().iter().map(|t| t.speed_m_s).collect::<Vec<_>>(),
             "switches": self.schedule.switches,
         });
-        Ok(SimResult { config: self.cfg, rows: self.rows, summary })
+        Ok(SimResult { config: self.cfg, rows: self.rows, summary, loop_wall_s: 0.0 })
     }
 }

@@ -169,6 +169,20 @@ fn event_loop(waiter: &Waiter, parent: u32, mut on_wake: impl FnMut() -> Result<
     }
 }
 
+/// The references of the current and the next cycle (the supervisor sends reference k + 1 while
+/// cycle k is still being computed).
+#[derive(Default)]
+struct References([Option<msg::Reference>; 2]);
+
+impl References {
+    fn insert(&mut self, r: &msg::Reference) {
+        self.0[(r.header.cycle % 2) as usize] = Some(*r);
+    }
+    fn get(&self, k: u64) -> Option<msg::Reference> {
+        self.0[(k % 2) as usize].filter(|r| r.header.cycle == k)
+    }
+}
+
 fn shutdown_requested(ticks: &Subscriber<msg::Tick>, mut each: impl FnMut(&msg::Tick)) -> Result<bool> {
     let mut stop = false;
     ticks.drain(|t| {
@@ -200,11 +214,26 @@ fn plant(
     let waiter = Waiter::new()?;
     let _attached = (waiter.attach(ticks)?, waiter.attach(&refs)?, waiter.attach(&cmds)?);
     let mut err = FirstError::default();
+    let (mut pending, mut applied) = (None::<msg::Reference>, None::<u64>);
     event_loop(&waiter, parent, || {
         let stop = shutdown_requested(ticks, |_| {})?;
-        // The reference of cycle k starts it: measure; the command of cycle k ends it: step.
-        refs.drain(|r| err.keep(meas.send(plant.measure_msg(r))))?;
-        cmds.drain(|c| err.keep(truth.send(plant.apply(c))))?;
+        // The command of cycle k ends it: step. The reference of cycle k + 1 (it may come early,
+        // the supervisor pipelines) starts the next: measure, once command k is applied.
+        cmds.drain(|c| {
+            let received = msg::monotonic_ns();
+            let mut t = plant.apply(c);
+            t.cmd_received_ns = received;
+            applied = Some(c.header.cycle);
+            err.keep(truth.send(t));
+        })?;
+        refs.drain(|r| pending = Some(*r))?;
+        if let Some(r) = pending {
+            let k = r.header.cycle;
+            if (k == 0 && applied.is_none()) || (k > 0 && applied == Some(k - 1)) {
+                err.keep(meas.send(plant.measure_msg(&r)));
+                pending = None;
+            }
+        }
         err.check()?;
         Ok(stop)
     })
@@ -218,9 +247,9 @@ fn estimator(
     status: &mut Publisher<msg::Status>,
     parent: u32,
 ) -> Result<()> {
-    let refs = node.subscriber(&topic::REFERENCE)?;
+    let refs = node.quiet_subscriber(&topic::REFERENCE)?;
     let meass = node.subscriber(&topic::MEASUREMENT)?;
-    let cmds = node.subscriber(&topic::ACTUATOR_CMD)?;
+    let cmds = node.quiet_subscriber(&topic::ACTUATOR_CMD)?;
     let mut est = node.publisher(&topic::STATE_ESTIMATE)?;
     let mut stage = cfg.tuning().estimator_stage(v, cfg.schedule_mode())?;
     connect(node, &est, &topic::STATE_ESTIMATE)?;
@@ -228,27 +257,36 @@ fn estimator(
     let waiter = Waiter::new()?;
     // Command k-1 and reference k precede measurement k.
     let _attached = (waiter.attach(ticks)?, waiter.attach(&meass)?);
-    let (mut r_k, mut m_k, mut last_cmd) = (None::<msg::Reference>, None::<msg::Measurement>, None::<u64>);
+    let (mut refs_k, mut m_k, mut last_cmd) = (References::default(), None::<(msg::Measurement, u64)>, None::<u64>);
     event_loop(&waiter, parent, || {
         let stop = shutdown_requested(ticks, |_| {})?;
         cmds.drain(|c| {
             stage.on_command(c);
             last_cmd = Some(c.header.cycle);
         })?;
-        refs.drain(|r| r_k = Some(*r))?;
-        meass.drain(|m| m_k = Some(*m))?;
-        if let (Some(r), Some(m)) = (r_k, m_k) {
-            let k = r.header.cycle;
+        refs.drain(|r| refs_k.insert(r))?;
+        meass.drain(|m| m_k = Some((*m, msg::monotonic_ns())))?;
+        if let Some((m, received)) = m_k {
+            let k = m.header.cycle;
             // Lockstep: cycle k also needs the command of cycle k - 1 (the input the filter predicts with).
-            if m.header.cycle == k && (k == 0 || last_cmd == Some(k - 1)) {
+            if let Some(r) = refs_k.get(k).filter(|_| k == 0 || last_cmd == Some(k - 1)) {
                 let t0 = msg::monotonic_ns();
                 let e = stage.step(&m, &r);
                 let compute_ns = msg::monotonic_ns().saturating_sub(t0);
                 let solved = u32::from(!r.header.disarmed());
                 // Status first: the supervisor wakes on the cycle's last message only.
-                status.send(msg::Status { header: e.header, state: 1, solved, compute_ns, ..Default::default() })?;
+                let input_latency_ns = received.saturating_sub(m.header.publish_ns);
+                let st = msg::Status {
+                    header: e.header,
+                    state: 1,
+                    solved,
+                    compute_ns,
+                    input_latency_ns,
+                    ..Default::default()
+                };
+                status.send(st)?;
                 est.send(e)?;
-                (r_k, m_k) = (None, None);
+                m_k = None;
             }
         }
         Ok(stop)
@@ -263,9 +301,9 @@ fn mpc_outer(
     status: &mut Publisher<msg::Status>,
     parent: u32,
 ) -> Result<()> {
-    let refs = node.subscriber(&topic::REFERENCE)?;
+    let refs = node.quiet_subscriber(&topic::REFERENCE)?;
     let ests = node.subscriber(&topic::STATE_ESTIMATE)?;
-    let cmds = node.subscriber(&topic::ACTUATOR_CMD)?;
+    let cmds = node.quiet_subscriber(&topic::ACTUATOR_CMD)?;
     let mut sp_pub = node.publisher(&topic::ATTITUDE_SETPOINT)?;
     let mut stage = cfg.tuning().outer_stage(cfg.controller, v, cfg.schedule_mode())?;
     connect(node, &sp_pub, &topic::ATTITUDE_SETPOINT)?;
@@ -273,23 +311,24 @@ fn mpc_outer(
     let waiter = Waiter::new()?;
     // Command k-1 and reference k precede estimate k.
     let _attached = (waiter.attach(ticks)?, waiter.attach(&ests)?);
-    let (mut r_k, mut e_k, mut last_cmd) = (None::<msg::Reference>, None::<msg::StateEstimate>, None::<u64>);
+    let (mut refs_k, mut e_k, mut last_cmd) = (References::default(), None::<(msg::StateEstimate, u64)>, None::<u64>);
     event_loop(&waiter, parent, || {
         let stop = shutdown_requested(ticks, |_| {})?;
         cmds.drain(|c| {
             stage.on_command(c);
             last_cmd = Some(c.header.cycle);
         })?;
-        refs.drain(|r| r_k = Some(*r))?;
-        ests.drain(|e| e_k = Some(*e))?;
-        if let (Some(r), Some(e)) = (r_k, e_k) {
-            let k = r.header.cycle;
+        refs.drain(|r| refs_k.insert(r))?;
+        ests.drain(|e| e_k = Some((*e, msg::monotonic_ns())))?;
+        if let Some((e, received)) = e_k {
+            let k = e.header.cycle;
             // Lockstep: cycle k also needs the attitude loop's vane target of cycle k - 1.
-            if e.header.cycle == k && (k == 0 || last_cmd == Some(k - 1)) {
-                let (sp, st) = stage.step(&e, &r).with_context(|| format!("cycle {k}"))?;
+            if let Some(r) = refs_k.get(k).filter(|_| k == 0 || last_cmd == Some(k - 1)) {
+                let (sp, mut st) = stage.step(&e, &r).with_context(|| format!("cycle {k}"))?;
+                st.input_latency_ns = received.saturating_sub(e.header.publish_ns);
                 status.send(st)?;
                 sp_pub.send(sp)?;
-                (r_k, e_k) = (None, None);
+                e_k = None;
             }
         }
         Ok(stop)
@@ -304,8 +343,8 @@ fn mpc_inner(
     status: &mut Publisher<msg::Status>,
     parent: u32,
 ) -> Result<()> {
-    let refs = node.subscriber(&topic::REFERENCE)?;
-    let ests = node.subscriber(&topic::STATE_ESTIMATE)?;
+    let refs = node.quiet_subscriber(&topic::REFERENCE)?;
+    let ests = node.quiet_subscriber(&topic::STATE_ESTIMATE)?;
     let sps = node.subscriber(&topic::ATTITUDE_SETPOINT)?;
     let mut cmd_pub = node.publisher(&topic::ACTUATOR_CMD)?;
     let mut stage = cfg.tuning().inner_stage(cfg.controller, v, cfg.schedule_mode())?;
@@ -314,20 +353,21 @@ fn mpc_inner(
     let waiter = Waiter::new()?;
     // Reference k and estimate k precede setpoint k.
     let _attached = (waiter.attach(ticks)?, waiter.attach(&sps)?);
-    let (mut r_k, mut e_k, mut sp_k) =
-        (None::<msg::Reference>, None::<msg::StateEstimate>, None::<msg::AttitudeSetpoint>);
+    let (mut refs_k, mut e_k, mut sp_k) =
+        (References::default(), None::<msg::StateEstimate>, None::<(msg::AttitudeSetpoint, u64)>);
     event_loop(&waiter, parent, || {
         let stop = shutdown_requested(ticks, |_| {})?;
-        refs.drain(|r| r_k = Some(*r))?;
+        refs.drain(|r| refs_k.insert(r))?;
         ests.drain(|e| e_k = Some(*e))?;
-        sps.drain(|s| sp_k = Some(*s))?;
-        if let (Some(r), Some(e), Some(sp)) = (r_k, e_k, sp_k) {
-            let k = r.header.cycle;
-            if e.header.cycle == k && sp.header.cycle == k {
-                let (cmd, st) = stage.step(&e, &sp, &r).with_context(|| format!("cycle {k}"))?;
+        sps.drain(|s| sp_k = Some((*s, msg::monotonic_ns())))?;
+        if let (Some(e), Some((sp, received))) = (e_k, sp_k) {
+            let k = sp.header.cycle;
+            if let Some(r) = refs_k.get(k).filter(|_| e.header.cycle == k) {
+                let (cmd, mut st) = stage.step(&e, &sp, &r).with_context(|| format!("cycle {k}"))?;
+                st.input_latency_ns = received.saturating_sub(sp.header.publish_ns);
                 status.send(st)?;
                 cmd_pub.send(cmd)?;
-                (r_k, e_k, sp_k) = (None, None, None);
+                (e_k, sp_k) = (None, None);
             }
         }
         Ok(stop)

@@ -231,6 +231,8 @@ pub struct SimResult {
     pub rows: Vec<FlightRow>,
     /// The summary document (summary.json).
     pub summary: serde_json::Value,
+    /// [s] wall time of the cycles alone (design, start-up and writing excluded).
+    pub loop_wall_s: f64,
 }
 
 impl SolverStats {
@@ -258,6 +260,7 @@ pub fn run(cfg: &SimConfig) -> Result<SimResult> {
     let mut plant = cfg.plant(&v)?;
     let mut mission = Mission::new(cfg, &v)?;
     let mut rec = Recorder::new(cfg, &v)?;
+    let t0 = std::time::Instant::now();
     for k in 0..mission.cycles() {
         let r = mission.reference(k)?;
         let m = plant.measure_msg(&r);
@@ -270,7 +273,8 @@ pub fn run(cfg: &SimConfig) -> Result<SimResult> {
             break;
         }
     }
-    rec.finish()
+    let loop_wall_s = t0.elapsed().as_secs_f64();
+    Ok(SimResult { loop_wall_s, ..rec.finish()? })
 }
 
 pub(crate) fn summarise(

@@ -73,9 +73,11 @@ pub struct StackReport {
     pub cycles_per_s: f64,
     /// [s] from the first spawn until every port was connected.
     pub startup_s: f64,
-    /// Per topic, publish → the supervisor's receipt.
+    /// Per topic, publish → receipt by the process whose cycle it completes (measurement by the
+    /// estimator, state_estimate by mpc-outer, attitude_setpoint by mpc-inner, actuator_cmd by the
+    /// plant, ground_truth by the supervisor).
     pub hops: BTreeMap<String, Percentiles>,
-    /// Measurement publish → ActuatorCmd receipt by the supervisor.
+    /// End to end: Measurement publish (its origin) → receipt of the ActuatorCmd answering it by the plant.
     pub e2e: Percentiles,
     /// Per topic the supervisor subscribes: messages received, sequence gaps and rejects.
     pub topics: BTreeMap<String, serde_json::Value>,
@@ -97,8 +99,8 @@ pub struct StackOptions {
     /// The executable of the roles (this binary).
     pub exe: PathBuf,
     /// Core every process of the stack runs on (the children inherit the supervisor's affinity);
-    /// `None`: the OS places them. In lockstep one stage runs at a time, and a wake-up on the same
-    /// core avoids the cross-core wake-up: measured ~1.6x more cycles/s than unpinned on 2 cores.
+    /// `None`: the OS places them. With the pipelined supervisor both measured the same on 2 cores
+    /// (`cargo bench -p supervisor --bench lockstep`), so the command line's default is `None`.
     pub pin: Option<usize>,
 }
 
@@ -110,8 +112,8 @@ pub fn core_id(core: usize) -> Result<core_affinity::CoreId> {
     })
 }
 
-/// The default core of a lockstep stack: the last one (core 0 takes most device interrupts).
-pub fn default_pin() -> Option<usize> {
+/// The last core of this machine (core 0 takes most device interrupts).
+pub fn last_core() -> Option<usize> {
     core_affinity::get_core_ids().and_then(|ids| ids.last().map(|c| c.id))
 }
 
@@ -176,13 +178,17 @@ impl Children {
 }
 
 impl Drop for Children {
+    /// On an error path: SIGTERM (each process then drops its ports cleanly), SIGKILL after 2 s.
     fn drop(&mut self) {
         for (_, child) in &mut self.procs {
             if matches!(child.try_wait(), Ok(None)) {
-                let _ = child.kill();
-                let _ = child.wait();
+                let _ = nix::sys::signal::kill(
+                    nix::unistd::Pid::from_raw(child.id() as i32),
+                    nix::sys::signal::Signal::SIGTERM,
+                );
             }
         }
+        self.reap(Duration::from_secs(2));
     }
 }
 
@@ -195,8 +201,17 @@ struct Follow<T: Message> {
 
 impl<T: Message> Follow<T> {
     fn new(node: &Node, t: &topic::Topic<T>) -> Result<Self> {
+        Self::with(node.subscriber(t)?)
+    }
+
+    /// Without a listener: drained when the supervisor wakes for the cycle's measurement or truth.
+    fn quiet(node: &Node, t: &topic::Topic<T>) -> Result<Self> {
+        Self::with(node.quiet_subscriber(t)?)
+    }
+
+    fn with(sub: Subscriber<T>) -> Result<Self> {
         Ok(Self {
-            sub: node.subscriber(t)?,
+            sub,
             hop: RefCell::new(Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("valid bounds")),
             received: Cell::new(0),
         })
@@ -238,6 +253,7 @@ struct Collect {
     outer: Option<msg::Status>,
     inner: Option<msg::Status>,
     estimator_status: bool,
+    estimator_latency_ns: u64,
 }
 
 impl Collect {
@@ -307,9 +323,12 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     // Everything that can refuse the configuration does so before a process starts.
     let mut mission = Mission::new(cfg, &v)?;
     let mut rec = Recorder::new(cfg, &v)?;
-    let cleaned = bus::port::cleanup_dead_nodes()?;
+    let (cleaned, failed) = bus::port::cleanup_dead_nodes()?;
     if cleaned > 0 {
         eprintln!("removed the resources of {cleaned} dead dfuav-stack node(s)");
+    }
+    if !failed.is_empty() {
+        eprintln!("warning: could not clean {} dead node(s): {}", failed.len(), failed.join("; "));
     }
     let logs = opts.out.join("logs");
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
@@ -321,9 +340,9 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     let mut tick_pub = node.publisher(&topic::TICK)?;
     let mut ref_pub = node.publisher(&topic::REFERENCE)?;
     let meas = Follow::new(&node, &topic::MEASUREMENT)?;
-    let est = Follow::new(&node, &topic::STATE_ESTIMATE)?;
-    let sp = Follow::new(&node, &topic::ATTITUDE_SETPOINT)?;
-    let cmd = Follow::new(&node, &topic::ACTUATOR_CMD)?;
+    let est = Follow::quiet(&node, &topic::STATE_ESTIMATE)?;
+    let sp = Follow::quiet(&node, &topic::ATTITUDE_SETPOINT)?;
+    let cmd = Follow::quiet(&node, &topic::ACTUATOR_CMD)?;
     let truth = Follow::new(&node, &topic::GROUND_TRUTH)?;
     let status = Follow::new(&node, &topic::STATUS)?;
     if let Some(core) = opts.pin {
@@ -365,76 +384,136 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
         }
     }
     drop(on_status);
-    // Per cycle the supervisor wakes once, on the ground truth: every other message of the cycle
-    // was sent before it (each stage publishes its status before its result), so it is queued.
+    // Per cycle the supervisor wakes on the measurement (to issue the next reference) and on the
+    // ground truth: every other message of the cycle was sent before it (each stage publishes its
+    // status before its result), so it is queued by then.
     let waiter = Waiter::new()?;
-    let attached = waiter.attach(&truth.sub)?;
+    let attached = (waiter.attach(&meas.sub)?, waiter.attach(&truth.sub)?);
     connect(&node, &tick_pub, &topic::TICK)?;
     connect(&node, &ref_pub, &topic::REFERENCE)?;
     let startup_s = started.elapsed().as_secs_f64();
     let processes = live_nodes(&opts.run_id)?;
 
-    let mut e2e = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3).expect("valid bounds");
+    let new_h = || Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3).expect("valid bounds");
+    let mut e2e = new_h();
+    let mut hop: BTreeMap<&str, Histogram<u64>> =
+        ["measurement", "state_estimate", "attitude_setpoint", "actuator_cmd"]
+            .into_iter()
+            .map(|t| (t, new_h()))
+            .collect();
     let t0 = Instant::now();
     let mut flown = 0;
     let truth_rejects = |s: &Subscriber<msg::GroundTruth>| s.rejects().not_finite + s.rejects().out_of_range;
-    'cycles: for k in 0..mission.cycles() {
-        let r = mission.reference(k)?;
-        ref_pub.send(r)?;
-        let mut c = Collect::default();
+    // Pipelined lockstep: once measurement k is in, the mission decides cycle k + 1 and its
+    // reference goes out while the controllers still work on cycle k; the plant measures k + 1
+    // only after it has applied command k. The supervisor is off the critical path, and never
+    // more than one cycle ahead of its records.
+    let mut pending: BTreeMap<u64, Collect> = BTreeMap::new();
+    let cycles = mission.cycles();
+    let mut r = mission.reference(0)?;
+    ref_pub.send(r)?;
+    'cycles: for k in 0..cycles {
+        let mut r_next = None;
         let mut last_progress = Instant::now();
         let rejects_before = truth_rejects(&truth.sub);
-        while !c.complete() {
+        loop {
+            let c = pending.entry(k).or_default();
+            if r_next.is_none() {
+                if let Some(m) = c.meas {
+                    mission.observe(&m, &r);
+                    let next = if k + 1 < cycles { Some(mission.reference(k + 1)?) } else { None };
+                    if let Some(n) = next {
+                        ref_pub.send(n)?;
+                    }
+                    r_next = Some(next);
+                }
+            }
+            if r_next.is_some() && c.complete() {
+                break;
+            }
             match waiter.wait(Duration::from_millis(50))? {
                 Wake::Terminate => bail!("terminated at cycle {k}"),
                 Wake::Timeout | Wake::Notified => {}
             }
-            let before = c.missing();
-            let at = |h: &msg::Header| h.cycle == k;
-            meas.drain(|m| c.meas = c.meas.or(at(&m.header).then_some(*m)))?;
-            est.drain(|m| c.est = c.est.or(at(&m.header).then_some(*m)))?;
-            sp.drain(|m| c.sp = c.sp.or(at(&m.header).then_some(*m)))?;
+            let before = pending.get(&k).map(Collect::missing).unwrap_or_default();
+            // Messages of cycle k and (already) of cycle k + 1.
+            let slot = |h: &msg::Header| (h.cycle == k || h.cycle == k + 1).then_some(h.cycle);
+            meas.drain(|m| {
+                if let Some(c) = slot(&m.header) {
+                    pending.entry(c).or_default().meas.get_or_insert(*m);
+                }
+            })?;
+            est.drain(|m| {
+                if let Some(c) = slot(&m.header) {
+                    pending.entry(c).or_default().est.get_or_insert(*m);
+                }
+            })?;
+            sp.drain(|m| {
+                if let Some(c) = slot(&m.header) {
+                    pending.entry(c).or_default().sp.get_or_insert(*m);
+                }
+            })?;
             cmd.drain(|m| {
-                if at(&m.header) {
-                    let _ = e2e.record(msg::monotonic_ns().saturating_sub(m.header.origin_ns).max(1));
-                    c.cmd = Some(*m);
+                if let Some(c) = slot(&m.header) {
+                    pending.entry(c).or_default().cmd.get_or_insert(*m);
                 }
             })?;
-            truth.drain(|m| c.truth = c.truth.or(at(&m.header).then_some(*m)))?;
+            truth.drain(|m| {
+                if let Some(c) = slot(&m.header) {
+                    pending.entry(c).or_default().truth.get_or_insert(*m);
+                }
+            })?;
             status.drain(|s| {
-                if at(&s.header) && s.state != 0 {
-                    match s.header.source {
-                        x if x == Source::MpcOuter as u32 => c.outer = Some(*s),
-                        x if x == Source::MpcInner as u32 => c.inner = Some(*s),
-                        x if x == Source::Estimator as u32 => c.estimator_status = true,
-                        _ => {}
+                let Some(c) = slot(&s.header).filter(|_| s.state != 0) else { return };
+                let c = pending.entry(c).or_default();
+                match s.header.source {
+                    x if x == Source::MpcOuter as u32 => c.outer = Some(*s),
+                    x if x == Source::MpcInner as u32 => c.inner = Some(*s),
+                    x if x == Source::Estimator as u32 => {
+                        c.estimator_status = true;
+                        c.estimator_latency_ns = s.input_latency_ns;
                     }
+                    _ => {}
                 }
             })?;
+            let c = pending.entry(k).or_default();
             if truth_rejects(&truth.sub) > rejects_before {
                 // The plant's state is no longer a valid message: the flight diverged.
-                rec.record(&r, &placeholder(&c), None);
+                rec.record(&r, &placeholder(c), None);
                 break 'cycles;
             }
             if c.missing() != before {
                 last_progress = Instant::now();
             } else if last_progress.elapsed() > STALL_TIMEOUT {
+                let missing = c.missing();
                 children.check_alive(&logs).with_context(|| format!("the stack stopped at cycle {k}"))?;
-                bail!("the stack stalled at cycle {k}: no {} within {} s", c.missing(), STALL_TIMEOUT.as_secs());
+                bail!("the stack stalled at cycle {k}: no {missing} within {} s", STALL_TIMEOUT.as_secs());
             }
         }
+        let c = pending.remove(&k).expect("collected");
         flown += 1;
-        let m = c.meas.expect("complete");
-        mission.observe(&m, &r);
+        let (t, a) = (c.truth.expect("complete"), c.cmd.expect("complete"));
+        let mut rec_hop = |topic: &str, ns: u64| {
+            let _ = hop.get_mut(topic).expect("known topic").record(ns.max(1));
+        };
+        rec_hop("actuator_cmd", t.cmd_received_ns.saturating_sub(a.header.publish_ns));
+        rec_hop("state_estimate", c.outer.expect("complete").input_latency_ns);
+        rec_hop("attitude_setpoint", c.inner.expect("complete").input_latency_ns);
+        rec_hop("measurement", c.estimator_latency_ns);
+        let _ = e2e.record(t.cmd_received_ns.saturating_sub(a.header.origin_ns).max(1));
         let msgs = CycleMsgs {
             estimate: c.est.expect("complete"),
             setpoint: c.sp.expect("complete"),
-            cmd: c.cmd.expect("complete"),
+            cmd: a,
             outer: c.outer.expect("complete"),
             inner: c.inner.expect("complete"),
         };
-        if !rec.record(&r, &msgs, c.truth.as_ref()) {
+        if !rec.record(&r, &msgs, Some(&t)) {
             break;
+        }
+        match r_next.flatten() {
+            Some(n) => r = n,
+            None => break,
         }
     }
     let wall_s = t0.elapsed().as_secs_f64();
@@ -442,13 +521,9 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     tick_pub.send(mission.shutdown_tick(mission.cycles()))?;
     let exits = children.reap(Duration::from_secs(5));
     drop(attached);
-    let mut hops = BTreeMap::new();
-    hops.insert("measurement".to_owned(), meas.percentiles());
-    hops.insert("state_estimate".to_owned(), est.percentiles());
-    hops.insert("attitude_setpoint".to_owned(), sp.percentiles());
-    hops.insert("actuator_cmd".to_owned(), cmd.percentiles());
+    let mut hops: BTreeMap<String, Percentiles> =
+        hop.iter().map(|(t, h)| ((*t).to_owned(), Percentiles::of(h))).collect();
     hops.insert("ground_truth".to_owned(), truth.percentiles());
-    hops.insert("status".to_owned(), status.percentiles());
     let mut topics = BTreeMap::new();
     topics.insert("measurement".to_owned(), meas.report());
     topics.insert("state_estimate".to_owned(), est.report());
@@ -474,7 +549,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     if !failed.is_empty() {
         bail!("processes of the stack did not exit cleanly: {} (logs in {})", failed.join(", "), logs.display());
     }
-    let result = rec.finish()?;
+    let result = SimResult { loop_wall_s: wall_s, ..rec.finish()? };
     result.write(&opts.out)?;
     let text = serde_json::to_string_pretty(&report)? + "\n";
     std::fs::write(opts.out.join("stack.json"), text).context("writing stack.json")?;

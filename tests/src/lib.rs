@@ -24,7 +24,13 @@ pub fn scratch_in(base: &Path, name: &str) -> PathBuf {
 /// Flies `cfg` through the multi-process stack (this test process is the supervisor; `exe` the
 /// role binary) into `out`.
 pub fn fly_stack(cfg: &SimConfig, exe: &Path, run_id: &str, out: &Path) -> (SimResult, StackReport) {
-    let opts = StackOptions { cfg: cfg.clone(), out: out.to_owned(), run_id: run_id.to_owned(), exe: exe.to_owned(), pin: None };
+    let opts = StackOptions {
+        cfg: cfg.clone(),
+        out: out.to_owned(),
+        run_id: run_id.to_owned(),
+        exe: exe.to_owned(),
+        pin: None,
+    };
     supervisor::stack::run(&opts).unwrap_or_else(|e| panic!("stack {run_id}: {e:#}"))
 }
 

@@ -79,12 +79,18 @@ fn a_killed_supervisor_takes_its_children_along_and_the_next_start_cleans_up() {
         .spawn()
         .unwrap();
     let sup_pid = sup.id() as i32;
-    // Wait until the stack flies: all five nodes alive.
+    // Wait until the stack flies: all five nodes alive and the reference published.
     let start = Instant::now();
-    while supervisor::stack::live_nodes(run_id).unwrap() < 5 {
+    let flying = || {
+        supervisor::stack::live_nodes(run_id).unwrap() == 5
+            && bus::topic::list_live().unwrap().iter().any(|t| t.run_id == run_id && t.topic == "ground_truth")
+    };
+    while !flying() {
         assert!(start.elapsed() < Duration::from_secs(60), "the stack did not start");
         std::thread::sleep(Duration::from_millis(20));
     }
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(sup.try_wait().unwrap().is_none(), "the mission is still flying when the supervisor is killed");
     let children: Vec<i32> = std::fs::read_to_string(format!("/proc/{sup_pid}/task/{sup_pid}/children"))
         .unwrap()
         .split_whitespace()
@@ -100,8 +106,9 @@ fn a_killed_supervisor_takes_its_children_along_and_the_next_start_cleans_up() {
     }
     println!("every child gone {:.0} ms after the SIGKILL", killed.elapsed().as_secs_f64() * 1e3);
     // The supervisor's node died without cleaning up; the next start removes its resources.
-    let cleaned = bus::port::cleanup_dead_nodes().unwrap();
+    let (cleaned, failed) = bus::port::cleanup_dead_nodes().unwrap();
     assert!(cleaned >= 1, "the dead supervisor node was found and cleaned");
+    assert!(failed.is_empty(), "dead nodes that could not be cleaned: {failed:?}");
     assert_eq!(supervisor::stack::live_nodes(run_id).unwrap(), 0);
     let left: Vec<_> = bus::topic::list_live().unwrap().into_iter().filter(|t| t.run_id == run_id).collect();
     assert!(left.is_empty(), "services left: {left:?}");
