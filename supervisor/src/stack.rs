@@ -5,7 +5,7 @@
 //! messages of cycle k in; the same [`Mission`] and [`Recorder`] as `sim`. Cycle k+1 starts only
 //! when cycle k is complete, so the flight is a pure function of the run file and equals `sim`.
 
-use std::cell::{Cell, RefCell};
+use std::cell::Cell;
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::path::{Path, PathBuf};
@@ -192,10 +192,9 @@ impl Drop for Children {
     }
 }
 
-/// A topic the supervisor follows: the subscriber, the hop latency, the cycle's message.
+/// A topic the supervisor follows: the subscriber and what it received.
 struct Follow<T: Message> {
     sub: Subscriber<T>,
-    hop: RefCell<Histogram<u64>>,
     received: Cell<u64>,
 }
 
@@ -210,27 +209,16 @@ impl<T: Message> Follow<T> {
     }
 
     fn with(sub: Subscriber<T>) -> Result<Self> {
-        Ok(Self {
-            sub,
-            hop: RefCell::new(Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("valid bounds")),
-            received: Cell::new(0),
-        })
+        Ok(Self { sub, received: Cell::new(0) })
     }
 
-    /// Drains into `f`, recording publish → now for each message.
+    /// Drains into `f`, counting.
     fn drain(&self, mut f: impl FnMut(&T)) -> Result<()> {
-        let mut hop = self.hop.borrow_mut();
         self.sub.drain(|m| {
-            let now = msg::monotonic_ns();
-            let _ = hop.record(now.saturating_sub(m.header().publish_ns).max(1));
             self.received.set(self.received.get() + 1);
             f(m);
         })?;
         Ok(())
-    }
-
-    fn percentiles(&self) -> Percentiles {
-        Percentiles::of(&self.hop.borrow())
     }
 
     fn report(&self) -> serde_json::Value {
@@ -266,6 +254,23 @@ impl Collect {
             && self.outer.is_some()
             && self.inner.is_some()
             && self.estimator_status
+    }
+
+    /// How many of the cycle's messages are in (progress, without building strings per wake).
+    fn have(&self) -> usize {
+        [
+            self.meas.is_some(),
+            self.est.is_some(),
+            self.sp.is_some(),
+            self.cmd.is_some(),
+            self.truth.is_some(),
+            self.outer.is_some(),
+            self.inner.is_some(),
+            self.estimator_status,
+        ]
+        .into_iter()
+        .filter(|h| *h)
+        .count()
     }
 
     fn missing(&self) -> String {
@@ -396,6 +401,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
 
     let new_h = || Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3).expect("valid bounds");
     let mut e2e = new_h();
+    let mut truth_hop = new_h();
     let mut hop: BTreeMap<&str, Histogram<u64>> =
         ["measurement", "state_estimate", "attitude_setpoint", "actuator_cmd"]
             .into_iter()
@@ -435,7 +441,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                 Wake::Terminate => bail!("terminated at cycle {k}"),
                 Wake::Timeout | Wake::Notified => {}
             }
-            let before = pending.get(&k).map(Collect::missing).unwrap_or_default();
+            let before = pending.get(&k).map_or(0, Collect::have);
             // Messages of cycle k and (already) of cycle k + 1.
             let slot = |h: &msg::Header| (h.cycle == k || h.cycle == k + 1).then_some(h.cycle);
             meas.drain(|m| {
@@ -459,6 +465,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                 }
             })?;
             truth.drain(|m| {
+                let _ = truth_hop.record(msg::monotonic_ns().saturating_sub(m.header.publish_ns).max(1));
                 if let Some(c) = slot(&m.header) {
                     pending.entry(c).or_default().truth.get_or_insert(*m);
                 }
@@ -482,7 +489,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                 rec.record(&r, &placeholder(c), None);
                 break 'cycles;
             }
-            if c.missing() != before {
+            if c.have() != before {
                 last_progress = Instant::now();
             } else if last_progress.elapsed() > STALL_TIMEOUT {
                 let missing = c.missing();
@@ -523,7 +530,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     drop(attached);
     let mut hops: BTreeMap<String, Percentiles> =
         hop.iter().map(|(t, h)| ((*t).to_owned(), Percentiles::of(h))).collect();
-    hops.insert("ground_truth".to_owned(), truth.percentiles());
+    hops.insert("ground_truth".to_owned(), Percentiles::of(&truth_hop));
     let mut topics = BTreeMap::new();
     topics.insert("measurement".to_owned(), meas.report());
     topics.insert("state_estimate".to_owned(), est.report());
