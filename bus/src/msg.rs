@@ -163,10 +163,17 @@ pub struct GroundTruth {
     pub att_ned_from_body_wxyz: [f64; 4],
     /// [rad/s] [body] rates.
     pub omega_body_rad_s: [f64; 3],
-    /// [ns] CLOCK_MONOTONIC time the plant received the command it applied (0 in-process).
+    /// [ns] CLOCK_MONOTONIC time the plant received the command it applied (0 in-process, 0 when held).
     pub cmd_received_ns: u64,
+    /// [-, rad] the command the plant applied over the cycle (throttle, aileron, elevator, rudder):
+    /// the attitude loop's, or the last valid one held when it missed its deadline ([`flags::HELD`]).
+    pub applied: [f64; 4],
+    /// [ns] realtime schedule: how late the plant woke against the cycle boundary (0 in lockstep).
+    pub lateness_ns: u64,
+    /// Commands that missed their deadline so far (realtime schedule).
+    pub deadline_misses: u64,
 }
-const _: () = assert!(core::mem::size_of::<GroundTruth>() == 160);
+const _: () = assert!(core::mem::size_of::<GroundTruth>() == 208);
 
 /// The estimate (estimator → mpc-outer, mpc-inner).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
@@ -320,6 +327,9 @@ impl GroundTruth {
             att_ned_from_body_wxyz: m.att_ned_from_body_wxyz,
             omega_body_rad_s: m.omega_body_rad_s,
             cmd_received_ns: 0,
+            applied: [0.0; 4],
+            lateness_ns: 0,
+            deadline_misses: 0,
         }
     }
     /// The true state, bit for bit what was written.
@@ -353,6 +363,13 @@ impl PreviewPoint {
             heading_rad: self.heading_rad,
             speed_m_s: self.speed_m_s,
         }
+    }
+}
+
+impl GroundTruth {
+    /// The command the plant applied.
+    pub fn applied_inputs(&self) -> Inputs {
+        Inputs::from_vector(&nalgebra::Vector4::from(self.applied))
     }
 }
 

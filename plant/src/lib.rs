@@ -273,14 +273,14 @@ impl Plant {
 /// The plant stage: what the plant process runs, and what the in-process simulation runs in its
 /// place (bus layouts in and out).
 impl Plant {
-    /// The measurement of the cycle of `reference` (its Reference message), as a message whose
-    /// origin time is now.
-    pub fn measure_msg(&mut self, reference: &bus::msg::Reference) -> bus::msg::Measurement {
+    /// The measurement of the cycle of `cycle` (the header of its Reference message), as a message
+    /// whose origin time is now.
+    pub fn measure_msg(&mut self, cycle: &bus::msg::Header) -> bus::msg::Measurement {
         let m = self.measure();
         let mut msg = bus::msg::Measurement::from_state(&m.state);
         msg.header = bus::msg::Header {
-            cycle: reference.header.cycle,
-            sim_time_ns: reference.header.sim_time_ns,
+            cycle: cycle.cycle,
+            sim_time_ns: cycle.sim_time_ns,
             origin_ns: bus::msg::monotonic_ns(),
             source: bus::msg::Source::Plant as u32,
             ..Default::default()
@@ -290,9 +290,11 @@ impl Plant {
 
     /// Applies `cmd` for one cycle; returns the true state after it.
     pub fn apply(&mut self, cmd: &bus::msg::ActuatorCmd) -> bus::msg::GroundTruth {
-        self.step(&cmd.inputs());
+        let u = cmd.inputs();
+        self.step(&u);
         let mut t = bus::msg::GroundTruth::from_state(&self.state().body);
         t.header = cmd.header.answer(bus::msg::Source::Plant);
+        t.applied = u.to_vector().into();
         t
     }
 }

@@ -33,7 +33,14 @@ fn main() {
         println!("rep {rep}: in-process {ips:>7.0} cycles/s");
         for (name, pin) in [("stack, one core", last_core()), ("stack, unpinned", None)] {
             let run_id = format!("bench-{}-{rep}", std::process::id());
-            let opts = StackOptions { cfg: cfg.clone(), out: out.join(&run_id), run_id, exe: exe.clone(), pin };
+            let opts = StackOptions {
+                cfg: cfg.clone(),
+                out: out.join(&run_id),
+                run_id,
+                exe: exe.clone(),
+                pin,
+                realtime_hz: None,
+            };
             let (res, rep_) = supervisor::stack::run(&opts).expect("the stack flies");
             assert!(res.rows == r.rows, "the stack's flight differs from sim's");
             println!(

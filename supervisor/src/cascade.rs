@@ -139,7 +139,7 @@ mod tests {
         let mut h = Hold { pos_err_m: 0.0, att_track_err_rad: 0.0 };
         for k in 0..cycles {
             r_msg.header.cycle = k as u64;
-            let m = p.measure_msg(&r_msg);
+            let m = p.measure_msg(&r_msg.header);
             let out = c.step(&m, &r_msg).unwrap();
             p.apply(&out.cmd);
             if k + 100 >= cycles {

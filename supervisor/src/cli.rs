@@ -22,6 +22,15 @@ struct Cli {
     command: Command,
 }
 
+/// How the stack's cycles are driven.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Schedule {
+    /// Cycle k+1 starts when cycle k is complete: as fast as the machine allows, deterministic.
+    Lockstep,
+    /// The plant paces itself; deadlines; a late command is not waited for.
+    Realtime,
+}
+
 /// What a flight runs: a run file and the options that override it.
 #[derive(Debug, clap::Args)]
 struct FlightArgs {
@@ -136,6 +145,13 @@ enum Command {
         /// Core for every process of the stack, or `none` to let the OS place them [default: none].
         #[arg(long)]
         pin: Option<String>,
+        /// lockstep: each cycle waits for the last (reproduces sim bit for bit); realtime: the plant
+        /// paces itself at --rate and holds the last command when one misses its deadline.
+        #[arg(long, value_enum, default_value = "lockstep")]
+        schedule: Schedule,
+        /// Realtime cycle rate [Hz] (100 = the control period in wall time; higher runs faster than real time).
+        #[arg(long, default_value_t = 100.0)]
+        rate: f64,
     },
     /// One process of the stack (started by `run`; not for direct use).
     #[command(hide = true)]
@@ -244,7 +260,12 @@ fn run(cli: Cli) -> Result<()> {
             result.write(&dir)?;
             report_flight(&result, &dir, wall)?;
         }
-        Command::Run { flight, run_id, pin } => {
+        Command::Run { flight, run_id, pin, schedule, rate } => {
+            anyhow::ensure!(
+                rate.is_finite() && (1.0..=20_000.0).contains(&rate),
+                "--rate {rate} is invalid: use 1 to 20000 Hz"
+            );
+            let realtime_hz = (schedule == Schedule::Realtime).then_some(rate);
             let pin =
                 match pin.as_deref() {
                     None | Some("none") => None,
@@ -260,17 +281,19 @@ fn run(cli: Cli) -> Result<()> {
             if let Some(core) = pin {
                 crate::stack::core_id(core)?;
             }
-            let opts = crate::stack::StackOptions { cfg, out: out.clone(), run_id, exe, pin };
+            let opts = crate::stack::StackOptions { cfg, out: out.clone(), run_id, exe, pin, realtime_hz };
             let started = std::time::Instant::now();
             let (result, report) = crate::stack::run(&opts).map_err(|e| e.context(StackFailed))?;
             let wall = started.elapsed().as_secs_f64();
             println!(
-                "stack {}: {} processes, started in {:.2} s, {} cycles at {:.0} cycles/s; measurement → actuator_cmd p50 {:.1} µs, p99 {:.1} µs",
+                "stack {} ({}): {} processes, started in {:.2} s, {} cycles at {:.0} cycles/s, {} deadline misses; measurement → actuator_cmd p50 {:.1} µs, p99 {:.1} µs",
                 report.run_id,
+                report.schedule,
                 report.processes,
                 report.startup_s,
                 report.cycles,
                 report.cycles_per_s,
+                report.deadline_misses,
                 report.e2e.p50_us,
                 report.e2e.p99_us
             );

@@ -6,6 +6,7 @@ pub mod cli;
 pub mod compare;
 pub mod figures;
 pub mod inspect;
+pub mod latency;
 pub mod mission;
 pub mod models;
 pub mod roles;

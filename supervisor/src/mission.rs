@@ -174,7 +174,7 @@ impl Recorder {
             ref_ned_m: self.cfg.scenario.reference(t + self.ts_s, self.speed).pos_ned_m,
             vel_ned_m_s: b.vel_ned_m_s(),
             att_err_paper_rad: Vector3::zeros(),
-            cmd: c.cmd.inputs(),
+            cmd: truth.applied_inputs(),
             d_hat: [0.0; 6],
             inner_source: 0,
             inner_iterations: 0,

@@ -82,6 +82,9 @@ pub struct RoleArgs {
     /// Pid of the supervisor: the process exits when it is gone.
     #[arg(long)]
     pub parent: u32,
+    /// Realtime schedule at this rate [Hz] (the plant paces itself); lockstep when absent.
+    #[arg(long)]
+    pub realtime_hz: Option<f64>,
 }
 
 /// Waits until `p` has every subscriber of a complete stack.
@@ -137,11 +140,13 @@ pub fn run_role(role: Role, args: &RoleArgs) -> Result<()> {
     let node = Node::new(role.name(), &args.run_id)?;
     let ticks = node.subscriber(&topic::TICK)?;
     let mut status = node.publisher(&topic::STATUS)?;
-    let r = match role {
-        Role::Plant => plant(&node, &cfg, &v, &ticks, &mut status, args.parent),
-        Role::Estimator => estimator(&node, &cfg, &v, &ticks, &mut status, args.parent),
-        Role::MpcOuter => mpc_outer(&node, &cfg, &v, &ticks, &mut status, args.parent),
-        Role::MpcInner => mpc_inner(&node, &cfg, &v, &ticks, &mut status, args.parent),
+    let rt = args.realtime_hz.is_some();
+    let r = match (role, args.realtime_hz) {
+        (Role::Plant, None) => plant(&node, &cfg, &v, &ticks, &mut status, args.parent),
+        (Role::Plant, Some(hz)) => plant_realtime(&node, &cfg, &v, &ticks, &mut status, args.parent, hz),
+        (Role::Estimator, _) => estimator(&node, &cfg, &v, &ticks, &mut status, args.parent, rt),
+        (Role::MpcOuter, _) => mpc_outer(&node, &cfg, &v, &ticks, &mut status, args.parent, rt),
+        (Role::MpcInner, _) => mpc_inner(&node, &cfg, &v, &ticks, &mut status, args.parent),
     };
     r.with_context(|| format!("{} process", role.name()))
 }
@@ -230,13 +235,130 @@ fn plant(
         if let Some(r) = pending {
             let k = r.header.cycle;
             if (k == 0 && applied.is_none()) || (k > 0 && applied == Some(k - 1)) {
-                err.keep(meas.send(plant.measure_msg(&r)));
+                err.keep(meas.send(plant.measure_msg(&r.header)));
                 pending = None;
             }
         }
         err.check()?;
         Ok(stop)
     })
+}
+
+/// The plant under the realtime schedule: it paces itself with absolute sleeps on CLOCK_MONOTONIC at
+/// `rate_hz`; the command of cycle k is due at the boundary t₀ + (k+1)/rate. One that is not there
+/// is not waited for: the last valid command is held over the cycle (flag HELD) and the miss
+/// counted; a late one is dropped. With no miss the flight equals lockstep's bit for bit (the plant
+/// steps cycle k with command k either way).
+#[allow(clippy::too_many_arguments)]
+fn plant_realtime(
+    node: &Node,
+    cfg: &SimConfig,
+    v: &Vehicle,
+    ticks: &Subscriber<msg::Tick>,
+    status: &mut Publisher<msg::Status>,
+    parent: u32,
+    rate_hz: f64,
+) -> Result<()> {
+    if !(rate_hz.is_finite() && (1.0..=20_000.0).contains(&rate_hz)) {
+        bail!("--rate {rate_hz} Hz is invalid: use 1 to 20000 Hz");
+    }
+    let _ = nix::sys::prctl::set_timerslack(1); // 1 ns: wake as close to the boundary as the kernel can
+    let refs = node.subscriber(&topic::REFERENCE)?;
+    let cmds = node.subscriber(&topic::ACTUATOR_CMD)?;
+    let mut meas = node.publisher(&topic::MEASUREMENT)?;
+    let mut truth = node.publisher(&topic::GROUND_TRUTH)?;
+    let mut plant = cfg.plant(v)?;
+    connect(node, &meas, &topic::MEASUREMENT)?;
+    connect(node, &truth, &topic::GROUND_TRUTH)?;
+    announce(node, status, Role::Plant)?;
+    let waiter = Waiter::new()?;
+    let _attached = (waiter.attach(ticks)?, waiter.attach(&refs)?, waiter.attach(&cmds)?);
+    // Cycle 0 starts with the first reference.
+    let mut first = None;
+    while first.is_none() {
+        if waiter.wait(Duration::from_millis(50))? == Wake::Terminate || shutdown_requested(ticks, |_| {})? {
+            return Ok(());
+        }
+        if !parent_alive(parent) {
+            bail!("the supervisor (pid {parent}) is gone");
+        }
+        refs.drain(|r| first = first.or(Some(r.header)))?;
+    }
+    let ts_s = cfg.cascade.inner.ts_s;
+    let header = |k: u64| msg::Header {
+        cycle: k,
+        sim_time_ns: crate::mission::sim_time_ns(k, ts_s),
+        source: Source::Plant as u32,
+        ..Default::default()
+    };
+    let period_ns = (1e9 / rate_hz).round() as u64;
+    let t0 = msg::monotonic_ns();
+    let u0 = plant.state().actuators;
+    let mut last = msg::ActuatorCmd {
+        throttle: u0.throttle,
+        aileron_rad: u0.aileron_rad,
+        elevator_rad: u0.elevator_rad,
+        rudder_rad: u0.rudder_rad,
+        ..Default::default()
+    };
+    let (mut misses, mut late) = (0u64, 0u64);
+    meas.send(plant.measure_msg(&header(0)))?;
+    for k in 0.. {
+        let deadline = t0 + (k + 1) * period_ns;
+        let mut got = None;
+        loop {
+            let now = msg::monotonic_ns();
+            if got.is_some() || now >= deadline {
+                break;
+            }
+            if waiter.wait(Duration::from_nanos(deadline - now))? == Wake::Terminate
+                || shutdown_requested(ticks, |_| {})?
+            {
+                return Ok(());
+            }
+            refs.drain(|_| {})?;
+            cmds.drain(|c| match c.header.cycle {
+                c_k if c_k == k => got = Some((*c, msg::monotonic_ns())),
+                c_k if c_k < k => late += 1,
+                _ => {}
+            })?;
+        }
+        if got.is_some() {
+            sleep_until(deadline);
+        }
+        let lateness_ns = msg::monotonic_ns().saturating_sub(deadline);
+        let (cmd, received) = match got {
+            Some((c, r)) => (c, r),
+            None => {
+                misses += 1;
+                (last, 0)
+            }
+        };
+        let mut t = plant.apply(&cmd);
+        t.header = header(k);
+        if got.is_none() {
+            t.header.flags |= msg::flags::HELD;
+        }
+        t.cmd_received_ns = received;
+        t.lateness_ns = lateness_ns;
+        t.deadline_misses = misses;
+        truth.send(t)?;
+        last = cmd;
+        meas.send(plant.measure_msg(&header(k + 1)))?;
+        if !parent_alive(parent) {
+            bail!("the supervisor (pid {parent}) is gone ({late} late commands dropped)");
+        }
+    }
+    Ok(())
+}
+
+/// Sleeps until `deadline_ns` on CLOCK_MONOTONIC (absolute: no drift from the time spent awake).
+fn sleep_until(deadline_ns: u64) {
+    use nix::time::{ClockId, ClockNanosleepFlags, clock_nanosleep};
+    let ts = nix::sys::time::TimeSpec::new((deadline_ns / 1_000_000_000) as i64, (deadline_ns % 1_000_000_000) as i64);
+    while let Err(nix::errno::Errno::EINTR) =
+        clock_nanosleep(ClockId::CLOCK_MONOTONIC, ClockNanosleepFlags::TIMER_ABSTIME, &ts)
+    {}
 }
 
 fn estimator(
@@ -246,6 +368,7 @@ fn estimator(
     ticks: &Subscriber<msg::Tick>,
     status: &mut Publisher<msg::Status>,
     parent: u32,
+    realtime: bool,
 ) -> Result<()> {
     let refs = node.quiet_subscriber(&topic::REFERENCE)?;
     let meass = node.subscriber(&topic::MEASUREMENT)?;
@@ -269,7 +392,8 @@ fn estimator(
         if let Some((m, received)) = m_k {
             let k = m.header.cycle;
             // Lockstep: cycle k also needs the command of cycle k - 1 (the input the filter predicts with).
-            if let Some(r) = refs_k.get(k).filter(|_| k == 0 || last_cmd == Some(k - 1)) {
+            // (Realtime: the command is not waited for; a late one is the plant's deadline miss.)
+            if let Some(r) = refs_k.get(k).filter(|_| realtime || k == 0 || last_cmd == Some(k - 1)) {
                 let t0 = msg::monotonic_ns();
                 let e = stage.step(&m, &r);
                 let compute_ns = msg::monotonic_ns().saturating_sub(t0);
@@ -300,6 +424,7 @@ fn mpc_outer(
     ticks: &Subscriber<msg::Tick>,
     status: &mut Publisher<msg::Status>,
     parent: u32,
+    realtime: bool,
 ) -> Result<()> {
     let refs = node.quiet_subscriber(&topic::REFERENCE)?;
     let ests = node.subscriber(&topic::STATE_ESTIMATE)?;
@@ -323,7 +448,7 @@ fn mpc_outer(
         if let Some((e, received)) = e_k {
             let k = e.header.cycle;
             // Lockstep: cycle k also needs the attitude loop's vane target of cycle k - 1.
-            if let Some(r) = refs_k.get(k).filter(|_| k == 0 || last_cmd == Some(k - 1)) {
+            if let Some(r) = refs_k.get(k).filter(|_| realtime || k == 0 || last_cmd == Some(k - 1)) {
                 let (sp, mut st) = stage.step(&e, &r).with_context(|| format!("cycle {k}"))?;
                 st.input_latency_ns = received.saturating_sub(e.header.publish_ns);
                 status.send(st)?;

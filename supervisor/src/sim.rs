@@ -263,7 +263,7 @@ pub fn run(cfg: &SimConfig) -> Result<SimResult> {
     let t0 = std::time::Instant::now();
     for k in 0..mission.cycles() {
         let r = mission.reference(k)?;
-        let m = plant.measure_msg(&r);
+        let m = plant.measure_msg(&r.header);
         let c = cascade
             .step(&m, &r)
             .with_context(|| format!("control cycle {k} (t = {:.2} s)", k as f64 * plant.cycle_s()))?;

@@ -22,6 +22,7 @@ use serde::Serialize;
 use serde_json::json;
 
 use crate::cascade::CycleMsgs;
+use crate::latency::Latencies;
 use crate::mission::{Mission, Recorder};
 use crate::roles::{Role, connect};
 use crate::sim::{SimConfig, SimResult};
@@ -85,6 +86,16 @@ pub struct StackReport {
     pub processes: usize,
     /// Exit status of each role process.
     pub exits: BTreeMap<String, String>,
+    /// `lockstep` or `realtime at <rate> Hz`.
+    pub schedule: String,
+    /// Commands that missed their deadline (realtime; 0 in lockstep).
+    pub deadline_misses: u64,
+    /// Cycles recorded with a message held from the cycle before, because a stage that fell behind
+    /// skipped to newer data (realtime; 0 in lockstep).
+    pub stale_cycles: u64,
+    /// The first cycle whose command missed its deadline (realtime): the flight equals lockstep's
+    /// before it.
+    pub first_miss_cycle: Option<u64>,
 }
 
 /// Options of a stack run.
@@ -102,6 +113,8 @@ pub struct StackOptions {
     /// `None`: the OS places them. With the pipelined supervisor both measured the same on 2 cores
     /// (`cargo bench -p supervisor --bench lockstep`), so the command line's default is `None`.
     pub pin: Option<usize>,
+    /// Realtime schedule at this rate [Hz]; lockstep when `None`.
+    pub realtime_hz: Option<f64>,
 }
 
 /// The core `core` of this machine, or an error naming the cores there are.
@@ -130,6 +143,7 @@ impl Children {
             let child = Command::new(&opts.exe)
                 .args(["role", role.name(), "--run-id", &opts.run_id, "--parent"])
                 .arg(std::process::id().to_string())
+                .args(opts.realtime_hz.map(|hz| format!("--realtime-hz={hz}")))
                 .arg("--config")
                 .arg(config)
                 .stdin(Stdio::null())
@@ -242,6 +256,7 @@ struct Collect {
     inner: Option<msg::Status>,
     estimator_status: bool,
     estimator_latency_ns: u64,
+    estimator_compute_ns: u64,
 }
 
 impl Collect {
@@ -399,42 +414,46 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     let startup_s = started.elapsed().as_secs_f64();
     let processes = live_nodes(&opts.run_id)?;
 
-    let new_h = || Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3).expect("valid bounds");
-    let mut e2e = new_h();
-    let mut truth_hop = new_h();
-    let mut hop: BTreeMap<&str, Histogram<u64>> =
-        ["measurement", "state_estimate", "attitude_setpoint", "actuator_cmd"]
-            .into_iter()
-            .map(|t| (t, new_h()))
-            .collect();
+    let mut lat = Latencies::default();
+    let mut truth_hop = crate::latency::histogram_ns();
     let t0 = Instant::now();
     let mut flown = 0;
+    let mut deadline_misses = 0;
+    let mut stale_cycles = 0u64;
+    let mut first_miss_cycle = None;
+    let realtime = opts.realtime_hz.is_some();
+    let mut held = placeholder(&Collect::default());
     let truth_rejects = |s: &Subscriber<msg::GroundTruth>| s.rejects().not_finite + s.rejects().out_of_range;
-    // Pipelined lockstep: once measurement k is in, the mission decides cycle k + 1 and its
-    // reference goes out while the controllers still work on cycle k; the plant measures k + 1
-    // only after it has applied command k. The supervisor is off the critical path, and never
-    // more than one cycle ahead of its records.
+    // Pipelined: once measurement j is in, the mission decides cycle j + 1 and its reference goes
+    // out while the controllers still work on cycle j (lockstep: the plant measures j + 1 only
+    // after it has applied command j; realtime: the reference must be there before the plant's
+    // next boundary, so it is issued as the measurements come, whatever the recording lags).
     let mut pending: BTreeMap<u64, Collect> = BTreeMap::new();
     let cycles = mission.cycles();
-    let mut r = mission.reference(0)?;
-    ref_pub.send(r)?;
+    let mut sent: BTreeMap<u64, msg::Reference> = BTreeMap::new();
+    let first = mission.reference(0)?;
+    ref_pub.send(first)?;
+    sent.insert(0, first);
+    let mut last_sent = 0u64;
     'cycles: for k in 0..cycles {
-        let mut r_next = None;
         let mut last_progress = Instant::now();
         let rejects_before = truth_rejects(&truth.sub);
         loop {
-            let c = pending.entry(k).or_default();
-            if r_next.is_none() {
-                if let Some(m) = c.meas {
-                    mission.observe(&m, &r);
-                    let next = if k + 1 < cycles { Some(mission.reference(k + 1)?) } else { None };
-                    if let Some(n) = next {
-                        ref_pub.send(n)?;
-                    }
-                    r_next = Some(next);
-                }
+            while let Some(m) = pending.get(&last_sent).and_then(|c| c.meas).filter(|_| last_sent + 1 < cycles) {
+                mission.observe(&m, &sent[&last_sent]);
+                let n = mission.reference(last_sent + 1)?;
+                ref_pub.send(n)?;
+                last_sent += 1;
+                sent.insert(last_sent, n);
             }
-            if r_next.is_some() && c.complete() {
+            let c = pending.entry(k).or_default();
+            let issued = last_sent > k || last_sent + 1 == cycles;
+            if issued && c.complete() {
+                break;
+            }
+            // Realtime: a stage that fell behind skips to the newest data, so some messages of cycle k
+            // never come. The plant's truth of k and of k + 2 settle it: record what there is.
+            if realtime && issued && c.truth.is_some() && pending.range(k + 2..).any(|(_, l)| l.truth.is_some()) {
                 break;
             }
             match waiter.wait(Duration::from_millis(50))? {
@@ -442,8 +461,9 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                 Wake::Timeout | Wake::Notified => {}
             }
             let before = pending.get(&k).map_or(0, Collect::have);
-            // Messages of cycle k and (already) of cycle k + 1.
-            let slot = |h: &msg::Header| (h.cycle == k || h.cycle == k + 1).then_some(h.cycle);
+            // Messages of cycle k and of the cycles already started (lockstep: k + 1 at most; realtime:
+            // the plant does not wait for the supervisor).
+            let slot = |h: &msg::Header| (h.cycle >= k && h.cycle < k + 256).then_some(h.cycle);
             meas.drain(|m| {
                 if let Some(c) = slot(&m.header) {
                     pending.entry(c).or_default().meas.get_or_insert(*m);
@@ -479,6 +499,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                     x if x == Source::Estimator as u32 => {
                         c.estimator_status = true;
                         c.estimator_latency_ns = s.input_latency_ns;
+                        c.estimator_compute_ns = s.compute_ns;
                     }
                     _ => {}
                 }
@@ -486,7 +507,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
             let c = pending.entry(k).or_default();
             if truth_rejects(&truth.sub) > rejects_before {
                 // The plant's state is no longer a valid message: the flight diverged.
-                rec.record(&r, &placeholder(c), None);
+                rec.record(&sent[&k], &placeholder(c), None);
                 break 'cycles;
             }
             if c.have() != before {
@@ -499,28 +520,48 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
         }
         let c = pending.remove(&k).expect("collected");
         flown += 1;
-        let (t, a) = (c.truth.expect("complete"), c.cmd.expect("complete"));
-        let mut rec_hop = |topic: &str, ns: u64| {
-            let _ = hop.get_mut(topic).expect("known topic").record(ns.max(1));
-        };
-        rec_hop("actuator_cmd", t.cmd_received_ns.saturating_sub(a.header.publish_ns));
-        rec_hop("state_estimate", c.outer.expect("complete").input_latency_ns);
-        rec_hop("attitude_setpoint", c.inner.expect("complete").input_latency_ns);
-        rec_hop("measurement", c.estimator_latency_ns);
-        let _ = e2e.record(t.cmd_received_ns.saturating_sub(a.header.origin_ns).max(1));
+        if !c.complete() {
+            stale_cycles += 1;
+        }
+        // A message a realtime stage skipped is held from the cycle before (lockstep: all are there).
+        let t = c.truth.expect("the plant's truth of every cycle");
         let msgs = CycleMsgs {
-            estimate: c.est.expect("complete"),
-            setpoint: c.sp.expect("complete"),
-            cmd: a,
-            outer: c.outer.expect("complete"),
-            inner: c.inner.expect("complete"),
+            estimate: c.est.unwrap_or(held.estimate),
+            setpoint: c.sp.unwrap_or(held.setpoint),
+            cmd: c.cmd.unwrap_or(held.cmd),
+            outer: c.outer.unwrap_or(held.outer),
+            inner: c.inner.unwrap_or(held.inner),
         };
+        held = msgs;
+        let (a, so, si) = (msgs.cmd, msgs.outer, msgs.inner);
+        if t.header.flags & msg::flags::HELD == 0 && c.cmd.is_some() {
+            lat.record("hop.actuator_cmd", t.cmd_received_ns.saturating_sub(a.header.publish_ns));
+            lat.record("e2e", t.cmd_received_ns.saturating_sub(a.header.origin_ns));
+        }
+        if c.outer.is_some() {
+            lat.record("hop.state_estimate", so.input_latency_ns);
+            if so.solved == 1 {
+                lat.record("stage.mpc-outer", so.compute_ns);
+            }
+        }
+        if c.inner.is_some() {
+            lat.record("hop.attitude_setpoint", si.input_latency_ns);
+            lat.record("stage.mpc-inner", si.compute_ns);
+        }
+        if c.estimator_status {
+            lat.record("hop.measurement", c.estimator_latency_ns);
+            lat.record("stage.estimator", c.estimator_compute_ns);
+        }
+        if opts.realtime_hz.is_some() {
+            lat.record("plant.lateness", t.lateness_ns);
+        }
+        deadline_misses = t.deadline_misses;
+        if t.header.flags & msg::flags::HELD != 0 {
+            first_miss_cycle = first_miss_cycle.or(Some(k));
+        }
+        let r = sent.remove(&k).expect("sent");
         if !rec.record(&r, &msgs, Some(&t)) {
             break;
-        }
-        match r_next.flatten() {
-            Some(n) => r = n,
-            None => break,
         }
     }
     let wall_s = t0.elapsed().as_secs_f64();
@@ -528,9 +569,12 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     tick_pub.send(mission.shutdown_tick(mission.cycles()))?;
     let exits = children.reap(Duration::from_secs(5));
     drop(attached);
-    let mut hops: BTreeMap<String, Percentiles> =
-        hop.iter().map(|(t, h)| ((*t).to_owned(), Percentiles::of(h))).collect();
-    hops.insert("ground_truth".to_owned(), Percentiles::of(&truth_hop));
+    lat.hist.insert("hop.ground_truth".to_owned(), truth_hop);
+    let hops: BTreeMap<String, Percentiles> = lat
+        .hist
+        .iter()
+        .filter_map(|(n, h)| n.strip_prefix("hop.").map(|t| (t.to_owned(), Percentiles::of(h))))
+        .collect();
     let mut topics = BTreeMap::new();
     topics.insert("measurement".to_owned(), meas.report());
     topics.insert("state_estimate".to_owned(), est.report());
@@ -546,7 +590,14 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
         cycles_per_s: flown as f64 / wall_s.max(1e-9),
         startup_s,
         hops,
-        e2e: Percentiles::of(&e2e),
+        e2e: lat.percentiles("e2e"),
+        schedule: match opts.realtime_hz {
+            Some(hz) => format!("realtime at {hz} Hz"),
+            None => "lockstep".into(),
+        },
+        deadline_misses,
+        stale_cycles,
+        first_miss_cycle,
         topics,
         processes,
         exits,
@@ -560,6 +611,12 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     result.write(&opts.out)?;
     let text = serde_json::to_string_pretty(&report)? + "\n";
     std::fs::write(opts.out.join("stack.json"), text).context("writing stack.json")?;
+    let rate_hz = opts.realtime_hz.unwrap_or(report.cycles_per_s);
+    let extra = json!({
+        "schedule": report.schedule, "rate_hz": rate_hz, "cycles": flown,
+        "deadline_misses": deadline_misses, "stale_cycles": stale_cycles,
+    });
+    lat.write(&opts.out, extra)?;
     Ok((result, report))
 }
 

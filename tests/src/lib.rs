@@ -21,15 +21,27 @@ pub fn scratch_in(base: &Path, name: &str) -> PathBuf {
     d
 }
 
-/// Flies `cfg` through the multi-process stack (this test process is the supervisor; `exe` the
-/// role binary) into `out`.
+/// Flies `cfg` through the multi-process stack in lockstep (this test process is the supervisor;
+/// `exe` the role binary) into `out`.
 pub fn fly_stack(cfg: &SimConfig, exe: &Path, run_id: &str, out: &Path) -> (SimResult, StackReport) {
+    fly_stack_at(cfg, exe, run_id, out, None)
+}
+
+/// As [`fly_stack`], under the realtime schedule at `realtime_hz` when given.
+pub fn fly_stack_at(
+    cfg: &SimConfig,
+    exe: &Path,
+    run_id: &str,
+    out: &Path,
+    realtime_hz: Option<f64>,
+) -> (SimResult, StackReport) {
     let opts = StackOptions {
         cfg: cfg.clone(),
         out: out.to_owned(),
         run_id: run_id.to_owned(),
         exe: exe.to_owned(),
         pin: None,
+        realtime_hz,
     };
     supervisor::stack::run(&opts).unwrap_or_else(|e| panic!("stack {run_id}: {e:#}"))
 }

@@ -1,0 +1,64 @@
+//! The realtime schedule and the latency files.
+
+use std::path::Path;
+
+use control::tracker::ControllerKind;
+use dfuav::trajectory::Scenario;
+use stack_tests::{config, fly_stack, fly_stack_at, scratch_in};
+use supervisor::latency::hgrm_total_count;
+use supervisor::sim::{self, Disturbance};
+
+const EXE: &str = env!("CARGO_BIN_EXE_dfuav-stack-it");
+
+fn scratch(name: &str) -> std::path::PathBuf {
+    scratch_in(Path::new(env!("CARGO_TARGET_TMPDIR")), name)
+}
+
+fn count(dir: &Path, name: &str) -> u64 {
+    let p = dir.join("latency").join(format!("{name}.hgrm"));
+    let text = std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    hgrm_total_count(&text).unwrap_or_else(|| panic!("{}: no total count", p.display()))
+}
+
+#[test]
+fn the_latency_files_parse_back_with_one_count_per_cycle() {
+    let dir = scratch("hgrm");
+    let cfg = config(Scenario::Arbitrary, ControllerKind::Mpc, Disturbance::Wind, 4);
+    let (result, report) = fly_stack(&cfg, Path::new(EXE), "hgrm", &dir);
+    let cycles = result.rows.len() as u64;
+    for name in ["e2e", "hop.measurement", "hop.state_estimate", "hop.attitude_setpoint", "hop.actuator_cmd"] {
+        assert_eq!(count(&dir, name), cycles, "{name}");
+    }
+    for name in ["hop.ground_truth", "stage.estimator", "stage.mpc-inner"] {
+        assert_eq!(count(&dir, name), cycles, "{name}");
+    }
+    // The position loop solves every second cycle.
+    assert_eq!(count(&dir, "stage.mpc-outer"), cycles.div_ceil(2));
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("latency.json")).unwrap()).unwrap();
+    assert_eq!(j["cycles"], cycles);
+    assert_eq!(j["deadline_misses"], 0);
+    assert_eq!(j["e2e"]["count"], cycles);
+    assert_eq!(j["hops"]["actuator_cmd"]["count"], cycles);
+    assert!(j["stages"]["estimator"]["p50_us"].as_f64().unwrap() > 1.0, "the estimator's compute time is measured");
+    assert_eq!(report.deadline_misses, 0);
+}
+
+#[test]
+fn realtime_equals_lockstep_up_to_the_first_deadline_miss_and_completes_the_flight() {
+    let dir = scratch("realtime");
+    let cfg = config(Scenario::Arbitrary, ControllerKind::Lqti, Disturbance::Wind, 6);
+    let (result, report) = fly_stack_at(&cfg, Path::new(EXE), "realtime", &dir, Some(400.0));
+    let inproc = sim::run(&cfg).unwrap();
+    assert_eq!(result.rows.len(), inproc.rows.len(), "every cycle flown");
+    assert_eq!(result.summary["diverged"], false);
+    let same = report.first_miss_cycle.map_or(result.rows.len(), |k| k as usize);
+    assert!(result.rows[..same] == inproc.rows[..same], "realtime differs from lockstep before its first miss");
+    // Paced: the wall rate is the requested one (within 5 %: the last cycles are recorded after shutdown).
+    assert!((report.cycles_per_s - 400.0).abs() < 20.0, "{} cycles/s", report.cycles_per_s);
+    assert_eq!(count(&dir, "plant.lateness"), result.rows.len() as u64);
+    println!(
+        "realtime 400 Hz: {} misses (first at {:?}), {} stale cycles, e2e p99 {:.0} µs",
+        report.deadline_misses, report.first_miss_cycle, report.stale_cycles, report.e2e.p99_us
+    );
+}
