@@ -47,6 +47,11 @@ pub const STATUS: Topic<Status> = Topic::new("status");
 /// Injected faults (supervisor → a process).
 pub const FAULT: Topic<Fault> = Topic::new("fault");
 
+/// Raw ping of `dfuav-stack bench`'s baseline (supervisor → pong process; an ActuatorCmd-sized payload).
+pub const BENCH_PING: Topic<ActuatorCmd> = Topic::new("bench_ping");
+/// Raw pong of the baseline (pong process → supervisor).
+pub const BENCH_PONG: Topic<ActuatorCmd> = Topic::new("bench_pong");
+
 /// Every topic name, for listing and validation of user input.
 pub const ALL: [&str; 9] = [
     TICK.name,

@@ -40,6 +40,7 @@ fn main() {
                 exe: exe.clone(),
                 pin,
                 realtime_hz: None,
+                max_cycles: None,
             };
             let (res, rep_) = supervisor::stack::run(&opts).expect("the stack flies");
             assert!(res.rows == r.rows, "the stack's flight differs from sim's");

@@ -153,6 +153,26 @@ enum Command {
         #[arg(long, default_value_t = 100.0)]
         rate: f64,
     },
+    /// Benchmark on this machine: the stack under the realtime schedule for --cycles cycles at
+    /// --rate, and in the same invocation a raw iceoryx2 ping-pong (same payload, same pacing) and the
+    /// same flight in-process. Prints e2e, hop, stage and lateness percentiles, deadline misses and
+    /// the overhead ratio; writes latency.json, .hgrm files and stack.json. Default flight: adh, MPC.
+    Bench {
+        #[command(flatten)]
+        flight: FlightArgs,
+        /// [Hz] realtime cycle rate.
+        #[arg(long, default_value_t = 500.0)]
+        rate: f64,
+        /// Cycles to fly (and raw round trips).
+        #[arg(long, default_value_t = 3000)]
+        cycles: u64,
+        /// Core for every process, or `none`.
+        #[arg(long)]
+        pin: Option<String>,
+        /// Find the highest rate (from 100 Hz, doubling) with zero deadline misses in --cycles cycles.
+        #[arg(long)]
+        sweep: bool,
+    },
     /// One process of the stack (started by `run`; not for direct use).
     #[command(hide = true)]
     Role {
@@ -215,6 +235,17 @@ enum Command {
     },
 }
 
+fn parse_pin(pin: Option<&str>) -> Result<Option<usize>> {
+    let core = match pin {
+        None | Some("none") => return Ok(None),
+        Some(p) => p
+            .parse::<usize>()
+            .map_err(|_| anyhow::anyhow!("--pin `{p}` is invalid: give a core number (e.g. 1) or `none`"))?,
+    };
+    crate::stack::core_id(core)?;
+    Ok(Some(core))
+}
+
 fn parse_mode(s: &str) -> Result<FlightMode, String> {
     s.parse()
 }
@@ -266,13 +297,7 @@ fn run(cli: Cli) -> Result<()> {
                 "--rate {rate} is invalid: use 1 to 20000 Hz"
             );
             let realtime_hz = (schedule == Schedule::Realtime).then_some(rate);
-            let pin =
-                match pin.as_deref() {
-                    None | Some("none") => None,
-                    Some(p) => Some(p.parse::<usize>().map_err(|_| {
-                        anyhow::anyhow!("--pin `{p}` is invalid: give a core number (e.g. 1) or `none`")
-                    })?),
-                };
+            let pin = parse_pin(pin.as_deref())?;
             let (cfg, out) = flight.resolve(Scenario::Autonomous, "-stack")?;
             let run_id = run_id.unwrap_or_else(|| format!("r{}", std::process::id()));
             bus::topic::check_run_id(&run_id).map_err(anyhow::Error::msg)?;
@@ -281,7 +306,8 @@ fn run(cli: Cli) -> Result<()> {
             if let Some(core) = pin {
                 crate::stack::core_id(core)?;
             }
-            let opts = crate::stack::StackOptions { cfg, out: out.clone(), run_id, exe, pin, realtime_hz };
+            let opts =
+                crate::stack::StackOptions { cfg, out: out.clone(), run_id, exe, pin, realtime_hz, max_cycles: None };
             let started = std::time::Instant::now();
             let (result, report) = crate::stack::run(&opts).map_err(|e| e.context(StackFailed))?;
             let wall = started.elapsed().as_secs_f64();
@@ -300,6 +326,54 @@ fn run(cli: Cli) -> Result<()> {
             report_flight(&result, &out, wall)?;
         }
         Command::Role { role, args } => crate::roles::run_role(role, &args)?,
+        Command::Bench { flight, rate, cycles, pin, sweep } => {
+            let (cfg, out) = flight.resolve(Scenario::Adh, "-bench")?;
+            anyhow::ensure!(
+                rate.is_finite() && (1.0..=20_000.0).contains(&rate),
+                "--rate {rate} is invalid: use 1 to 20000 Hz"
+            );
+            let pin = parse_pin(pin.as_deref())?;
+            crate::stack::check(&cfg)?;
+            let v = Vehicle::new(cfg.vehicle.clone())?;
+            crate::mission::Mission::new(&cfg, &v)?.truncate(cycles)?;
+            let exe = std::env::current_exe().context("locating the dfuav-stack executable")?;
+            let rates: Vec<f64> = if sweep {
+                std::iter::successors(Some(100.0), |r| Some(r * 2.0)).take_while(|r| *r <= 20_000.0).collect()
+            } else {
+                vec![rate]
+            };
+            let bar = indicatif::ProgressBar::new(rates.len() as u64);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} rates {msg}").expect("valid template"),
+            );
+            let mut best = None;
+            for r in rates {
+                bar.set_message(format!("{r} Hz"));
+                let o = crate::bench::BenchOptions {
+                    cfg: cfg.clone(),
+                    rate_hz: r,
+                    cycles,
+                    pin,
+                    out: if sweep { out.join(format!("{r}hz")) } else { out.clone() },
+                    exe: exe.clone(),
+                };
+                let (text, report) = crate::bench::run(&o).map_err(|e| e.context(StackFailed))?;
+                bar.suspend(|| println!("{text}"));
+                bar.inc(1);
+                if report.deadline_misses > 0 && sweep {
+                    break;
+                }
+                best = Some(r);
+            }
+            bar.finish_and_clear();
+            if sweep {
+                match best {
+                    Some(r) => println!("highest rate with zero deadline misses in {cycles} cycles: {r} Hz"),
+                    None => println!("no rate from 100 Hz up held {cycles} cycles without a deadline miss"),
+                }
+            }
+            println!("results in {}", out.display());
+        }
         Command::Compare { out, seed, jobs } => {
             anyhow::ensure!((1..=64).contains(&jobs), "--jobs = {jobs} is invalid: must be in [1, 64]");
             let started = std::time::Instant::now();

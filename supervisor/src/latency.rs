@@ -81,6 +81,7 @@ impl Latencies {
             "format": "dfuav.latency.v1",
             "units": "µs; hops: publish → receipt by the process whose cycle it completes; e2e: Measurement publish → ActuatorCmd receipt by the plant",
             "e2e": self.percentiles("e2e"),
+            "e2e_transport": self.percentiles("e2e.transport"),
             "plant_lateness": self.percentiles("plant.lateness"),
             "hops": hops,
             "stages": stages,

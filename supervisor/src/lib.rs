@@ -1,6 +1,7 @@
 //! # supervisor: the in-process simulation, the model reports, the process roles and the supervisor of the multi-process stack
 #![warn(missing_docs)]
 
+pub mod bench;
 pub mod cascade;
 pub mod cli;
 pub mod compare;

@@ -60,6 +60,20 @@ impl Mission {
         self.cycles
     }
 
+    /// Flies only the first `n` cycles of the scenario (a benchmark's length); at most the scenario's.
+    pub fn truncate(&mut self, n: u64) -> Result<()> {
+        if n == 0 || n > self.cycles {
+            bail!(
+                "--cycles {n} is invalid: the {} scenario has {} cycles; use 1 to {}",
+                self.scenario.name(),
+                self.cycles,
+                self.cycles
+            );
+        }
+        self.cycles = n;
+        Ok(())
+    }
+
     /// The vehicle has touched down and is disarmed.
     pub fn landed(&self) -> bool {
         self.landed

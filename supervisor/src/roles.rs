@@ -29,6 +29,8 @@ pub enum Role {
     MpcOuter,
     /// The attitude loop.
     MpcInner,
+    /// Not part of the stack: the echo of `bench`'s raw iceoryx2 ping-pong baseline.
+    Pong,
 }
 
 impl Role {
@@ -42,6 +44,7 @@ impl Role {
             Role::Estimator => "estimator",
             Role::MpcOuter => "mpc-outer",
             Role::MpcInner => "mpc-inner",
+            Role::Pong => "pong",
         }
     }
 
@@ -52,6 +55,7 @@ impl Role {
             Role::Estimator => Source::Estimator,
             Role::MpcOuter => Source::MpcOuter,
             Role::MpcInner => Source::MpcInner,
+            Role::Pong => Source::Supervisor,
         }
     }
 }
@@ -147,6 +151,7 @@ pub fn run_role(role: Role, args: &RoleArgs) -> Result<()> {
         (Role::Estimator, _) => estimator(&node, &cfg, &v, &ticks, &mut status, args.parent, rt),
         (Role::MpcOuter, _) => mpc_outer(&node, &cfg, &v, &ticks, &mut status, args.parent, rt),
         (Role::MpcInner, _) => mpc_inner(&node, &cfg, &v, &ticks, &mut status, args.parent),
+        (Role::Pong, _) => pong(&node, &ticks, args.parent),
     };
     r.with_context(|| format!("{} process", role.name()))
 }
@@ -350,6 +355,23 @@ fn plant_realtime(
         }
     }
     Ok(())
+}
+
+/// Echoes every ping as a pong at once: the same event-driven path (WaitSet wake, drain, loan,
+/// send, notify) as a hop of the stack, with no compute.
+fn pong(node: &Node, ticks: &Subscriber<msg::Tick>, parent: u32) -> Result<()> {
+    let pings = node.subscriber(&topic::BENCH_PING)?;
+    let mut pongs = node.publisher(&topic::BENCH_PONG)?;
+    connect(node, &pongs, &topic::BENCH_PONG)?;
+    let waiter = Waiter::new()?;
+    let _attached = (waiter.attach(ticks)?, waiter.attach(&pings)?);
+    let mut err = FirstError::default();
+    event_loop(&waiter, parent, || {
+        let stop = shutdown_requested(ticks, |_| {})?;
+        pings.drain(|p| err.keep(pongs.send(*p)))?;
+        err.check()?;
+        Ok(stop)
+    })
 }
 
 /// Sleeps until `deadline_ns` on CLOCK_MONOTONIC (absolute: no drift from the time spent awake).

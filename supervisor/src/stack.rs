@@ -115,6 +115,8 @@ pub struct StackOptions {
     pub pin: Option<usize>,
     /// Realtime schedule at this rate [Hz]; lockstep when `None`.
     pub realtime_hz: Option<f64>,
+    /// Fly only the first cycles of the scenario (benchmarks); the whole scenario when `None`.
+    pub max_cycles: Option<u64>,
 }
 
 /// The core `core` of this machine, or an error naming the cores there are.
@@ -342,6 +344,9 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     let v = Vehicle::new(cfg.vehicle.clone()).context("nominal vehicle")?;
     // Everything that can refuse the configuration does so before a process starts.
     let mut mission = Mission::new(cfg, &v)?;
+    if let Some(n) = opts.max_cycles {
+        mission.truncate(n)?;
+    }
     let mut rec = Recorder::new(cfg, &v)?;
     let (cleaned, failed) = bus::port::cleanup_dead_nodes()?;
     if cleaned > 0 {
@@ -536,7 +541,13 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
         let (a, so, si) = (msgs.cmd, msgs.outer, msgs.inner);
         if t.header.flags & msg::flags::HELD == 0 && c.cmd.is_some() {
             lat.record("hop.actuator_cmd", t.cmd_received_ns.saturating_sub(a.header.publish_ns));
-            lat.record("e2e", t.cmd_received_ns.saturating_sub(a.header.origin_ns));
+            let e2e = t.cmd_received_ns.saturating_sub(a.header.origin_ns);
+            lat.record("e2e", e2e);
+            if c.complete() {
+                // What the bus and the scheduler add: e2e less the three stages' compute.
+                let compute = c.estimator_compute_ns + if so.solved == 1 { so.compute_ns } else { 0 } + si.compute_ns;
+                lat.record("e2e.transport", e2e.saturating_sub(compute));
+            }
         }
         if c.outer.is_some() {
             lat.record("hop.state_estimate", so.input_latency_ns);

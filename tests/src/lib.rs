@@ -42,6 +42,7 @@ pub fn fly_stack_at(
         exe: exe.to_owned(),
         pin: None,
         realtime_hz,
+        max_cycles: None,
     };
     supervisor::stack::run(&opts).unwrap_or_else(|e| panic!("stack {run_id}: {e:#}"))
 }

@@ -62,3 +62,35 @@ fn realtime_equals_lockstep_up_to_the_first_deadline_miss_and_completes_the_flig
         report.deadline_misses, report.first_miss_cycle, report.stale_cycles, report.e2e.p99_us
     );
 }
+
+#[test]
+fn bench_reports_the_stack_against_a_raw_ping_pong_of_the_same_run() {
+    let dir = scratch("bench");
+    let out = std::process::Command::new(EXE)
+        .args(["bench", "--scenario", "arbitrary", "--controller", "lqti", "--rate", "400", "--cycles", "300"])
+        .arg("--out")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}\n{}", String::from_utf8_lossy(&out.stderr));
+    for want in ["e2e", "raw iceoryx2 hop", "overhead ratio", "deadline misses", "in-process"] {
+        assert!(text.contains(want), "`{want}` not in: {text}");
+    }
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("latency.json")).unwrap()).unwrap();
+    assert_eq!(j["rate_hz"], 400.0);
+    assert_eq!(j["cycles"], 300);
+    assert_eq!(j["baseline"]["raw_hop"]["count"], 300, "one raw round trip per cycle");
+    for k in ["e2e", "baseline"] {
+        assert!(j[k].is_object(), "{k}");
+    }
+    for t in ["measurement", "state_estimate", "attitude_setpoint", "actuator_cmd"] {
+        assert!(j["hops"][t]["p99_us"].as_f64().unwrap() > 0.0, "hop {t}");
+    }
+    for st in ["estimator", "mpc-outer", "mpc-inner"] {
+        assert!(j["stages"][st]["count"].as_u64().unwrap() > 0, "stage {st}");
+    }
+    assert!(j["overhead_ratio"].as_f64().unwrap().is_finite());
+    assert!(j["deadline_misses"].is_u64());
+}

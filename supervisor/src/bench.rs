@@ -1,0 +1,186 @@
+//! `dfuav-stack bench`: the stack under the realtime schedule, and in the same invocation the two
+//! baselines its numbers mean something against on a shared, noisy machine: a raw iceoryx2
+//! event-driven ping-pong with the same payload and pacing, and the same flight in-process.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use bus::msg;
+use bus::port::{Node, Waiter, Wake};
+use bus::topic;
+use hdrhistogram::Histogram;
+use serde_json::json;
+
+use crate::latency::histogram_ns;
+use crate::roles::connect;
+
+use crate::sim::SimConfig;
+use crate::stack::{Percentiles, StackOptions, StackReport};
+
+/// What `bench` runs.
+#[derive(Debug, Clone)]
+pub struct BenchOptions {
+    /// The flight (its first `cycles` cycles are flown).
+    pub cfg: SimConfig,
+    /// [Hz] realtime rate.
+    pub rate_hz: f64,
+    /// Cycles of the stack run and round trips of the raw ping-pong.
+    pub cycles: u64,
+    /// Core of every process, if pinned.
+    pub pin: Option<usize>,
+    /// Output directory.
+    pub out: PathBuf,
+    /// The dfuav-stack executable.
+    pub exe: PathBuf,
+}
+
+/// One-way latency of a raw iceoryx2 hop: `n` round trips ping → pong process → back, paced at
+/// `rate_hz` like the stack's cycles, each woken by a WaitSet; one-way = round trip / 2.
+pub fn raw_ping_pong(exe: &Path, config: &Path, logs: &Path, n: u64, rate_hz: f64) -> Result<Histogram<u64>> {
+    let run_id = format!("raw{}", std::process::id());
+    let node = Node::new("ping", &run_id)?;
+    let mut ping = node.publisher(&topic::BENCH_PING)?;
+    let pong = node.subscriber(&topic::BENCH_PONG)?;
+    let mut tick = node.publisher(&topic::TICK)?;
+    let log = std::fs::File::create(logs.join("pong.log")).context("creating the pong log")?;
+    let mut child = Command::new(exe)
+        .args(["role", "pong", "--run-id", &run_id, "--parent"])
+        .arg(std::process::id().to_string())
+        .arg("--config")
+        .arg(config)
+        .stdin(Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log)
+        .spawn()
+        .context("starting the pong process")?;
+    let result = (|| -> Result<Histogram<u64>> {
+        // The pong's subscriber exists once connected; a ping then waits in its queue.
+        connect(&node, &ping, &topic::BENCH_PING)?;
+        let waiter = Waiter::new()?;
+        let _a = waiter.attach(&pong)?;
+        let mut h = histogram_ns();
+        let period_ns = (1e9 / rate_hz).round() as u64;
+        let t0 = msg::monotonic_ns();
+        for i in 0..n + 100 {
+            let sent = msg::monotonic_ns();
+            ping.send(msg::ActuatorCmd {
+                header: msg::Header { cycle: i, ..Default::default() },
+                ..Default::default()
+            })?;
+            let mut back = false;
+            while !back {
+                if waiter.wait(Duration::from_secs(1))? == Wake::Terminate {
+                    bail!("terminated");
+                }
+                pong.drain(|p| back |= p.header.cycle == i)?;
+                if !back && msg::monotonic_ns() - sent > 5_000_000_000 {
+                    bail!("no pong for ping {i} within 5 s");
+                }
+            }
+            let rtt = msg::monotonic_ns() - sent;
+            if i >= 100 {
+                // The first 100 warm the path up (page faults, caches).
+                let _ = h.record((rtt / 2).max(1));
+            }
+            let next = t0 + (i + 1) * period_ns;
+            let now = msg::monotonic_ns();
+            if next > now {
+                std::thread::sleep(Duration::from_nanos(next - now));
+            }
+        }
+        Ok(h)
+    })();
+    let _ = tick.send(msg::Tick { shutdown: 1, ..Default::default() });
+    let start = Instant::now();
+    while child.try_wait()?.is_none() && start.elapsed() < Duration::from_secs(5) {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    result
+}
+
+fn row(name: &str, p: &Percentiles) -> String {
+    format!("{name:<24} {:>7} {:>9.1} {:>9.1} {:>9.1} {:>9.1}\n", p.count, p.p50_us, p.p99_us, p.p999_us, p.max_us)
+}
+
+/// Runs the stack in realtime, the raw ping-pong and the in-process flight; writes latency.json
+/// (with `baseline.raw_hop` and `overhead_ratio`) and the stack's files into `out`; returns the
+/// printed report and the stack's report.
+pub fn run(opts: &BenchOptions) -> Result<(String, StackReport)> {
+    let stack_opts = StackOptions {
+        cfg: opts.cfg.clone(),
+        out: opts.out.clone(),
+        run_id: format!("bench{}", std::process::id()),
+        exe: opts.exe.clone(),
+        pin: opts.pin,
+        realtime_hz: Some(opts.rate_hz),
+        max_cycles: Some(opts.cycles),
+    };
+    let (_, report) = crate::stack::run(&stack_opts)?;
+    let config = opts.out.join("config.toml").canonicalize()?;
+    let raw = raw_ping_pong(&opts.exe, &config, &opts.out.join("logs"), opts.cycles, opts.rate_hz)?;
+    let raw_p = Percentiles::of(&raw);
+    let inproc = crate::sim::run(&opts.cfg)?;
+    let inproc_cycle_us = inproc.loop_wall_s / inproc.rows.len().max(1) as f64 * 1e6;
+
+    let lat_path = opts.out.join("latency.json");
+    let mut lat: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&lat_path)?)?;
+    let transport_p99 = lat["e2e_transport"]["p99_us"].as_f64().unwrap_or(f64::NAN);
+    let overhead_ratio = transport_p99 / (4.0 * raw_p.p99_us);
+    lat["baseline"] = json!({
+        "raw_hop": raw_p,
+        "in_process": { "cycles": inproc.rows.len(), "cycle_mean_us": inproc_cycle_us },
+    });
+    lat["overhead_ratio"] = json!(overhead_ratio);
+    lat["overhead_ratio_definition"] =
+        json!("e2e_transport p99 (e2e less the three stages' compute, per cycle) / (4 × raw one-way hop p99)");
+    std::fs::write(&lat_path, serde_json::to_string_pretty(&lat)? + "\n")?;
+
+    let mut s = format!(
+        "bench: {} {:?}, realtime at {} Hz, {} cycles; deadline misses {} (first at cycle {:?}), stale cycles {}\n\n",
+        opts.cfg.scenario.name(),
+        opts.cfg.controller,
+        opts.rate_hz,
+        report.cycles,
+        report.deadline_misses,
+        report.first_miss_cycle,
+        report.stale_cycles
+    );
+    s.push_str(&format!("{:<24} {:>7} {:>9} {:>9} {:>9} {:>9}\n", "[µs]", "count", "p50", "p99", "p99.9", "max"));
+    let get = |v: &serde_json::Value| -> Option<Percentiles> {
+        Some(Percentiles {
+            count: v["count"].as_u64()?,
+            p50_us: v["p50_us"].as_f64()?,
+            p99_us: v["p99_us"].as_f64()?,
+            p999_us: v["p999_us"].as_f64()?,
+            max_us: v["max_us"].as_f64()?,
+        })
+    };
+    for (name, key) in [("e2e", "e2e"), ("e2e less compute", "e2e_transport"), ("plant lateness", "plant_lateness")] {
+        if let Some(p) = get(&lat[key]) {
+            s.push_str(&row(name, &p));
+        }
+    }
+    for group in ["hops", "stages"] {
+        if let Some(o) = lat[group].as_object() {
+            for (k, v) in o {
+                if let Some(p) = get(v) {
+                    s.push_str(&row(&format!("{} {k}", &group[..group.len() - 1]), &p));
+                }
+            }
+        }
+    }
+    s.push_str(&row("raw iceoryx2 hop", &raw_p));
+    s.push_str(&format!(
+        "\noverhead ratio: e2e less compute p99 / (4 × raw hop p99) = {transport_p99:.1} / (4 × {:.1}) = {overhead_ratio:.2} (goal ≤ 1.2)\n",
+        raw_p.p99_us
+    ));
+    s.push_str(&format!(
+        "in-process, same flight: {} cycles, {inproc_cycle_us:.1} µs per cycle (mean)\n",
+        inproc.rows.len()
+    ));
+    Ok((s, report))
+}
