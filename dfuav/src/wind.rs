@@ -15,7 +15,7 @@
 
 use std::f64::consts::PI;
 
-use nalgebra::{DMatrix, SMatrix, SVector, Vector3};
+use nalgebra::{SMatrix, SVector, Vector3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -199,15 +199,15 @@ fn discretise(
     G: &SMatrix<f64, NS, NW>,
     dt: f64,
 ) -> (SMatrix<f64, NS, NS>, SMatrix<f64, NS, NS>) {
-    let mut F = DMatrix::<f64>::zeros(2 * NS, 2 * NS);
+    // Fixed size (2·NS = 16): no heap allocation when the plant rediscretises mid-flight.
+    let mut F = SMatrix::<f64, { 2 * NS }, { 2 * NS }>::zeros();
     let gqg = G * G.transpose() * NOISE_INTENSITY;
-    F.view_mut((0, 0), (NS, NS)).copy_from(&(-A * dt));
-    F.view_mut((0, NS), (NS, NS)).copy_from(&(gqg * dt));
-    F.view_mut((NS, NS), (NS, NS)).copy_from(&(A.transpose() * dt));
+    F.fixed_view_mut::<NS, NS>(0, 0).copy_from(&(-A * dt));
+    F.fixed_view_mut::<NS, NS>(0, NS).copy_from(&(gqg * dt));
+    F.fixed_view_mut::<NS, NS>(NS, NS).copy_from(&(A.transpose() * dt));
     let E = F.exp();
-    let phi: SMatrix<f64, NS, NS> =
-        E.view((NS, NS), (NS, NS)).transpose().into_owned().fixed_view::<NS, NS>(0, 0).into_owned();
-    let e12: SMatrix<f64, NS, NS> = E.view((0, NS), (NS, NS)).into_owned().fixed_view::<NS, NS>(0, 0).into_owned();
+    let phi: SMatrix<f64, NS, NS> = E.fixed_view::<NS, NS>(NS, NS).transpose();
+    let e12: SMatrix<f64, NS, NS> = E.fixed_view::<NS, NS>(0, NS).into_owned();
     let q = phi * e12;
     let q = (q + q.transpose()) * 0.5;
     // Symmetric square root: robust where Q_d is nearly singular (tiny dt).

@@ -65,6 +65,8 @@ pub struct InnerLoop {
     w: DVector<f64>,
     r: DVector<f64>,
     target: Vector3<f64>,
+    d_m: DVector<f64>,
+    c: DVector<f64>,
 }
 
 impl InnerLoop {
@@ -107,6 +109,8 @@ impl InnerLoop {
             w: DVector::zeros(6),
             r: DVector::zeros(3),
             target: Vector3::zeros(),
+            d_m: DVector::zeros(3),
+            c: DVector::zeros(4),
         })
     }
 
@@ -154,10 +158,11 @@ impl InnerLoop {
         att_err_cmd_rad: &Vector3<f64>,
     ) -> Result<(Vector3<f64>, TrackerOutput), TrackerError> {
         self.x0.copy_from_slice(&x_hat[6..12]);
-        let d_m = DVector::from_column_slice(&d_hat[3..6]);
-        self.w.gemv(1.0, &self.bd, &d_m, 0.0);
-        let c = DVector::from_vec(vec![x_hat[3], x_hat[4], x_hat[5], throttle_dev]);
-        self.w.gemv(1.0, &self.bc, &c, 1.0);
+        // Preallocated buffers: no heap allocation per cycle here.
+        self.d_m.copy_from_slice(&d_hat[3..6]);
+        self.w.gemv(1.0, &self.bd, &self.d_m, 0.0);
+        self.c.copy_from_slice(&[x_hat[3], x_hat[4], x_hat[5], throttle_dev]);
+        self.w.gemv(1.0, &self.bc, &self.c, 1.0);
         self.r.copy_from_slice(att_err_cmd_rad.as_slice());
         let out = self.tracker.step(&self.x0, &self.w, &self.r, &self.u_prev, &self.u_min, &self.u_max)?;
         self.u_prev.copy_from(&out.u);

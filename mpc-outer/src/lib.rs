@@ -93,6 +93,9 @@ pub struct OuterLoop {
     w: DVector<f64>,
     w_seq: DVector<f64>,
     r: DVector<f64>,
+    d_f: DVector<f64>,
+    c: DVector<f64>,
+    k3: DVector<f64>,
 }
 
 impl OuterLoop {
@@ -135,6 +138,9 @@ impl OuterLoop {
             w: DVector::zeros(6),
             w_seq: DVector::zeros(6 * cfg.horizon.max(1)),
             r: DVector::zeros(3),
+            d_f: DVector::zeros(3),
+            c: DVector::zeros(4),
+            k3: DVector::zeros(3),
         };
         me.set_trim(trim);
         Ok(me)
@@ -191,17 +197,19 @@ impl OuterLoop {
     ) -> Result<(AttitudeSetpoint, TrackerOutput), TrackerError> {
         assert!(!known.is_empty(), "at least the current known term");
         self.x0.copy_from_slice(&x_hat[0..6]);
-        let d_f = DVector::from_column_slice(&d_hat[0..3]);
-        let c = DVector::from_vec(vec![vanes_target_dev.x, vanes_target_dev.y, vanes_target_dev.z, x_hat[8]]);
+        // Preallocated buffers: no heap allocation per cycle here.
+        self.d_f.copy_from_slice(&d_hat[0..3]);
+        self.c.copy_from_slice(&[vanes_target_dev.x, vanes_target_dev.y, vanes_target_dev.z, x_hat[8]]);
         // The part of w common to every step: disturbance and coupling.
-        self.w.gemv(1.0, &self.bd, &d_f, 0.0);
-        self.w.gemv(1.0, &self.bc, &c, 1.0);
+        self.w.gemv(1.0, &self.bd, &self.d_f, 0.0);
+        self.w.gemv(1.0, &self.bc, &self.c, 1.0);
         let steps = self.w_seq.len() / 6;
         for k in 0..steps {
             let kk = known[k.min(known.len() - 1)];
+            self.k3.copy_from_slice(kk.as_slice());
             let mut wk = self.w_seq.rows_mut(k * 6, 6);
             wk.copy_from(&self.w);
-            wk.gemv(1.0, &self.bk, &DVector::from_column_slice(kk.as_slice()), 1.0);
+            wk.gemv(1.0, &self.bk, &self.k3, 1.0);
         }
         let out = self.tracker.step(&self.x0, &self.w_seq, &self.r, &self.u_prev, &self.u_min, &self.u_max)?;
         self.enforced_floor = self.u_min[0] + self.trim_throttle;
