@@ -172,8 +172,11 @@ pub struct GroundTruth {
     pub lateness_ns: u64,
     /// Commands that missed their deadline so far (realtime schedule).
     pub deadline_misses: u64,
+    /// [-, rad] the command the actuators were given over the cycle: `applied` of h_s cycles before
+    /// (the plant's input delay).
+    pub effective: [f64; 4],
 }
-const _: () = assert!(core::mem::size_of::<GroundTruth>() == 208);
+const _: () = assert!(core::mem::size_of::<GroundTruth>() == 240);
 
 /// The estimate (estimator → mpc-outer, mpc-inner).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
@@ -330,6 +333,7 @@ impl GroundTruth {
             applied: [0.0; 4],
             lateness_ns: 0,
             deadline_misses: 0,
+            effective: [0.0; 4],
         }
     }
     /// The true state, bit for bit what was written.

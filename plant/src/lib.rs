@@ -118,6 +118,7 @@ pub struct Plant {
     t_s: f64,
     last_wind: dfuav::Wind,
     external: dfuav::Wrench,
+    effective: Inputs,
 }
 
 impl Plant {
@@ -199,6 +200,7 @@ impl Plant {
             steps: cfg.plant_steps_per_cycle,
             t_s: 0.0,
             last_wind: dfuav::Wind::calm(),
+            effective: initial_inputs,
             external: dfuav::Wrench {
                 force_body_n: Vector3::from(cfg.external_force_body_n),
                 moment_body_n_m: Vector3::from(cfg.external_moment_body_n_m),
@@ -224,6 +226,11 @@ impl Plant {
     /// [s] simulated time.
     pub fn time_s(&self) -> f64 {
         self.t_s
+    }
+
+    /// The command the actuators were given over the last cycle: the one sent h_s cycles before.
+    pub fn effective_command(&self) -> &Inputs {
+        &self.effective
     }
 
     /// The wind of the last plant step.
@@ -259,6 +266,7 @@ impl Plant {
     /// Applies `cmd` (through the input delay) for one control cycle.
     pub fn step(&mut self, cmd: &Inputs) {
         let applied = self.input_delay.push(*cmd);
+        self.effective = applied;
         for _ in 0..self.steps {
             let b = &self.x.body;
             let altitude = -b.pos_ned_m.z;
@@ -295,6 +303,7 @@ impl Plant {
         let mut t = bus::msg::GroundTruth::from_state(&self.state().body);
         t.header = cmd.header.answer(bus::msg::Source::Plant);
         t.applied = u.to_vector().into();
+        t.effective = self.effective.to_vector().into();
         t
     }
 }

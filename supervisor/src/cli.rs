@@ -60,6 +60,18 @@ struct FlightArgs {
     /// Do not tell the controllers the input delay (no prediction over the commands in flight).
     #[arg(long)]
     no_delay_compensation: bool,
+    /// Input delay h_s of the plant [cycles], replacing the disturbance set's.
+    #[arg(long)]
+    input_delay: Option<usize>,
+    /// State delay s_u of the plant [cycles], replacing the disturbance set's.
+    #[arg(long)]
+    state_delay: Option<usize>,
+    /// Transport delay on a topic, TOPIC=MICROSECONDS (repeatable), e.g. actuator_cmd=500.
+    #[arg(long)]
+    inject_delay: Vec<String>,
+    /// Compute stall in a stage, STAGE=MICROSECONDS@CYCLE[+CYCLES] (repeatable), e.g. mpc-inner=30000@200.
+    #[arg(long)]
+    inject_stall: Vec<String>,
 }
 
 impl FlightArgs {
@@ -79,6 +91,20 @@ impl FlightArgs {
         if self.no_delay_compensation {
             cfg.delay_compensation = false;
         }
+        if let Some(h) = self.input_delay {
+            cfg.inject.input_delay_cycles = Some(h);
+        }
+        if let Some(s) = self.state_delay {
+            cfg.inject.state_delay_cycles = Some(s);
+        }
+        for d in &self.inject_delay {
+            let (t, us) = crate::inject::Inject::parse_delay(d)?;
+            cfg.inject.transport_delay_us.insert(t, us);
+        }
+        for s in &self.inject_stall {
+            cfg.inject.stall.push(crate::inject::Inject::parse_stall(s)?);
+        }
+        cfg.inject.validate()?;
         let dir = self.out.unwrap_or_else(|| {
             let c = match cfg.controller {
                 ControllerKind::Mpc => "mpc",

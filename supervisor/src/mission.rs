@@ -4,10 +4,10 @@
 
 use anyhow::{Context, Result, bail};
 use bus::msg::{self, MAX_PREVIEW, Source, Validate};
-use dfuav::Vehicle;
 use dfuav::loops::attitude_of;
 use dfuav::schedule::Schedule;
 use dfuav::trajectory::Scenario;
+use dfuav::{Inputs, Vehicle};
 use hdrhistogram::Histogram;
 use nalgebra::Vector3;
 use serde_json::json;
@@ -189,6 +189,7 @@ impl Recorder {
             vel_ned_m_s: b.vel_ned_m_s(),
             att_err_paper_rad: Vector3::zeros(),
             cmd: truth.applied_inputs(),
+            effective: Inputs::from_vector(&nalgebra::Vector4::from(truth.effective)),
             d_hat: [0.0; 6],
             inner_source: 0,
             inner_iterations: 0,

@@ -16,6 +16,7 @@ use bus::port::{BusError, Message, Node, Publisher, Subscriber, Waiter, Wake};
 use bus::topic::{self, Topic};
 use dfuav::Vehicle;
 
+use crate::inject::pause;
 use crate::sim::SimConfig;
 
 /// The four processes the supervisor starts.
@@ -234,13 +235,16 @@ fn plant(
             let mut t = plant.apply(c);
             t.cmd_received_ns = received;
             applied = Some(c.header.cycle);
+            pause(cfg.inject.transport_delay("ground_truth"));
             err.keep(truth.send(t));
         })?;
         refs.drain(|r| pending = Some(*r))?;
         if let Some(r) = pending {
             let k = r.header.cycle;
             if (k == 0 && applied.is_none()) || (k > 0 && applied == Some(k - 1)) {
-                err.keep(meas.send(plant.measure_msg(&r.header)));
+                let m = plant.measure_msg(&r.header);
+                pause(cfg.inject.transport_delay("measurement"));
+                err.keep(meas.send(m));
                 pending = None;
             }
         }
@@ -347,9 +351,12 @@ fn plant_realtime(
         t.cmd_received_ns = received;
         t.lateness_ns = lateness_ns;
         t.deadline_misses = misses;
+        pause(cfg.inject.transport_delay("ground_truth"));
         truth.send(t)?;
         last = cmd;
-        meas.send(plant.measure_msg(&header(k + 1)))?;
+        let m = plant.measure_msg(&header(k + 1));
+        pause(cfg.inject.transport_delay("measurement"));
+        meas.send(m)?;
         if !parent_alive(parent) {
             bail!("the supervisor (pid {parent}) is gone ({late} late commands dropped)");
         }
@@ -416,6 +423,7 @@ fn estimator(
             // Lockstep: cycle k also needs the command of cycle k - 1 (the input the filter predicts with).
             // (Realtime: the command is not waited for; a late one is the plant's deadline miss.)
             if let Some(r) = refs_k.get(k).filter(|_| realtime || k == 0 || last_cmd == Some(k - 1)) {
+                pause(cfg.inject.stall("estimator", k));
                 let t0 = msg::monotonic_ns();
                 let e = stage.step(&m, &r);
                 let compute_ns = msg::monotonic_ns().saturating_sub(t0);
@@ -431,6 +439,7 @@ fn estimator(
                     ..Default::default()
                 };
                 status.send(st)?;
+                pause(cfg.inject.transport_delay("state_estimate"));
                 est.send(e)?;
                 m_k = None;
             }
@@ -471,9 +480,11 @@ fn mpc_outer(
             let k = e.header.cycle;
             // Lockstep: cycle k also needs the attitude loop's vane target of cycle k - 1.
             if let Some(r) = refs_k.get(k).filter(|_| realtime || k == 0 || last_cmd == Some(k - 1)) {
+                pause(cfg.inject.stall("mpc-outer", k));
                 let (sp, mut st) = stage.step(&e, &r).with_context(|| format!("cycle {k}"))?;
                 st.input_latency_ns = received.saturating_sub(e.header.publish_ns);
                 status.send(st)?;
+                pause(cfg.inject.transport_delay("attitude_setpoint"));
                 sp_pub.send(sp)?;
                 e_k = None;
             }
@@ -510,9 +521,11 @@ fn mpc_inner(
         if let (Some(e), Some((sp, received))) = (e_k, sp_k) {
             let k = sp.header.cycle;
             if let Some(r) = refs_k.get(k).filter(|_| e.header.cycle == k) {
+                pause(cfg.inject.stall("mpc-inner", k));
                 let (cmd, mut st) = stage.step(&e, &sp, &r).with_context(|| format!("cycle {k}"))?;
                 st.input_latency_ns = received.saturating_sub(sp.header.publish_ns);
                 status.send(st)?;
+                pause(cfg.inject.transport_delay("actuator_cmd"));
                 cmd_pub.send(cmd)?;
                 (e_k, sp_k) = (None, None);
             }

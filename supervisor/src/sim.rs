@@ -74,6 +74,9 @@ pub struct SimConfig {
     /// Controller tuning.
     #[serde(default)]
     pub cascade: CascadeConfig,
+    /// Injected delays and stalls.
+    #[serde(default)]
+    pub inject: crate::inject::Inject,
 }
 
 fn default_controller() -> ControllerKind {
@@ -100,6 +103,7 @@ impl SimConfig {
             delay_compensation: true,
             vehicle: VehicleParams::default(),
             cascade: CascadeConfig::default(),
+            inject: crate::inject::Inject::default(),
         }
     }
 
@@ -108,7 +112,13 @@ impl SimConfig {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading the run file {}", path.display()))?;
         let cfg: Self = toml::from_str(&text).with_context(|| format!("{} is not a valid run file", path.display()))?;
         cfg.vehicle.validate().with_context(|| format!("in {}", path.display()))?;
+        cfg.inject.validate().with_context(|| format!("in {}", path.display()))?;
         Ok(cfg)
+    }
+
+    /// The input delay h_s of the run [cycles]: the injected one, or the disturbance set's.
+    pub fn input_delay(&self) -> usize {
+        self.inject.input_delay_cycles.unwrap_or(Self::input_delay_of(self.disturbance))
     }
 
     /// The input delay of a disturbance set [cycles].
@@ -119,7 +129,7 @@ impl SimConfig {
     /// The tuning the stages are built with: the run's, told the input delay when compensated.
     pub fn tuning(&self) -> CascadeConfig {
         let mut t = self.cascade.clone();
-        t.input_delay_cycles = if self.delay_compensation { Self::input_delay_of(self.disturbance) } else { 0 };
+        t.input_delay_cycles = if self.delay_compensation { self.input_delay() } else { 0 };
         t
     }
 
@@ -165,8 +175,8 @@ impl SimConfig {
             vehicle: self.vehicle.clone(),
             uncertainty: uncertain.then_some(Uncertainty { max_relative: 0.3, seed: self.seed }),
             wind,
-            input_delay_cycles: Self::input_delay_of(self.disturbance),
-            state_delay_cycles: if uncertain { 1 } else { 0 },
+            input_delay_cycles: self.input_delay(),
+            state_delay_cycles: self.inject.state_delay_cycles.unwrap_or(if uncertain { 1 } else { 0 }),
             seed: self.seed,
             ..PlantConfig::default()
         }
@@ -188,8 +198,10 @@ pub struct FlightRow {
     pub vel_ned_m_s: Vector3<f64>,
     /// [rad] attitude error against the commanded attitude, in the paper's axes (φ about the duct axis, θ, ψ).
     pub att_err_paper_rad: Vector3<f64>,
-    /// The command sent.
+    /// The command applied this cycle (the attitude loop's, or the one held on a missed deadline).
     pub cmd: Inputs,
+    /// The command the actuators were given this cycle: `cmd` of h_s cycles before (input delay).
+    pub effective: Inputs,
     /// d̂ (N, N·m, body).
     pub d_hat: [f64; 6],
     /// Source of the attitude loop's move (0 QP/law, 1 shifted plan, 2 LQR).
@@ -361,8 +373,9 @@ impl SimResult {
         s.push_str("cycle,t_s,mode,pos_n_m,pos_e_m,pos_d_m,ref_n_m,ref_e_m,ref_d_m,vel_n_m_s,vel_e_m_s,vel_d_m_s,");
         s.push_str("att_err_phi_rad,att_err_theta_rad,att_err_psi_rad,throttle,aileron_rad,elevator_rad,rudder_rad,");
         s.push_str(
-            "d_fx_n,d_fy_n,d_fz_n,d_mx_n_m,d_my_n_m,d_mz_n_m,inner_source,inner_iterations,trim_speed_m_s,armed\n",
+            "d_fx_n,d_fy_n,d_fz_n,d_mx_n_m,d_my_n_m,d_mz_n_m,inner_source,inner_iterations,trim_speed_m_s,armed,",
         );
+        s.push_str("eff_throttle,eff_aileron_rad,eff_elevator_rad,eff_rudder_rad\n");
         let mode = self.config.scenario.mode().name();
         for r in &self.rows {
             let _ = write!(s, "{},{},{mode}", r.cycle, r.t_s);
@@ -378,8 +391,11 @@ impl SimResult {
             for v in r.cmd.to_vector().iter().chain(r.d_hat.iter()) {
                 let _ = write!(s, ",{v}");
             }
-            let _ =
-                writeln!(s, ",{},{},{},{}", r.inner_source, r.inner_iterations, r.trim_speed_m_s, u8::from(r.armed));
+            let _ = write!(s, ",{},{},{},{}", r.inner_source, r.inner_iterations, r.trim_speed_m_s, u8::from(r.armed));
+            for v in r.effective.to_vector().iter() {
+                let _ = write!(s, ",{v}");
+            }
+            s.push('\n');
         }
         s
     }

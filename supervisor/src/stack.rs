@@ -447,6 +447,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
             while let Some(m) = pending.get(&last_sent).and_then(|c| c.meas).filter(|_| last_sent + 1 < cycles) {
                 mission.observe(&m, &sent[&last_sent]);
                 let n = mission.reference(last_sent + 1)?;
+                crate::inject::pause(cfg.inject.transport_delay("reference"));
                 ref_pub.send(n)?;
                 last_sent += 1;
                 sent.insert(last_sent, n);

@@ -196,3 +196,27 @@ fn a_run_file_with_an_unknown_key_or_a_bad_value_is_refused_by_name() {
     assert!(e.contains("mass_kg") && e.contains("-2"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn an_input_delay_of_h_cycles_separates_command_and_effect_by_exactly_h_rows() {
+    for h in [0usize, 1, 3, 5] {
+        let mut c = cfg(Scenario::Arbitrary, ControllerKind::Mpc, Disturbance::None, 2);
+        c.inject.input_delay_cycles = Some(h);
+        let r = run(&c).unwrap();
+        assert_eq!(r.summary["diverged"], false, "h = {h}");
+        for k in h..r.rows.len() {
+            assert_eq!(r.rows[k].effective, r.rows[k - h].cmd, "h = {h}: row {k}");
+        }
+        if h > 0 {
+            // Before the first command arrives the actuators hold their initial (trim) input.
+            assert_ne!(r.rows[h - 1].effective, r.rows[0].cmd, "h = {h}");
+        }
+        assert!(
+            r.flight_csv()
+                .lines()
+                .next()
+                .unwrap()
+                .ends_with("eff_throttle,eff_aileron_rad,eff_elevator_rad,eff_rudder_rad")
+        );
+    }
+}

@@ -94,3 +94,26 @@ fn bench_reports_the_stack_against_a_raw_ping_pong_of_the_same_run() {
     assert!(j["overhead_ratio"].as_f64().unwrap().is_finite());
     assert!(j["deadline_misses"].is_u64());
 }
+
+#[test]
+fn a_compute_stall_of_three_periods_is_caught_as_deadline_misses_held_and_the_flight_completes() {
+    let dir = scratch("stall");
+    let mut cfg = config(Scenario::Arbitrary, ControllerKind::Lqti, Disturbance::Wind, 8);
+    // 200 Hz: a 5 ms period; the attitude loop stalls 15 ms in cycle 300.
+    cfg.inject.stall.push(supervisor::inject::Stall {
+        stage: "mpc-inner".into(),
+        us: 15_000,
+        from_cycle: 300,
+        cycles: 1,
+    });
+    let (result, report) = fly_stack_at(&cfg, Path::new(EXE), "stall", &dir, Some(200.0));
+    assert!(report.deadline_misses >= 2, "a 3-period stall misses at least 2 deadlines: {}", report.deadline_misses);
+    // Nothing before the stall missed unless the machine did (then the first miss is earlier).
+    assert!(report.first_miss_cycle.is_some_and(|k| k <= 300), "{:?}", report.first_miss_cycle);
+    // The held cycles apply the last valid command: cycle 300 holds cycle 299's.
+    if report.first_miss_cycle == Some(300) {
+        assert_eq!(result.rows[300].cmd, result.rows[299].cmd, "the hold repeats the last valid command");
+    }
+    assert_eq!(result.rows.len(), 1257, "the mission completes");
+    assert_eq!(result.summary["diverged"], false);
+}
