@@ -35,7 +35,14 @@ struct Panel<'a> {
     series: Vec<Series>,
 }
 
+/// The x axis of panels against time.
+const X_TIME: &str = "t [s]";
+
 fn draw_panels(path: &Path, caption: &str, panels: &[Panel]) -> Result<()> {
+    draw_panels_x(path, caption, panels, X_TIME)
+}
+
+fn draw_panels_x(path: &Path, caption: &str, panels: &[Panel], x_label: &str) -> Result<()> {
     let root = BitMapBackend::new(path, (W, H)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
     let root = root.titled(caption, ("sans-serif", 22)).map_err(|e| anyhow!("{e}"))?;
@@ -50,7 +57,7 @@ fn draw_panels(path: &Path, caption: &str, panels: &[Panel]) -> Result<()> {
             .y_label_area_size(60)
             .build_cartesian_2d(x0..x1, y0..y1)
             .map_err(|e| anyhow!("{e}"))?;
-        chart.configure_mesh().x_desc("t [s]").y_desc(p.y_label).draw().map_err(|e| anyhow!("{e}"))?;
+        chart.configure_mesh().x_desc(x_label).y_desc(p.y_label).draw().map_err(|e| anyhow!("{e}"))?;
         for (name, color, pts) in &p.series {
             let c = *color;
             chart
@@ -169,4 +176,22 @@ pub fn comparison_figure(path: &Path, title: &str, mpc: &[FlightRow], lqti: &[Fl
         })
         .collect();
     draw_panels(path, title, &panels)
+}
+
+/// Latency percentile distributions (HdrHistogram style: x = log10 of 1/(1 − percentile), so 1 = p90,
+/// 2 = p99, 3 = p99.9), one line per histogram, values in µs, into `path`.
+pub fn latency_figure(path: &Path, caption: &str, hists: &[(String, &hdrhistogram::Histogram<u64>)]) -> Result<()> {
+    let colours = [BLUE, RED, GREEN, MAGENTA, CYAN, BLACK, RGBColor(255, 140, 0), RGBColor(128, 0, 128)];
+    let mut series: Vec<Series> = Vec::new();
+    for (i, (name, h)) in hists.iter().enumerate().filter(|(_, (_, h))| !h.is_empty()) {
+        let pts: Vec<(f64, f64)> = h
+            .iter_quantiles(5)
+            .filter(|v| v.quantile_iterated_to() < 1.0)
+            .map(|v| ((1.0 / (1.0 - v.quantile_iterated_to())).log10(), v.value_iterated_to() as f64 / 1000.0))
+            .collect();
+        series.push((name.clone(), colours[i % colours.len()], pts));
+    }
+    let panel =
+        Panel { title: "latency by percentile (x: 1 = p90, 2 = p99, 3 = p99.9, 4 = p99.99)", y_label: "µs", series };
+    draw_panels_x(path, caption, std::slice::from_ref(&panel), "log10 1/(1 - percentile)")
 }

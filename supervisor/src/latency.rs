@@ -90,7 +90,18 @@ impl Latencies {
             o.extend(e);
         }
         let p = dir.join("latency.json");
-        std::fs::write(&p, serde_json::to_string_pretty(&j)? + "\n").with_context(|| format!("writing {}", p.display()))
+        std::fs::write(&p, serde_json::to_string_pretty(&j)? + "\n")
+            .with_context(|| format!("writing {}", p.display()))?;
+        // Figures: the hops, and end to end with the stages.
+        let pick = |f: &dyn Fn(&str) -> bool| -> Vec<(String, &Histogram<u64>)> {
+            self.hist.iter().filter(|(n, _)| f(n)).map(|(n, h)| (n.clone(), h)).collect()
+        };
+        crate::figures::latency_figure(&ldir.join("hops.png"), "hops", &pick(&|n| n.starts_with("hop.")))?;
+        crate::figures::latency_figure(
+            &ldir.join("e2e_and_stages.png"),
+            "end to end and stage compute",
+            &pick(&|n| !n.starts_with("hop.")),
+        )
     }
 }
 
