@@ -19,8 +19,9 @@ pub mod qos {
     pub const MAX_PUBLISHERS: usize = 8;
     /// Subscribers per topic: consumers, the supervisor, an inspector, restarts.
     pub const MAX_SUBSCRIBERS: usize = 8;
-    /// Samples a subscriber buffers (lockstep consumes one per cycle; status carries three per cycle).
-    pub const SUBSCRIBER_BUFFER: usize = 8;
+    /// Samples a subscriber buffers: lockstep consumes one per cycle (status: three); under the realtime
+    /// schedule the plant does not wait, and a supervisor that falls a few cycles behind must lose nothing.
+    pub const SUBSCRIBER_BUFFER: usize = 64;
     /// Notifiers and listeners per topic's event service.
     pub const MAX_EVENT_PORTS: usize = 10;
     /// Nodes that may open one service.

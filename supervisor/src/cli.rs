@@ -189,7 +189,7 @@ enum Command {
         /// [Hz] realtime cycle rate.
         #[arg(long, default_value_t = 500.0)]
         rate: f64,
-        /// Cycles to fly (and raw round trips).
+        /// Cycles to fly (and raw round trips); past the scenario's end its last reference is held.
         #[arg(long, default_value_t = 3000)]
         cycles: u64,
         /// Core for every process, or `none`.
@@ -361,7 +361,7 @@ fn run(cli: Cli) -> Result<()> {
             let pin = parse_pin(pin.as_deref())?;
             crate::stack::check(&cfg)?;
             let v = Vehicle::new(cfg.vehicle.clone())?;
-            crate::mission::Mission::new(&cfg, &v)?.truncate(cycles)?;
+            crate::mission::Mission::new(&cfg, &v)?.set_cycles(cycles)?;
             let exe = std::env::current_exe().context("locating the dfuav-stack executable")?;
             let rates: Vec<f64> = if sweep {
                 std::iter::successors(Some(100.0), |r| Some(r * 2.0)).take_while(|r| *r <= 20_000.0).collect()

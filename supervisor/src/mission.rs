@@ -60,14 +60,18 @@ impl Mission {
         self.cycles
     }
 
-    /// Flies only the first `n` cycles of the scenario (a benchmark's length); at most the scenario's.
-    pub fn truncate(&mut self, n: u64) -> Result<()> {
-        if n == 0 || n > self.cycles {
+    /// Flies `n` cycles: the first `n` of the scenario, or (a benchmark's length) the whole scenario
+    /// and then its last reference held, which a scenario ending at rest allows.
+    pub fn set_cycles(&mut self, n: u64) -> Result<()> {
+        let end = self.scenario.reference(self.scenario.duration_s(), self.speed);
+        let at_rest = end.vel_ned_m_s.norm() < 1e-9;
+        let most = if at_rest { 10_000_000 } else { self.cycles };
+        if n == 0 || n > most {
             bail!(
-                "--cycles {n} is invalid: the {} scenario has {} cycles; use 1 to {}",
+                "--cycles {n} is invalid: the {} scenario has {} cycles{}; use 1 to {most}",
                 self.scenario.name(),
                 self.cycles,
-                self.cycles
+                if at_rest { " and then holds its last reference" } else { " and does not end at rest" }
             );
         }
         self.cycles = n;

@@ -345,7 +345,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     // Everything that can refuse the configuration does so before a process starts.
     let mut mission = Mission::new(cfg, &v)?;
     if let Some(n) = opts.max_cycles {
-        mission.truncate(n)?;
+        mission.set_cycles(n)?;
     }
     let mut rec = Recorder::new(cfg, &v)?;
     let (cleaned, failed) = bus::port::cleanup_dead_nodes()?;
