@@ -52,8 +52,17 @@ pub struct Latencies {
 impl Latencies {
     /// Records `ns` under `name`.
     pub fn record(&mut self, name: &str, ns: u64) {
-        let h = self.hist.entry(name.to_owned()).or_insert_with(histogram_ns);
-        let _ = h.record(ns.clamp(1, 60_000_000_000));
+        let v = ns.clamp(1, 60_000_000_000);
+        match self.hist.get_mut(name) {
+            Some(h) => {
+                let _ = h.record(v);
+            }
+            None => {
+                let mut h = histogram_ns();
+                let _ = h.record(v);
+                self.hist.insert(name.to_owned(), h);
+            }
+        }
     }
 
     /// Percentiles of `name` (empty histogram when nothing was recorded).
