@@ -62,6 +62,8 @@ pub mod flags {
     pub const HELD: u32 = 1 << 1;
     /// The vehicle is disarmed (idle actuators).
     pub const DISARMED: u32 = 1 << 2;
+    /// (Status announcement) the process runs under SCHED_FIFO.
+    pub const FIFO: u32 = 1 << 3;
 }
 
 /// Who published a message.

@@ -41,6 +41,7 @@ fn main() {
                 pin,
                 realtime_hz: None,
                 max_cycles: None,
+                fifo: false,
             };
             let (res, rep_) = supervisor::stack::run(&opts).expect("the stack flies");
             assert!(res.rows == r.rows, "the stack's flight differs from sim's");

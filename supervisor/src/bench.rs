@@ -34,6 +34,8 @@ pub struct BenchOptions {
     pub out: PathBuf,
     /// The dfuav-stack executable.
     pub exe: PathBuf,
+    /// Ask for SCHED_FIFO.
+    pub fifo: bool,
 }
 
 /// One-way latency of a raw iceoryx2 hop: `n` round trips ping → pong process → back, paced at
@@ -118,6 +120,7 @@ pub fn run(opts: &BenchOptions) -> Result<(String, StackReport)> {
         pin: opts.pin,
         realtime_hz: Some(opts.rate_hz),
         max_cycles: Some(opts.cycles),
+        fifo: opts.fifo,
     };
     let (_, report) = crate::stack::run(&stack_opts)?;
     let config = opts.out.join("config.toml").canonicalize()?;
@@ -140,11 +143,12 @@ pub fn run(opts: &BenchOptions) -> Result<(String, StackReport)> {
     std::fs::write(&lat_path, serde_json::to_string_pretty(&lat)? + "\n")?;
 
     let mut s = format!(
-        "bench: {} {:?}, realtime at {} Hz, {} cycles; deadline misses {} (first at cycle {:?}), stale cycles {}\n\n",
+        "bench: {} {:?}, realtime at {} Hz, {} cycles, {} of 5 processes SCHED_FIFO; deadline misses {} (first at cycle {:?}), stale cycles {}\n\n",
         opts.cfg.scenario.name(),
         opts.cfg.controller,
         opts.rate_hz,
         report.cycles,
+        report.sched_fifo_processes,
         report.deadline_misses,
         report.first_miss_cycle,
         report.stale_cycles

@@ -178,6 +178,9 @@ enum Command {
         /// Realtime cycle rate [Hz] (100 = the control period in wall time; higher runs faster than real time).
         #[arg(long, default_value_t = 100.0)]
         rate: f64,
+        /// Realtime: do not ask for SCHED_FIFO (by default every process asks, and warns when not permitted).
+        #[arg(long)]
+        no_fifo: bool,
     },
     /// Benchmark on this machine: the stack under the realtime schedule for --cycles cycles at
     /// --rate, and in the same invocation a raw iceoryx2 ping-pong (same payload, same pacing) and the
@@ -198,6 +201,9 @@ enum Command {
         /// Find the highest rate (from 100 Hz, doubling) with zero deadline misses in --cycles cycles.
         #[arg(long)]
         sweep: bool,
+        /// Do not ask for SCHED_FIFO.
+        #[arg(long)]
+        no_fifo: bool,
     },
     /// One process of the stack (started by `run`; not for direct use).
     #[command(hide = true)]
@@ -317,7 +323,7 @@ fn run(cli: Cli) -> Result<()> {
             result.write(&dir)?;
             report_flight(&result, &dir, wall)?;
         }
-        Command::Run { flight, run_id, pin, schedule, rate } => {
+        Command::Run { flight, run_id, pin, schedule, rate, no_fifo } => {
             anyhow::ensure!(
                 rate.is_finite() && (1.0..=20_000.0).contains(&rate),
                 "--rate {rate} is invalid: use 1 to 20000 Hz"
@@ -332,8 +338,16 @@ fn run(cli: Cli) -> Result<()> {
             if let Some(core) = pin {
                 crate::stack::core_id(core)?;
             }
-            let opts =
-                crate::stack::StackOptions { cfg, out: out.clone(), run_id, exe, pin, realtime_hz, max_cycles: None };
+            let opts = crate::stack::StackOptions {
+                cfg,
+                out: out.clone(),
+                run_id,
+                exe,
+                pin,
+                realtime_hz,
+                max_cycles: None,
+                fifo: !no_fifo,
+            };
             let started = std::time::Instant::now();
             let (result, report) = crate::stack::run(&opts).map_err(|e| e.context(StackFailed))?;
             let wall = started.elapsed().as_secs_f64();
@@ -352,7 +366,7 @@ fn run(cli: Cli) -> Result<()> {
             report_flight(&result, &out, wall)?;
         }
         Command::Role { role, args } => crate::roles::run_role(role, &args)?,
-        Command::Bench { flight, rate, cycles, pin, sweep } => {
+        Command::Bench { flight, rate, cycles, pin, sweep, no_fifo } => {
             let (cfg, out) = flight.resolve(Scenario::Adh, "-bench")?;
             anyhow::ensure!(
                 rate.is_finite() && (1.0..=20_000.0).contains(&rate),
@@ -382,6 +396,7 @@ fn run(cli: Cli) -> Result<()> {
                     pin,
                     out: if sweep { out.join(format!("{r}hz")) } else { out.clone() },
                     exe: exe.clone(),
+                    fifo: !no_fifo,
                 };
                 let (text, report) = crate::bench::run(&o).map_err(|e| e.context(StackFailed))?;
                 bar.suspend(|| println!("{text}"));

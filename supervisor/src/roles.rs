@@ -90,6 +90,9 @@ pub struct RoleArgs {
     /// Realtime schedule at this rate [Hz] (the plant paces itself); lockstep when absent.
     #[arg(long)]
     pub realtime_hz: Option<f64>,
+    /// Ask for SCHED_FIFO (realtime schedule).
+    #[arg(long)]
+    pub fifo: bool,
 }
 
 /// Waits until `p` has every subscriber of a complete stack.
@@ -115,6 +118,9 @@ pub fn connect<T: Message>(node: &Node, p: &Publisher<T>, t: &Topic<T>) -> Resul
 fn parent_alive(parent: u32) -> bool {
     nix::unistd::getppid().as_raw() as u32 == parent
 }
+
+/// Whether this process got SCHED_FIFO (reported in its announcement).
+static FIFO_GRANTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
 /// Remembers the first error of a send made inside a drain callback.
 #[derive(Default)]
@@ -146,6 +152,9 @@ pub fn run_role(role: Role, args: &RoleArgs) -> Result<()> {
     let ticks = node.subscriber(&topic::TICK)?;
     let mut status = node.publisher(&topic::STATUS)?;
     let rt = args.realtime_hz.is_some();
+    if rt && args.fifo && role != Role::Pong {
+        FIFO_GRANTED.store(request_fifo(role.name(), fifo_priority(role)), std::sync::atomic::Ordering::Relaxed);
+    }
     let r = match (role, args.realtime_hz) {
         (Role::Plant, None) => plant(&node, &cfg, &v, &ticks, &mut status, args.parent),
         (Role::Plant, Some(hz)) => plant_realtime(&node, &cfg, &v, &ticks, &mut status, args.parent, hz),
@@ -157,10 +166,11 @@ pub fn run_role(role: Role, args: &RoleArgs) -> Result<()> {
     r.with_context(|| format!("{} process", role.name()))
 }
 
-/// Announces that every port of `role` is connected (Status, state 0).
+/// Announces that every port of `role` is connected (Status, state 0); flag FIFO when it runs SCHED_FIFO.
 fn announce(node: &Node, status: &mut Publisher<msg::Status>, role: Role) -> Result<()> {
     connect(node, status, &topic::STATUS)?;
-    let header = msg::Header { source: role.source() as u32, ..Default::default() };
+    let fifo = if FIFO_GRANTED.load(std::sync::atomic::Ordering::Relaxed) { msg::flags::FIFO } else { 0 };
+    let header = msg::Header { source: role.source() as u32, flags: fifo, ..Default::default() };
     status.send(msg::Status { header, state: 0, ..Default::default() })?;
     Ok(())
 }
@@ -380,6 +390,60 @@ fn pong(node: &Node, ticks: &Subscriber<msg::Tick>, parent: u32) -> Result<()> {
         Ok(stop)
     })
 }
+
+/// Asks for SCHED_FIFO at `priority` (1-99) for the calling thread (realtime schedule). Not
+/// permitted (no CAP_SYS_NICE, a container) is a warning in the process's log, not a failure:
+/// returns whether it was granted.
+pub fn request_fifo(what: &str, priority: u8) -> bool {
+    use thread_priority::unix::{
+        RealtimeThreadSchedulePolicy, ThreadSchedulePolicy, set_thread_priority_and_policy, thread_native_id,
+    };
+    let value = match thread_priority::ThreadPriorityValue::try_from(priority) {
+        Ok(v) => v,
+        Err(e) => {
+            eprintln!("warning: {what}: SCHED_FIFO priority {priority} is invalid ({e}); running SCHED_OTHER");
+            return false;
+        }
+    };
+    match set_thread_priority_and_policy(
+        thread_native_id(),
+        thread_priority::ThreadPriority::Crossplatform(value),
+        ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo),
+    ) {
+        Ok(()) => true,
+        Err(e) => {
+            eprintln!(
+                "warning: {what}: SCHED_FIFO not permitted ({e:?}); running SCHED_OTHER. Grant CAP_SYS_NICE or an rtprio limit to get it."
+            );
+            false
+        }
+    }
+}
+
+/// Back to SCHED_OTHER for the calling thread (the supervisor after a realtime run).
+pub fn release_fifo() {
+    use thread_priority::unix::{
+        NormalThreadSchedulePolicy, ThreadSchedulePolicy, set_thread_priority_and_policy, thread_native_id,
+    };
+    let _ = set_thread_priority_and_policy(
+        thread_native_id(),
+        thread_priority::ThreadPriority::Crossplatform(thread_priority::ThreadPriorityValue::default()),
+        ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Other),
+    );
+}
+
+/// SCHED_FIFO priority of each role under the realtime schedule: the plant (the clock) highest,
+/// the stages in the order of the chain; the supervisor (off the critical path) takes [`SUPERVISOR_FIFO`].
+pub fn fifo_priority(role: Role) -> u8 {
+    match role {
+        Role::Plant => 80,
+        Role::Estimator | Role::MpcOuter | Role::MpcInner => 70,
+        Role::Pong => 70,
+    }
+}
+
+/// SCHED_FIFO priority of the supervisor under the realtime schedule.
+pub const SUPERVISOR_FIFO: u8 = 50;
 
 /// Sleeps until `deadline_ns` on CLOCK_MONOTONIC (absolute: no drift from the time spent awake).
 fn sleep_until(deadline_ns: u64) {

@@ -96,6 +96,8 @@ pub struct StackReport {
     /// The first cycle whose command missed its deadline (realtime): the flight equals lockstep's
     /// before it.
     pub first_miss_cycle: Option<u64>,
+    /// Processes of the stack that got SCHED_FIFO (realtime schedule; 0 when not permitted or lockstep).
+    pub sched_fifo_processes: usize,
 }
 
 /// Options of a stack run.
@@ -117,6 +119,8 @@ pub struct StackOptions {
     pub realtime_hz: Option<f64>,
     /// Fly only the first cycles of the scenario (benchmarks); the whole scenario when `None`.
     pub max_cycles: Option<u64>,
+    /// Realtime schedule: ask for SCHED_FIFO in every process (a warning when not permitted).
+    pub fifo: bool,
 }
 
 /// The core `core` of this machine, or an error naming the cores there are.
@@ -146,6 +150,7 @@ impl Children {
                 .args(["role", role.name(), "--run-id", &opts.run_id, "--parent"])
                 .arg(std::process::id().to_string())
                 .args(opts.realtime_hz.map(|hz| format!("--realtime-hz={hz}")))
+                .args(opts.fifo.then_some("--fifo"))
                 .arg("--config")
                 .arg(config)
                 .stdin(Stdio::null())
@@ -389,6 +394,20 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     let startup = Waiter::new()?;
     let on_status = startup.attach(&status.sub)?;
     let mut ready = Vec::new();
+    let mut fifo = 0usize;
+    let supervisor_fifo = opts.realtime_hz.is_some()
+        && opts.fifo
+        && crate::roles::request_fifo("supervisor", crate::roles::SUPERVISOR_FIFO);
+    // Whatever the way out, the supervisor's thread leaves SCHED_FIFO with the run.
+    struct Normal(bool);
+    impl Drop for Normal {
+        fn drop(&mut self) {
+            if self.0 {
+                crate::roles::release_fifo();
+            }
+        }
+    }
+    let _normal = Normal(supervisor_fifo);
     while ready.len() < Role::ALL.len() {
         match startup.wait(Duration::from_millis(200))? {
             Wake::Terminate => bail!("terminated during start-up"),
@@ -397,6 +416,9 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
         status.drain(|s| {
             if s.state == 0 && !ready.contains(&s.header.source) {
                 ready.push(s.header.source);
+                if s.header.flags & msg::flags::FIFO != 0 {
+                    fifo += 1;
+                }
             }
         })?;
         children.check_alive(&logs).context("a process of the stack failed to start")?;
@@ -610,6 +632,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
         deadline_misses,
         stale_cycles,
         first_miss_cycle,
+        sched_fifo_processes: fifo + usize::from(supervisor_fifo),
         topics,
         processes,
         exits,

@@ -43,6 +43,7 @@ pub fn fly_stack_at(
         pin: None,
         realtime_hz,
         max_cycles: None,
+        fifo: true,
     };
     supervisor::stack::run(&opts).unwrap_or_else(|e| panic!("stack {run_id}: {e:#}"))
 }
