@@ -3,10 +3,9 @@
 //! event-driven ping-pong with the same payload and pacing, and the same flight in-process.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use bus::msg;
 use bus::port::{Node, Waiter, Wake};
 use bus::topic;
@@ -16,8 +15,9 @@ use serde_json::json;
 use crate::latency::histogram_ns;
 use crate::roles::connect;
 
+use crate::latency::Percentiles;
 use crate::sim::SimConfig;
-use crate::stack::{Percentiles, StackOptions, StackReport};
+use crate::stack::{StackOptions, StackReport};
 
 /// What `bench` runs.
 #[derive(Debug, Clone)]
@@ -46,17 +46,7 @@ pub fn raw_ping_pong(exe: &Path, config: &Path, logs: &Path, n: u64, rate_hz: f6
     let mut ping = node.publisher(&topic::BENCH_PING)?;
     let pong = node.subscriber(&topic::BENCH_PONG)?;
     let mut tick = node.publisher(&topic::TICK)?;
-    let log = std::fs::File::create(logs.join("pong.log")).context("creating the pong log")?;
-    let mut child = Command::new(exe)
-        .args(["role", "pong", "--run-id", &run_id, "--parent"])
-        .arg(std::process::id().to_string())
-        .arg("--config")
-        .arg(config)
-        .stdin(Stdio::null())
-        .stdout(log.try_clone()?)
-        .stderr(log)
-        .spawn()
-        .context("starting the pong process")?;
+    let mut child = crate::roles::spawn_role(exe, crate::roles::Role::Pong, &run_id, config, logs, &[])?;
     let result = (|| -> Result<Histogram<u64>> {
         // The pong's subscriber exists once connected; a ping then waits in its queue.
         connect(&node, &ping, &topic::BENCH_PING)?;
@@ -154,15 +144,7 @@ pub fn run(opts: &BenchOptions) -> Result<(String, StackReport)> {
         report.stale_cycles
     );
     s.push_str(&format!("{:<24} {:>7} {:>9} {:>9} {:>9} {:>9}\n", "[µs]", "count", "p50", "p99", "p99.9", "max"));
-    let get = |v: &serde_json::Value| -> Option<Percentiles> {
-        Some(Percentiles {
-            count: v["count"].as_u64()?,
-            p50_us: v["p50_us"].as_f64()?,
-            p99_us: v["p99_us"].as_f64()?,
-            p999_us: v["p999_us"].as_f64()?,
-            max_us: v["max_us"].as_f64()?,
-        })
-    };
+    let get = |v: &serde_json::Value| serde_json::from_value::<Percentiles>(v.clone()).ok();
     for (name, key) in [("e2e", "e2e"), ("e2e less compute", "e2e_transport"), ("plant lateness", "plant_lateness")] {
         if let Some(p) = get(&lat[key]) {
             s.push_str(&row(name, &p));

@@ -8,7 +8,34 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use hdrhistogram::Histogram;
 
-use crate::stack::Percentiles;
+/// Percentiles of a latency or compute-time histogram.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Percentiles {
+    /// Samples.
+    pub count: u64,
+    /// [µs] median.
+    pub p50_us: f64,
+    /// [µs] 99th percentile.
+    pub p99_us: f64,
+    /// [µs] 99.9th percentile.
+    pub p999_us: f64,
+    /// [µs] worst.
+    pub max_us: f64,
+}
+
+impl Percentiles {
+    /// Of a histogram in ns.
+    pub fn of(h: &Histogram<u64>) -> Self {
+        let us = |v: u64| v as f64 / 1000.0;
+        Self {
+            count: h.len(),
+            p50_us: us(h.value_at_quantile(0.5)),
+            p99_us: us(h.value_at_quantile(0.99)),
+            p999_us: us(h.value_at_quantile(0.999)),
+            max_us: us(h.max()),
+        }
+    }
+}
 
 /// A histogram of nanoseconds, 1 ns to 60 s, 3 significant digits.
 pub fn histogram_ns() -> Histogram<u64> {

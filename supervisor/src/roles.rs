@@ -7,7 +7,7 @@
 //! plant). A 50 ms timeout re-drains everything, should that order ever not hold. SIGTERM/SIGINT end the loop so that every port is dropped
 //! cleanly; `PR_SET_PDEATHSIG` delivers SIGTERM when the supervisor dies.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
@@ -93,6 +93,31 @@ pub struct RoleArgs {
     /// Ask for SCHED_FIFO (realtime schedule).
     #[arg(long)]
     pub fifo: bool,
+}
+
+/// Starts `dfuav-stack role <role>` (`exe`) for stack `run_id` with run file `config`, child of this
+/// process, its stdout and stderr into `logs/<role>.log`; `extra` are further role options.
+pub fn spawn_role(
+    exe: &Path,
+    role: Role,
+    run_id: &str,
+    config: &Path,
+    logs: &Path,
+    extra: &[String],
+) -> Result<std::process::Child> {
+    let log = std::fs::File::create(logs.join(format!("{}.log", role.name())))
+        .with_context(|| format!("creating the log of {}", role.name()))?;
+    std::process::Command::new(exe)
+        .args(["role", role.name(), "--run-id", run_id, "--parent"])
+        .arg(std::process::id().to_string())
+        .args(extra)
+        .arg("--config")
+        .arg(config)
+        .stdin(std::process::Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log)
+        .spawn()
+        .with_context(|| format!("starting the {} process ({})", role.name(), exe.display()))
 }
 
 /// Waits until `p` has every subscriber of a complete stack.

@@ -216,19 +216,12 @@ pub struct FlightRow {
     pub armed: bool,
 }
 
-/// Percentiles of one loop's compute time.
+/// Percentiles of one loop's compute time, with its iterations and failures.
 #[derive(Debug, Clone, Serialize)]
 pub struct SolverStats {
-    /// Solves timed.
-    pub count: u64,
-    /// [µs] median.
-    pub p50_us: f64,
-    /// [µs] 99th percentile.
-    pub p99_us: f64,
-    /// [µs] 99.9th percentile.
-    pub p999_us: f64,
-    /// [µs] worst.
-    pub max_us: f64,
+    /// Compute time (count, p50/p99/p99.9/max in µs).
+    #[serde(flatten)]
+    pub time: crate::latency::Percentiles,
     /// Median interior-point iterations (0 for LQTI).
     pub iterations_p50: u64,
     /// QP solves that failed (fallback used).
@@ -250,16 +243,7 @@ pub struct SimResult {
 impl SolverStats {
     /// The statistics of compute times `h` [ns] and iterations `iters`.
     pub fn of(h: &Histogram<u64>, iters: &Histogram<u64>, failures: u64) -> Self {
-        let us = |v: u64| v as f64 / 1000.0;
-        Self {
-            count: h.len(),
-            p50_us: us(h.value_at_quantile(0.5)),
-            p99_us: us(h.value_at_quantile(0.99)),
-            p999_us: us(h.value_at_quantile(0.999)),
-            max_us: us(h.max()),
-            iterations_p50: iters.value_at_quantile(0.5),
-            failures,
-        }
+        Self { time: crate::latency::Percentiles::of(h), iterations_p50: iters.value_at_quantile(0.5), failures }
     }
 }
 

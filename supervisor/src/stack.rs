@@ -7,9 +7,8 @@
 
 use std::cell::Cell;
 use std::collections::BTreeMap;
-use std::fs::File;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Child;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow, bail};
@@ -17,47 +16,17 @@ use bus::msg::{self, Source};
 use bus::port::{Message, Node, Subscriber, Waiter, Wake};
 use bus::topic;
 use dfuav::Vehicle;
-use hdrhistogram::Histogram;
 use serde::Serialize;
 use serde_json::json;
 
 use crate::cascade::CycleMsgs;
-use crate::latency::Latencies;
+use crate::latency::{Latencies, Percentiles};
 use crate::mission::{Mission, Recorder};
 use crate::roles::{Role, connect};
 use crate::sim::{SimConfig, SimResult};
 
 /// [s] longest a cycle may take before the stack is declared stalled.
 pub const STALL_TIMEOUT: Duration = Duration::from_secs(20);
-
-/// Latency percentiles of one hop.
-#[derive(Debug, Clone, Serialize)]
-pub struct Percentiles {
-    /// Samples.
-    pub count: u64,
-    /// [µs] median.
-    pub p50_us: f64,
-    /// [µs] 99th percentile.
-    pub p99_us: f64,
-    /// [µs] 99.9th percentile.
-    pub p999_us: f64,
-    /// [µs] worst.
-    pub max_us: f64,
-}
-
-impl Percentiles {
-    /// Of a histogram in ns.
-    pub fn of(h: &Histogram<u64>) -> Self {
-        let us = |v: u64| v as f64 / 1000.0;
-        Self {
-            count: h.len(),
-            p50_us: us(h.value_at_quantile(0.5)),
-            p99_us: us(h.value_at_quantile(0.99)),
-            p999_us: us(h.value_at_quantile(0.999)),
-            max_us: us(h.max()),
-        }
-    }
-}
 
 /// What a stack run measured about itself (stack.json).
 #[derive(Debug, Clone, Serialize)]
@@ -143,21 +112,12 @@ struct Children {
 impl Children {
     fn spawn(opts: &StackOptions, config: &Path, logs: &Path) -> Result<Self> {
         let mut procs = Vec::new();
+        let mut extra: Vec<String> = opts.realtime_hz.map(|hz| format!("--realtime-hz={hz}")).into_iter().collect();
+        if opts.fifo {
+            extra.push("--fifo".into());
+        }
         for role in Role::ALL {
-            let log = File::create(logs.join(format!("{}.log", role.name())))
-                .with_context(|| format!("creating the log of {}", role.name()))?;
-            let child = Command::new(&opts.exe)
-                .args(["role", role.name(), "--run-id", &opts.run_id, "--parent"])
-                .arg(std::process::id().to_string())
-                .args(opts.realtime_hz.map(|hz| format!("--realtime-hz={hz}")))
-                .args(opts.fifo.then_some("--fifo"))
-                .arg("--config")
-                .arg(config)
-                .stdin(Stdio::null())
-                .stdout(log.try_clone()?)
-                .stderr(log)
-                .spawn()
-                .with_context(|| format!("starting the {} process ({})", role.name(), opts.exe.display()))?;
+            let child = crate::roles::spawn_role(&opts.exe, role, &opts.run_id, config, logs, &extra)?;
             procs.push((role, child));
         }
         Ok(Self { procs })
