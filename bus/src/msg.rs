@@ -64,6 +64,9 @@ pub mod flags {
     pub const DISARMED: u32 = 1 << 2;
     /// (Status announcement) the process runs under SCHED_FIFO.
     pub const FIFO: u32 = 1 << 3;
+    /// (GroundTruth) the attitude loop's own command of the cycle was there by the deadline
+    /// (whether or not the plant applied it: under the fallback it applies the supervisor's).
+    pub const STAGE_CMD: u32 = 1 << 4;
 }
 
 /// Who published a message.

@@ -195,6 +195,9 @@ pub struct Rejects {
     pub sequence: u64,
     /// Sequence gaps seen (messages lost or overwritten).
     pub gaps: u64,
+    /// Publishers that started over (a restarted process's first message, sequence 1, after a
+    /// higher one): accepted, and the sequence check starts again.
+    pub restarts: u64,
 }
 
 /// Receives `T`, validates it and counts what it refuses.
@@ -250,8 +253,18 @@ impl<T: Message> Subscriber<T> {
             let src = msg.header().source as usize;
             let last_seq = &mut seqs[if src < SOURCES { src } else { 0 }];
             let last = *last_seq;
-            let verdict = if seq <= last { Err(Reject::Sequence { seq, last }) } else { msg.check() };
+            // A restarted process numbers from 1 again.
+            let restarted = seq == 1 && last > 1;
+            let verdict = if seq <= last && !restarted { Err(Reject::Sequence { seq, last }) } else { msg.check() };
+            if restarted {
+                rejects.restarts += 1;
+            }
             match verdict {
+                Ok(()) if restarted => {
+                    *last_seq = seq;
+                    accepted += 1;
+                    f(&msg);
+                }
                 Ok(()) => {
                     if seq > last + 1 {
                         rejects.gaps += seq - last - 1;

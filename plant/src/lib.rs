@@ -208,6 +208,21 @@ impl Plant {
         })
     }
 
+    /// Switches the true vehicle to `u`'s perturbation of `nominal` from now on (a model-mismatch
+    /// fault switched on mid-flight).
+    pub fn switch_truth(&mut self, u: &Uncertainty, nominal: &dfuav::VehicleParams) -> Result<(), PlantError> {
+        let (v, p) = u.vehicle(nominal)?;
+        self.truth = v;
+        self.perturbation = Some(p);
+        Ok(())
+    }
+
+    /// Sets the simulated time to `t_s` (a restarted plant process resuming a flight: the wind
+    /// field and the delay lines go on from there).
+    pub fn resume_at(&mut self, t_s: f64) {
+        self.t_s = t_s;
+    }
+
     /// The true vehicle (perturbed when the run has uncertainty).
     pub fn truth(&self) -> &Vehicle {
         &self.truth

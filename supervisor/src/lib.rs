@@ -5,6 +5,7 @@ pub mod bench;
 pub mod cascade;
 pub mod cli;
 pub mod compare;
+pub mod fallback;
 pub mod figures;
 pub mod inject;
 pub mod inspect;
