@@ -503,7 +503,8 @@ impl Validate for StateEstimate {
     fn check(&self) -> Result<(), Reject> {
         finite("x", &self.x)?;
         finite("d", &self.d)?;
-        finite("cov_trace", &[self.cov_trace])
+        finite("cov_trace", &[self.cov_trace])?;
+        within("cov_trace", self.cov_trace, 0.0, f64::MAX)
     }
 }
 

@@ -6,6 +6,7 @@ pub mod cascade;
 pub mod cli;
 pub mod compare;
 pub mod fallback;
+pub mod faults;
 pub mod figures;
 pub mod inject;
 pub mod inspect;

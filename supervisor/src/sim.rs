@@ -77,6 +77,9 @@ pub struct SimConfig {
     /// Injected delays and stalls.
     #[serde(default)]
     pub inject: crate::inject::Inject,
+    /// The fault plan (`[[fault]]`; realtime schedule only).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub fault: Vec<crate::faults::Fault>,
 }
 
 fn default_controller() -> ControllerKind {
@@ -104,6 +107,7 @@ impl SimConfig {
             vehicle: VehicleParams::default(),
             cascade: CascadeConfig::default(),
             inject: crate::inject::Inject::default(),
+            fault: Vec::new(),
         }
     }
 
@@ -113,6 +117,7 @@ impl SimConfig {
         let cfg: Self = toml::from_str(&text).with_context(|| format!("{} is not a valid run file", path.display()))?;
         cfg.vehicle.validate().with_context(|| format!("in {}", path.display()))?;
         cfg.inject.validate().with_context(|| format!("in {}", path.display()))?;
+        crate::faults::validate(&cfg.fault).with_context(|| format!("in {}", path.display()))?;
         Ok(cfg)
     }
 
