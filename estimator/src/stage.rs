@@ -52,6 +52,7 @@ pub struct EstimatorStage {
     k_prev: Vector3<f64>,
     in_flight: DelayLine<SVector<f64, 4>>,
     last: Option<StateEstimate>,
+    seed: Option<SVector<f64, 6>>,
 }
 
 impl EstimatorStage {
@@ -87,6 +88,7 @@ impl EstimatorStage {
             k_prev: Vector3::zeros(),
             in_flight: DelayLine::new(input_delay_cycles, SVector::zeros()),
             last: None,
+            seed: None,
         })
     }
 
@@ -95,8 +97,14 @@ impl EstimatorStage {
         self.points.iter().map(|p| p.est.error_spectral_radius()).collect()
     }
 
-    /// The command the attitude loop issued last cycle (its deviation from the trim is the input
-    /// the filter predicts with).
+    /// A restarted estimator: the next step starts the filter at that measurement, with the
+    /// disturbance estimate `d` [N, N·m] the estimator had before (the slow state of the filter).
+    pub fn resume(&mut self, d: &[f64; 6]) {
+        self.seed = Some(SVector::from(*d));
+    }
+
+    /// The command the plant applied last cycle (its deviation from the trim is the input the
+    /// filter predicts with).
     pub fn on_command(&mut self, cmd: &msg::ActuatorCmd) {
         self.u_prev_dev = SVector::from(cmd.dev);
     }
@@ -133,6 +141,9 @@ impl EstimatorStage {
         }
         let p = &mut self.points[self.schedule.active()];
         let y = deviation(&meas.state(), &self.trim, &reference);
+        if let Some(d) = self.seed.take() {
+            p.est.reset(&y, &d);
+        }
         // The input applied over the last cycle is the command issued h_s cycles before it.
         let applied = self.in_flight.push(self.u_prev_dev);
         let est = p.est.step(&y, &applied, &self.k_prev);

@@ -46,7 +46,7 @@ pub fn raw_ping_pong(exe: &Path, config: &Path, logs: &Path, n: u64, rate_hz: f6
     let mut ping = node.publisher(&topic::BENCH_PING)?;
     let pong = node.subscriber(&topic::BENCH_PONG)?;
     let mut tick = node.publisher(&topic::TICK)?;
-    let mut child = crate::roles::spawn_role(exe, crate::roles::Role::Pong, &run_id, config, logs, &[])?;
+    let mut child = crate::roles::spawn_role(exe, crate::roles::Role::Pong, &run_id, config, logs, &[], false)?;
     let result = (|| -> Result<Histogram<u64>> {
         // The pong's subscriber exists once connected; a ping then waits in its queue.
         connect(&node, &ping, &topic::BENCH_PING)?;

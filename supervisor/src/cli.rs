@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use control::tracker::ControllerKind;
 use dfuav::trajectory::Scenario;
@@ -72,6 +72,10 @@ struct FlightArgs {
     /// Compute stall in a stage, STAGE=MICROSECONDS@CYCLE[+CYCLES] (repeatable), e.g. mpc-inner=30000@200.
     #[arg(long)]
     inject_stall: Vec<String>,
+    /// A fault, KIND:TARGET@AT[+DURATION][,p=PROBABILITY] (repeatable; `run --schedule realtime`),
+    /// e.g. kill:mpc-inner@5s, stop:estimator@3s+200ms, drop:plant@2s+1s,p=0.1.
+    #[arg(long)]
+    fault: Vec<String>,
 }
 
 impl FlightArgs {
@@ -105,6 +109,9 @@ impl FlightArgs {
             cfg.inject.stall.push(crate::inject::Inject::parse_stall(s)?);
         }
         cfg.inject.validate()?;
+        for f in &self.fault {
+            cfg.fault.push(crate::faults::Fault::parse(f)?);
+        }
         let dir = self.out.unwrap_or_else(|| {
             let c = match cfg.controller {
                 ControllerKind::Mpc => "mpc",
@@ -181,6 +188,9 @@ enum Command {
         /// Realtime: do not ask for SCHED_FIFO (by default every process asks, and warns when not permitted).
         #[arg(long)]
         no_fifo: bool,
+        /// Fly only the first N cycles of the scenario [default: all].
+        #[arg(long)]
+        cycles: Option<u64>,
     },
     /// Benchmark on this machine: the stack under the realtime schedule for --cycles cycles at
     /// --rate, and in the same invocation a raw iceoryx2 ping-pong (same payload, same pacing) and the
@@ -317,13 +327,16 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Sim { flight } => {
             let (cfg, dir) = flight.resolve(Scenario::Fb, "")?;
+            if !cfg.fault.is_empty() {
+                bail!("{} fault(s) planned: faults hit processes, fly them with `run --schedule realtime`", cfg.fault.len());
+            }
             let started = std::time::Instant::now();
             let result = sim::run(&cfg)?;
             let wall = started.elapsed().as_secs_f64();
             result.write(&dir)?;
             report_flight(&result, &dir, wall)?;
         }
-        Command::Run { flight, run_id, pin, schedule, rate, no_fifo } => {
+        Command::Run { flight, run_id, pin, schedule, rate, no_fifo, cycles } => {
             anyhow::ensure!(
                 rate.is_finite() && (1.0..=20_000.0).contains(&rate),
                 "--rate {rate} is invalid: use 1 to 20000 Hz"
@@ -331,6 +344,12 @@ fn run(cli: Cli) -> Result<()> {
             let realtime_hz = (schedule == Schedule::Realtime).then_some(rate);
             let pin = parse_pin(pin.as_deref())?;
             let (cfg, out) = flight.resolve(Scenario::Autonomous, "-stack")?;
+            if !cfg.fault.is_empty() && realtime_hz.is_none() {
+                bail!(
+                    "{} fault(s) planned under the lockstep schedule: faults need deadlines, use `--schedule realtime`",
+                    cfg.fault.len()
+                );
+            }
             let run_id = run_id.unwrap_or_else(|| format!("r{}", std::process::id()));
             bus::topic::check_run_id(&run_id).map_err(anyhow::Error::msg)?;
             let exe = std::env::current_exe().context("locating the dfuav-stack executable")?;
@@ -345,7 +364,7 @@ fn run(cli: Cli) -> Result<()> {
                 exe,
                 pin,
                 realtime_hz,
-                max_cycles: None,
+                max_cycles: cycles,
                 fifo: !no_fifo,
             };
             let started = std::time::Instant::now();

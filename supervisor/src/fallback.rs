@@ -78,7 +78,9 @@ impl LqrHold {
             return false;
         }
         let s = m.state();
-        let speed = (s.att_ned_from_body * s.vel_body_m_s).norm();
+        // The operating points are level flight: the horizontal speed picks one (a climb or a
+        // descent is held as level flight, i.e. its vertical speed is brought to zero).
+        let speed = (s.att_ned_from_body * s.vel_body_m_s).xy().norm();
         let point = (0..self.points.len())
             .min_by(|a, b| {
                 let da = (self.points[*a].trim.speed_m_s - speed).abs();

@@ -13,6 +13,7 @@ pub mod inspect;
 pub mod latency;
 pub mod mission;
 pub mod models;
+pub mod recovery;
 pub mod roles;
 pub mod sim;
 pub mod stack;

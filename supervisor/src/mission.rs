@@ -194,6 +194,11 @@ impl Recorder {
             att_err_paper_rad: Vector3::zeros(),
             cmd: truth.applied_inputs(),
             effective: Inputs::from_vector(&nalgebra::Vector4::from(truth.effective)),
+            control: match truth.header.flags {
+                f if f & msg::flags::FALLBACK != 0 => 2,
+                f if f & msg::flags::HELD != 0 => 1,
+                _ => 0,
+            },
             d_hat: [0.0; 6],
             inner_source: 0,
             inner_iterations: 0,

@@ -93,10 +93,35 @@ pub struct RoleArgs {
     /// Ask for SCHED_FIFO (realtime schedule).
     #[arg(long)]
     pub fifo: bool,
+    /// A restart: resume the flight from this state (JSON written by the supervisor).
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+}
+
+/// What a restarted process resumes from (the supervisor writes it; `--resume`).
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Resume {
+    /// The first cycle the process takes part in.
+    pub cycle: u64,
+    /// (estimator) the latest disturbance estimate d̂ [N, N·m].
+    pub disturbance: Option<[f64; 6]>,
+    /// (plant) the last true state: position [m] NED, velocity [m/s] body, attitude (w, x, y, z), rates [rad/s] body.
+    pub state: Option<[f64; 13]>,
+    /// (plant) the actuators' last command (throttle, aileron, elevator, rudder [rad]).
+    pub actuators: Option<[f64; 4]>,
+}
+
+impl Resume {
+    /// Reads the file the supervisor wrote.
+    pub fn read(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("{} is not a resume file", path.display()))
+    }
 }
 
 /// Starts `dfuav-stack role <role>` (`exe`) for stack `run_id` with run file `config`, child of this
-/// process, its stdout and stderr into `logs/<role>.log`; `extra` are further role options.
+/// process, its stdout and stderr into `logs/<role>.log` (appended to when `append`: a restart);
+/// `extra` are further role options.
 pub fn spawn_role(
     exe: &Path,
     role: Role,
@@ -104,8 +129,14 @@ pub fn spawn_role(
     config: &Path,
     logs: &Path,
     extra: &[String],
+    append: bool,
 ) -> Result<std::process::Child> {
-    let log = std::fs::File::create(logs.join(format!("{}.log", role.name())))
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .write(true)
+        .append(append)
+        .truncate(!append)
+        .open(logs.join(format!("{}.log", role.name())))
         .with_context(|| format!("creating the log of {}", role.name()))?;
     std::process::Command::new(exe)
         .args(["role", role.name(), "--run-id", run_id, "--parent"])
@@ -146,6 +177,9 @@ fn parent_alive(parent: u32) -> bool {
 
 /// Whether this process got SCHED_FIFO (reported in its announcement).
 static FIFO_GRANTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+/// SCHED_FIFO is asked for when the process announces, after its stage is built: a restarted
+/// process designing its models must not take a core from the processes flying.
+static FIFO_WANTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
 /// Remembers the first error of a send made inside a drain callback.
 #[derive(Default)]
@@ -177,13 +211,12 @@ pub fn run_role(role: Role, args: &RoleArgs) -> Result<()> {
     let ticks = node.subscriber(&topic::TICK)?;
     let mut status = node.publisher(&topic::STATUS)?;
     let rt = args.realtime_hz.is_some();
-    if rt && args.fifo && role != Role::Pong {
-        FIFO_GRANTED.store(request_fifo(role.name(), fifo_priority(role)), std::sync::atomic::Ordering::Relaxed);
-    }
+    FIFO_WANTED.store(rt && args.fifo && role != Role::Pong, std::sync::atomic::Ordering::Relaxed);
+    let resume = args.resume.as_deref().map(Resume::read).transpose()?;
     let r = match (role, args.realtime_hz) {
         (Role::Plant, None) => plant(&node, &cfg, &v, &ticks, &mut status, args.parent),
-        (Role::Plant, Some(hz)) => plant_realtime(&node, &cfg, &v, &ticks, &mut status, args.parent, hz),
-        (Role::Estimator, _) => estimator(&node, &cfg, &v, &ticks, &mut status, args.parent, rt),
+        (Role::Plant, Some(hz)) => plant_realtime(&node, &cfg, &v, &ticks, &mut status, args.parent, hz, resume),
+        (Role::Estimator, _) => estimator(&node, &cfg, &v, &ticks, &mut status, args.parent, rt, resume),
         (Role::MpcOuter, _) => mpc_outer(&node, &cfg, &v, &ticks, &mut status, args.parent, rt),
         (Role::MpcInner, _) => mpc_inner(&node, &cfg, &v, &ticks, &mut status, args.parent),
         (Role::Pong, _) => pong(&node, &ticks, args.parent),
@@ -194,6 +227,9 @@ pub fn run_role(role: Role, args: &RoleArgs) -> Result<()> {
 /// Announces that every port of `role` is connected (Status, state 0); flag FIFO when it runs SCHED_FIFO.
 fn announce(node: &Node, status: &mut Publisher<msg::Status>, role: Role) -> Result<()> {
     connect(node, status, &topic::STATUS)?;
+    if FIFO_WANTED.load(std::sync::atomic::Ordering::Relaxed) {
+        FIFO_GRANTED.store(request_fifo(role.name(), fifo_priority(role)), std::sync::atomic::Ordering::Relaxed);
+    }
     let fifo = if FIFO_GRANTED.load(std::sync::atomic::Ordering::Relaxed) { msg::flags::FIFO } else { 0 };
     let header = msg::Header { source: role.source() as u32, flags: fifo, ..Default::default() };
     status.send(msg::Status { header, state: 0, ..Default::default() })?;
@@ -293,6 +329,14 @@ fn plant(
 /// is not waited for: the last valid command is held over the cycle (flag HELD) and the miss
 /// counted; a late one is dropped. With no miss the flight equals lockstep's bit for bit (the plant
 /// steps cycle k with command k either way).
+///
+/// Two publishers may command a cycle: the attitude loop, and the supervisor's fallback (flag
+/// FALLBACK) while it holds the vehicle. A fallback command wins; once the plant has applied one,
+/// it waits for the next up to the deadline (then takes the loop's, which is how the supervisor
+/// hands control back: it stops sending). GroundTruth flags STAGE_CMD when the loop's command was
+/// there in time, FALLBACK when the fallback's was applied.
+///
+/// `resume` (a restart): the flight goes on from the supervisor's last ground truth, at its cycle.
 #[allow(clippy::too_many_arguments)]
 fn plant_realtime(
     node: &Node,
@@ -302,6 +346,7 @@ fn plant_realtime(
     status: &mut Publisher<msg::Status>,
     parent: u32,
     rate_hz: f64,
+    resume: Option<Resume>,
 ) -> Result<()> {
     if !(rate_hz.is_finite() && (1.0..=20_000.0).contains(&rate_hz)) {
         bail!("--rate {rate_hz} Hz is invalid: use 1 to 20000 Hz");
@@ -311,13 +356,27 @@ fn plant_realtime(
     let cmds = node.subscriber(&topic::ACTUATOR_CMD)?;
     let mut meas = node.publisher(&topic::MEASUREMENT)?;
     let mut truth = node.publisher(&topic::GROUND_TRUTH)?;
+    let ts_s = cfg.cascade.inner.ts_s;
     let mut plant = cfg.plant(v)?;
+    let k0 = resume.as_ref().map_or(0, |r| r.cycle);
+    if let Some(r) = &resume {
+        let (Some(x), Some(u)) = (r.state, r.actuators) else { bail!("the plant's resume file has no state") };
+        let mut gt = msg::GroundTruth::default();
+        gt.pos_ned_m.copy_from_slice(&x[0..3]);
+        gt.vel_body_m_s.copy_from_slice(&x[3..6]);
+        gt.att_ned_from_body_wxyz.copy_from_slice(&x[6..10]);
+        gt.omega_body_rad_s.copy_from_slice(&x[10..13]);
+        let u = dfuav::Inputs::from_vector(&nalgebra::Vector4::from(u));
+        plant = plant::Plant::new(&cfg.plant_config(), gt.state(), u).context("resuming the plant")?;
+        plant.resume_at(k0 as f64 * ts_s);
+    }
+    let mut faults = crate::faults::Injector::new(&cfg.fault, "plant", cfg.seed);
     connect(node, &meas, &topic::MEASUREMENT)?;
     connect(node, &truth, &topic::GROUND_TRUTH)?;
     announce(node, status, Role::Plant)?;
     let waiter = Waiter::new()?;
     let _attached = (waiter.attach(ticks)?, waiter.attach(&refs)?, waiter.attach(&cmds)?);
-    // Cycle 0 starts with the first reference.
+    // The flight starts (or goes on) with the first reference.
     let mut first = None;
     while first.is_none() {
         if waiter.wait(Duration::from_millis(50))? == Wake::Terminate || shutdown_requested(ticks, |_| {})? {
@@ -328,7 +387,6 @@ fn plant_realtime(
         }
         refs.drain(|r| first = first.or(Some(r.header)))?;
     }
-    let ts_s = cfg.cascade.inner.ts_s;
     let header = |k: u64| msg::Header {
         cycle: k,
         sim_time_ns: crate::mission::sim_time_ns(k, ts_s),
@@ -345,14 +403,25 @@ fn plant_realtime(
         rudder_rad: u0.rudder_rad,
         ..Default::default()
     };
-    let (mut misses, mut late) = (0u64, 0u64);
-    meas.send(plant.measure_msg(&header(0)))?;
-    for k in 0.. {
-        let deadline = t0 + (k + 1) * period_ns;
-        let mut got = None;
+    let (mut misses, mut late, mut fallback) = (0u64, 0u64, false);
+    let measure = |plant: &mut plant::Plant, faults: &mut crate::faults::Injector, k: u64, meas: &mut Publisher<msg::Measurement>| {
+        let t_s = k as f64 * ts_s;
+        if let Some(d) = faults.stall(t_s) {
+            std::thread::sleep(d);
+        }
+        let m = plant.measure_msg(&header(k));
+        pause(cfg.inject.transport_delay("measurement"));
+        faults.send(t_s, m, |m| meas.send(m).map(|_| ()))
+    };
+    measure(&mut plant, &mut faults, k0, &mut meas)?;
+    for k in k0.. {
+        let deadline = t0 + (k - k0 + 1) * period_ns;
+        let (mut stage_cmd, mut fallback_cmd) = (None, None);
         loop {
             let now = msg::monotonic_ns();
-            if got.is_some() || now >= deadline {
+            // Under the fallback the loop's command is still waited for (up to the deadline): that
+            // it is there in time is what hands control back.
+            if stage_cmd.is_some() && (fallback_cmd.is_some() || !fallback) || now >= deadline {
                 break;
             }
             if waiter.wait(Duration::from_nanos(deadline - now))? == Wake::Terminate
@@ -362,11 +431,15 @@ fn plant_realtime(
             }
             refs.drain(|_| {})?;
             cmds.drain(|c| match c.header.cycle {
-                c_k if c_k == k => got = Some((*c, msg::monotonic_ns())),
+                c_k if c_k == k && is_fallback(c) => {
+                    fallback_cmd = Some((*c, msg::monotonic_ns()));
+                }
+                c_k if c_k == k => stage_cmd = Some((*c, msg::monotonic_ns())),
                 c_k if c_k < k => late += 1,
                 _ => {}
             })?;
         }
+        let got = fallback_cmd.or(stage_cmd);
         if got.is_some() {
             sleep_until(deadline);
         }
@@ -378,10 +451,22 @@ fn plant_realtime(
                 (last, 0)
             }
         };
+        if faults.mismatch(k as f64 * ts_s) {
+            let u = dfuav::uncertainty::Uncertainty { max_relative: 0.3, seed: cfg.seed.wrapping_add(1) };
+            plant.switch_truth(&u, &cfg.vehicle).context("the mismatch fault's vehicle")?;
+            eprintln!("cycle {k}: mismatch fault: the true vehicle is now a 30 % perturbation");
+        }
         let mut t = plant.apply(&cmd);
         t.header = header(k);
         if got.is_none() {
             t.header.flags |= msg::flags::HELD;
+        }
+        fallback = fallback_cmd.is_some();
+        if fallback {
+            t.header.flags |= msg::flags::FALLBACK;
+        }
+        if stage_cmd.is_some() {
+            t.header.flags |= msg::flags::STAGE_CMD;
         }
         t.cmd_received_ns = received;
         t.lateness_ns = lateness_ns;
@@ -389,14 +474,31 @@ fn plant_realtime(
         pause(cfg.inject.transport_delay("ground_truth"));
         truth.send(t)?;
         last = cmd;
-        let m = plant.measure_msg(&header(k + 1));
-        pause(cfg.inject.transport_delay("measurement"));
-        meas.send(m)?;
+        measure(&mut plant, &mut faults, k + 1, &mut meas)?;
         if !parent_alive(parent) {
             bail!("the supervisor (pid {parent}) is gone ({late} late commands dropped)");
         }
     }
     Ok(())
+}
+
+/// A command of the supervisor's fallback.
+pub fn is_fallback(c: &msg::ActuatorCmd) -> bool {
+    c.header.flags & msg::flags::FALLBACK != 0 && c.header.source == Source::Supervisor as u32
+}
+
+/// The commands of a drain, the one the plant applies per cycle (the fallback's over the loop's).
+#[derive(Default)]
+struct Applied(Option<msg::ActuatorCmd>);
+
+impl Applied {
+    fn offer(&mut self, c: &msg::ActuatorCmd) {
+        match self.0 {
+            Some(a) if a.header.cycle > c.header.cycle => {}
+            Some(a) if a.header.cycle == c.header.cycle && is_fallback(&a) => {}
+            _ => self.0 = Some(*c),
+        }
+    }
 }
 
 /// Echoes every ping as a pong at once: the same event-driven path (WaitSet wake, drain, loan,
@@ -487,12 +589,17 @@ fn estimator(
     status: &mut Publisher<msg::Status>,
     parent: u32,
     realtime: bool,
+    resume: Option<Resume>,
 ) -> Result<()> {
     let refs = node.quiet_subscriber(&topic::REFERENCE)?;
     let meass = node.subscriber(&topic::MEASUREMENT)?;
     let cmds = node.quiet_subscriber(&topic::ACTUATOR_CMD)?;
     let mut est = node.publisher(&topic::STATE_ESTIMATE)?;
     let mut stage = cfg.tuning().estimator_stage(v, cfg.schedule_mode())?;
+    if let Some(d) = resume.and_then(|r| r.disturbance) {
+        stage.resume(&d);
+    }
+    let mut faults = crate::faults::Injector::new(&cfg.fault, "estimator", cfg.seed);
     connect(node, &est, &topic::STATE_ESTIMATE)?;
     announce(node, status, Role::Estimator)?;
     let waiter = Waiter::new()?;
@@ -501,10 +608,12 @@ fn estimator(
     let (mut refs_k, mut m_k, mut last_cmd) = (References::default(), None::<(msg::Measurement, u64)>, None::<u64>);
     event_loop(&waiter, parent, || {
         let stop = shutdown_requested(ticks, |_| {})?;
-        cmds.drain(|c| {
-            stage.on_command(c);
+        let mut applied = Applied::default();
+        cmds.drain(|c| applied.offer(c))?;
+        if let Some(c) = applied.0 {
+            stage.on_command(&c);
             last_cmd = Some(c.header.cycle);
-        })?;
+        }
         refs.drain(|r| refs_k.insert(r))?;
         meass.drain(|m| m_k = Some((*m, msg::monotonic_ns())))?;
         if let Some((m, received)) = m_k {
@@ -513,6 +622,8 @@ fn estimator(
             // (Realtime: the command is not waited for; a late one is the plant's deadline miss.)
             if let Some(r) = refs_k.get(k).filter(|_| realtime || k == 0 || last_cmd == Some(k - 1)) {
                 pause(cfg.inject.stall("estimator", k));
+                let t_s = k as f64 * cfg.cascade.inner.ts_s;
+                pause(faults.stall(t_s));
                 let t0 = msg::monotonic_ns();
                 let e = stage.step(&m, &r);
                 let compute_ns = msg::monotonic_ns().saturating_sub(t0);
@@ -529,7 +640,7 @@ fn estimator(
                 };
                 status.send(st)?;
                 pause(cfg.inject.transport_delay("state_estimate"));
-                est.send(e)?;
+                faults.send(t_s, e, |e| est.send(e).map(|_| ()))?;
                 m_k = None;
             }
         }
@@ -551,6 +662,7 @@ fn mpc_outer(
     let cmds = node.quiet_subscriber(&topic::ACTUATOR_CMD)?;
     let mut sp_pub = node.publisher(&topic::ATTITUDE_SETPOINT)?;
     let mut stage = cfg.tuning().outer_stage(cfg.controller, v, cfg.schedule_mode())?;
+    let mut faults = crate::faults::Injector::new(&cfg.fault, "mpc-outer", cfg.seed);
     connect(node, &sp_pub, &topic::ATTITUDE_SETPOINT)?;
     announce(node, status, Role::MpcOuter)?;
     let waiter = Waiter::new()?;
@@ -559,10 +671,12 @@ fn mpc_outer(
     let (mut refs_k, mut e_k, mut last_cmd) = (References::default(), None::<(msg::StateEstimate, u64)>, None::<u64>);
     event_loop(&waiter, parent, || {
         let stop = shutdown_requested(ticks, |_| {})?;
-        cmds.drain(|c| {
-            stage.on_command(c);
+        let mut applied = Applied::default();
+        cmds.drain(|c| applied.offer(c))?;
+        if let Some(c) = applied.0 {
+            stage.on_command(&c);
             last_cmd = Some(c.header.cycle);
-        })?;
+        }
         refs.drain(|r| refs_k.insert(r))?;
         ests.drain(|e| e_k = Some((*e, msg::monotonic_ns())))?;
         if let Some((e, received)) = e_k {
@@ -570,11 +684,13 @@ fn mpc_outer(
             // Lockstep: cycle k also needs the attitude loop's vane target of cycle k - 1.
             if let Some(r) = refs_k.get(k).filter(|_| realtime || k == 0 || last_cmd == Some(k - 1)) {
                 pause(cfg.inject.stall("mpc-outer", k));
+                let t_s = k as f64 * cfg.cascade.inner.ts_s;
+                pause(faults.stall(t_s));
                 let (sp, mut st) = stage.step(&e, &r).with_context(|| format!("cycle {k}"))?;
                 st.input_latency_ns = received.saturating_sub(e.header.publish_ns);
                 status.send(st)?;
                 pause(cfg.inject.transport_delay("attitude_setpoint"));
-                sp_pub.send(sp)?;
+                faults.send(t_s, sp, |sp| sp_pub.send(sp).map(|_| ()))?;
                 e_k = None;
             }
         }
@@ -595,6 +711,7 @@ fn mpc_inner(
     let sps = node.subscriber(&topic::ATTITUDE_SETPOINT)?;
     let mut cmd_pub = node.publisher(&topic::ACTUATOR_CMD)?;
     let mut stage = cfg.tuning().inner_stage(cfg.controller, v, cfg.schedule_mode())?;
+    let mut faults = crate::faults::Injector::new(&cfg.fault, "mpc-inner", cfg.seed);
     connect(node, &cmd_pub, &topic::ACTUATOR_CMD)?;
     announce(node, status, Role::MpcInner)?;
     let waiter = Waiter::new()?;
@@ -611,11 +728,13 @@ fn mpc_inner(
             let k = sp.header.cycle;
             if let Some(r) = refs_k.get(k).filter(|_| e.header.cycle == k) {
                 pause(cfg.inject.stall("mpc-inner", k));
+                let t_s = k as f64 * cfg.cascade.inner.ts_s;
+                pause(faults.stall(t_s));
                 let (cmd, mut st) = stage.step(&e, &sp, &r).with_context(|| format!("cycle {k}"))?;
                 st.input_latency_ns = received.saturating_sub(sp.header.publish_ns);
                 status.send(st)?;
                 pause(cfg.inject.transport_delay("actuator_cmd"));
-                cmd_pub.send(cmd)?;
+                faults.send(t_s, cmd, |c| cmd_pub.send(c).map(|_| ()))?;
                 (e_k, sp_k) = (None, None);
             }
         }

@@ -77,6 +77,9 @@ pub struct SimConfig {
     /// Injected delays and stalls.
     #[serde(default)]
     pub inject: crate::inject::Inject,
+    /// Detection and recovery policy (realtime schedule).
+    #[serde(default)]
+    pub recovery: crate::recovery::RecoveryConfig,
     /// The fault plan (`[[fault]]`; realtime schedule only).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub fault: Vec<crate::faults::Fault>,
@@ -107,6 +110,7 @@ impl SimConfig {
             vehicle: VehicleParams::default(),
             cascade: CascadeConfig::default(),
             inject: crate::inject::Inject::default(),
+            recovery: crate::recovery::RecoveryConfig::default(),
             fault: Vec::new(),
         }
     }
@@ -118,6 +122,7 @@ impl SimConfig {
         cfg.vehicle.validate().with_context(|| format!("in {}", path.display()))?;
         cfg.inject.validate().with_context(|| format!("in {}", path.display()))?;
         crate::faults::validate(&cfg.fault).with_context(|| format!("in {}", path.display()))?;
+        cfg.recovery.validate().with_context(|| format!("in {}", path.display()))?;
         Ok(cfg)
     }
 
@@ -207,6 +212,8 @@ pub struct FlightRow {
     pub cmd: Inputs,
     /// The command the actuators were given this cycle: `cmd` of h_s cycles before (input delay).
     pub effective: Inputs,
+    /// Who commanded the cycle: 0 the attitude loop, 1 held (missed deadline), 2 the supervisor's fallback.
+    pub control: u8,
     /// d̂ (N, N·m, body).
     pub d_hat: [f64; 6],
     /// Source of the attitude loop's move (0 QP/law, 1 shifted plan, 2 LQR).
@@ -364,7 +371,7 @@ impl SimResult {
         s.push_str(
             "d_fx_n,d_fy_n,d_fz_n,d_mx_n_m,d_my_n_m,d_mz_n_m,inner_source,inner_iterations,trim_speed_m_s,armed,",
         );
-        s.push_str("eff_throttle,eff_aileron_rad,eff_elevator_rad,eff_rudder_rad\n");
+        s.push_str("eff_throttle,eff_aileron_rad,eff_elevator_rad,eff_rudder_rad,control\n");
         let mode = self.config.scenario.mode().name();
         for r in &self.rows {
             let _ = write!(s, "{},{},{mode}", r.cycle, r.t_s);
@@ -384,6 +391,7 @@ impl SimResult {
             for v in r.effective.to_vector().iter() {
                 let _ = write!(s, ",{v}");
             }
+            let _ = write!(s, ",{}", r.control);
             s.push('\n');
         }
         s

@@ -105,28 +105,94 @@ pub fn last_core() -> Option<usize> {
     core_affinity::get_core_ids().and_then(|ids| ids.last().map(|c| c.id))
 }
 
-struct Children {
-    procs: Vec<(Role, Child)>,
+/// The role processes of a stack and how to start them again.
+pub struct Children {
+    procs: Vec<(Role, Child, bool)>,
+    exe: PathBuf,
+    run_id: String,
+    config: PathBuf,
+    logs: PathBuf,
+    extra: Vec<String>,
 }
 
 impl Children {
     fn spawn(opts: &StackOptions, config: &Path, logs: &Path) -> Result<Self> {
-        let mut procs = Vec::new();
         let mut extra: Vec<String> = opts.realtime_hz.map(|hz| format!("--realtime-hz={hz}")).into_iter().collect();
         if opts.fifo {
             extra.push("--fifo".into());
         }
+        let mut me = Self {
+            procs: Vec::new(),
+            exe: opts.exe.clone(),
+            run_id: opts.run_id.clone(),
+            config: config.to_owned(),
+            logs: logs.to_owned(),
+            extra,
+        };
         for role in Role::ALL {
-            let child = crate::roles::spawn_role(&opts.exe, role, &opts.run_id, config, logs, &extra)?;
-            procs.push((role, child));
+            let child = crate::roles::spawn_role(&me.exe, role, &me.run_id, &me.config, &me.logs, &me.extra, false)?;
+            me.procs.push((role, child, false));
         }
-        Ok(Self { procs })
+        Ok(me)
+    }
+
+    fn find(&mut self, role: Role) -> Option<&mut (Role, Child, bool)> {
+        self.procs.iter_mut().find(|(r, _, _)| *r == role)
+    }
+
+    /// Sends `sig` to `role`'s process; returns its pid.
+    pub fn signal(&mut self, role: Role, sig: nix::sys::signal::Signal) -> Option<i32> {
+        let (_, child, _) = self.find(role)?;
+        let pid = child.id() as i32;
+        nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid), sig).ok().map(|_| pid)
+    }
+
+    /// Sends `sig` to `role`'s process if it is still the one of `pid` (not restarted since).
+    pub fn signal_pid(&mut self, role: Role, pid: i32, sig: nix::sys::signal::Signal) -> bool {
+        match self.find(role) {
+            Some((_, child, _)) if child.id() as i32 == pid => self.signal(role, sig).is_some(),
+            _ => false,
+        }
+    }
+
+    /// `role`'s process has exited: its status, reported once per process.
+    pub fn exited(&mut self, role: Role) -> Option<String> {
+        let (_, child, reported) = self.find(role)?;
+        if *reported {
+            return None;
+        }
+        let status = child.try_wait().ok().flatten()?;
+        *reported = true;
+        Some(status.to_string())
+    }
+
+    /// Kills `role`'s process if it still runs, removes what it left in shared memory, and starts
+    /// it again with `--resume resume` (its log goes on in the same file).
+    pub fn respawn(&mut self, role: Role, resume: &Path) -> Result<()> {
+        if let Some((_, child, _)) = self.find(role) {
+            if matches!(child.try_wait(), Ok(None)) {
+                let _ = child.kill();
+            }
+            let _ = child.wait();
+        }
+        let (_, failed) = bus::port::cleanup_dead_nodes()?;
+        if !failed.is_empty() {
+            eprintln!("warning: could not clean {} dead node(s): {}", failed.len(), failed.join("; "));
+        }
+        let mut extra = self.extra.clone();
+        extra.push("--resume".into());
+        extra.push(resume.display().to_string());
+        let child = crate::roles::spawn_role(&self.exe, role, &self.run_id, &self.config, &self.logs, &extra, true)?;
+        if let Some(slot) = self.find(role) {
+            *slot = (role, child, false);
+        }
+        Ok(())
     }
 
     /// An error naming every role process that has exited, with its log's last lines.
     fn check_alive(&mut self, logs: &Path) -> Result<()> {
         let mut dead = Vec::new();
-        for (role, child) in &mut self.procs {
+        for (role, child, _) in &mut self.procs {
             if let Some(status) = child.try_wait()? {
                 let log = std::fs::read_to_string(logs.join(format!("{}.log", role.name()))).unwrap_or_default();
                 let tail: Vec<&str> = log.lines().rev().take(5).collect();
@@ -141,7 +207,9 @@ impl Children {
     fn reap(&mut self, grace: Duration) -> BTreeMap<String, String> {
         let start = Instant::now();
         let mut exits = BTreeMap::new();
-        for (role, child) in &mut self.procs {
+        for (role, child, _) in &mut self.procs {
+            // A stopped process (a stop fault) cannot act on the shutdown tick.
+            let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGCONT);
             let status = loop {
                 match child.try_wait() {
                     Ok(Some(s)) => break s.to_string(),
@@ -161,7 +229,7 @@ impl Children {
 impl Drop for Children {
     /// On an error path: SIGTERM (each process then drops its ports cleanly), SIGKILL after 2 s.
     fn drop(&mut self) {
-        for (_, child) in &mut self.procs {
+        for (_, child, _) in &mut self.procs {
             if matches!(child.try_wait(), Ok(None)) {
                 let _ = nix::sys::signal::kill(
                     nix::unistd::Pid::from_raw(child.id() as i32),
@@ -335,6 +403,12 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     let cmd = Follow::quiet(&node, &topic::ACTUATOR_CMD)?;
     let truth = Follow::new(&node, &topic::GROUND_TRUTH)?;
     let status = Follow::new(&node, &topic::STATUS)?;
+    // The fallback's commands (realtime): the plant takes them over the attitude loop's.
+    let mut fallback_pub = node.publisher(&topic::ACTUATOR_CMD)?;
+    let mut recovery = match opts.realtime_hz {
+        Some(hz) => Some(crate::recovery::Recovery::new(cfg, &v, hz, &opts.out)?),
+        None => None,
+    };
     if let Some(core) = opts.pin {
         let ids = core_affinity::get_core_ids().unwrap_or_default();
         let id = ids.iter().find(|c| c.id == core).ok_or_else(|| {
@@ -401,7 +475,12 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     let startup_s = started.elapsed().as_secs_f64();
     let processes = live_nodes(&opts.run_id)?;
 
+    if let Some(r) = &mut recovery {
+        r.start();
+    }
     let mut lat = Latencies::default();
+    let mut lost_cycles = 0u64;
+    let mut seen = [crate::stack::Seen::default(); 4];
     let mut truth_hop = crate::latency::histogram_ns();
     let t0 = Instant::now();
     let mut flown = 0;
@@ -426,8 +505,13 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
         let mut last_progress = Instant::now();
         let rejects_before = truth_rejects(&truth.sub);
         loop {
-            while let Some(m) = pending.get(&last_sent).and_then(|c| c.meas).filter(|_| last_sent + 1 < cycles) {
-                mission.observe(&m, &sent[&last_sent]);
+            // The next reference goes out on the newest measurement (one the plant dropped or lost
+            // must not stop the flight: realtime).
+            let newest = pending.iter().rev().find(|(_, c)| c.meas.is_some()).map(|(j, _)| *j);
+            while newest.is_some_and(|j| last_sent <= j) && last_sent + 1 < cycles {
+                if let Some(m) = pending.get(&last_sent).and_then(|c| c.meas) {
+                    mission.observe(&m, &sent[&last_sent]);
+                }
                 let n = mission.reference(last_sent + 1)?;
                 crate::inject::pause(cfg.inject.transport_delay("reference"));
                 ref_pub.send(n)?;
@@ -444,6 +528,14 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
             if realtime && issued && c.truth.is_some() && pending.range(k + 2..).any(|(_, l)| l.truth.is_some()) {
                 break;
             }
+            // Realtime: a truth that never comes (lost) while later ones do is a gap in the log.
+            let no_truth = pending.get(&k).is_none_or(|c| c.truth.is_none());
+            if realtime && issued && no_truth && pending.range(k + 4..).any(|(_, l)| l.truth.is_some()) {
+                pending.remove(&k);
+                sent.remove(&k);
+                lost_cycles += 1;
+                continue 'cycles;
+            }
             match waiter.wait(Duration::from_millis(50))? {
                 Wake::Terminate => bail!("terminated at cycle {k}"),
                 Wake::Timeout | Wake::Notified => {}
@@ -452,12 +544,24 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
             // Messages of cycle k and of the cycles already started (lockstep: k + 1 at most; realtime:
             // the plant does not wait for the supervisor).
             let slot = |h: &msg::Header| (h.cycle >= k && h.cycle < k + 256).then_some(h.cycle);
+            let mut fresh = Vec::new();
             meas.drain(|m| {
+                fresh.push(*m);
                 if let Some(c) = slot(&m.header) {
                     pending.entry(c).or_default().meas.get_or_insert(*m);
                 }
             })?;
+            if let Some(r) = &mut recovery {
+                for m in &fresh {
+                    if let Some(fb) = r.on_measurement(m, &mut children) {
+                        fallback_pub.send(fb)?;
+                    }
+                }
+            }
             est.drain(|m| {
+                if let Some(r) = &mut recovery {
+                    r.on_estimate(m);
+                }
                 if let Some(c) = slot(&m.header) {
                     pending.entry(c).or_default().est.get_or_insert(*m);
                 }
@@ -469,16 +573,27 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
             })?;
             cmd.drain(|m| {
                 if let Some(c) = slot(&m.header) {
-                    pending.entry(c).or_default().cmd.get_or_insert(*m);
+                    // The fallback's command is the one the plant applies.
+                    let e = pending.entry(c).or_default();
+                    if e.cmd.is_none() || crate::roles::is_fallback(m) {
+                        e.cmd = Some(*m);
+                    }
                 }
             })?;
             truth.drain(|m| {
+                if let Some(r) = &mut recovery {
+                    r.on_truth(m);
+                }
                 let _ = truth_hop.record(msg::monotonic_ns().saturating_sub(m.header.publish_ns).max(1));
                 if let Some(c) = slot(&m.header) {
                     pending.entry(c).or_default().truth.get_or_insert(*m);
                 }
             })?;
+            let mut resend = None;
             status.drain(|s| {
+                if let Some(r) = &mut recovery {
+                    resend = resend.or(r.on_status(s));
+                }
                 let Some(c) = slot(&s.header).filter(|_| s.state != 0) else { return };
                 let c = pending.entry(c).or_default();
                 match s.header.source {
@@ -492,6 +607,27 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                     _ => {}
                 }
             })?;
+            if let Some(r) = &mut recovery {
+                // A restarted plant goes on at cycle j: it needs that cycle's reference.
+                if let Some(j) = resend {
+                    let rj = match sent.get(&j) {
+                        Some(rj) => *rj,
+                        None => mission.reference(j)?,
+                    };
+                    ref_pub.send(rj)?;
+                    sent.insert(j, rj);
+                    last_sent = last_sent.max(j);
+                }
+                let outputs = [meas.sub.rejects(), est.sub.rejects(), sp.sub.rejects(), cmd.sub.rejects()];
+                for (role, (now, before)) in Role::ALL.into_iter().zip(outputs.iter().zip(seen.iter_mut())) {
+                    let (gaps, bad) = (now.gaps > before.gaps, now.not_finite + now.out_of_range > before.rejects);
+                    if gaps || bad {
+                        r.on_anomaly(role, gaps, bad);
+                    }
+                    *before = Seen { gaps: now.gaps, rejects: now.not_finite + now.out_of_range };
+                }
+                r.poll(&mut children)?;
+            }
             let c = pending.entry(k).or_default();
             if truth_rejects(&truth.sub) > rejects_before {
                 // The plant's state is no longer a valid message: the flight diverged.
@@ -522,7 +658,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
         };
         held = msgs;
         let (a, so, si) = (msgs.cmd, msgs.outer, msgs.inner);
-        if t.header.flags & msg::flags::HELD == 0 && c.cmd.is_some() {
+        if t.header.flags & (msg::flags::HELD | msg::flags::FALLBACK) == 0 && c.cmd.is_some() {
             lat.record("hop.actuator_cmd", t.cmd_received_ns.saturating_sub(a.header.publish_ns));
             let e2e = t.cmd_received_ns.saturating_sub(a.header.origin_ns);
             lat.record("e2e", e2e);
@@ -549,8 +685,8 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
         if opts.realtime_hz.is_some() {
             lat.record("plant.lateness", t.lateness_ns);
         }
-        deadline_misses = t.deadline_misses;
         if t.header.flags & msg::flags::HELD != 0 {
+            deadline_misses += 1;
             first_miss_cycle = first_miss_cycle.or(Some(k));
         }
         let r = sent.remove(&k).expect("sent");
@@ -602,7 +738,16 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     if !failed.is_empty() {
         bail!("processes of the stack did not exit cleanly: {} (logs in {})", failed.join(", "), logs.display());
     }
-    let result = SimResult { loop_wall_s: wall_s, ..rec.finish()? };
+    let mut result = SimResult { loop_wall_s: wall_s, ..rec.finish()? };
+    if let Some(r) = &recovery {
+        result.summary["faults"] = serde_json::to_value(r.records())?;
+        result.summary["recovery"] = json!({
+            "fallback_engagements": r.fallback_engagements, "fallback_cycles": r.fallback_cycles,
+            "restarts": r.restarts, "late_cycles": r.late_cycles, "lost_cycles": lost_cycles,
+            "deadline_misses": deadline_misses,
+        });
+        r.write_events(&opts.out)?;
+    }
     result.write(&opts.out)?;
     let text = serde_json::to_string_pretty(&report)? + "\n";
     std::fs::write(opts.out.join("stack.json"), text).context("writing stack.json")?;
@@ -613,6 +758,13 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     });
     lat.write(&opts.out, extra)?;
     Ok((result, report))
+}
+
+/// Gaps and rejects seen so far on a process's output topic.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct Seen {
+    gaps: u64,
+    rejects: u64,
 }
 
 /// Messages for a cycle whose plant state was refused (only the reference is used then).

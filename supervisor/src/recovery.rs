@@ -1,0 +1,551 @@
+//! Detection and recovery under the realtime schedule (DESIGN §6, escalation), and the fault
+//! plan's process faults.
+//!
+//! - Hold: the plant holds the last valid command over a missed deadline (the plant does it).
+//! - Fallback: after `fallback_after_misses` consecutive misses, a dead process, or a plant whose
+//!   measurements stop for `heartbeat_ms`, the supervisor flies the [`LqrHold`] on the plant's
+//!   measurement; the plant takes its commands over the loop's.
+//! - Restart: the failed process is killed (when alive) and started again after a backoff
+//!   (`backoff_ms` doubled per restart of that process, at most `max_restarts`). A restarted
+//!   estimator resumes with the latest disturbance estimate, a restarted plant from the last
+//!   ground truth at the next cycle; the loops start from the next estimate they receive.
+//! - Release: once nothing is restarting and the attitude loop's own command has been there in
+//!   time for `release_after_cycles` cycles in a row, the supervisor stops sending the fallback.
+//!
+//! Every transition is an [`Event`] (events.csv) and each fault of the plan a [`FaultRecord`]
+//! (summary.json `faults`), with its detection and recovery times in wall-clock ms from its start.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{Result, bail};
+use bus::msg;
+use dfuav::Vehicle;
+use serde::{Deserialize, Serialize};
+
+use crate::fallback::LqrHold;
+use crate::faults::{Fault, FaultKind};
+use crate::roles::{Resume, Role};
+use crate::sim::SimConfig;
+use crate::stack::Children;
+
+/// The recovery policy (`[recovery]` in a run file).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecoveryConfig {
+    /// Consecutive deadline misses that switch to the fallback and restart the stage behind.
+    pub fallback_after_misses: u32,
+    /// Consecutive cycles with the attitude loop's command in time before the fallback lets go.
+    pub release_after_cycles: u32,
+    /// Restarts allowed per process; past them the fallback flies the rest of the flight.
+    pub max_restarts: u32,
+    /// [ms] wait before the first restart of a process (doubled for each further one).
+    pub backoff_ms: u64,
+    /// [ms] a plant silent this long is taken as failed.
+    pub heartbeat_ms: u64,
+    /// [-] a cycle whose command reaches the plant later than this fraction of the period after
+    /// the measurement counts as late (detects delay and stall faults that do not miss).
+    pub late_fraction: f64,
+}
+
+impl Default for RecoveryConfig {
+    fn default() -> Self {
+        Self {
+            fallback_after_misses: 3,
+            release_after_cycles: 20,
+            max_restarts: 3,
+            backoff_ms: 20,
+            heartbeat_ms: 100,
+            late_fraction: 0.25,
+        }
+    }
+}
+
+impl RecoveryConfig {
+    /// Refuses a policy that cannot work, naming `recovery.<key>`, its value and the fix.
+    pub fn validate(&self) -> Result<()> {
+        for (k, v, lo, hi) in [
+            ("fallback_after_misses", u64::from(self.fallback_after_misses), 1, 1000),
+            ("release_after_cycles", u64::from(self.release_after_cycles), 1, 100_000),
+            ("max_restarts", u64::from(self.max_restarts), 0, 100),
+            ("backoff_ms", self.backoff_ms, 0, 60_000),
+            ("heartbeat_ms", self.heartbeat_ms, 10, 60_000),
+        ] {
+            if !(lo..=hi).contains(&v) {
+                bail!("`recovery.{k}` = {v} is invalid: use {lo} to {hi}");
+            }
+        }
+        if !(self.late_fraction.is_finite() && self.late_fraction > 0.0 && self.late_fraction <= 1.0) {
+            bail!("`recovery.late_fraction` = {} is invalid: use a fraction of the period in (0, 1]", self.late_fraction);
+        }
+        Ok(())
+    }
+}
+
+/// One transition of the run (events.csv).
+#[derive(Debug, Clone, Serialize)]
+pub struct Event {
+    /// [ms] wall clock since the first cycle.
+    pub wall_ms: f64,
+    /// The cycle the supervisor was at.
+    pub cycle: u64,
+    /// fault, detected, fallback, restart, up, release, recovered, gave-up.
+    pub event: &'static str,
+    /// The process concerned.
+    pub target: String,
+    /// Why, in words.
+    pub detail: String,
+}
+
+/// A fault of the plan and how the stack took it (summary.json `faults`).
+#[derive(Debug, Clone, Serialize)]
+pub struct FaultRecord {
+    /// kill, stop, drop, corrupt, delay, stall, mismatch.
+    pub kind: &'static str,
+    /// The process it hit.
+    pub target: String,
+    /// [s] flight time it started.
+    pub at_s: f64,
+    /// [ms] wall clock from its start to its detection (`None`: not detected).
+    pub detected_after_ms: Option<f64>,
+    /// [ms] wall clock from its start until the stack flew its own loops again, in time (`None`:
+    /// never within the flight).
+    pub recovered_after_ms: Option<f64>,
+    /// What detected it.
+    pub detected_by: Option<String>,
+}
+
+/// What detected a fault.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Signal {
+    Died,
+    Misses,
+    Silent,
+    Gap,
+    Reject,
+    Late,
+}
+
+impl Signal {
+    fn name(self) -> &'static str {
+        match self {
+            Self::Died => "process exit",
+            Self::Misses => "consecutive deadline misses",
+            Self::Silent => "plant heartbeat lost",
+            Self::Gap => "sequence gap",
+            Self::Reject => "payload rejected",
+            Self::Late => "late command",
+        }
+    }
+
+    fn detects(self, k: FaultKind) -> bool {
+        match self {
+            Self::Died => k == FaultKind::Kill,
+            Self::Misses | Self::Silent => matches!(k, FaultKind::Stop | FaultKind::Stall | FaultKind::Delay),
+            Self::Gap => k == FaultKind::Drop,
+            Self::Reject => k == FaultKind::Corrupt,
+            Self::Late => matches!(k, FaultKind::Delay | FaultKind::Stall | FaultKind::Stop),
+        }
+    }
+}
+
+struct Planned {
+    fault: Fault,
+    started: Option<Instant>,
+    /// (stop) the process SIGSTOP went to, until SIGCONT.
+    stopped: Option<i32>,
+    detected: Option<(Instant, Signal)>,
+    recovered: Option<Instant>,
+}
+
+#[derive(Default, Clone, Copy)]
+struct Proc {
+    restarts: u32,
+    due: Option<Instant>,
+    starting: bool,
+    gave_up: bool,
+}
+
+/// The supervisor's detection and recovery state for one realtime run.
+pub struct Recovery {
+    cfg: RecoveryConfig,
+    ts_s: f64,
+    period: Duration,
+    t0: Instant,
+    hold: LqrHold,
+    plan: Vec<Planned>,
+    /// Events so far.
+    pub events: Vec<Event>,
+    procs: [Proc; 4],
+    held_streak: u32,
+    stage_streak: u32,
+    last_out: [Option<u64>; 4],
+    last_meas: Option<msg::Measurement>,
+    last_meas_at: Instant,
+    last_truth: Option<msg::GroundTruth>,
+    last_d: Option<[f64; 6]>,
+    cycle: u64,
+    resume_dir: PathBuf,
+    /// Cycles the fallback commanded.
+    pub fallback_cycles: u64,
+    /// Times the fallback engaged.
+    pub fallback_engagements: u64,
+    /// Processes restarted.
+    pub restarts: u64,
+    /// Cycles whose command came later than `late_fraction` of the period.
+    pub late_cycles: u64,
+}
+
+fn index(role: Role) -> usize {
+    match role {
+        Role::Plant => 0,
+        Role::Estimator => 1,
+        Role::MpcOuter => 2,
+        Role::MpcInner | Role::Pong => 3,
+    }
+}
+
+fn role_of(target: &str) -> Option<Role> {
+    Role::ALL.into_iter().find(|r| r.name() == target)
+}
+
+fn role_of_source(source: u32) -> Option<Role> {
+    Role::ALL.into_iter().find(|r| r.source() as u32 == source)
+}
+
+impl Recovery {
+    /// The policy and the fault plan of `cfg`, the fallback designed for its operating points;
+    /// `rate_hz` is the realtime rate, `out` the run directory (resume files go to `out/restarts`).
+    pub fn new(cfg: &SimConfig, v: &Vehicle, rate_hz: f64, out: &std::path::Path) -> Result<Self> {
+        let schedule = dfuav::schedule::Schedule::new(v, cfg.schedule_mode())?;
+        let ts_s = cfg.cascade.inner.ts_s;
+        let hold = LqrHold::design(v, schedule.points(), ts_s)?;
+        let now = Instant::now();
+        Ok(Self {
+            cfg: cfg.recovery.clone(),
+            ts_s,
+            period: Duration::from_secs_f64(1.0 / rate_hz),
+            t0: now,
+            hold,
+            plan: cfg
+                .fault
+                .iter()
+                .map(|f| Planned { fault: f.clone(), started: None, stopped: None, detected: None, recovered: None })
+                .collect(),
+            events: Vec::new(),
+            procs: [Proc::default(); 4],
+            held_streak: 0,
+            stage_streak: 0,
+            last_out: [None; 4],
+            last_meas: None,
+            last_meas_at: now,
+            last_truth: None,
+            last_d: None,
+            cycle: 0,
+            resume_dir: out.join("restarts"),
+            fallback_cycles: 0,
+            fallback_engagements: 0,
+            restarts: 0,
+            late_cycles: 0,
+        })
+    }
+
+    /// The flight starts now (wall-clock origin of the events).
+    pub fn start(&mut self) {
+        self.t0 = Instant::now();
+        self.last_meas_at = self.t0;
+    }
+
+    fn event(&mut self, event: &'static str, target: &str, detail: String) {
+        let wall_ms = self.t0.elapsed().as_secs_f64() * 1e3;
+        eprintln!("[{wall_ms:9.1} ms] cycle {}: {event} {target}: {detail}", self.cycle);
+        self.events.push(Event { wall_ms, cycle: self.cycle, event, target: target.to_owned(), detail });
+    }
+
+    /// True while the fallback flies.
+    pub fn in_fallback(&self) -> bool {
+        self.hold.engaged()
+    }
+
+    fn engage(&mut self, why: &str) {
+        if self.hold.engaged() {
+            return;
+        }
+        let t = self.cycle as f64 * self.ts_s;
+        match self.last_meas {
+            Some(m) if self.hold.engage(&m, t) => {
+                self.fallback_engagements += 1;
+                self.stage_streak = 0;
+                self.event("fallback", "supervisor", format!("LQR hold engaged: {why}"));
+            }
+            _ => self.event("fallback", "supervisor", format!("cannot engage (no valid measurement yet): {why}")),
+        }
+    }
+
+    fn detect(&mut self, signal: Signal, target: Option<&str>, now: Instant) {
+        // The earliest started, undetected fault this signal can detect, on `target` first.
+        let pick = |p: &Planned, on_target: bool| {
+            p.started.is_some()
+                && p.detected.is_none()
+                && signal.detects(p.fault.kind)
+                && (!on_target || target == Some(p.fault.target.as_str()))
+        };
+        let i = self.plan.iter().position(|p| pick(p, true)).or_else(|| self.plan.iter().position(|p| pick(p, false)));
+        if let Some(i) = i {
+            self.plan[i].detected = Some((now, signal));
+            let p = &self.plan[i];
+            let (kind, tgt) = (p.fault.kind.name(), p.fault.target.clone());
+            let ms = p.started.map_or(0.0, |s| now.duration_since(s).as_secs_f64() * 1e3);
+            self.event("detected", &tgt, format!("{kind} fault detected by {} after {ms:.1} ms", signal.name()));
+        }
+    }
+
+    fn schedule_restart(&mut self, role: Role, why: &str) {
+        let i = index(role);
+        let p = &mut self.procs[i];
+        if p.due.is_some() || p.starting || p.gave_up {
+            return;
+        }
+        if p.restarts >= self.cfg.max_restarts {
+            p.gave_up = true;
+            let n = p.restarts;
+            self.event("gave-up", role.name(), format!("{n} restarts used ({why}); the fallback flies on"));
+            return;
+        }
+        let backoff = Duration::from_millis(self.cfg.backoff_ms.saturating_mul(1 << p.restarts.min(16)));
+        p.due = Some(Instant::now() + backoff);
+        self.event("restart", role.name(), format!("scheduled in {} ms: {why}", backoff.as_millis()));
+    }
+
+    /// A valid measurement of cycle `m.header.cycle` arrived: starts the plan's faults that are due,
+    /// and returns the fallback's command for it while the fallback flies.
+    pub fn on_measurement(&mut self, m: &msg::Measurement, children: &mut Children) -> Option<msg::ActuatorCmd> {
+        let now = Instant::now();
+        self.cycle = self.cycle.max(m.header.cycle);
+        self.last_meas = Some(*m);
+        self.last_meas_at = now;
+        self.last_out[0] = Some(m.header.cycle);
+        let t = m.header.cycle as f64 * self.ts_s;
+        for i in 0..self.plan.len() {
+            let (kind, target, at, end) = {
+                let f = &self.plan[i].fault;
+                (f.kind, f.target.clone(), f.at, f.at + f.duration)
+            };
+            if self.plan[i].started.is_none() && t >= at {
+                self.plan[i].started = Some(now);
+                let role = role_of(&target).expect("validated target");
+                let what = match kind {
+                    FaultKind::Kill => {
+                        children.signal(role, nix::sys::signal::Signal::SIGKILL);
+                        "SIGKILL sent".to_owned()
+                    }
+                    FaultKind::Stop => {
+                        self.plan[i].stopped = children.signal(role, nix::sys::signal::Signal::SIGSTOP);
+                        "SIGSTOP sent".to_owned()
+                    }
+                    k => format!("{} window opens (injected by {target})", k.name()),
+                };
+                self.event("fault", &target, what);
+            }
+            if let Some(pid) = self.plan[i].stopped.filter(|_| t >= end) {
+                self.plan[i].stopped = None;
+                let role = role_of(&target).expect("validated target");
+                if children.signal_pid(role, pid, nix::sys::signal::Signal::SIGCONT) {
+                    self.event("fault", &target, "SIGCONT sent".into());
+                } else {
+                    self.event("fault", &target, "SIGCONT not sent: the process was restarted".into());
+                }
+            }
+        }
+        if self.hold.engaged() {
+            self.fallback_cycles += 1;
+        }
+        self.hold.command(m, t)
+    }
+
+    /// The latest estimate (what a restarted estimator resumes from).
+    pub fn on_estimate(&mut self, e: &msg::StateEstimate) {
+        self.last_d = Some(e.d);
+    }
+
+    /// The plant's truth of a cycle: counts misses and loop commands in time; engages the
+    /// fallback on a streak of misses, naming the stage behind.
+    pub fn on_truth(&mut self, t: &msg::GroundTruth) {
+        self.last_truth = Some(*t);
+        if t.header.flags & msg::flags::HELD != 0 {
+            self.held_streak += 1;
+            self.stage_streak = 0;
+            self.detect(Signal::Late, None, Instant::now());
+        } else {
+            self.held_streak = 0;
+            if t.cmd_received_ns > 0 && t.header.flags & msg::flags::FALLBACK == 0 {
+                if let Some(m) = self.last_meas.filter(|m| m.header.cycle == t.header.cycle) {
+                    let e2e = t.cmd_received_ns.saturating_sub(m.header.origin_ns);
+                    if e2e as f64 > self.cfg.late_fraction * self.period.as_nanos() as f64 {
+                        self.late_cycles += 1;
+                        self.detect(Signal::Late, None, Instant::now());
+                    }
+                }
+            }
+        }
+        if t.header.flags & msg::flags::STAGE_CMD != 0 {
+            self.stage_streak += 1;
+        } else {
+            self.stage_streak = 0;
+        }
+        if self.held_streak == self.cfg.fallback_after_misses {
+            let k = t.header.cycle;
+            // The first process of the chain with no output for this cycle is the one behind.
+            let behind = [Role::Estimator, Role::MpcOuter, Role::MpcInner]
+                .into_iter()
+                .find(|r| self.last_out[index(*r)].is_none_or(|c| c < k))
+                .unwrap_or(Role::MpcInner);
+            let why = format!("{} consecutive deadline misses, {} behind", self.held_streak, behind.name());
+            self.detect(Signal::Misses, Some(behind.name()), Instant::now());
+            self.engage(&why);
+            self.schedule_restart(behind, &why);
+        }
+    }
+
+    /// A Status: a restarted process announcing (returns the cycle whose reference to send again
+    /// when it is the plant), or a stage's output of a cycle.
+    pub fn on_status(&mut self, s: &msg::Status) -> Option<u64> {
+        let role = role_of_source(s.header.source)?;
+        let i = index(role);
+        if s.state != 0 {
+            self.last_out[i] = Some(self.last_out[i].map_or(s.header.cycle, |c| c.max(s.header.cycle)));
+            return None;
+        }
+        if !self.procs[i].starting {
+            return None;
+        }
+        self.procs[i].starting = false;
+        self.event("up", role.name(), "the restarted process is connected".into());
+        (role == Role::Plant).then(|| self.last_truth.map_or(0, |t| t.header.cycle + 1))
+    }
+
+    /// New sequence gaps or rejects on a process's output topic.
+    pub fn on_anomaly(&mut self, role: Role, gaps: bool, rejects: bool) {
+        let now = Instant::now();
+        if gaps {
+            self.detect(Signal::Gap, Some(role.name()), now);
+        }
+        if rejects {
+            self.detect(Signal::Reject, Some(role.name()), now);
+        }
+    }
+
+    /// Called on every wake: dead processes, a silent plant, restarts that are due, release of the
+    /// fallback, recovered faults.
+    pub fn poll(&mut self, children: &mut Children) -> Result<()> {
+        let now = Instant::now();
+        for role in Role::ALL {
+            let i = index(role);
+            if self.procs[i].due.is_none()
+                && !self.procs[i].gave_up
+                && let Some(status) = children.exited(role)
+            {
+                let why = format!("{} exited ({status})", role.name());
+                self.detect(Signal::Died, Some(role.name()), now);
+                self.engage(&why);
+                self.procs[i].starting = false;
+                self.schedule_restart(role, &why);
+            }
+        }
+        let silent = now.duration_since(self.last_meas_at) > Duration::from_millis(self.cfg.heartbeat_ms);
+        let plant = &self.procs[0];
+        if silent && plant.due.is_none() && !plant.starting && !plant.gave_up {
+            let why = format!("no measurement for {} ms", now.duration_since(self.last_meas_at).as_millis());
+            self.detect(Signal::Silent, Some("plant"), now);
+            self.schedule_restart(Role::Plant, &why);
+        }
+        for role in Role::ALL {
+            let i = index(role);
+            if self.procs[i].due.is_some_and(|d| now >= d) {
+                self.restart(role, children)?;
+            }
+        }
+        let busy = self.procs.iter().any(|p| p.due.is_some() || p.starting);
+        if self.hold.engaged() && !busy && self.stage_streak >= self.cfg.release_after_cycles {
+            self.hold.release();
+            let n = self.stage_streak;
+            self.event("release", "supervisor", format!("the attitude loop's command was in time for {n} cycles"));
+        }
+        if !self.hold.engaged() && !busy && self.stage_streak >= self.cfg.release_after_cycles {
+            let t = self.cycle as f64 * self.ts_s;
+            for i in 0..self.plan.len() {
+                let p = &self.plan[i];
+                if p.detected.is_some() && p.recovered.is_none() && t >= p.fault.end() {
+                    self.plan[i].recovered = Some(now);
+                    let ms = self.plan[i].started.map_or(0.0, |s| now.duration_since(s).as_secs_f64() * 1e3);
+                    let (kind, tgt) = (self.plan[i].fault.kind.name(), self.plan[i].fault.target.clone());
+                    self.event("recovered", &tgt, format!("{kind} fault: nominal after {ms:.1} ms"));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn restart(&mut self, role: Role, children: &mut Children) -> Result<()> {
+        let i = index(role);
+        self.procs[i].due = None;
+        self.procs[i].restarts += 1;
+        self.restarts += 1;
+        let resume = Resume {
+            cycle: self.last_truth.map_or(0, |t| t.header.cycle + 1),
+            disturbance: (role == Role::Estimator).then_some(self.last_d).flatten(),
+            state: (role == Role::Plant).then(|| self.last_truth.map(truth_state)).flatten(),
+            actuators: (role == Role::Plant).then(|| self.last_truth.map(|t| t.applied)).flatten(),
+        };
+        std::fs::create_dir_all(&self.resume_dir)?;
+        let path = self.resume_dir.join(format!("{}-{}.json", role.name(), self.procs[i].restarts));
+        std::fs::write(&path, serde_json::to_string_pretty(&resume)? + "\n")?;
+        children.respawn(role, &path)?;
+        self.procs[i].starting = true;
+        if role == Role::Plant {
+            self.last_meas_at = Instant::now() + Duration::from_secs(30); // start-up is not silence
+        }
+        let n = self.procs[i].restarts;
+        self.event("restart", role.name(), format!("restart {n} started (resume from cycle {})", resume.cycle));
+        Ok(())
+    }
+
+    /// The fault records of the run.
+    pub fn records(&self) -> Vec<FaultRecord> {
+        self.plan
+            .iter()
+            .map(|p| {
+                let after = |t: Option<Instant>| {
+                    p.started.zip(t).map(|(s, t)| (t.duration_since(s).as_secs_f64() * 1e3 * 10.0).round() / 10.0)
+                };
+                FaultRecord {
+                    kind: p.fault.kind.name(),
+                    target: p.fault.target.clone(),
+                    at_s: p.fault.at,
+                    detected_after_ms: after(p.detected.map(|d| d.0)),
+                    recovered_after_ms: after(p.recovered),
+                    detected_by: p.detected.map(|d| d.1.name().to_owned()),
+                }
+            })
+            .collect()
+    }
+
+    /// Writes events.csv.
+    pub fn write_events(&self, out: &std::path::Path) -> Result<()> {
+        let mut s = String::from("wall_ms,cycle,event,target,detail\n");
+        for e in &self.events {
+            s += &format!("{:.3},{},{},{},\"{}\"\n", e.wall_ms, e.cycle, e.event, e.target, e.detail.replace('"', "'"));
+        }
+        std::fs::write(out.join("events.csv"), s)?;
+        Ok(())
+    }
+}
+
+fn truth_state(t: msg::GroundTruth) -> [f64; 13] {
+    let mut x = [0.0; 13];
+    x[0..3].copy_from_slice(&t.pos_ned_m);
+    x[3..6].copy_from_slice(&t.vel_body_m_s);
+    x[6..10].copy_from_slice(&t.att_ned_from_body_wxyz);
+    x[10..13].copy_from_slice(&t.omega_body_rad_s);
+    x
+}
