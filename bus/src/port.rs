@@ -171,6 +171,12 @@ impl<T: Message> Publisher<T> {
         self.ps.dynamic_config().number_of_subscribers()
     }
 
+    /// Uses up a sequence number without sending (a message lost on the way: fault injection), so
+    /// that subscribers count the gap.
+    pub fn skip(&mut self) {
+        self.seq += 1;
+    }
+
     /// Stamps the sequence number and the publish time, writes `msg` into a loaned sample, sends it and notifies.
     /// Returns how many subscribers received it.
     pub fn send(&mut self, mut msg: T) -> Result<usize, BusError> {
@@ -195,8 +201,8 @@ pub struct Rejects {
     pub sequence: u64,
     /// Sequence gaps seen (messages lost or overwritten).
     pub gaps: u64,
-    /// Publishers that started over (a restarted process's first message, sequence 1, after a
-    /// higher one): accepted, and the sequence check starts again.
+    /// Publishers that started over (a restarted process's first message, sequence 1, after any
+    /// other): accepted, and the sequence check starts again.
     pub restarts: u64,
 }
 
@@ -254,7 +260,7 @@ impl<T: Message> Subscriber<T> {
             let last_seq = &mut seqs[if src < SOURCES { src } else { 0 }];
             let last = *last_seq;
             // A restarted process numbers from 1 again.
-            let restarted = seq == 1 && last > 1;
+            let restarted = seq == 1 && last >= 1;
             let verdict = if seq <= last && !restarted { Err(Reject::Sequence { seq, last }) } else { msg.check() };
             if restarted {
                 rejects.restarts += 1;

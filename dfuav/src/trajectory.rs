@@ -41,11 +41,13 @@ pub enum Scenario {
     /// Take off from NED (0, 0, 0), climb to 30 m, transition west to 6.25 m/s and back, hover,
     /// descend and land at NED (0, -50, 0), heading west throughout `[P: ends; A: path]`.
     Autonomous,
+    /// Station keeping: hover at 20 m over the origin, 30 s (the fault-injection and latency flights).
+    Hover,
 }
 
 impl Scenario {
     /// All scenarios.
-    pub const ALL: [Scenario; 11] = [
+    pub const ALL: [Scenario; 12] = [
         Scenario::Arbitrary,
         Scenario::Adh,
         Scenario::Fb,
@@ -57,6 +59,7 @@ impl Scenario {
         Scenario::Htol,
         Scenario::Ltoh,
         Scenario::Autonomous,
+        Scenario::Hover,
     ];
 
     /// The scenarios of the comparison tables (the stress cases excluded).
@@ -86,6 +89,7 @@ impl Scenario {
             Scenario::Htol => "htol",
             Scenario::Ltoh => "ltoh",
             Scenario::Autonomous => "autonomous",
+            Scenario::Hover => "hover",
         }
     }
 
@@ -95,7 +99,7 @@ impl Scenario {
             Scenario::Arbitrary | Scenario::Pirouette => 4.0 * PI,
             Scenario::Fb | Scenario::Lr | Scenario::FbPaper | Scenario::LrPaper => 8.0 * PI,
             Scenario::Adh => 60.0,
-            Scenario::Slf => 30.0,
+            Scenario::Slf | Scenario::Hover => 30.0,
             Scenario::Htol | Scenario::Ltoh => 20.0,
             Scenario::Autonomous => AUTONOMOUS_END_S,
         }
@@ -126,6 +130,7 @@ impl Scenario {
             speed_m_s: 0.0,
         };
         match self {
+            Scenario::Hover => hover(0.0, 0.0, 20.0, 0.0, 0.0, 0.0),
             Scenario::Arbitrary => {
                 let (s, c) = (t / 2.0).sin_cos();
                 hover(5.0 * s, 5.0 * (1.0 - c), 40.0 + t, 2.5 * c, 2.5 * s, 1.0)

@@ -315,14 +315,21 @@ impl Injector {
         now
     }
 
-    /// Sends `m` through `send` as the faults of the cycle at `t_s` say; returns what was done.
-    pub fn send<T: Corrupt + Copy, E>(&mut self, t_s: f64, mut m: T, send: impl FnOnce(T) -> Result<(), E>) -> Result<Output, E> {
+    /// Publishes `m` on `p` as the faults of the cycle at `t_s` say (a dropped message uses up
+    /// its sequence number: subscribers see the gap); returns what was done.
+    pub fn send<T: Corrupt + bus::port::Message>(
+        &mut self,
+        t_s: f64,
+        mut m: T,
+        p: &mut bus::port::Publisher<T>,
+    ) -> Result<Output, bus::port::BusError> {
         if self.faults.is_empty() {
-            send(m)?;
+            p.send(m)?;
             return Ok(Output::default());
         }
         let out = self.output(t_s);
         if out.drop {
+            p.skip();
             return Ok(out);
         }
         if let Some(c) = out.corrupt {
@@ -331,7 +338,7 @@ impl Injector {
         if let Some(d) = out.delay {
             std::thread::sleep(d);
         }
-        send(m)?;
+        p.send(m)?;
         Ok(out)
     }
 }

@@ -179,10 +179,16 @@ pub struct Recovery {
     procs: [Proc; 4],
     held_streak: u32,
     stage_streak: u32,
+    /// When the current streak of the loop's commands in time began.
+    streak_start: Instant,
     last_out: [Option<u64>; 4],
+    /// Latest cycle of a valid measurement, estimate and setpoint seen (the stages' inputs).
+    last_input: [Option<u64>; 3],
     last_meas: Option<msg::Measurement>,
-    last_meas_at: Instant,
+    last_plant_at: Instant,
     last_truth: Option<msg::GroundTruth>,
+    /// (cycle, origin) of the latest measurements, by cycle modulo 8.
+    origins: [(u64, u64); 8],
     last_d: Option<[f64; 6]>,
     cycle: u64,
     resume_dir: PathBuf,
@@ -236,10 +242,13 @@ impl Recovery {
             procs: [Proc::default(); 4],
             held_streak: 0,
             stage_streak: 0,
+            streak_start: now,
             last_out: [None; 4],
+            last_input: [None; 3],
             last_meas: None,
-            last_meas_at: now,
+            last_plant_at: now,
             last_truth: None,
+            origins: [(u64::MAX, 0); 8],
             last_d: None,
             cycle: 0,
             resume_dir: out.join("restarts"),
@@ -253,7 +262,7 @@ impl Recovery {
     /// The flight starts now (wall-clock origin of the events).
     pub fn start(&mut self) {
         self.t0 = Instant::now();
-        self.last_meas_at = self.t0;
+        self.last_plant_at = self.t0;
     }
 
     fn event(&mut self, event: &'static str, target: &str, detail: String) {
@@ -292,6 +301,8 @@ impl Recovery {
         };
         let i = self.plan.iter().position(|p| pick(p, true)).or_else(|| self.plan.iter().position(|p| pick(p, false)));
         if let Some(i) = i {
+            // Recovery is counted from good cycles after the detection.
+            self.stage_streak = 0;
             self.plan[i].detected = Some((now, signal));
             let p = &self.plan[i];
             let (kind, tgt) = (p.fault.kind.name(), p.fault.target.clone());
@@ -323,9 +334,21 @@ impl Recovery {
         let now = Instant::now();
         self.cycle = self.cycle.max(m.header.cycle);
         self.last_meas = Some(*m);
-        self.last_meas_at = now;
-        self.last_out[0] = Some(m.header.cycle);
+        self.last_plant_at = now;
+        self.origins[(m.header.cycle % 8) as usize] = (m.header.cycle, m.header.origin_ns);
+        self.input(0, m.header.cycle);
+        self.begin_due(m.header.cycle, children);
         let t = m.header.cycle as f64 * self.ts_s;
+        if self.hold.engaged() {
+            self.fallback_cycles += 1;
+        }
+        self.hold.command(m, t)
+    }
+
+    /// Starts the plan's faults due by cycle `cycle` (the supervisor sends the signals).
+    fn begin_due(&mut self, cycle: u64, children: &mut Children) {
+        let now = Instant::now();
+        let t = cycle as f64 * self.ts_s;
         for i in 0..self.plan.len() {
             let (kind, target, at, end) = {
                 let f = &self.plan[i].fault;
@@ -357,21 +380,30 @@ impl Recovery {
                 }
             }
         }
-        if self.hold.engaged() {
-            self.fallback_cycles += 1;
-        }
-        self.hold.command(m, t)
     }
 
     /// The latest estimate (what a restarted estimator resumes from).
     pub fn on_estimate(&mut self, e: &msg::StateEstimate) {
         self.last_d = Some(e.d);
+        self.input(1, e.header.cycle);
+    }
+
+    /// A valid attitude setpoint (mpc-inner's input).
+    pub fn on_setpoint(&mut self, s: &msg::AttitudeSetpoint) {
+        self.input(2, s.header.cycle);
+    }
+
+    fn input(&mut self, i: usize, cycle: u64) {
+        self.last_input[i] = Some(self.last_input[i].map_or(cycle, |c| c.max(cycle)));
     }
 
     /// The plant's truth of a cycle: counts misses and loop commands in time; engages the
     /// fallback on a streak of misses, naming the stage behind.
-    pub fn on_truth(&mut self, t: &msg::GroundTruth) {
+    pub fn on_truth(&mut self, t: &msg::GroundTruth, children: &mut Children) {
+        // The plant measures cycle k + 1 right after its truth of k (valid or not).
+        self.begin_due(t.header.cycle + 1, children);
         self.last_truth = Some(*t);
+        self.last_plant_at = Instant::now();
         if t.header.flags & msg::flags::HELD != 0 {
             self.held_streak += 1;
             self.stage_streak = 0;
@@ -379,8 +411,9 @@ impl Recovery {
         } else {
             self.held_streak = 0;
             if t.cmd_received_ns > 0 && t.header.flags & msg::flags::FALLBACK == 0 {
-                if let Some(m) = self.last_meas.filter(|m| m.header.cycle == t.header.cycle) {
-                    let e2e = t.cmd_received_ns.saturating_sub(m.header.origin_ns);
+                let (c, origin) = self.origins[(t.header.cycle % 8) as usize];
+                if c == t.header.cycle {
+                    let e2e = t.cmd_received_ns.saturating_sub(origin);
                     if e2e as f64 > self.cfg.late_fraction * self.period.as_nanos() as f64 {
                         self.late_cycles += 1;
                         self.detect(Signal::Late, None, Instant::now());
@@ -388,22 +421,34 @@ impl Recovery {
                 }
             }
         }
-        if t.header.flags & msg::flags::STAGE_CMD != 0 {
+        if t.header.flags & msg::flags::STAGE_CMD != 0 && t.header.flags & msg::flags::HELD == 0 {
+            if self.stage_streak == 0 {
+                self.streak_start = Instant::now();
+            }
             self.stage_streak += 1;
         } else {
             self.stage_streak = 0;
         }
         if self.held_streak == self.cfg.fallback_after_misses {
             let k = t.header.cycle;
-            // The first process of the chain with no output for this cycle is the one behind.
-            let behind = [Role::Estimator, Role::MpcOuter, Role::MpcInner]
-                .into_iter()
-                .find(|r| self.last_out[index(*r)].is_none_or(|c| c < k))
-                .unwrap_or(Role::MpcInner);
-            let why = format!("{} consecutive deadline misses, {} behind", self.held_streak, behind.name());
-            self.detect(Signal::Misses, Some(behind.name()), Instant::now());
+            // The first stage of the chain with no Status for this cycle has stopped or stalls: it
+            // is restarted. With every stage alive (its output lost, refused or late) the fallback
+            // flies until the loop's commands are in time again; nothing is restarted.
+            let behind = [Role::Estimator, Role::MpcOuter, Role::MpcInner].into_iter().find(|r| {
+                let i = index(*r);
+                // Its input of cycle k was there and valid (the supervisor saw it), its Status was not.
+                self.last_input[i - 1].is_some_and(|c| c >= k) && self.last_out[i].is_none_or(|c| c < k)
+            });
+            let n = self.held_streak;
+            let why = match behind {
+                Some(r) => format!("{n} consecutive deadline misses, {} stalled", r.name()),
+                None => format!("{n} consecutive deadline misses, every stage alive"),
+            };
+            self.detect(Signal::Misses, behind.map(Role::name), Instant::now());
             self.engage(&why);
-            self.schedule_restart(behind, &why);
+            if let Some(r) = behind {
+                self.schedule_restart(r, &why);
+            }
         }
     }
 
@@ -420,6 +465,9 @@ impl Recovery {
             return None;
         }
         self.procs[i].starting = false;
+        if role == Role::Plant {
+            self.last_plant_at = Instant::now();
+        }
         self.event("up", role.name(), "the restarted process is connected".into());
         (role == Role::Plant).then(|| self.last_truth.map_or(0, |t| t.header.cycle + 1))
     }
@@ -452,10 +500,10 @@ impl Recovery {
                 self.schedule_restart(role, &why);
             }
         }
-        let silent = now.duration_since(self.last_meas_at) > Duration::from_millis(self.cfg.heartbeat_ms);
+        let silent = now.duration_since(self.last_plant_at) > Duration::from_millis(self.cfg.heartbeat_ms);
         let plant = &self.procs[0];
         if silent && plant.due.is_none() && !plant.starting && !plant.gave_up {
-            let why = format!("no measurement for {} ms", now.duration_since(self.last_meas_at).as_millis());
+            let why = format!("nothing from the plant for {} ms", now.duration_since(self.last_plant_at).as_millis());
             self.detect(Signal::Silent, Some("plant"), now);
             self.schedule_restart(Role::Plant, &why);
         }
@@ -476,8 +524,10 @@ impl Recovery {
             for i in 0..self.plan.len() {
                 let p = &self.plan[i];
                 if p.detected.is_some() && p.recovered.is_none() && t >= p.fault.end() {
-                    self.plan[i].recovered = Some(now);
-                    let ms = self.plan[i].started.map_or(0.0, |s| now.duration_since(s).as_secs_f64() * 1e3);
+                    // Recovered when the streak of good cycles that confirmed it began.
+                    let at = self.streak_start;
+                    self.plan[i].recovered = Some(at);
+                    let ms = self.plan[i].started.map_or(0.0, |s| at.saturating_duration_since(s).as_secs_f64() * 1e3);
                     let (kind, tgt) = (self.plan[i].fault.kind.name(), self.plan[i].fault.target.clone());
                     self.event("recovered", &tgt, format!("{kind} fault: nominal after {ms:.1} ms"));
                 }
@@ -502,9 +552,6 @@ impl Recovery {
         std::fs::write(&path, serde_json::to_string_pretty(&resume)? + "\n")?;
         children.respawn(role, &path)?;
         self.procs[i].starting = true;
-        if role == Role::Plant {
-            self.last_meas_at = Instant::now() + Duration::from_secs(30); // start-up is not silence
-        }
         let n = self.procs[i].restarts;
         self.event("restart", role.name(), format!("restart {n} started (resume from cycle {})", resume.cycle));
         Ok(())

@@ -411,7 +411,7 @@ fn plant_realtime(
         }
         let m = plant.measure_msg(&header(k));
         pause(cfg.inject.transport_delay("measurement"));
-        faults.send(t_s, m, |m| meas.send(m).map(|_| ()))
+        faults.send(t_s, m, meas)
     };
     measure(&mut plant, &mut faults, k0, &mut meas)?;
     for k in k0.. {
@@ -640,7 +640,7 @@ fn estimator(
                 };
                 status.send(st)?;
                 pause(cfg.inject.transport_delay("state_estimate"));
-                faults.send(t_s, e, |e| est.send(e).map(|_| ()))?;
+                faults.send(t_s, e, &mut est)?;
                 m_k = None;
             }
         }
@@ -690,7 +690,7 @@ fn mpc_outer(
                 st.input_latency_ns = received.saturating_sub(e.header.publish_ns);
                 status.send(st)?;
                 pause(cfg.inject.transport_delay("attitude_setpoint"));
-                faults.send(t_s, sp, |sp| sp_pub.send(sp).map(|_| ()))?;
+                faults.send(t_s, sp, &mut sp_pub)?;
                 e_k = None;
             }
         }
@@ -734,7 +734,7 @@ fn mpc_inner(
                 st.input_latency_ns = received.saturating_sub(sp.header.publish_ns);
                 status.send(st)?;
                 pause(cfg.inject.transport_delay("actuator_cmd"));
-                faults.send(t_s, cmd, |c| cmd_pub.send(c).map(|_| ()))?;
+                faults.send(t_s, cmd, &mut cmd_pub)?;
                 (e_k, sp_k) = (None, None);
             }
         }

@@ -480,6 +480,8 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     }
     let mut lat = Latencies::default();
     let mut lost_cycles = 0u64;
+    // Realtime: wake at least every two periods (a dead plant sends nothing to wake on).
+    let idle = opts.realtime_hz.map_or(Duration::from_millis(50), |hz| Duration::from_secs_f64(2.0 / hz).min(Duration::from_millis(50)));
     let mut seen = [crate::stack::Seen::default(); 4];
     let mut truth_hop = crate::latency::histogram_ns();
     let t0 = Instant::now();
@@ -507,7 +509,15 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
         loop {
             // The next reference goes out on the newest measurement (one the plant dropped or lost
             // must not stop the flight: realtime).
-            let newest = pending.iter().rev().find(|(_, c)| c.meas.is_some()).map(|(j, _)| *j);
+            // (A truth of cycle j means the plant has measured j + 1, valid or not.)
+            let newest = pending
+                .iter()
+                .filter_map(|(j, c)| match (c.meas.is_some(), c.truth.is_some()) {
+                    (_, true) => Some(j + 1),
+                    (true, false) => Some(*j),
+                    _ => None,
+                })
+                .max();
             while newest.is_some_and(|j| last_sent <= j) && last_sent + 1 < cycles {
                 if let Some(m) = pending.get(&last_sent).and_then(|c| c.meas) {
                     mission.observe(&m, &sent[&last_sent]);
@@ -536,7 +546,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                 lost_cycles += 1;
                 continue 'cycles;
             }
-            match waiter.wait(Duration::from_millis(50))? {
+            match waiter.wait(idle)? {
                 Wake::Terminate => bail!("terminated at cycle {k}"),
                 Wake::Timeout | Wake::Notified => {}
             }
@@ -567,6 +577,9 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                 }
             })?;
             sp.drain(|m| {
+                if let Some(r) = &mut recovery {
+                    r.on_setpoint(m);
+                }
                 if let Some(c) = slot(&m.header) {
                     pending.entry(c).or_default().sp.get_or_insert(*m);
                 }
@@ -580,15 +593,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                     }
                 }
             })?;
-            truth.drain(|m| {
-                if let Some(r) = &mut recovery {
-                    r.on_truth(m);
-                }
-                let _ = truth_hop.record(msg::monotonic_ns().saturating_sub(m.header.publish_ns).max(1));
-                if let Some(c) = slot(&m.header) {
-                    pending.entry(c).or_default().truth.get_or_insert(*m);
-                }
-            })?;
+            // Status before truth: a stage's Status of cycle k is in before the plant's truth of k.
             let mut resend = None;
             status.drain(|s| {
                 if let Some(r) = &mut recovery {
@@ -605,6 +610,15 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                         c.estimator_compute_ns = s.compute_ns;
                     }
                     _ => {}
+                }
+            })?;
+            truth.drain(|m| {
+                if let Some(r) = &mut recovery {
+                    r.on_truth(m, &mut children);
+                }
+                let _ = truth_hop.record(msg::monotonic_ns().saturating_sub(m.header.publish_ns).max(1));
+                if let Some(c) = slot(&m.header) {
+                    pending.entry(c).or_default().truth.get_or_insert(*m);
                 }
             })?;
             if let Some(r) = &mut recovery {
