@@ -215,6 +215,26 @@ enum Command {
         #[arg(long)]
         no_fifo: bool,
     },
+    /// The fault matrix {kill, stop 200 ms, drop 10 %, corrupt 300 ms, delay spike 5 ms} × {plant,
+    /// estimator, mpc-outer, mpc-inner}: one realtime stack flight per case (default: hover, MPC,
+    /// wind); prints detection and recovery times, tracking error, rejects and a verdict per case;
+    /// writes faults.md and faults.json. Exit 1 when a case fails.
+    Faults {
+        #[command(flatten)]
+        flight: FlightArgs,
+        /// Cycles of each flight.
+        #[arg(long, default_value_t = 500)]
+        cycles: u64,
+        /// [s] flight time the fault starts.
+        #[arg(long, default_value_t = 2.0)]
+        at: f64,
+        /// [Hz] realtime cycle rate.
+        #[arg(long, default_value_t = 100.0)]
+        rate: f64,
+        /// Do not ask for SCHED_FIFO.
+        #[arg(long)]
+        no_fifo: bool,
+    },
     /// One process of the stack (started by `run`; not for direct use).
     #[command(hide = true)]
     Role {
@@ -328,7 +348,10 @@ fn run(cli: Cli) -> Result<()> {
         Command::Sim { flight } => {
             let (cfg, dir) = flight.resolve(Scenario::Fb, "")?;
             if !cfg.fault.is_empty() {
-                bail!("{} fault(s) planned: faults hit processes, fly them with `run --schedule realtime`", cfg.fault.len());
+                bail!(
+                    "{} fault(s) planned: faults hit processes, fly them with `run --schedule realtime`",
+                    cfg.fault.len()
+                );
             }
             let started = std::time::Instant::now();
             let result = sim::run(&cfg)?;
@@ -385,6 +408,43 @@ fn run(cli: Cli) -> Result<()> {
             report_flight(&result, &out, wall)?;
         }
         Command::Role { role, args } => crate::roles::run_role(role, &args)?,
+        Command::Faults { flight, cycles, at, rate, no_fifo } => {
+            let (cfg, out) = flight.resolve(Scenario::Hover, "-faults")?;
+            anyhow::ensure!(
+                rate.is_finite() && (1.0..=20_000.0).contains(&rate),
+                "--rate {rate} is invalid: use 1 to 20000 Hz"
+            );
+            anyhow::ensure!(cfg.fault.is_empty(), "--fault is not for `faults`: it flies its own matrix of faults");
+            crate::stack::check(&cfg)?;
+            let v = Vehicle::new(cfg.vehicle.clone())?;
+            crate::mission::Mission::new(&cfg, &v)?.set_cycles(cycles)?;
+            let flight_s = cycles as f64 * cfg.cascade.inner.ts_s;
+            anyhow::ensure!(
+                at.is_finite() && at >= 0.0 && at + 1.5 <= flight_s,
+                "--at {at} s is invalid: a fault must start at least 1.5 s before the end of the {flight_s} s flight (--cycles {cycles})"
+            );
+            let exe = std::env::current_exe().context("locating the dfuav-stack executable")?;
+            let o = crate::matrix::MatrixOptions {
+                cfg,
+                cycles,
+                at_s: at,
+                rate_hz: rate,
+                out: out.clone(),
+                exe,
+                fifo: !no_fifo,
+            };
+            let (md, cases) = crate::matrix::run(&o).map_err(|e| e.context(StackFailed))?;
+            println!(
+                "{md}
+results in {}",
+                out.display()
+            );
+            let failed = cases.iter().filter(|c| !c.pass).count();
+            if failed > 0 {
+                return Err(anyhow::Error::new(FlightFailed)
+                    .context(format!("{failed} fault case(s) failed (see {})", out.display())));
+            }
+        }
         Command::Bench { flight, rate, cycles, pin, sweep, no_fifo } => {
             let (cfg, out) = flight.resolve(Scenario::Adh, "-bench")?;
             anyhow::ensure!(

@@ -58,7 +58,11 @@ impl LqrHold {
         let mut points = Vec::with_capacity(trims.len());
         for t in trims {
             let lin = linearise(v, t);
-            let (a, b) = zoh(&DMatrix::from_column_slice(NX, NX, lin.A.as_slice()), &DMatrix::from_column_slice(NX, NU, lin.B.as_slice()), ts_s);
+            let (a, b) = zoh(
+                &DMatrix::from_column_slice(NX, NX, lin.A.as_slice()),
+                &DMatrix::from_column_slice(NX, NU, lin.B.as_slice()),
+                ts_s,
+            );
             let d = dare(&a, &b, &q, &r).with_context(|| format!("the fallback LQR at {} m/s", t.speed_m_s))?;
             points.push(Point { trim: *t, k: SMatrix::from_column_slice(d.k.as_slice()) });
         }

@@ -102,13 +102,20 @@ impl Fault {
         }
         let k = self.kind;
         if matches!(k, FaultKind::Stop | FaultKind::Delay | FaultKind::Stall) && self.duration <= 0.0 {
-            bail!("`fault[{i}].duration` = {} s is invalid for a {} fault: give how long, e.g. 0.2 s", self.duration, k.name());
+            bail!(
+                "`fault[{i}].duration` = {} s is invalid for a {} fault: give how long, e.g. 0.2 s",
+                self.duration,
+                k.name()
+            );
         }
         if matches!(k, FaultKind::Delay | FaultKind::Stall) && self.duration > 10.0 {
             bail!("`fault[{i}].duration` = {} s is invalid for a {} fault: use at most 10 s", self.duration, k.name());
         }
         if k == FaultKind::Mismatch && self.target != "plant" {
-            bail!("`fault[{i}].target` = `{}` is invalid for a mismatch fault: only the plant has a model to change", self.target);
+            bail!(
+                "`fault[{i}].target` = `{}` is invalid for a mismatch fault: only the plant has a model to change",
+                self.target
+            );
         }
         Ok(())
     }
@@ -144,7 +151,9 @@ impl Fault {
         let at = parse_time(at).with_context(|| format!("--fault `{s}`: the start time"))?;
         let duration = duration.map(parse_time).transpose().with_context(|| format!("--fault `{s}`: the duration"))?;
         let probability = match p {
-            Some(p) => p.parse().map_err(|_| anyhow::anyhow!("--fault `{s}`: probability `{p}` is not a number ({usage})"))?,
+            Some(p) => {
+                p.parse().map_err(|_| anyhow::anyhow!("--fault `{s}`: probability `{p}` is not a number ({usage})"))?
+            }
             None => 1.0,
         };
         let f = Self { kind, target: target.to_owned(), at, duration: duration.unwrap_or(0.0), probability };
@@ -255,7 +264,8 @@ pub struct Injector {
 impl Injector {
     /// The faults of `plan` that `target` injects, with a random stream of `seed` for this target.
     pub fn new(plan: &[Fault], target: &str, seed: u64) -> Self {
-        let faults = plan.iter().filter(|f| f.target == target && !f.kind.by_supervisor()).map(|f| (f.clone(), false)).collect();
+        let faults =
+            plan.iter().filter(|f| f.target == target && !f.kind.by_supervisor()).map(|f| (f.clone(), false)).collect();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(16 + TARGETS.iter().position(|t| *t == target).unwrap_or(0) as u64);
         Self { faults, rng, corruptions: 0 }
@@ -395,7 +405,13 @@ mod tests {
 
     #[test]
     fn a_drop_plan_drops_about_its_probability_inside_its_window_only_and_is_reproducible() {
-        let plan = vec![Fault { kind: FaultKind::Drop, target: "estimator".into(), at: 1.0, duration: 10.0, probability: 0.1 }];
+        let plan = vec![Fault {
+            kind: FaultKind::Drop,
+            target: "estimator".into(),
+            at: 1.0,
+            duration: 10.0,
+            probability: 0.1,
+        }];
         let run = || {
             let mut inj = Injector::new(&plan, "estimator", 7);
             (0..2000).map(|k| inj.output(k as f64 * 0.01).drop).collect::<Vec<_>>()

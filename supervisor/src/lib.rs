@@ -11,6 +11,7 @@ pub mod figures;
 pub mod inject;
 pub mod inspect;
 pub mod latency;
+pub mod matrix;
 pub mod mission;
 pub mod models;
 pub mod recovery;

@@ -76,7 +76,10 @@ impl RecoveryConfig {
             }
         }
         if !(self.late_fraction.is_finite() && self.late_fraction > 0.0 && self.late_fraction <= 1.0) {
-            bail!("`recovery.late_fraction` = {} is invalid: use a fraction of the period in (0, 1]", self.late_fraction);
+            bail!(
+                "`recovery.late_fraction` = {} is invalid: use a fraction of the period in (0, 1]",
+                self.late_fraction
+            );
         }
         Ok(())
     }
@@ -98,10 +101,10 @@ pub struct Event {
 }
 
 /// A fault of the plan and how the stack took it (summary.json `faults`).
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct FaultRecord {
     /// kill, stop, drop, corrupt, delay, stall, mismatch.
-    pub kind: &'static str,
+    pub kind: String,
     /// The process it hit.
     pub target: String,
     /// [s] flight time it started.
@@ -566,7 +569,7 @@ impl Recovery {
                     p.started.zip(t).map(|(s, t)| (t.duration_since(s).as_secs_f64() * 1e3 * 10.0).round() / 10.0)
                 };
                 FaultRecord {
-                    kind: p.fault.kind.name(),
+                    kind: p.fault.kind.name().to_owned(),
                     target: p.fault.target.clone(),
                     at_s: p.fault.at,
                     detected_after_ms: after(p.detected.map(|d| d.0)),

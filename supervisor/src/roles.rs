@@ -404,7 +404,10 @@ fn plant_realtime(
         ..Default::default()
     };
     let (mut misses, mut late, mut fallback) = (0u64, 0u64, false);
-    let measure = |plant: &mut plant::Plant, faults: &mut crate::faults::Injector, k: u64, meas: &mut Publisher<msg::Measurement>| {
+    let measure = |plant: &mut plant::Plant,
+                   faults: &mut crate::faults::Injector,
+                   k: u64,
+                   meas: &mut Publisher<msg::Measurement>| {
         let t_s = k as f64 * ts_s;
         if let Some(d) = faults.stall(t_s) {
             std::thread::sleep(d);
@@ -581,6 +584,7 @@ fn sleep_until(deadline_ns: u64) {
     {}
 }
 
+#[allow(clippy::too_many_arguments)]
 fn estimator(
     node: &Node,
     cfg: &SimConfig,

@@ -209,7 +209,10 @@ impl Children {
         let mut exits = BTreeMap::new();
         for (role, child, _) in &mut self.procs {
             // A stopped process (a stop fault) cannot act on the shutdown tick.
-            let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGCONT);
+            let _ = nix::sys::signal::kill(
+                nix::unistd::Pid::from_raw(child.id() as i32),
+                nix::sys::signal::Signal::SIGCONT,
+            );
             let status = loop {
                 match child.try_wait() {
                     Ok(Some(s)) => break s.to_string(),
@@ -274,7 +277,7 @@ impl<T: Message> Follow<T> {
         let r = self.sub.rejects();
         json!({
             "received": self.received.get(), "gaps": r.gaps, "not_finite": r.not_finite,
-            "out_of_range": r.out_of_range, "out_of_sequence": r.sequence,
+            "out_of_range": r.out_of_range, "out_of_sequence": r.sequence, "publisher_restarts": r.restarts,
         })
     }
 }
@@ -481,7 +484,9 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     let mut lat = Latencies::default();
     let mut lost_cycles = 0u64;
     // Realtime: wake at least every two periods (a dead plant sends nothing to wake on).
-    let idle = opts.realtime_hz.map_or(Duration::from_millis(50), |hz| Duration::from_secs_f64(2.0 / hz).min(Duration::from_millis(50)));
+    let idle = opts
+        .realtime_hz
+        .map_or(Duration::from_millis(50), |hz| Duration::from_secs_f64(2.0 / hz).min(Duration::from_millis(50)));
     let mut seen = [crate::stack::Seen::default(); 4];
     let mut truth_hop = crate::latency::histogram_ns();
     let t0 = Instant::now();
@@ -509,12 +514,13 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
         loop {
             // The next reference goes out on the newest measurement (one the plant dropped or lost
             // must not stop the flight: realtime).
-            // (A truth of cycle j means the plant has measured j + 1, valid or not.)
+            // (Realtime: a truth of cycle j means the plant has measured j + 1, valid or not. Not in
+            // lockstep: there the plant measures j + 1 on its reference.)
             let newest = pending
                 .iter()
                 .filter_map(|(j, c)| match (c.meas.is_some(), c.truth.is_some()) {
-                    (_, true) => Some(j + 1),
-                    (true, false) => Some(*j),
+                    (_, true) if realtime => Some(j + 1),
+                    (true, _) => Some(*j),
                     _ => None,
                 })
                 .max();

@@ -96,16 +96,17 @@ fn bench_reports_the_stack_against_a_raw_ping_pong_of_the_same_run() {
 }
 
 #[test]
-fn a_compute_stall_of_three_periods_is_caught_as_deadline_misses_held_and_the_flight_completes() {
+fn a_compute_stall_of_three_periods_is_held_then_flown_by_the_fallback_and_the_stage_restarted() {
     let dir = scratch("stall");
     let mut cfg = config(Scenario::Arbitrary, ControllerKind::Lqti, Disturbance::Wind, 8);
-    // 200 Hz: a 5 ms period; the attitude loop stalls 15 ms in cycle 300.
+    // 200 Hz: a 5 ms period; the attitude loop stalls 15 ms in cycle 300; the fallback after 2 misses.
     cfg.inject.stall.push(supervisor::inject::Stall {
         stage: "mpc-inner".into(),
         us: 15_000,
         from_cycle: 300,
         cycles: 1,
     });
+    cfg.recovery.fallback_after_misses = 2;
     let (result, report) = fly_stack_at(&cfg, Path::new(EXE), "stall", &dir, Some(200.0));
     assert!(report.deadline_misses >= 2, "a 3-period stall misses at least 2 deadlines: {}", report.deadline_misses);
     // Nothing before the stall missed unless the machine did (then the first miss is earlier).
@@ -113,7 +114,20 @@ fn a_compute_stall_of_three_periods_is_caught_as_deadline_misses_held_and_the_fl
     // The held cycles apply the last valid command: cycle 300 holds cycle 299's.
     if report.first_miss_cycle == Some(300) {
         assert_eq!(result.rows[300].cmd, result.rows[299].cmd, "the hold repeats the last valid command");
+        assert_eq!(result.rows[300].control, 1, "held");
     }
+    // After 2 misses the supervisor's fallback flies, the stalled stage is restarted, and the
+    // loop takes over again.
+    let events = std::fs::read_to_string(dir.join("events.csv")).unwrap();
+    let at = |what: &str| events.lines().position(|l| l.contains(what));
+    let fallback = at("LQR hold engaged: 2 consecutive deadline misses, mpc-inner stalled");
+    let restart = at("restart 1 started");
+    let up = at(",up,mpc-inner");
+    let release = at(",release,");
+    assert!(fallback.is_some() && restart > fallback && up > restart && release > up, "{events}");
+    assert!(result.rows.iter().any(|r| r.control == 2), "cycles flown by the fallback are in the flight log");
+    assert!(result.rows.last().unwrap().control == 0, "the loop flies again at the end");
     assert_eq!(result.rows.len(), 1257, "the mission completes");
     assert_eq!(result.summary["diverged"], false);
+    assert_eq!(result.summary["recovery"]["restarts"], 1);
 }

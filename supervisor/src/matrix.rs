@@ -1,0 +1,205 @@
+//! `dfuav-stack faults`: the fault matrix {kill, stop 200 ms, drop 10 %, corrupt, delay spike
+//! 5 ms} × {plant, estimator, mpc-outer, mpc-inner}, each case one realtime stack flight with one
+//! fault; a table of detection and recovery times, tracking error, rejects and the verdict.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use serde::Serialize;
+
+use crate::faults::{Fault, FaultKind, TARGETS};
+use crate::recovery::FaultRecord;
+use crate::sim::SimConfig;
+use crate::stack::StackOptions;
+
+/// [m] the hover position error a case must stay within.
+pub const MAX_POSITION_ERROR_M: f64 = 2.0;
+
+/// Options of a matrix run.
+#[derive(Debug, Clone)]
+pub struct MatrixOptions {
+    /// The flight of every case (its fault plan is replaced).
+    pub cfg: SimConfig,
+    /// Cycles of each flight.
+    pub cycles: u64,
+    /// [s] flight time the fault starts.
+    pub at_s: f64,
+    /// [Hz] realtime rate.
+    pub rate_hz: f64,
+    /// Output directory (one run directory per case).
+    pub out: PathBuf,
+    /// This executable (the roles).
+    pub exe: PathBuf,
+    /// Ask for SCHED_FIFO.
+    pub fifo: bool,
+}
+
+/// One case's outcome.
+#[derive(Debug, Clone, Serialize)]
+pub struct Case {
+    /// The fault, as on the command line.
+    pub fault: String,
+    /// How the stack took it.
+    pub record: FaultRecord,
+    /// [m] the largest distance from the reference over the flight.
+    pub max_position_error_m: f64,
+    /// Cycles whose applied command had a non-finite or out-of-limit value (must be 0).
+    pub bad_commands_applied: u64,
+    /// Messages refused by the supervisor's validators (non-finite or out of range), every topic.
+    pub rejects: u64,
+    /// Sequence gaps seen by the supervisor, every topic.
+    pub gaps: u64,
+    /// Deadline misses.
+    pub deadline_misses: u64,
+    /// Cycles flown by the fallback.
+    pub fallback_cycles: u64,
+    /// Processes restarted.
+    pub restarts: u64,
+    /// The case meets every criterion.
+    pub pass: bool,
+    /// Why not, when it does not.
+    pub why: Vec<String>,
+    /// Its run directory.
+    pub dir: PathBuf,
+}
+
+/// The cases of the matrix, fault at `at_s`.
+pub fn cases(at_s: f64) -> Vec<Fault> {
+    let mut v = Vec::new();
+    for (kind, duration, probability) in [
+        (FaultKind::Kill, 0.0, 1.0),
+        (FaultKind::Stop, 0.2, 1.0),
+        (FaultKind::Drop, 1.0, 0.1),
+        (FaultKind::Corrupt, 0.3, 1.0),
+        (FaultKind::Delay, 0.005, 1.0),
+    ] {
+        for t in TARGETS {
+            v.push(Fault { kind, target: t.to_owned(), at: at_s, duration, probability });
+        }
+    }
+    v
+}
+
+/// The command-line form of `f`.
+pub fn spec(f: &Fault) -> String {
+    let mut s = format!("{}:{}@{}s", f.kind.name(), f.target, f.at);
+    if f.duration > 0.0 {
+        s += &format!("+{}ms", (f.duration * 1e3).round());
+    }
+    if f.probability < 1.0 {
+        s += &format!(",p={}", f.probability);
+    }
+    s
+}
+
+/// Flies one case.
+pub fn run_case(o: &MatrixOptions, f: &Fault, n: usize) -> Result<Case> {
+    let mut cfg = o.cfg.clone();
+    cfg.fault = vec![f.clone()];
+    let dir = o.out.join(format!("{}-{}", f.kind.name(), f.target));
+    let opts = StackOptions {
+        cfg,
+        out: dir.clone(),
+        run_id: format!("fm{}n{n}", std::process::id()),
+        exe: o.exe.clone(),
+        pin: None,
+        realtime_hz: Some(o.rate_hz),
+        max_cycles: Some(o.cycles),
+        fifo: o.fifo,
+    };
+    let (result, report) = crate::stack::run(&opts).with_context(|| format!("the case {}", spec(f)))?;
+    let record: FaultRecord =
+        serde_json::from_value(result.summary["faults"][0].clone()).context("the fault record")?;
+    let v = dfuav::Vehicle::new(o.cfg.vehicle.clone())?;
+    let lim = v.params().actuators.vane_limit_deg.to_radians() + 1e-9;
+    let bad = result
+        .rows
+        .iter()
+        .filter(|r| {
+            let u = r.cmd.to_vector();
+            !u.iter().all(|x| x.is_finite()) || !(0.0..=1.0).contains(&u[0]) || u.iter().skip(1).any(|x| x.abs() > lim)
+        })
+        .count() as u64;
+    let max_err = result.rows.iter().map(|r| (r.pos_ned_m - r.ref_ned_m).norm()).fold(0.0, f64::max);
+    let sum = |key: &str| -> u64 { report.topics.values().map(|t| t[key].as_u64().unwrap_or(0)).sum() };
+    let recovery = &result.summary["recovery"];
+    let get = |k: &str| recovery[k].as_u64().unwrap_or(0);
+    let mut why = Vec::new();
+    if bad > 0 {
+        why.push(format!("{bad} bad commands applied"));
+    }
+    if max_err >= MAX_POSITION_ERROR_M {
+        why.push(format!("position error {max_err:.2} m ≥ {MAX_POSITION_ERROR_M} m"));
+    }
+    if record.detected_after_ms.is_none() {
+        why.push("not detected".into());
+    }
+    if record.recovered_after_ms.is_none() {
+        why.push("not recovered".into());
+    }
+    let events = std::fs::read_to_string(dir.join("events.csv")).unwrap_or_default();
+    if f.kind == FaultKind::Kill && !events.lines().any(|l| l.contains(",up,") && l.contains(&f.target)) {
+        why.push(format!("{} not back", f.target));
+    }
+    Ok(Case {
+        fault: spec(f),
+        record,
+        max_position_error_m: max_err,
+        bad_commands_applied: bad,
+        rejects: sum("not_finite") + sum("out_of_range"),
+        gaps: sum("gaps"),
+        deadline_misses: get("deadline_misses"),
+        fallback_cycles: get("fallback_cycles"),
+        restarts: get("restarts"),
+        pass: why.is_empty(),
+        why,
+        dir,
+    })
+}
+
+/// Flies every case (with a progress bar); writes faults.json and faults.md into `o.out`.
+pub fn run(o: &MatrixOptions) -> Result<(String, Vec<Case>)> {
+    std::fs::create_dir_all(&o.out).with_context(|| format!("creating {}", o.out.display()))?;
+    let all = cases(o.at_s);
+    let bar = indicatif::ProgressBar::new(all.len() as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").expect("valid template"));
+    let mut out = Vec::new();
+    for (n, f) in all.iter().enumerate() {
+        bar.set_message(spec(f));
+        out.push(run_case(o, f, n)?);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let ms = |v: Option<f64>| v.map_or("—".to_owned(), |v| format!("{v:.1}"));
+    let mut md = String::from(
+        "| fault | detected after [ms] | by | recovered after [ms] | max error [m] | rejects | gaps | misses | fallback cycles | restarts | bad cmds | verdict |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for c in &out {
+        md += &format!(
+            "| {} | {} | {} | {} | {:.2} | {} | {} | {} | {} | {} | {} | {} |\n",
+            c.fault,
+            ms(c.record.detected_after_ms),
+            c.record.detected_by.as_deref().unwrap_or("—"),
+            ms(c.record.recovered_after_ms),
+            c.max_position_error_m,
+            c.rejects,
+            c.gaps,
+            c.deadline_misses,
+            c.fallback_cycles,
+            c.restarts,
+            c.bad_commands_applied,
+            if c.pass { "pass".to_owned() } else { format!("FAIL: {}", c.why.join("; ")) },
+        );
+    }
+    let passed = out.iter().filter(|c| c.pass).count();
+    md += &format!(
+        "\n{passed} of {} cases pass ({} cycles at {} Hz each, fault at {} s; error < {MAX_POSITION_ERROR_M} m, no bad command applied, detected, recovered, a killed process back).\n",
+        out.len(),
+        o.cycles,
+        o.rate_hz,
+        o.at_s
+    );
+    std::fs::write(o.out.join("faults.md"), &md)?;
+    std::fs::write(o.out.join("faults.json"), serde_json::to_string_pretty(&out)? + "\n")?;
+    Ok((md, out))
+}
