@@ -41,7 +41,8 @@ pub struct RecoveryConfig {
     pub max_restarts: u32,
     /// [ms] wait before the first restart of a process (doubled for each further one).
     pub backoff_ms: u64,
-    /// [ms] a plant silent this long is taken as failed.
+    /// [ms] a plant silent this long, or a stage sitting this long on a valid input without
+    /// answering, is taken as failed and restarted.
     pub heartbeat_ms: u64,
     /// [-] a cycle whose command reaches the plant later than this fraction of the period after
     /// the measurement counts as late (detects delay and stall faults that do not miss).
@@ -134,7 +135,7 @@ impl Signal {
         match self {
             Self::Died => "process exit",
             Self::Misses => "consecutive deadline misses",
-            Self::Silent => "plant heartbeat lost",
+            Self::Silent => "heartbeat lost",
             Self::Gap => "sequence gap",
             Self::Reject => "payload rejected",
             Self::Late => "late command",
@@ -187,6 +188,8 @@ pub struct Recovery {
     last_out: [Option<u64>; 4],
     /// Latest cycle of a valid measurement, estimate and setpoint seen (the stages' inputs).
     last_input: [Option<u64>; 3],
+    /// Per process: the oldest input it has not answered yet (its cycle, its publish time [ns]).
+    waiting: [Option<(u64, u64)>; 4],
     last_meas: Option<msg::Measurement>,
     last_plant_at: Instant,
     last_truth: Option<msg::GroundTruth>,
@@ -248,6 +251,7 @@ impl Recovery {
             streak_start: now,
             last_out: [None; 4],
             last_input: [None; 3],
+            waiting: [None; 4],
             last_meas: None,
             last_plant_at: now,
             last_truth: None,
@@ -339,7 +343,7 @@ impl Recovery {
         self.last_meas = Some(*m);
         self.last_plant_at = now;
         self.origins[(m.header.cycle % 8) as usize] = (m.header.cycle, m.header.origin_ns);
-        self.input(0, m.header.cycle);
+        self.input(0, m.header.cycle, m.header.publish_ns);
         self.begin_due(m.header.cycle, children);
         let t = m.header.cycle as f64 * self.ts_s;
         if self.hold.engaged() {
@@ -388,16 +392,21 @@ impl Recovery {
     /// The latest estimate (what a restarted estimator resumes from).
     pub fn on_estimate(&mut self, e: &msg::StateEstimate) {
         self.last_d = Some(e.d);
-        self.input(1, e.header.cycle);
+        self.input(1, e.header.cycle, e.header.publish_ns);
     }
 
     /// A valid attitude setpoint (mpc-inner's input).
     pub fn on_setpoint(&mut self, s: &msg::AttitudeSetpoint) {
-        self.input(2, s.header.cycle);
+        self.input(2, s.header.cycle, s.header.publish_ns);
     }
 
-    fn input(&mut self, i: usize, cycle: u64) {
+    fn input(&mut self, i: usize, cycle: u64, published_ns: u64) {
         self.last_input[i] = Some(self.last_input[i].map_or(cycle, |c| c.max(cycle)));
+        // Stage i + 1 owes an answer to this input from now on (unless it owes one already).
+        let s = i + 1;
+        if self.waiting[s].is_none() && self.last_out[s].is_none_or(|c| c < cycle) {
+            self.waiting[s] = Some((cycle, published_ns));
+        }
     }
 
     /// The plant's truth of a cycle: counts misses and loop commands in time; engages the
@@ -432,26 +441,22 @@ impl Recovery {
         } else {
             self.stage_streak = 0;
         }
-        if self.held_streak == self.cfg.fallback_after_misses {
-            let k = t.header.cycle;
-            // The first stage of the chain with no Status for this cycle has stopped or stalls: it
-            // is restarted. With every stage alive (its output lost, refused or late) the fallback
-            // flies until the loop's commands are in time again; nothing is restarted.
+        let k = t.header.cycle;
+        let n = self.cfg.fallback_after_misses;
+        // A streak of misses engages the fallback (fast); it restarts nothing by itself: a stage is
+        // restarted when it has sat on a valid input for `heartbeat_ms` (`poll`) or died. (Under
+        // the fallback a miss is the supervisor's own command late: no streak counts then.)
+        if self.held_streak == n && !self.hold.engaged() {
             let behind = [Role::Estimator, Role::MpcOuter, Role::MpcInner].into_iter().find(|r| {
                 let i = index(*r);
-                // Its input of cycle k was there and valid (the supervisor saw it), its Status was not.
                 self.last_input[i - 1].is_some_and(|c| c >= k) && self.last_out[i].is_none_or(|c| c < k)
             });
-            let n = self.held_streak;
             let why = match behind {
-                Some(r) => format!("{n} consecutive deadline misses, {} stalled", r.name()),
-                None => format!("{n} consecutive deadline misses, every stage alive"),
+                Some(r) => format!("{n} consecutive deadline misses, {} behind", r.name()),
+                None => format!("{n} consecutive deadline misses, every stage answering"),
             };
             self.detect(Signal::Misses, behind.map(Role::name), Instant::now());
             self.engage(&why);
-            if let Some(r) = behind {
-                self.schedule_restart(r, &why);
-            }
         }
     }
 
@@ -462,12 +467,18 @@ impl Recovery {
         let i = index(role);
         if s.state != 0 {
             self.last_out[i] = Some(self.last_out[i].map_or(s.header.cycle, |c| c.max(s.header.cycle)));
+            if self.waiting[i].is_some_and(|(w, _)| s.header.cycle >= w) {
+                self.waiting[i] = None;
+            }
             return None;
         }
         if !self.procs[i].starting {
             return None;
         }
         self.procs[i].starting = false;
+        // It is counted from now on (its predecessor's last Status is not its own).
+        self.last_out[i] = Some(self.cycle);
+        self.waiting[i] = None;
         if role == Role::Plant {
             self.last_plant_at = Instant::now();
         }
@@ -509,6 +520,25 @@ impl Recovery {
             let why = format!("nothing from the plant for {} ms", now.duration_since(self.last_plant_at).as_millis());
             self.detect(Signal::Silent, Some("plant"), now);
             self.schedule_restart(Role::Plant, &why);
+        }
+        let heartbeat = Duration::from_millis(self.cfg.heartbeat_ms);
+        for role in [Role::Estimator, Role::MpcOuter, Role::MpcInner] {
+            let i = index(role);
+            let p = self.procs[i];
+            if let Some((c, since)) = self.waiting[i].filter(|_| p.due.is_none() && !p.starting && !p.gave_up) {
+                let waited = Duration::from_nanos(msg::monotonic_ns().saturating_sub(since));
+                if waited > heartbeat {
+                    self.waiting[i] = None;
+                    let why = format!(
+                        "{} has not answered its input of cycle {c} for {} ms",
+                        role.name(),
+                        waited.as_millis()
+                    );
+                    self.detect(Signal::Silent, Some(role.name()), now);
+                    self.engage(&why);
+                    self.schedule_restart(role, &why);
+                }
+            }
         }
         for role in Role::ALL {
             let i = index(role);

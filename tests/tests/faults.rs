@@ -70,7 +70,7 @@ fn a_stall_and_a_model_mismatch_mid_flight_are_flown_through() {
     let dir = scratch("fault-stall-mismatch");
     let mut cfg = config(Scenario::Hover, ControllerKind::Mpc, Disturbance::Wind, 3);
     cfg.fault = vec![
-        Fault { kind: FaultKind::Stall, target: "mpc-outer".into(), at: 1.0, duration: 0.06, probability: 1.0 },
+        Fault { kind: FaultKind::Stall, target: "mpc-outer".into(), at: 1.0, duration: 0.3, probability: 1.0 },
         Fault { kind: FaultKind::Mismatch, target: "plant".into(), at: 2.0, duration: 0.0, probability: 1.0 },
     ];
     let opts = supervisor::stack::StackOptions {
@@ -89,10 +89,8 @@ fn a_stall_and_a_model_mismatch_mid_flight_are_flown_through() {
     assert!(stall["detected_after_ms"].as_f64().is_some(), "{stall}");
     assert!(stall["recovered_after_ms"].as_f64().is_some(), "{stall}");
     let events = std::fs::read_to_string(dir.join("events.csv")).unwrap();
-    assert!(
-        events.contains("mpc-outer stalled"),
-        "a 6-period stall engages the fallback and blames the stage: {events}"
-    );
+    assert!(events.contains("mpc-outer behind"), "a 30-period stall engages the fallback, naming the stage: {events}");
+    assert!(events.contains("mpc-outer has not answered"), "past the 100 ms heartbeat it is restarted: {events}");
     assert!(events.lines().any(|l| l.contains(",up,mpc-outer")), "{events}");
     let log = std::fs::read_to_string(dir.join("logs/plant.log")).unwrap();
     assert!(log.contains("mismatch fault"), "the plant switched its true vehicle: {log}");

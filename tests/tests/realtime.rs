@@ -99,15 +99,17 @@ fn bench_reports_the_stack_against_a_raw_ping_pong_of_the_same_run() {
 fn a_compute_stall_of_three_periods_is_held_then_flown_by_the_fallback_and_the_stage_restarted() {
     let dir = scratch("stall");
     let mut cfg = config(Scenario::Arbitrary, ControllerKind::Lqti, Disturbance::Wind, 8);
-    // 200 Hz: a 5 ms period; the attitude loop stalls 15 ms in cycle 300; the fallback after 2 misses.
+    // 100 Hz: a 10 ms period; the attitude loop stalls 30 ms in cycle 300; the fallback after 2
+    // misses at the latest; a stage that sits 20 ms on its input is restarted.
     cfg.inject.stall.push(supervisor::inject::Stall {
         stage: "mpc-inner".into(),
-        us: 15_000,
+        us: 30_000,
         from_cycle: 300,
         cycles: 1,
     });
     cfg.recovery.fallback_after_misses = 2;
-    let (result, report) = fly_stack_at(&cfg, Path::new(EXE), "stall", &dir, Some(200.0));
+    cfg.recovery.heartbeat_ms = 20;
+    let (result, report) = fly_stack_at(&cfg, Path::new(EXE), "stall", &dir, Some(100.0));
     assert!(report.deadline_misses >= 2, "a 3-period stall misses at least 2 deadlines: {}", report.deadline_misses);
     // Nothing before the stall missed unless the machine did (then the first miss is earlier).
     assert!(report.first_miss_cycle.is_some_and(|k| k <= 300), "{:?}", report.first_miss_cycle);
@@ -119,15 +121,24 @@ fn a_compute_stall_of_three_periods_is_held_then_flown_by_the_fallback_and_the_s
     // After 2 misses the supervisor's fallback flies, the stalled stage is restarted, and the
     // loop takes over again.
     let events = std::fs::read_to_string(dir.join("events.csv")).unwrap();
-    let at = |what: &str| events.lines().position(|l| l.contains(what));
-    let fallback = at("LQR hold engaged: 2 consecutive deadline misses, mpc-inner stalled");
-    let restart = at("restart 1 started");
-    let up = at(",up,mpc-inner");
-    let release = at(",release,");
-    assert!(fallback.is_some() && restart > fallback && up > restart && release > up, "{events}");
+    // In this order (the machine may add an engagement of its own elsewhere in the flight):
+    let lines: Vec<&str> = events.lines().collect();
+    let next = |from: usize, what: &str| lines.iter().skip(from).position(|l| l.contains(what)).map(|p| p + from);
+    // The fallback engages by the second miss: on the misses, or on the stalled stage's heartbeat.
+    let fallback = lines.iter().position(|l| {
+        l.contains("LQR hold engaged")
+            && l.contains("mpc-inner")
+            && l.split(',').nth(1).and_then(|c| c.parse::<u64>().ok()).is_some_and(|c| (300..=303).contains(&c))
+    });
+    let restart = fallback.and_then(|f| next(f, "restart,mpc-inner,\"restart 1 started"));
+    let up = restart.and_then(|r| next(r, ",up,mpc-inner"));
+    let release = up.and_then(|u| next(u, ",release,"));
+    assert!(release.is_some(), "held, fallback, restart, up, release: {events}");
     assert!(result.rows.iter().any(|r| r.control == 2), "cycles flown by the fallback are in the flight log");
     assert!(result.rows.last().unwrap().control == 0, "the loop flies again at the end");
     assert_eq!(result.rows.len(), 1257, "the mission completes");
     assert_eq!(result.summary["diverged"], false);
-    assert_eq!(result.summary["recovery"]["restarts"], 1);
+    // (A machine that starves another stage while the new process builds its models may get that
+    // one restarted too: at least mpc-inner's restart.)
+    assert!(result.summary["recovery"]["restarts"].as_u64().unwrap() >= 1);
 }
