@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use control::tracker::ControllerKind;
 use dfuav::trajectory::Scenario;
 use supervisor::sim::{Disturbance, SimConfig};
-use supervisor::stack::{StackOptions, last_core};
+use supervisor::stack::{PinPlan, StackOptions, last_core};
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
@@ -31,7 +31,8 @@ fn main() {
         let ips = r.rows.len() as f64 / r.loop_wall_s;
         inproc.push(ips);
         println!("rep {rep}: in-process {ips:>7.0} cycles/s");
-        for (name, pin) in [("stack, one core", last_core()), ("stack, unpinned", None)] {
+        let one = last_core().map(PinPlan::all).unwrap_or_default();
+        for (name, pin) in [("stack, one core", one), ("stack, unpinned", PinPlan::default())] {
             let run_id = format!("bench-{}-{rep}", std::process::id());
             let opts = StackOptions {
                 cfg: cfg.clone(),

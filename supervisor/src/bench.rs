@@ -28,8 +28,8 @@ pub struct BenchOptions {
     pub rate_hz: f64,
     /// Cycles of the stack run and round trips of the raw ping-pong.
     pub cycles: u64,
-    /// Core of every process, if pinned.
-    pub pin: Option<usize>,
+    /// Where each process runs.
+    pub pin: crate::stack::PinPlan,
     /// Output directory.
     pub out: PathBuf,
     /// The dfuav-stack executable.
@@ -39,14 +39,24 @@ pub struct BenchOptions {
 }
 
 /// One-way latency of a raw iceoryx2 hop: `n` round trips ping → pong process → back, paced at
-/// `rate_hz` like the stack's cycles, each woken by a WaitSet; one-way = round trip / 2.
-pub fn raw_ping_pong(exe: &Path, config: &Path, logs: &Path, n: u64, rate_hz: f64) -> Result<Histogram<u64>> {
+/// `rate_hz` like the stack's cycles, each woken by a WaitSet; one-way = round trip / 2. The ping
+/// runs on the caller's core, the pong on `pong_core` (the pin plan's estimator core: a hop from
+/// the supervisor's side to a stage's).
+pub fn raw_ping_pong(
+    exe: &Path,
+    config: &Path,
+    logs: &Path,
+    n: u64,
+    rate_hz: f64,
+    pong_core: Option<usize>,
+) -> Result<Histogram<u64>> {
     let run_id = format!("raw{}", std::process::id());
     let node = Node::new("ping", &run_id)?;
     let mut ping = node.publisher(&topic::BENCH_PING)?;
     let pong = node.subscriber(&topic::BENCH_PONG)?;
     let mut tick = node.publisher(&topic::TICK)?;
-    let mut child = crate::roles::spawn_role(exe, crate::roles::Role::Pong, &run_id, config, logs, &[], false)?;
+    let extra: Vec<String> = pong_core.map(|c| format!("--core={c}")).into_iter().collect();
+    let mut child = crate::roles::spawn_role(exe, crate::roles::Role::Pong, &run_id, config, logs, &extra, false)?;
     let result = (|| -> Result<Histogram<u64>> {
         // The pong's subscriber exists once connected; a ping then waits in its queue.
         connect(&node, &ping, &topic::BENCH_PING)?;
@@ -114,7 +124,10 @@ pub fn run(opts: &BenchOptions) -> Result<(String, StackReport)> {
     };
     let (_, report) = crate::stack::run(&stack_opts)?;
     let config = opts.out.join("config.toml").canonicalize()?;
-    let raw = raw_ping_pong(&opts.exe, &config, &opts.out.join("logs"), opts.cycles, opts.rate_hz)?;
+    crate::stack::pin_current(opts.pin.supervisor)?;
+    let pong_core = opts.pin.core_of(crate::roles::Role::Estimator);
+    let raw = raw_ping_pong(&opts.exe, &config, &opts.out.join("logs"), opts.cycles, opts.rate_hz, pong_core)?;
+    crate::stack::pin_current(None)?;
     let raw_p = Percentiles::of(&raw);
     let inproc = crate::sim::run(&opts.cfg)?;
     let inproc_cycle_us = inproc.loop_wall_s / inproc.rows.len().max(1) as f64 * 1e6;

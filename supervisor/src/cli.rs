@@ -175,7 +175,8 @@ enum Command {
         /// Run id of the stack (isolates its topics from other stacks) [default: r<pid>].
         #[arg(long)]
         run_id: Option<String>,
-        /// Core for every process of the stack, or `none` to let the OS place them [default: none].
+        /// Core plan: `none` (the OS places them), a core for every process, `split` (plant and
+        /// supervisor on the first core, the stages on the last), or PROCESS=CORE,... [default: none].
         #[arg(long)]
         pin: Option<String>,
         /// lockstep: each cycle waits for the last (reproduces sim bit for bit); realtime: the plant
@@ -205,7 +206,7 @@ enum Command {
         /// Cycles to fly (and raw round trips); past the scenario's end its last reference is held.
         #[arg(long, default_value_t = 3000)]
         cycles: u64,
-        /// Core for every process, or `none`.
+        /// Core plan: `none`, a core for every process, `split`, or PROCESS=CORE,... (as for run).
         #[arg(long)]
         pin: Option<String>,
         /// Find the highest rate (from 100 Hz, doubling) with zero deadline misses in --cycles cycles.
@@ -297,15 +298,8 @@ enum Command {
     },
 }
 
-fn parse_pin(pin: Option<&str>) -> Result<Option<usize>> {
-    let core = match pin {
-        None | Some("none") => return Ok(None),
-        Some(p) => p
-            .parse::<usize>()
-            .map_err(|_| anyhow::anyhow!("--pin `{p}` is invalid: give a core number (e.g. 1) or `none`"))?,
-    };
-    crate::stack::core_id(core)?;
-    Ok(Some(core))
+fn parse_pin(pin: Option<&str>) -> Result<crate::stack::PinPlan> {
+    crate::stack::PinPlan::parse(pin.unwrap_or("none"))
 }
 
 fn parse_mode(s: &str) -> Result<FlightMode, String> {
@@ -377,9 +371,6 @@ fn run(cli: Cli) -> Result<()> {
             bus::topic::check_run_id(&run_id).map_err(anyhow::Error::msg)?;
             let exe = std::env::current_exe().context("locating the dfuav-stack executable")?;
             crate::stack::check(&cfg)?;
-            if let Some(core) = pin {
-                crate::stack::core_id(core)?;
-            }
             let opts = crate::stack::StackOptions {
                 cfg,
                 out: out.clone(),

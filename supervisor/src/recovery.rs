@@ -2,11 +2,13 @@
 //! plan's process faults.
 //!
 //! - Hold: the plant holds the last valid command over a missed deadline (the plant does it).
-//! - Fallback: after `fallback_after_misses` consecutive misses, a dead process, or a plant whose
-//!   measurements stop for `heartbeat_ms`, the supervisor flies the [`LqrHold`] on the plant's
-//!   measurement; the plant takes its commands over the loop's.
-//! - Restart: the failed process is killed (when alive) and started again after a backoff
-//!   (`backoff_ms` doubled per restart of that process, at most `max_restarts`). A restarted
+//! - Fallback: after `fallback_after_misses` consecutive misses, a dead process, a stage sitting
+//!   on a valid input for `heartbeat_ms`, or a plant silent for `heartbeat_ms`, the supervisor
+//!   flies the [`LqrHold`] on the plant's measurement; the plant takes its commands over the loop's.
+//! - Restart: a dead process, or a stage sitting on its input for `heartbeat_ms` (stopped,
+//!   stalled), is killed (when alive) and started again after a backoff (`backoff_ms` doubled per
+//!   restart of that process, at most `max_restarts`). Misses alone restart nothing: a live stage
+//!   whose output was lost, refused or late is flown around by the fallback. A restarted
 //!   estimator resumes with the latest disturbance estimate, a restarted plant from the last
 //!   ground truth at the next cycle; the loops start from the next estimate they receive.
 //! - Release: once nothing is restarting and the attitude loop's own command has been there in

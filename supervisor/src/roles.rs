@@ -96,6 +96,9 @@ pub struct RoleArgs {
     /// A restart: resume the flight from this state (JSON written by the supervisor).
     #[arg(long)]
     pub resume: Option<PathBuf>,
+    /// The core to run on (`--pin` plan); every core when absent.
+    #[arg(long)]
+    pub core: Option<usize>,
 }
 
 /// What a restarted process resumes from (the supervisor writes it; `--resume`).
@@ -205,6 +208,7 @@ pub fn run_role(role: Role, args: &RoleArgs) -> Result<()> {
     if !parent_alive(args.parent) {
         bail!("the supervisor (pid {}) is already gone", args.parent);
     }
+    crate::stack::pin_current(args.core)?;
     let cfg = SimConfig::from_toml_file(&args.config)?;
     let v = Vehicle::new(cfg.vehicle.clone()).context("nominal vehicle")?;
     let node = Node::new(role.name(), &args.run_id)?;

@@ -33,8 +33,8 @@ pub const STALL_TIMEOUT: Duration = Duration::from_secs(20);
 pub struct StackReport {
     /// Run id of the stack.
     pub run_id: String,
-    /// Core the stack was pinned to.
-    pub pinned_core: Option<usize>,
+    /// Where each process ran (`--pin`).
+    pub pin: PinPlan,
     /// Cycles flown.
     pub cycles: u64,
     /// [s] wall time of the cycles (start-up and shutdown excluded).
@@ -80,10 +80,10 @@ pub struct StackOptions {
     pub run_id: String,
     /// The executable of the roles (this binary).
     pub exe: PathBuf,
-    /// Core every process of the stack runs on (the children inherit the supervisor's affinity);
-    /// `None`: the OS places them. With the pipelined supervisor both measured the same on 2 cores
-    /// (`cargo bench -p supervisor --bench lockstep`), so the command line's default is `None`.
-    pub pin: Option<usize>,
+    /// Core of each process; nothing pinned by default (the OS places them). With the pipelined
+    /// supervisor one core for all and none measured the same in lockstep on 2 cores
+    /// (`cargo bench -p supervisor --bench lockstep`).
+    pub pin: PinPlan,
     /// Realtime schedule at this rate [Hz]; lockstep when `None`.
     pub realtime_hz: Option<f64>,
     /// Fly only the first cycles of the scenario (benchmarks); the whole scenario when `None`.
@@ -92,12 +92,85 @@ pub struct StackOptions {
     pub fifo: bool,
 }
 
-/// The core `core` of this machine, or an error naming the cores there are.
-pub fn core_id(core: usize) -> Result<core_affinity::CoreId> {
+/// Which core each process of the stack runs on (`--pin`): nothing pinned, one core for all,
+/// or a core per process. `split` puts the plant and the supervisor on the first core and the
+/// three stages on the last (a 2-core plan: the clock and the recorder apart from the compute).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct PinPlan {
+    /// The supervisor's core.
+    pub supervisor: Option<usize>,
+    /// The plant's, the estimator's, mpc-outer's and mpc-inner's cores (in [`Role::ALL`] order).
+    pub roles: [Option<usize>; 4],
+}
+
+impl PinPlan {
+    /// Every process on `core`.
+    pub fn all(core: usize) -> Self {
+        Self { supervisor: Some(core), roles: [Some(core); 4] }
+    }
+
+    /// `none`, `CORE`, `split`, or `PROCESS=CORE,...` (processes plant, estimator, mpc-outer,
+    /// mpc-inner, supervisor; the others unpinned); every core must exist on this machine.
+    pub fn parse(s: &str) -> Result<Self> {
+        let ids: Vec<usize> = core_affinity::get_core_ids().unwrap_or_default().iter().map(|c| c.id).collect();
+        let core = |c: &str| -> Result<usize> {
+            let n: usize = c.trim().parse().map_err(|_| {
+                anyhow!("--pin `{s}` is invalid: give `none`, a core (e.g. 1), `split`, or PROCESS=CORE,... (e.g. plant=0,mpc-inner=1)")
+            })?;
+            if !ids.contains(&n) {
+                bail!("--pin {n} is invalid: this machine has cores {ids:?}");
+            }
+            Ok(n)
+        };
+        match s {
+            "none" => Ok(Self::default()),
+            "split" => {
+                let (first, last) = (*ids.first().unwrap_or(&0), *ids.last().unwrap_or(&0));
+                Ok(Self { supervisor: Some(first), roles: [Some(first), Some(last), Some(last), Some(last)] })
+            }
+            _ if !s.contains('=') => Ok(Self::all(core(s)?)),
+            _ => {
+                let mut plan = Self::default();
+                for part in s.split(',') {
+                    let Some((who, c)) = part.split_once('=') else {
+                        bail!("--pin `{s}`: `{part}` is not PROCESS=CORE")
+                    };
+                    let c = Some(core(c)?);
+                    match who.trim() {
+                        "supervisor" => plan.supervisor = c,
+                        name => match Role::ALL.iter().position(|r| r.name() == name) {
+                            Some(i) => plan.roles[i] = c,
+                            None => bail!(
+                                "--pin `{s}`: `{name}` is not a process: use plant, estimator, mpc-outer, mpc-inner or supervisor"
+                            ),
+                        },
+                    }
+                }
+                Ok(plan)
+            }
+        }
+    }
+
+    /// Nothing pinned.
+    pub fn is_none(&self) -> bool {
+        *self == Self::default()
+    }
+
+    /// The core of `role`.
+    pub fn core_of(&self, role: Role) -> Option<usize> {
+        Role::ALL.iter().position(|r| *r == role).and_then(|i| self.roles[i])
+    }
+}
+
+/// Runs the calling thread on `core`, or on every core when `None` (undoing an inherited pin).
+pub fn pin_current(core: Option<usize>) -> Result<()> {
+    let mut set = nix::sched::CpuSet::new();
     let ids = core_affinity::get_core_ids().unwrap_or_default();
-    ids.iter().copied().find(|c| c.id == core).ok_or_else(|| {
-        anyhow!("--pin {core} is invalid: this machine has cores {:?}", ids.iter().map(|c| c.id).collect::<Vec<_>>())
-    })
+    for id in ids.iter().filter(|c| core.is_none_or(|k| k == c.id)) {
+        set.set(id.id).map_err(|e| anyhow!("core {}: {e}", id.id))?;
+    }
+    nix::sched::sched_setaffinity(nix::unistd::Pid::from_raw(0), &set)
+        .map_err(|e| anyhow!("setting the CPU affinity to {core:?}: {e}"))
 }
 
 /// The last core of this machine (core 0 takes most device interrupts).
@@ -108,6 +181,7 @@ pub fn last_core() -> Option<usize> {
 /// The role processes of a stack and how to start them again.
 pub struct Children {
     procs: Vec<(Role, Child, bool)>,
+    pin: PinPlan,
     exe: PathBuf,
     run_id: String,
     config: PathBuf,
@@ -122,6 +196,7 @@ impl Children {
             extra.push("--fifo".into());
         }
         let mut me = Self {
+            pin: opts.pin,
             procs: Vec::new(),
             exe: opts.exe.clone(),
             run_id: opts.run_id.clone(),
@@ -130,10 +205,20 @@ impl Children {
             extra,
         };
         for role in Role::ALL {
-            let child = crate::roles::spawn_role(&me.exe, role, &me.run_id, &me.config, &me.logs, &me.extra, false)?;
+            let extra = me.args_of(role);
+            let child = crate::roles::spawn_role(&me.exe, role, &me.run_id, &me.config, &me.logs, &extra, false)?;
             me.procs.push((role, child, false));
         }
         Ok(me)
+    }
+
+    /// The options of `role`'s process.
+    fn args_of(&self, role: Role) -> Vec<String> {
+        let mut extra = self.extra.clone();
+        if let Some(c) = self.pin.core_of(role) {
+            extra.push(format!("--core={c}"));
+        }
+        extra
     }
 
     fn find(&mut self, role: Role) -> Option<&mut (Role, Child, bool)> {
@@ -179,7 +264,7 @@ impl Children {
         if !failed.is_empty() {
             eprintln!("warning: could not clean {} dead node(s): {}", failed.len(), failed.join("; "));
         }
-        let mut extra = self.extra.clone();
+        let mut extra = self.args_of(role);
         extra.push("--resume".into());
         extra.push(resume.display().to_string());
         let child = crate::roles::spawn_role(&self.exe, role, &self.run_id, &self.config, &self.logs, &extra, true)?;
@@ -412,17 +497,8 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
         Some(hz) => Some(crate::recovery::Recovery::new(cfg, &v, hz, &opts.out)?),
         None => None,
     };
-    if let Some(core) = opts.pin {
-        let ids = core_affinity::get_core_ids().unwrap_or_default();
-        let id = ids.iter().find(|c| c.id == core).ok_or_else(|| {
-            anyhow!(
-                "--pin {core} is invalid: this machine has cores {:?}",
-                ids.iter().map(|c| c.id).collect::<Vec<_>>()
-            )
-        })?;
-        if !core_affinity::set_for_current(*id) {
-            eprintln!("warning: could not pin the stack to core {core}; running unpinned");
-        }
+    if let Err(e) = pin_current(opts.pin.supervisor) {
+        eprintln!("warning: {e:#}; the supervisor runs unpinned");
     }
     let started = Instant::now();
     let mut children = Children::spawn(opts, &config, &logs)?;
@@ -734,7 +810,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     topics.insert("status".to_owned(), status.report());
     let report = StackReport {
         run_id: opts.run_id.clone(),
-        pinned_core: opts.pin,
+        pin: opts.pin,
         cycles: flown,
         wall_s,
         cycles_per_s: flown as f64 / wall_s.max(1e-9),

@@ -56,3 +56,40 @@ fn no_stage_allocates_more_per_cycle_than_its_bound_and_the_plant_not_at_all() {
         assert!(per(i) <= bound.2, "{kind:?}: attitude loop {} > {}", per(i), bound.2);
     }
 }
+
+#[test]
+fn what_iceoryx2_allocates_per_wake_is_measured_and_bounded() {
+    use bus::msg::ActuatorCmd;
+    use bus::port::{Node, Waiter};
+    let run_id = format!("alloc{}", std::process::id());
+    let node = Node::new("alloc", &run_id).unwrap();
+    let mut p = node.publisher(&bus::topic::BENCH_PING).unwrap();
+    let s = node.subscriber(&bus::topic::BENCH_PING).unwrap();
+    let waiter = Waiter::new().unwrap();
+    let _a = waiter.attach(&s).unwrap();
+    let (mut send, mut wait, mut drain, mut got) = (0, 0, 0, 0);
+    let n = 1000;
+    for k in 0..n + 100 {
+        let c = ActuatorCmd { throttle: 0.5, ..Default::default() };
+        let (_, a) = count(|| p.send(c).unwrap());
+        let (_, b) = count(|| waiter.wait(std::time::Duration::from_millis(100)).unwrap());
+        let (r, d) = count(|| s.drain(|_| {}).unwrap());
+        if k >= 100 {
+            (send, wait, drain, got) = (send + a, wait + b, drain + d, got + r);
+        }
+    }
+    assert_eq!(got, n, "every sample arrived");
+    let per = |x: u64| x as f64 / n as f64;
+    println!(
+        "iceoryx2 0.10 per wake: publish (loan, send, notify) {} allocations, WaitSet wait {}, drain (listener, receive) {}",
+        per(send),
+        per(wait),
+        per(drain)
+    );
+    // Measured at this commit (iceoryx2 0.10): a publish allocates once and a WaitSet wait twice
+    // (its triggered-descriptor vector among them); a drain does not (our bus wrappers included).
+    // A ratchet, as above.
+    assert!(per(send) <= 1.0, "publish allocates {}", per(send));
+    assert!(per(drain) <= 0.0, "drain allocates {}", per(drain));
+    assert!(per(wait) <= 2.0, "wait allocates {}", per(wait));
+}

@@ -216,7 +216,7 @@ fn an_input_delay_of_h_cycles_separates_command_and_effect_by_exactly_h_rows() {
                 .lines()
                 .next()
                 .unwrap()
-                .ends_with("eff_throttle,eff_aileron_rad,eff_elevator_rad,eff_rudder_rad")
+                .ends_with("eff_throttle,eff_aileron_rad,eff_elevator_rad,eff_rudder_rad,control")
         );
     }
 }

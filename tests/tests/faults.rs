@@ -78,7 +78,7 @@ fn a_stall_and_a_model_mismatch_mid_flight_are_flown_through() {
         out: dir.clone(),
         run_id: "stallmm".into(),
         exe: EXE.into(),
-        pin: None,
+        pin: supervisor::stack::PinPlan::default(),
         realtime_hz: Some(100.0),
         max_cycles: Some(400),
         fifo: true,
