@@ -108,9 +108,16 @@ impl LqrHold {
     }
 
     /// The hold's command for measurement `m` at flight time `t_s` (`None` when not engaged or
-    /// when `m` is not a valid state: the plant then holds its last command). Saturated to the
+    /// when `m` is not a valid state: the plant then holds its last command). With `follow` (the
+    /// mission's reference of the cycle) it regulates to that position and velocity instead of
+    /// the point of engagement, so that the loop takes over without a jump. Saturated to the
     /// actuator limits; finite by construction.
-    pub fn command(&self, m: &msg::Measurement, t_s: f64) -> Option<msg::ActuatorCmd> {
+    pub fn command(
+        &self,
+        m: &msg::Measurement,
+        t_s: f64,
+        follow: Option<&msg::PreviewPoint>,
+    ) -> Option<msg::ActuatorCmd> {
         use bus::msg::Validate;
         let h = self.hold?;
         if m.check().is_err() {
@@ -119,10 +126,14 @@ impl LqrHold {
         let p = &self.points[h.point];
         let s: State = m.state();
         let rz_inv = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), -h.yaw);
-        let pos_ref = h.pos0 + h.vel_ned * (t_s - h.t0_s);
+        let valid = follow.filter(|f| f.pos_ned_m.iter().chain(&f.vel_ned_m_s).all(|v| v.is_finite()));
+        let (pos_ref, vel_ref_body) = match valid {
+            Some(f) => (Vector3::from(f.pos_ned_m), h.att.inverse() * Vector3::from(f.vel_ned_m_s)),
+            None => (h.pos0 + h.vel_ned * (t_s - h.t0_s), p.trim.state.vel_body_m_s),
+        };
         let mut x = SVector::<f64, NX>::zeros();
         x.fixed_rows_mut::<3>(0).copy_from(&(rz_inv * (s.pos_ned_m - pos_ref)));
-        x.fixed_rows_mut::<3>(3).copy_from(&(s.vel_body_m_s - p.trim.state.vel_body_m_s));
+        x.fixed_rows_mut::<3>(3).copy_from(&(s.vel_body_m_s - vel_ref_body));
         x.fixed_rows_mut::<3>(6).copy_from(&(h.att.inverse() * s.att_ned_from_body).scaled_axis());
         x.fixed_rows_mut::<3>(9).copy_from(&(s.omega_body_rad_s - p.trim.state.omega_body_rad_s));
         let u = p.trim.inputs.to_vector() - p.k * x;
@@ -162,7 +173,7 @@ mod tests {
         let target = m0.state().pos_ned_m;
         for k in 0..(seconds / 0.01) as u64 {
             let m = plant.measure_msg(&header(k));
-            let c = hold.command(&m, k as f64 * 0.01).expect("a command");
+            let c = hold.command(&m, k as f64 * 0.01, None).expect("a command");
             assert!(c.throttle.is_finite() && c.header.flags & msg::flags::FALLBACK != 0);
             plant.apply(&c);
         }
@@ -197,10 +208,10 @@ mod tests {
         let mut m = msg::Measurement::from_state(&hover.state);
         m.pos_ned_m[1] = f64::NAN;
         assert!(!hold.engage(&m, 0.0));
-        assert!(hold.command(&m, 0.0).is_none());
+        assert!(hold.command(&m, 0.0, None).is_none());
         let good = msg::Measurement::from_state(&hover.state);
         assert!(hold.engage(&good, 0.0));
-        assert!(hold.command(&m, 0.01).is_none(), "a corrupt measurement gets no command: the plant holds");
-        assert!(hold.command(&good, 0.01).is_some());
+        assert!(hold.command(&m, 0.01, None).is_none(), "a corrupt measurement gets no command: the plant holds");
+        assert!(hold.command(&good, 0.01, None).is_some());
     }
 }

@@ -35,8 +35,12 @@ use crate::stack::Children;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RecoveryConfig {
-    /// Consecutive deadline misses that switch to the fallback and restart the stage behind.
+    /// Consecutive deadline misses that switch to the fallback...
     pub fallback_after_misses: u32,
+    /// [ms] ...once the streak has also lasted this long in wall time: the fallback is for an
+    /// outage, not for jitter (at a fast realtime rate a few misses in a row are a fraction of a
+    /// millisecond, and switching controllers on them does more harm than the hold).
+    pub fallback_min_outage_ms: f64,
     /// Consecutive cycles with the attitude loop's command in time before the fallback lets go.
     pub release_after_cycles: u32,
     /// Restarts allowed per process; past them the fallback flies the rest of the flight.
@@ -55,6 +59,7 @@ impl Default for RecoveryConfig {
     fn default() -> Self {
         Self {
             fallback_after_misses: 3,
+            fallback_min_outage_ms: 15.0,
             release_after_cycles: 20,
             max_restarts: 3,
             backoff_ms: 20,
@@ -77,6 +82,9 @@ impl RecoveryConfig {
             if !(lo..=hi).contains(&v) {
                 bail!("`recovery.{k}` = {v} is invalid: use {lo} to {hi}");
             }
+        }
+        if !(self.fallback_min_outage_ms.is_finite() && (0.0..=60_000.0).contains(&self.fallback_min_outage_ms)) {
+            bail!("`recovery.fallback_min_outage_ms` = {} is invalid: use 0 to 60000 ms", self.fallback_min_outage_ms);
         }
         if !(self.late_fraction.is_finite() && self.late_fraction > 0.0 && self.late_fraction <= 1.0) {
             bail!(
@@ -184,6 +192,8 @@ pub struct Recovery {
     pub events: Vec<Event>,
     procs: [Proc; 4],
     held_streak: u32,
+    /// When the current streak of misses began.
+    streak_began: Instant,
     stage_streak: u32,
     /// When the current streak of the loop's commands in time began.
     streak_start: Instant,
@@ -249,6 +259,7 @@ impl Recovery {
             events: Vec::new(),
             procs: [Proc::default(); 4],
             held_streak: 0,
+            streak_began: now,
             stage_streak: 0,
             streak_start: now,
             last_out: [None; 4],
@@ -339,7 +350,12 @@ impl Recovery {
 
     /// A valid measurement of cycle `m.header.cycle` arrived: starts the plan's faults that are due,
     /// and returns the fallback's command for it while the fallback flies.
-    pub fn on_measurement(&mut self, m: &msg::Measurement, children: &mut Children) -> Option<msg::ActuatorCmd> {
+    pub fn on_measurement(
+        &mut self,
+        m: &msg::Measurement,
+        follow: Option<&msg::PreviewPoint>,
+        children: &mut Children,
+    ) -> Option<msg::ActuatorCmd> {
         let now = Instant::now();
         self.cycle = self.cycle.max(m.header.cycle);
         self.last_meas = Some(*m);
@@ -351,7 +367,7 @@ impl Recovery {
         if self.hold.engaged() {
             self.fallback_cycles += 1;
         }
-        self.hold.command(m, t)
+        self.hold.command(m, t, follow)
     }
 
     /// Starts the plan's faults due by cycle `cycle` (the supervisor sends the signals).
@@ -419,6 +435,10 @@ impl Recovery {
         self.last_truth = Some(*t);
         self.last_plant_at = Instant::now();
         if t.header.flags & msg::flags::HELD != 0 {
+            if self.held_streak == 0 {
+                // The plant held from the boundary before this one: the outage began a period earlier.
+                self.streak_began = Instant::now().checked_sub(self.period).unwrap_or_else(Instant::now);
+            }
             self.held_streak += 1;
             self.stage_streak = 0;
             self.detect(Signal::Late, None, Instant::now());
@@ -448,14 +468,16 @@ impl Recovery {
         // A streak of misses engages the fallback (fast); it restarts nothing by itself: a stage is
         // restarted when it has sat on a valid input for `heartbeat_ms` (`poll`) or died. (Under
         // the fallback a miss is the supervisor's own command late: no streak counts then.)
-        if self.held_streak == n && !self.hold.engaged() {
+        let outage = Duration::from_secs_f64(self.cfg.fallback_min_outage_ms / 1e3);
+        if self.held_streak >= n && self.streak_began.elapsed() >= outage && !self.hold.engaged() {
             let behind = [Role::Estimator, Role::MpcOuter, Role::MpcInner].into_iter().find(|r| {
                 let i = index(*r);
                 self.last_input[i - 1].is_some_and(|c| c >= k) && self.last_out[i].is_none_or(|c| c < k)
             });
+            let m = self.held_streak;
             let why = match behind {
-                Some(r) => format!("{n} consecutive deadline misses, {} behind", r.name()),
-                None => format!("{n} consecutive deadline misses, every stage answering"),
+                Some(r) => format!("{m} consecutive deadline misses, {} behind", r.name()),
+                None => format!("{m} consecutive deadline misses, every stage answering"),
             };
             self.detect(Signal::Misses, behind.map(Role::name), Instant::now());
             self.engage(&why);

@@ -164,10 +164,12 @@ impl PinPlan {
 
 /// Runs the calling thread on `core`, or on every core when `None` (undoing an inherited pin).
 pub fn pin_current(core: Option<usize>) -> Result<()> {
+    // Not from core_affinity's list: that is the cores of the *current* mask, which an inherited
+    // pin narrows. The kernel keeps the online ones of the set.
     let mut set = nix::sched::CpuSet::new();
-    let ids = core_affinity::get_core_ids().unwrap_or_default();
-    for id in ids.iter().filter(|c| core.is_none_or(|k| k == c.id)) {
-        set.set(id.id).map_err(|e| anyhow!("core {}: {e}", id.id))?;
+    match core {
+        Some(k) => set.set(k).map_err(|e| anyhow!("core {k}: {e}"))?,
+        None => (0..nix::sched::CpuSet::count()).try_for_each(|k| set.set(k)).map_err(|e| anyhow!("{e}"))?,
     }
     nix::sched::sched_setaffinity(nix::unistd::Pid::from_raw(0), &set)
         .map_err(|e| anyhow!("setting the CPU affinity to {core:?}: {e}"))
@@ -645,7 +647,9 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
             })?;
             if let Some(r) = &mut recovery {
                 for m in &fresh {
-                    if let Some(fb) = r.on_measurement(m, &mut children) {
+                    // The fallback follows the mission's reference of the cycle.
+                    let follow = sent.get(&m.header.cycle).map(|r| r.now);
+                    if let Some(fb) = r.on_measurement(m, follow.as_ref(), &mut children) {
                         fallback_pub.send(fb)?;
                     }
                 }
