@@ -638,21 +638,24 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
             // Messages of cycle k and of the cycles already started (lockstep: k + 1 at most; realtime:
             // the plant does not wait for the supervisor).
             let slot = |h: &msg::Header| (h.cycle >= k && h.cycle < k + 256).then_some(h.cycle);
-            let mut fresh = Vec::new();
+            // The fallback answers each measurement at once (no buffer: nothing allocated per wake).
+            let mut send_err = None;
             meas.drain(|m| {
-                fresh.push(*m);
+                if let Some(r) = &mut recovery {
+                    // It follows the mission's reference of the cycle.
+                    let follow = sent.get(&m.header.cycle).map(|r| r.now);
+                    if let Some(fb) = r.on_measurement(m, follow.as_ref(), &mut children) {
+                        if let Err(e) = fallback_pub.send(fb) {
+                            send_err.get_or_insert(e);
+                        }
+                    }
+                }
                 if let Some(c) = slot(&m.header) {
                     pending.entry(c).or_default().meas.get_or_insert(*m);
                 }
             })?;
-            if let Some(r) = &mut recovery {
-                for m in &fresh {
-                    // The fallback follows the mission's reference of the cycle.
-                    let follow = sent.get(&m.header.cycle).map(|r| r.now);
-                    if let Some(fb) = r.on_measurement(m, follow.as_ref(), &mut children) {
-                        fallback_pub.send(fb)?;
-                    }
-                }
+            if let Some(e) = send_err {
+                return Err(anyhow::Error::new(e).context("sending the fallback's command"));
             }
             est.drain(|m| {
                 if let Some(r) = &mut recovery {
