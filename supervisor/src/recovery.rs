@@ -375,11 +375,14 @@ impl Recovery {
         let now = Instant::now();
         let t = cycle as f64 * self.ts_s;
         for i in 0..self.plan.len() {
-            let (kind, target, at, end) = {
-                let f = &self.plan[i].fault;
-                (f.kind, f.target.clone(), f.at, f.at + f.duration)
-            };
-            if self.plan[i].started.is_none() && t >= at {
+            let p = &self.plan[i];
+            let due = p.started.is_none() && t >= p.fault.at;
+            let cont = p.stopped.is_some() && t >= p.fault.at + p.fault.duration;
+            if !(due || cont) {
+                continue; // (the common case: nothing cloned, nothing allocated)
+            }
+            let (kind, target, end) = (p.fault.kind, p.fault.target.clone(), p.fault.at + p.fault.duration);
+            if due {
                 self.plan[i].started = Some(now);
                 let role = role_of(&target).expect("validated target");
                 let what = match kind {
