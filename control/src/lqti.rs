@@ -45,6 +45,11 @@ pub struct Lqti {
     du_max: DVector<f64>,
     q: DVector<f64>,
     err: DVector<f64>,
+    dx: DVector<f64>,
+    k_dx: DVector<f64>,
+    k_q: DVector<f64>,
+    raw: DVector<f64>,
+    u: DVector<f64>,
     /// Steps the integrator was held by anti-windup.
     pub windup_holds: u64,
 }
@@ -74,6 +79,11 @@ impl Lqti {
             du_max: p.du_max.clone(),
             q: DVector::zeros(r),
             err: DVector::zeros(r),
+            dx: DVector::zeros(n),
+            k_dx: DVector::zeros(m),
+            k_q: DVector::zeros(m),
+            raw: DVector::zeros(m),
+            u: DVector::zeros(m),
             windup_holds: 0,
         })
     }
@@ -94,7 +104,8 @@ impl Lqti {
     }
 
     /// One step: the input (deviation coordinates) for state x, targets (x̄, ū), reference r of the
-    /// tracked outputs, previous input and bounds.
+    /// tracked outputs, previous input and bounds. The input lives in the controller's buffer (a
+    /// step allocates nothing).
     #[allow(clippy::too_many_arguments)]
     pub fn step(
         &mut self,
@@ -105,9 +116,18 @@ impl Lqti {
         u_prev: &DVector<f64>,
         u_min: &DVector<f64>,
         u_max: &DVector<f64>,
-    ) -> DVector<f64> {
-        let raw = u_target - &self.kx * (x - x_target) - &self.kq * &self.q;
-        let mut u = raw.clone();
+    ) -> &DVector<f64> {
+        // raw = ū - K_x (x - x̄) - K_q q
+        for i in 0..x.len() {
+            self.dx[i] = x[i] - x_target[i];
+        }
+        self.k_dx.gemv(1.0, &self.kx, &self.dx, 0.0);
+        self.k_q.gemv(1.0, &self.kq, &self.q, 0.0);
+        for i in 0..self.raw.len() {
+            self.raw[i] = (u_target[i] - self.k_dx[i]) - self.k_q[i];
+        }
+        let (raw, u) = (&self.raw, &mut self.u);
+        u.copy_from(raw);
         for i in 0..u.len() {
             let lo = u_min[i].max(u_prev[i] - self.du_max[i]);
             let hi = u_max[i].min(u_prev[i] + self.du_max[i]);
@@ -121,7 +141,7 @@ impl Lqti {
             self.err.gemv(-1.0, &self.h, x, 1.0);
             self.q.axpy(self.ts, &self.err, 1.0);
         }
-        u
+        &self.u
     }
 }
 
@@ -151,15 +171,17 @@ mod tests {
         let r = DVector::from_element(1, 1.0);
         let d = 0.3; // unknown constant acceleration
         for _ in 0..5000 {
-            u = c.step(
-                &x,
-                &DVector::zeros(2),
-                &DVector::zeros(1),
-                &r,
-                &u,
-                &DVector::from_element(1, -5.0),
-                &DVector::from_element(1, 5.0),
-            );
+            u = c
+                .step(
+                    &x,
+                    &DVector::zeros(2),
+                    &DVector::zeros(1),
+                    &r,
+                    &u,
+                    &DVector::from_element(1, -5.0),
+                    &DVector::from_element(1, 5.0),
+                )
+                .clone();
             x = &a * &x + &b * (&u + DVector::from_element(1, d));
         }
         assert!((x[0] - 1.0).abs() < 1e-6, "position {}", x[0]);

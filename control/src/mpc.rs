@@ -323,12 +323,11 @@ pub struct MpcCounters {
     pub lqr: u64,
 }
 
-/// Result of one tick.
-#[derive(Debug, Clone, PartialEq)]
+/// Result of one tick; the input itself is [`MpcSolver::u0`] (kept in the solver, so that a tick
+/// allocates nothing).
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MpcOutput {
-    /// Input to apply now (m), deviation from the operating point.
-    pub u0: DVector<f64>,
-    /// Source of `u0`.
+    /// Source of the input.
     pub source: PlanSource,
     /// clarabel's status.
     pub status: SolverStatus,
@@ -350,6 +349,9 @@ pub struct MpcSolver {
     plan_age: usize,
     has_plan: bool,
     counters: MpcCounters,
+    u0: DVector<f64>,
+    dx: DVector<f64>,
+    k_dx: DVector<f64>,
 }
 
 fn dense_to_csc(m: &DMatrix<f64>, upper_only: bool) -> CscMatrix<f64> {
@@ -395,7 +397,13 @@ impl MpcSolver {
             *v = 1e6;
         }
         let cones = [SupportedConeT::NonnegativeConeT(qp.rows())];
-        let solver = DefaultSolver::new(&p, &q, &a, &b, &cones, s).map_err(|e| MpcError::Solver(format!("{e:?}")))?;
+        let mut solver =
+            DefaultSolver::new(&p, &q, &a, &b, &cones, s).map_err(|e| MpcError::Solver(format!("{e:?}")))?;
+        // One solve of the placeholder now: clarabel's first solve fills its timer maps (more
+        // allocations, more time); after it every solve allocates the same (once, see
+        // `control/tests/alloc.rs`), so a loop switched to mid-flight behaves as the others. The
+        // solve starts from its own initial iterate every time, so this changes no later result.
+        solver.solve();
         let n_rows = qp.rows();
         let nx = qp.horizon * qp.n;
         Ok(Self {
@@ -408,6 +416,9 @@ impl MpcSolver {
             plan_age: 0,
             has_plan: false,
             counters: MpcCounters::default(),
+            u0: DVector::zeros(qp.m),
+            dx: DVector::zeros(qp.n),
+            k_dx: DVector::zeros(qp.m),
             qp,
         })
     }
@@ -425,6 +436,11 @@ impl MpcSolver {
     /// The current q and b (for independent checks of the same QP).
     pub fn qp_vectors(&self) -> (&[f64], &[f64]) {
         (&self.q, &self.b)
+    }
+
+    /// The input of the last tick (m), deviation from the operating point.
+    pub fn u0(&self) -> &DVector<f64> {
+        &self.u0
     }
 
     /// The last accepted plan U (N m), deviations.
@@ -475,16 +491,17 @@ impl MpcSolver {
     }
 
     /// Clips `u` (m) to the box and to the rate bound around `u_prev`.
-    fn clip(&self, u: &mut DVector<f64>, p: &MpcParams) {
-        for i in 0..self.qp.m {
-            let du = self.qp.du_max[i];
+    fn clip(qp: &MpcQp, u: &mut DVector<f64>, p: &MpcParams) {
+        for i in 0..qp.m {
+            let du = qp.du_max[i];
             let lo = p.u_min[i].max(p.u_prev[i] - du);
             let hi = p.u_max[i].min(p.u_prev[i] + du);
             u[i] = if lo <= hi { u[i].clamp(lo, hi) } else { u[i].clamp(p.u_min[i], p.u_max[i]) };
         }
     }
 
-    /// One tick: updates q and b, solves, and falls back when the solve fails.
+    /// One tick: updates q and b, solves, and falls back when the solve fails. Allocates nothing
+    /// itself; clarabel's solve allocates once (its timers, see `control/tests/alloc.rs`).
     pub fn solve(&mut self, p: &MpcParams) -> Result<MpcOutput, MpcError> {
         self.assemble(p);
         self.solver.update_q(&self.q).map_err(|e| MpcError::Solver(format!("update_q: {e:?}")))?;
@@ -513,7 +530,7 @@ impl MpcSolver {
         };
         let m = self.qp.m;
         let nh = self.qp.horizon;
-        let mut u0 = DVector::zeros(m);
+        let u0 = &mut self.u0;
         let source;
         if accepted && sol.x.iter().all(|v| v.is_finite()) {
             let block = self.qp.block;
@@ -526,7 +543,7 @@ impl MpcSolver {
             u0.copy_from_slice(&self.plan[..m]);
             // An interior-point optimum meets the bounds to the feasibility tolerance (~1e-8):
             // project the applied move onto them so the actuators never see a violation.
-            self.clip(&mut u0, p);
+            Self::clip(&self.qp, u0, p);
             source = PlanSource::Qp;
         } else {
             self.counters.failures += 1;
@@ -539,14 +556,20 @@ impl MpcSolver {
             } else {
                 self.has_plan = false;
                 let n = self.qp.n;
-                let dx = &p.x0 - p.x_target.rows(0, n);
-                u0 = p.u_target.rows(0, m) - &self.qp.lqr_gain * dx;
+                // u0 = ū_0 - K (x0 - x̄_0), in preallocated buffers.
+                for i in 0..n {
+                    self.dx[i] = p.x0[i] - p.x_target[i];
+                }
+                self.k_dx.gemv(1.0, &self.qp.lqr_gain, &self.dx, 0.0);
+                for i in 0..m {
+                    u0[i] = p.u_target[i] - self.k_dx[i];
+                }
                 self.counters.lqr += 1;
                 source = PlanSource::Lqr;
             }
-            self.clip(&mut u0, p);
+            Self::clip(&self.qp, u0, p);
         }
-        Ok(MpcOutput { u0, source, status, iterations, objective: self.solver.solution.obj_val })
+        Ok(MpcOutput { source, status, iterations, objective: self.solver.solution.obj_val })
     }
 }
 
@@ -591,7 +614,7 @@ mod tests {
         p.x0 = DVector::from_vec(vec![5.0, 0.0]); // far away: input and rate bounds active
         let out = s.solve(&p).unwrap();
         assert_eq!(out.source, PlanSource::Qp);
-        assert!(out.u0[0] <= -0.5 + 1e-7, "rate-limited first move, got {}", out.u0[0]);
+        assert!(s.u0()[0] <= -0.5 + 1e-7, "rate-limited first move, got {}", s.u0()[0]);
         let (stat, primal, comp) = kkt_residuals(&s);
         assert!(stat < 1e-6 && primal < 1e-9 && comp < 1e-6, "KKT {stat:.2e} {primal:.2e} {comp:.2e}");
         let plan = s.plan();
@@ -613,9 +636,9 @@ mod tests {
         let mut s = MpcSolver::new(qp, &MpcSettings::default()).unwrap();
         let mut p = MpcParams::zeros(2, 1, 5, DVector::from_element(1, -100.0), DVector::from_element(1, 100.0));
         p.x0 = DVector::from_vec(vec![0.3, -0.2]);
-        let out = s.solve(&p).unwrap();
+        s.solve(&p).unwrap();
         let lqr = -(&k * &p.x0)[0];
-        assert!((out.u0[0] - lqr).abs() < 1e-6, "MPC {} vs LQR {lqr}", out.u0[0]);
+        assert!((s.u0()[0] - lqr).abs() < 1e-6, "MPC {} vs LQR {lqr}", s.u0()[0]);
     }
 
     #[test]
@@ -643,8 +666,8 @@ mod tests {
         let c = s.counters();
         assert_eq!((c.failures, c.shifted, c.lqr), (5, 3, 2));
         // The fallback respects the bounds too.
-        let out = s.solve(&p).unwrap();
-        assert!(out.u0[0].abs() <= 0.5 + 1e-12);
+        s.solve(&p).unwrap();
+        assert!(s.u0()[0].abs() <= 0.5 + 1e-12);
     }
 
     #[test]
@@ -654,13 +677,13 @@ mod tests {
         let qp = MpcQp::condense(&prob).unwrap();
         let mut s = MpcSolver::new(qp, &MpcSettings::default()).unwrap();
         let mut p = MpcParams::zeros(2, 1, 20, DVector::from_element(1, -1.0), DVector::from_element(1, 1.0));
-        let calm = s.solve(&p).unwrap();
-        assert!(calm.u0[0].abs() < 1e-7);
+        s.solve(&p).unwrap();
+        assert!(s.u0()[0].abs() < 1e-7);
         for k in 10..20 {
             p.w[2 * k + 1] = 0.01; // velocity push
         }
-        let ahead = s.solve(&p).unwrap();
-        assert!(ahead.u0[0].abs() > 1e-3, "the plan should react ahead of the push: {}", ahead.u0[0]);
+        s.solve(&p).unwrap();
+        assert!(s.u0()[0].abs() > 1e-3, "the plan should react ahead of the push: {}", s.u0()[0]);
         // And it is the optimum of the previewed problem: the KKT conditions hold.
         let (stat, primal, comp) = kkt_residuals(&s);
         assert!(stat < 1e-6 && primal < 1e-9 && comp < 1e-6, "KKT {stat:.2e} {primal:.2e} {comp:.2e}");

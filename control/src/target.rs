@@ -13,7 +13,6 @@ use nalgebra::{DMatrix, DVector};
 #[derive(Debug, Clone)]
 pub struct TargetCalculator {
     n: usize,
-    m: usize,
     solve: DMatrix<f64>,
     /// True when the system is square and non-singular (exact targets).
     pub exact: bool,
@@ -36,16 +35,20 @@ impl TargetCalculator {
             (true, Some(inv)) => (inv, true),
             _ => (k.pseudo_inverse(1e-10).expect("SVD of a finite matrix"), false),
         };
-        Self { n, m, solve, exact, rhs: DVector::zeros(n + r), sol: DVector::zeros(n + m) }
+        Self { n, solve, exact, rhs: DVector::zeros(n + r), sol: DVector::zeros(n + m) }
     }
 
-    /// (x̄, ū) for the affine term `w` per step and the reference `r` of the tracked states.
-    pub fn targets(&mut self, w: &DVector<f64>, r: &DVector<f64>) -> (DVector<f64>, DVector<f64>) {
+    /// (x̄, ū) for the affine term `w` per step (n) and the reference `r` of the tracked states,
+    /// in the calculator's own buffers (nothing allocated).
+    pub fn targets(&mut self, w: &[f64], r: &[f64]) -> (&[f64], &[f64]) {
         let n = self.n;
-        self.rhs.rows_mut(0, n).copy_from(&(-w));
-        self.rhs.rows_mut(n, r.len()).copy_from(r);
+        assert_eq!(w.len(), n, "the affine term has one entry per state");
+        for (x, wi) in self.rhs.iter_mut().zip(w) {
+            *x = -wi;
+        }
+        self.rhs.rows_mut(n, r.len()).copy_from_slice(r);
         self.sol.gemv(1.0, &self.solve, &self.rhs, 0.0);
-        (self.sol.rows(0, n).into_owned(), self.sol.rows(n, self.m).into_owned())
+        self.sol.as_slice().split_at(n)
     }
 }
 
@@ -64,7 +67,8 @@ mod tests {
         assert!(t.exact);
         let d = DVector::from_element(1, 0.4);
         let r = DVector::from_element(1, 2.5);
-        let (xb, ub) = t.targets(&(&bd * &d), &r);
+        let (xb, ub) = t.targets((&bd * &d).as_slice(), r.as_slice());
+        let (xb, ub) = (DVector::from_column_slice(xb), DVector::from_column_slice(ub));
         let next = &a * &xb + &b * &ub + &bd * &d;
         assert!((next - &xb).norm() < 1e-12);
         assert!((xb[0] - 2.5).abs() < 1e-12);

@@ -125,13 +125,10 @@ pub enum TrackerError {
     Lqti(#[from] DareError),
 }
 
-/// Result of one tick.
-#[derive(Debug, Clone, PartialEq)]
+/// Result of one tick. The input to apply and the target input are [`Tracker::u`] and
+/// [`Tracker::u_target`], kept in the tracker so that a tick allocates nothing.
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TrackerOutput {
-    /// Input to apply (deviation).
-    pub u: DVector<f64>,
-    /// Target input ū (clipped into the box).
-    pub u_target: DVector<f64>,
     /// Where the input came from (LQTI always reports `Qp` = its own law).
     pub source: PlanSource,
     /// Solver status (MPC only).
@@ -171,6 +168,9 @@ pub struct Tracker {
     mpc: Option<MpcSolver>,
     lqti: Option<Lqti>,
     params: MpcParams,
+    u: DVector<f64>,
+    u_target: DVector<f64>,
+    x_target: DVector<f64>,
     /// Ticks whose target input lay outside the box (clipped).
     pub target_clips: u64,
     /// Spectral radius of the unconstrained closed loop: A - B K_LQR for the MPC (its terminal law
@@ -228,8 +228,21 @@ impl Tracker {
             mpc,
             lqti,
             params: MpcParams::zeros(n, m, d.horizon, DVector::from_element(m, -1.0), DVector::from_element(m, 1.0)),
+            u: DVector::zeros(m),
+            u_target: DVector::zeros(m),
+            x_target: DVector::zeros(n),
             target_clips: 0,
         })
+    }
+
+    /// The input of the last tick (deviation).
+    pub fn u(&self) -> &DVector<f64> {
+        &self.u
+    }
+
+    /// The target input ū of the last tick's first step (deviation, clipped into the box).
+    pub fn u_target(&self) -> &DVector<f64> {
+        &self.u_target
     }
 
     /// The law in this loop.
@@ -262,7 +275,8 @@ impl Tracker {
 
     /// One tick from state `x0`, the affine terms `w` of the coming steps (stacked, n each: one
     /// term = constant over the horizon, fewer than the horizon = the last one held), the
-    /// reference `r`, the previous input and the bounds.
+    /// reference `r`, the previous input and the bounds. Allocates nothing itself (the MPC's solve
+    /// is clarabel's, see [`MpcSolver::solve`]).
     pub fn step(
         &mut self,
         x0: &DVector<f64>,
@@ -275,26 +289,24 @@ impl Tracker {
         let (n, m) = (self.n, self.m);
         let given = (w.len() / n).max(1);
         let steps = if self.mpc.is_some() { self.horizon } else { 1 };
-        let mut first_u = DVector::zeros(m);
         let mut clipped = false;
         for k in 0..steps {
-            let wk = w.rows(k.min(given - 1) * n, n).into_owned();
-            let (x_t, mut u_t) = self.target.targets(&wk, r);
+            let from = k.min(given - 1) * n;
+            let wk = &w.as_slice()[from..from + n];
+            let (x_t, u_t) = self.target.targets(wk, r.as_slice());
+            let p = &mut self.params;
             for i in 0..m {
                 let c = u_t[i].clamp(u_min[i], u_max[i]);
                 clipped |= c != u_t[i];
-                u_t[i] = c;
+                p.u_target[k * m + i] = c;
             }
-            if k == 0 {
-                first_u.copy_from(&u_t);
-                if self.lqti.is_some() {
-                    self.params.x_target.rows_mut(0, n).copy_from(&x_t);
-                }
-            }
-            self.params.w.rows_mut(k * n, n).copy_from(&wk);
+            p.w.rows_mut(k * n, n).copy_from_slice(wk);
             // x̄ of step k applies to the predicted state x_{k+1}.
-            self.params.x_target.rows_mut(k * n, n).copy_from(&x_t);
-            self.params.u_target.rows_mut(k * m, m).copy_from(&u_t);
+            p.x_target.rows_mut(k * n, n).copy_from_slice(x_t);
+            if k == 0 {
+                self.u_target.copy_from(&p.u_target.rows(0, m));
+                self.x_target.copy_from_slice(x_t);
+            }
         }
         if clipped {
             self.target_clips += 1;
@@ -307,18 +319,13 @@ impl Tracker {
                 p.u_min.copy_from(u_min);
                 p.u_max.copy_from(u_max);
                 let out = mpc.solve(p)?;
-                Ok(TrackerOutput {
-                    u: out.u0,
-                    u_target: first_u,
-                    source: out.source,
-                    status: Some(out.status),
-                    iterations: out.iterations,
-                })
+                self.u.copy_from(mpc.u0());
+                Ok(TrackerOutput { source: out.source, status: Some(out.status), iterations: out.iterations })
             }
             (None, Some(lqti)) => {
-                let x_t = self.params.x_target.rows(0, n).into_owned();
-                let u = lqti.step(x0, &x_t, &first_u, r, u_prev, u_min, u_max);
-                Ok(TrackerOutput { u, u_target: first_u, source: PlanSource::Qp, status: None, iterations: 0 })
+                let u = lqti.step(x0, &self.x_target, &self.u_target, r, u_prev, u_min, u_max);
+                self.u.copy_from(u);
+                Ok(TrackerOutput { source: PlanSource::Qp, status: None, iterations: 0 })
             }
             (None, None) => unreachable!("a tracker is built with one law"),
         }

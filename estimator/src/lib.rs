@@ -74,6 +74,8 @@ pub struct Estimator {
     u: DVector<f64>,
     k: DVector<f64>,
     y: DVector<f64>,
+    dx: DVector<f64>,
+    d: DVector<f64>,
     initialised: bool,
 }
 
@@ -110,7 +112,15 @@ impl Estimator {
             &DMatrix::from_diagonal(&DVector::from_vec(vdiag)),
             what,
         )?;
-        Ok(Self { obs, u: DVector::zeros(4), k: DVector::zeros(3), y: DVector::zeros(12), initialised: false })
+        Ok(Self {
+            obs,
+            u: DVector::zeros(4),
+            k: DVector::zeros(3),
+            y: DVector::zeros(12),
+            dx: DVector::zeros(12),
+            d: DVector::zeros(6),
+            initialised: false,
+        })
     }
 
     /// Spectral radius of the observer's error dynamics.
@@ -120,16 +130,17 @@ impl Estimator {
 
     /// Starts (or restarts) the filter at state `x` with disturbance estimate `d`.
     pub fn reset(&mut self, x: &SVector<f64, 12>, d: &SVector<f64, 6>) {
-        let x = DVector::from_column_slice(x.as_slice());
-        let d = DVector::from_column_slice(d.as_slice());
-        self.obs.reset(&x, &d);
+        self.dx.copy_from_slice(x.as_slice());
+        self.d.copy_from_slice(d.as_slice());
+        self.obs.reset(&self.dx, &self.d);
         self.initialised = true;
     }
 
     /// Re-expresses the estimate after the operating point moved: adds `dx` (the old trim in the new
     /// point's coordinates) to the state part of the prior and posterior.
     pub fn shift(&mut self, dx: &SVector<f64, 12>) {
-        self.obs.shift_state(&DVector::from_column_slice(dx.as_slice()));
+        self.dx.copy_from_slice(dx.as_slice());
+        self.obs.shift_state(&self.dx);
     }
 
     /// One cycle: predict with the input applied over the last cycle `u_prev` (deviations) and the

@@ -165,8 +165,9 @@ impl InnerLoop {
         self.w.gemv(1.0, &self.bc, &self.c, 1.0);
         self.r.copy_from_slice(att_err_cmd_rad.as_slice());
         let out = self.tracker.step(&self.x0, &self.w, &self.r, &self.u_prev, &self.u_min, &self.u_max)?;
-        self.u_prev.copy_from(&out.u);
-        self.target = Vector3::new(out.u_target[0], out.u_target[1], out.u_target[2]);
-        Ok((Vector3::new(out.u[0], out.u[1], out.u[2]), out))
+        let (u, u_target) = (self.tracker.u(), self.tracker.u_target());
+        self.u_prev.copy_from(u);
+        self.target = Vector3::new(u_target[0], u_target[1], u_target[2]);
+        Ok((Vector3::new(u[0], u[1], u[2]), out))
     }
 }

@@ -30,6 +30,8 @@ pub struct InnerStage {
     points: Vec<InnerLoop>,
     trim: Trim,
     stepped: bool,
+    /// The previous command handed from one operating point's loop to the next (preallocated).
+    handover: nalgebra::DVector<f64>,
 }
 
 impl InnerStage {
@@ -49,7 +51,7 @@ impl InnerStage {
             points.push(InnerLoop::new(kind, v, t, &models, cfg, settings)?);
         }
         let trim = schedule.points()[0];
-        Ok(Self { schedule, points, trim, stepped: false })
+        Ok(Self { schedule, points, trim, stepped: false, handover: nalgebra::DVector::zeros(3) })
     }
 
     /// The loop of each operating point.
@@ -72,10 +74,11 @@ impl InnerStage {
         }
         let (trim, switch) = self.schedule.select(&r.now.reference());
         if let Some(sw) = switch.filter(|_| self.stepped) {
-            let (u_prev, target) = (self.points[sw.from].u_prev().clone(), self.points[sw.from].target_vanes_dev());
+            self.handover.copy_from(self.points[sw.from].u_prev());
+            let target = self.points[sw.from].target_vanes_dev();
             let to = &mut self.points[sw.to];
             to.set_trim(&self.trim);
-            to.take_over(&u_prev, &target);
+            to.take_over(&self.handover, &target);
         }
         let active = self.schedule.active();
         if trim != self.trim {

@@ -213,8 +213,9 @@ impl OuterLoop {
         }
         let out = self.tracker.step(&self.x0, &self.w_seq, &self.r, &self.u_prev, &self.u_min, &self.u_max)?;
         self.enforced_floor = self.u_min[0] + self.trim_throttle;
-        self.u_prev.copy_from(&out.u);
-        let sp = AttitudeSetpoint { throttle_dev: out.u[0], att_err_cmd_rad: Vector3::new(out.u[1], out.u[2], 0.0) };
+        let u = self.tracker.u();
+        self.u_prev.copy_from(u);
+        let sp = AttitudeSetpoint { throttle_dev: u[0], att_err_cmd_rad: Vector3::new(u[1], u[2], 0.0) };
         Ok((sp, out))
     }
 }

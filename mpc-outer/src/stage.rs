@@ -46,6 +46,8 @@ pub struct OuterStage {
     known_seq: Vec<Vector3<f64>>,
     vanes_target: Vector3<f64>,
     failures: u64,
+    /// The previous command handed from one operating point's loop to the next (preallocated).
+    handover: nalgebra::DVector<f64>,
 }
 
 impl OuterStage {
@@ -92,6 +94,7 @@ impl OuterStage {
             known_seq: Vec::with_capacity(cfg.horizon + 1),
             vanes_target: Vector3::zeros(),
             failures: 0,
+            handover: nalgebra::DVector::zeros(3),
         })
     }
 
@@ -120,10 +123,10 @@ impl OuterStage {
         let reference = r.now.reference();
         let (trim, switch) = self.schedule.select(&reference);
         if let Some(sw) = switch.filter(|_| self.cycle > 0) {
-            let u_prev = self.points[sw.from].u_prev().clone();
+            self.handover.copy_from(self.points[sw.from].u_prev());
             let to = &mut self.points[sw.to];
             to.set_trim(&self.trim);
-            to.take_over(&u_prev);
+            to.take_over(&self.handover);
         }
         let active = self.schedule.active();
         if trim != self.trim {

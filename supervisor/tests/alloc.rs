@@ -1,10 +1,15 @@
 //! Heap allocations per cycle of each stage's step in steady state, counted by a global allocator
-//! (allocation-counter). The goal (issue 5) is none; the bounds below are what the stages do now, a
-//! ratchet that fails when a change adds allocations: lower them as the control crates lose theirs.
+//! (allocation-counter). Our step code allocates nothing: the estimator, the plant, the LQTI loops
+//! and the supervisor's cycle (reference, mission logic, flight log, fallback) none at all, and an
+//! MPC loop exactly the allocations of its clarabel solves (one per solve in clarabel 0.11, in its
+//! timers; measured on a bare clarabel problem by `control/tests/alloc.rs`). iceoryx2's own per wake
+//! is measured below.
 
 use control::tracker::ControllerKind;
 use dfuav::trajectory::Scenario;
-use supervisor::cascade::Cascade;
+use supervisor::cascade::{Cascade, CycleMsgs};
+use supervisor::fallback::LqrHold;
+use supervisor::mission::{Mission, Recorder};
 use supervisor::sim::{Disturbance, SimConfig};
 
 /// Heap allocations while `f` runs (allocation-counter's global allocator).
@@ -14,46 +19,75 @@ fn count<R>(f: impl FnOnce() -> R) -> (R, u64) {
     (r.expect("ran"), info.count_total)
 }
 
+/// Solves so far of every operating point's MPC of a stage.
+fn solves<'a>(trackers: impl Iterator<Item = &'a control::tracker::Tracker>) -> u64 {
+    trackers.map(|t| t.mpc_counters().map_or(0, |c| c.solves)).sum()
+}
+
+/// clarabel 0.11.1 allocates once per interior-point solve (`control/tests/alloc.rs`).
+const CLARABEL_ALLOCATIONS_PER_SOLVE: u64 = 1;
+
 #[test]
-fn no_stage_allocates_more_per_cycle_than_its_bound_and_the_plant_not_at_all() {
-    for kind in [ControllerKind::Mpc, ControllerKind::Lqti] {
-        let cfg = SimConfig::new(Scenario::Fb, kind, Disturbance::Wind, 1);
+fn no_step_allocates_in_steady_state_but_the_mpc_loops_clarabel_solves() {
+    for (scenario, kind) in [
+        (Scenario::Fb, ControllerKind::Mpc),
+        (Scenario::Htol, ControllerKind::Mpc),
+        (Scenario::Fb, ControllerKind::Lqti),
+        (Scenario::Htol, ControllerKind::Lqti),
+    ] {
+        let cfg = SimConfig::new(scenario, kind, Disturbance::WindUncertainty, 1);
         let v = dfuav::Vehicle::new(cfg.vehicle.clone()).unwrap();
         let mut c = Cascade::new(kind, &v, cfg.schedule_mode(), &cfg.tuning()).unwrap();
         let mut plant = cfg.plant(&v).unwrap();
-        let mission = supervisor::mission::Mission::new(&cfg, &v).unwrap();
-        let (mut e, mut o, mut i, mut p) = (0, 0, 0, 0);
-        let n = 400;
-        for k in 0..600 {
-            let r = mission.reference(k).unwrap();
+        let mut mission = Mission::new(&cfg, &v).unwrap();
+        let mut rec = Recorder::new(&cfg, &v).unwrap();
+        let schedule = dfuav::schedule::Schedule::new(&v, cfg.schedule_mode()).unwrap();
+        let mut hold = LqrHold::design(&v, schedule.points(), cfg.cascade.inner.ts_s).unwrap();
+        let (mut e, mut o, mut i, mut p, mut sup, mut fb) = (0, 0, 0, 0, 0, 0);
+        let (from, to) = (200, 600);
+        let (mut solves_o, mut solves_i) = (0, 0);
+        for k in 0..to {
+            if k == from {
+                solves_o = solves(c.outer.points().iter().map(|l| l.tracker()));
+                solves_i = solves(c.inner.points().iter().map(|l| l.tracker()));
+            }
+            let (r, cr) = count(|| mission.reference(k).unwrap());
             let (m, pm) = count(|| plant.measure_msg(&r.header));
             let (est, ce) = count(|| c.estimator.step(&m, &r));
-            let ((sp, _), co) = count(|| c.outer.step(&est, &r).unwrap());
-            let ((cmd, _), ci) = count(|| c.inner.step(&est, &sp, &r).unwrap());
+            let ((sp, so), co) = count(|| c.outer.step(&est, &r).unwrap());
+            let ((cmd, si), ci) = count(|| c.inner.step(&est, &sp, &r).unwrap());
+            // The fallback's command for the same measurement (engaged once, before the window).
+            if k == 100 {
+                assert!(hold.engage(&m, 1.0));
+            }
+            let (alt, cf) = count(|| hold.command(&m, k as f64 * 0.01, Some(&r.now)));
+            assert!(k < 100 || alt.is_some(), "the fallback answers");
             c.estimator.on_command(&cmd);
             c.outer.on_command(&cmd);
-            let (_, pa) = count(|| plant.apply(&cmd));
-            if k >= 200 {
+            let (truth, pa) = count(|| plant.apply(&cmd));
+            let cycle = CycleMsgs { estimate: est, setpoint: sp, cmd, outer: so, inner: si };
+            let (ok, cm) = count(|| {
+                mission.observe(&m, &r);
+                rec.record(&r, &cycle, Some(&truth))
+            });
+            assert!(ok, "{scenario:?} {kind:?}: the flight diverged at cycle {k}");
+            if k >= from {
                 (e, o, i, p) = (e + ce, o + co, i + ci, p + pm + pa);
+                (sup, fb) = (sup + cr + cm, fb + cf);
             }
         }
-        let per = |x: u64| x as f64 / n as f64;
+        let solves_o = solves(c.outer.points().iter().map(|l| l.tracker())) - solves_o;
+        let solves_i = solves(c.inner.points().iter().map(|l| l.tracker())) - solves_i;
         println!(
-            "{kind:?}: allocations per cycle: estimator {}, position loop {}, attitude loop {}, plant {}",
-            per(e),
-            per(o),
-            per(i),
-            per(p)
+            "{scenario:?} {kind:?}, cycles {from}..{to}: allocations: estimator {e}, position loop {o} ({solves_o} solves), \
+             attitude loop {i} ({solves_i} solves), plant {p}, supervisor {sup}, fallback {fb}"
         );
-        // (estimator, position loop, attitude loop) per cycle, measured at this commit.
-        let bound = match kind {
-            ControllerKind::Mpc => (1.0, 51.5, 43.0),
-            ControllerKind::Lqti => (1.0, 5.0, 10.0),
-        };
-        assert_eq!(p, 0, "{kind:?}: the plant allocates");
-        assert!(per(e) <= bound.0, "{kind:?}: estimator {} > {}", per(e), bound.0);
-        assert!(per(o) <= bound.1, "{kind:?}: position loop {} > {}", per(o), bound.1);
-        assert!(per(i) <= bound.2, "{kind:?}: attitude loop {} > {}", per(i), bound.2);
+        assert_eq!((e, p, sup, fb), (0, 0, 0, 0), "{scenario:?} {kind:?}: estimator, plant, supervisor, fallback");
+        assert_eq!(o, solves_o * CLARABEL_ALLOCATIONS_PER_SOLVE, "{scenario:?} {kind:?}: position loop");
+        assert_eq!(i, solves_i * CLARABEL_ALLOCATIONS_PER_SOLVE, "{scenario:?} {kind:?}: attitude loop");
+        if kind == ControllerKind::Mpc {
+            assert!(solves_o >= (to - from) / 2 && solves_i == to - from, "the MPCs solved");
+        }
     }
 }
 
