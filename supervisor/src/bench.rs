@@ -38,6 +38,65 @@ pub struct BenchOptions {
     pub fifo: bool,
 }
 
+/// CPU time the hypervisor took from this VM (`steal` in /proc/stat) during a run: a CPU stolen for
+/// tens of milliseconds is a wake-up that tens of milliseconds late, whatever the process's priority.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Steal {
+    /// [ms] steal of each CPU over the run.
+    pub per_cpu_ms: Vec<f64>,
+    /// [ms] the largest steal of all CPUs together within one sampling window.
+    pub worst_window_ms: f64,
+    /// [ms] the sampling window.
+    pub window_ms: u64,
+    /// Windows in which some CPU was stolen.
+    pub windows_with_steal: u64,
+    /// Windows sampled.
+    pub windows: u64,
+}
+
+/// Steal ticks (USER_HZ) of each CPU, from /proc/stat; `None` where the file is not Linux's.
+fn steal_ticks() -> Option<Vec<u64>> {
+    let stat = std::fs::read_to_string("/proc/stat").ok()?;
+    let cpus: Vec<u64> = stat
+        .lines()
+        .filter(|l| l.starts_with("cpu") && l.as_bytes().get(3).is_some_and(u8::is_ascii_digit))
+        .map(|l| l.split_whitespace().nth(8).and_then(|v| v.parse().ok()))
+        .collect::<Option<_>>()?;
+    (!cpus.is_empty()).then_some(cpus)
+}
+
+/// Samples the steal of every CPU each `window` on a thread of its own until the returned stop
+/// flag is set; the thread's result is the run's [`Steal`] (`None` without /proc/stat).
+fn watch_steal(
+    window: Duration,
+) -> (std::sync::Arc<std::sync::atomic::AtomicBool>, std::thread::JoinHandle<Option<Steal>>) {
+    use std::sync::atomic::Ordering;
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flag = stop.clone();
+    let handle = std::thread::spawn(move || {
+        let hz = nix::unistd::sysconf(nix::unistd::SysconfVar::CLK_TCK).ok().flatten().unwrap_or(100) as f64;
+        let first = steal_ticks()?;
+        let (mut last, mut worst, mut stolen, mut windows) = (first.clone(), 0u64, 0u64, 0u64);
+        while !flag.load(Ordering::Relaxed) {
+            std::thread::sleep(window);
+            let now = steal_ticks()?;
+            let d: u64 = now.iter().zip(&last).map(|(a, b)| a.saturating_sub(*b)).sum();
+            worst = worst.max(d);
+            stolen += u64::from(d > 0);
+            windows += 1;
+            last = now;
+        }
+        Some(Steal {
+            per_cpu_ms: last.iter().zip(&first).map(|(a, b)| a.saturating_sub(*b) as f64 * 1e3 / hz).collect(),
+            worst_window_ms: worst as f64 * 1e3 / hz,
+            window_ms: window.as_millis() as u64,
+            windows_with_steal: stolen,
+            windows,
+        })
+    });
+    (stop, handle)
+}
+
 /// One-way latency of a raw iceoryx2 hop: `n` round trips ping → pong process → back, paced at
 /// `rate_hz` like the stack's cycles, each woken by a WaitSet; one-way = round trip / 2. The ping
 /// runs on the caller's core, the pong on `pong_core` (the pin plan's estimator core: a hop from
@@ -122,7 +181,11 @@ pub fn run(opts: &BenchOptions) -> Result<(String, StackReport)> {
         max_cycles: Some(opts.cycles),
         fifo: opts.fifo,
     };
-    let (_, report) = crate::stack::run(&stack_opts)?;
+    let (stop, watcher) = watch_steal(Duration::from_millis(100));
+    let stack = crate::stack::run(&stack_opts);
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let steal = watcher.join().ok().flatten();
+    let (_, report) = stack?;
     let config = opts.out.join("config.toml").canonicalize()?;
     crate::stack::pin_current(opts.pin.supervisor)?;
     let pong_core = opts.pin.core_of(crate::roles::Role::Estimator);
@@ -141,6 +204,7 @@ pub fn run(opts: &BenchOptions) -> Result<(String, StackReport)> {
         "in_process": { "cycles": inproc.rows.len(), "cycle_mean_us": inproc_cycle_us },
     });
     lat["overhead_ratio"] = json!(overhead_ratio);
+    lat["machine"] = json!({ "steal": steal });
     lat["overhead_ratio_definition"] =
         json!("e2e_transport p99 (e2e less the three stages' compute, per cycle) / (4 × raw one-way hop p99)");
     std::fs::write(&lat_path, serde_json::to_string_pretty(&lat)? + "\n")?;
@@ -181,5 +245,16 @@ pub fn run(opts: &BenchOptions) -> Result<(String, StackReport)> {
         "in-process, same flight: {} cycles, {inproc_cycle_us:.1} µs per cycle (mean)\n",
         inproc.rows.len()
     ));
+    if let Some(st) = &steal {
+        let per: Vec<String> = st.per_cpu_ms.iter().map(|ms| format!("{ms:.0}")).collect();
+        s.push_str(&format!(
+            "hypervisor steal during the stack run: [{}] ms per CPU; {} of {} windows of {} ms stolen, the worst {:.0} ms\n",
+            per.join(", "),
+            st.windows_with_steal,
+            st.windows,
+            st.window_ms,
+            st.worst_window_ms
+        ));
+    }
     Ok((s, report))
 }
