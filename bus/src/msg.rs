@@ -67,6 +67,9 @@ pub mod flags {
     /// (GroundTruth) the attitude loop's own command of the cycle was there by the deadline
     /// (whether or not the plant applied it: under the fallback it applies the supervisor's).
     pub const STAGE_CMD: u32 = 1 << 4;
+    /// (Status announcement) the process has locked its memory (mlockall: no page fault on what
+    /// it has mapped).
+    pub const MLOCKED: u32 = 1 << 5;
 }
 
 /// Who published a message.

@@ -210,12 +210,13 @@ pub fn run(opts: &BenchOptions) -> Result<(String, StackReport)> {
     std::fs::write(&lat_path, serde_json::to_string_pretty(&lat)? + "\n")?;
 
     let mut s = format!(
-        "bench: {} {:?}, realtime at {} Hz, {} cycles, {} of 5 processes SCHED_FIFO; deadline misses {} (first at cycle {:?}), stale cycles {}\n\n",
+        "bench: {} {:?}, realtime at {} Hz, {} cycles, {} of 5 processes SCHED_FIFO, {} memory-locked; deadline misses {} (first at cycle {:?}), stale cycles {}\n\n",
         opts.cfg.scenario.name(),
         opts.cfg.controller,
         opts.rate_hz,
         report.cycles,
         report.sched_fifo_processes,
+        report.memory_locked_processes,
         report.deadline_misses,
         report.first_miss_cycle,
         report.stale_cycles
@@ -245,6 +246,16 @@ pub fn run(opts: &BenchOptions) -> Result<(String, StackReport)> {
         "in-process, same flight: {} cycles, {inproc_cycle_us:.1} µs per cycle (mean)\n",
         inproc.rows.len()
     ));
+    if !report.kernel.is_empty() {
+        let per: Vec<String> = report
+            .kernel
+            .iter()
+            .map(|(n, c)| {
+                format!("{n} {}/{}/{}", c.minor_faults + c.major_faults, c.involuntary_switches, c.voluntary_switches)
+            })
+            .collect();
+        s.push_str(&format!("kernel counters over the cycles, page faults/preemptions/waits: {}\n", per.join(", ")));
+    }
     if let Some(st) = &steal {
         let per: Vec<String> = st.per_cpu_ms.iter().map(|ms| format!("{ms:.0}")).collect();
         s.push_str(&format!(

@@ -77,6 +77,13 @@ pub struct Latencies {
 }
 
 impl Latencies {
+    /// The histograms of `names` built now, so that recording them allocates nothing (a histogram
+    /// is ~250 kB: built mid-flight, its pages fault in on the realtime path). Drop the ones left
+    /// empty before writing.
+    pub fn with(names: &[&str]) -> Self {
+        Self { hist: names.iter().map(|n| ((*n).to_owned(), histogram_ns())).collect() }
+    }
+
     /// Records `ns` under `name`.
     pub fn record(&mut self, name: &str, ns: u64) {
         let v = ns.clamp(1, 60_000_000_000);

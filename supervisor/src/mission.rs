@@ -234,6 +234,12 @@ impl Recorder {
         true
     }
 
+    /// Room for `cycles` rows in all, reserved now (a flight longer than its scenario, e.g. a
+    /// benchmark's, would otherwise grow the log mid-flight).
+    pub fn reserve(&mut self, cycles: u64) {
+        self.rows.reserve((cycles as usize).saturating_sub(self.rows.len()));
+    }
+
     /// Cycles recorded so far.
     pub fn len(&self) -> usize {
         self.rows.len()

@@ -235,7 +235,13 @@ fn announce(node: &Node, status: &mut Publisher<msg::Status>, role: Role) -> Res
         FIFO_GRANTED.store(request_fifo(role.name(), fifo_priority(role)), std::sync::atomic::Ordering::Relaxed);
     }
     let fifo = if FIFO_GRANTED.load(std::sync::atomic::Ordering::Relaxed) { msg::flags::FIFO } else { 0 };
-    let header = msg::Header { source: role.source() as u32, flags: fifo, ..Default::default() };
+    // Realtime: every page mapped by now (code, heap, the ports' shared memory) stays in RAM.
+    let locked = if FIFO_WANTED.load(std::sync::atomic::Ordering::Relaxed) && lock_memory(role.name()) {
+        msg::flags::MLOCKED
+    } else {
+        0
+    };
+    let header = msg::Header { source: role.source() as u32, flags: fifo | locked, ..Default::default() };
     status.send(msg::Status { header, state: 0, ..Default::default() })?;
     Ok(())
 }
@@ -552,6 +558,28 @@ pub fn request_fifo(what: &str, priority: u8) -> bool {
             false
         }
     }
+}
+
+/// Locks every page the process has mapped now into RAM (`mlockall(MCL_CURRENT)`, which also
+/// faults them in), so that the loop takes no page fault on them. Not `MCL_FUTURE`: under a small
+/// RLIMIT_MEMLOCK it would make later mappings fail. Not permitted is a warning, not a failure:
+/// returns whether it was done.
+pub fn lock_memory(what: &str) -> bool {
+    use nix::sys::mman::{MlockAllFlags, mlockall};
+    match mlockall(MlockAllFlags::MCL_CURRENT) {
+        Ok(()) => true,
+        Err(e) => {
+            eprintln!(
+                "warning: {what}: could not lock its memory ({e}); page faults may stall it. Raise RLIMIT_MEMLOCK (ulimit -l) or grant CAP_IPC_LOCK."
+            );
+            false
+        }
+    }
+}
+
+/// Unlocks the process's memory (the supervisor after a realtime run).
+pub fn unlock_memory() {
+    let _ = nix::sys::mman::munlockall();
 }
 
 /// Back to SCHED_OTHER for the calling thread (the supervisor after a realtime run).

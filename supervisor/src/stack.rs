@@ -67,6 +67,76 @@ pub struct StackReport {
     pub first_miss_cycle: Option<u64>,
     /// Processes of the stack that got SCHED_FIFO (realtime schedule; 0 when not permitted or lockstep).
     pub sched_fifo_processes: usize,
+    /// Processes of the stack that locked their memory (realtime with SCHED_FIFO asked; mlockall).
+    pub memory_locked_processes: usize,
+    /// Per process (the supervisor included), the kernel's counters over the cycles: page faults
+    /// and context switches. A process restarted during the run is left out.
+    pub kernel: BTreeMap<String, ProcCounters>,
+}
+
+/// A process's kernel counters (/proc/PID/stat and /proc/PID/status): a page fault stalls a
+/// realtime loop, an involuntary context switch is a preemption.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct ProcCounters {
+    /// Minor page faults (no I/O), the whole process.
+    pub minor_faults: u64,
+    /// Major page faults (I/O), the whole process.
+    pub major_faults: u64,
+    /// Voluntary context switches (waits) of the main thread.
+    pub voluntary_switches: u64,
+    /// Involuntary context switches (preemptions) of the main thread.
+    pub involuntary_switches: u64,
+}
+
+impl ProcCounters {
+    /// The counters of process `pid` now (`None` when it is gone or /proc is not Linux's).
+    pub fn read(pid: u32) -> Option<Self> {
+        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+        // Fields after the command name in parentheses: state is field 3, minflt 10, majflt 12.
+        let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+        let field = |n: usize| fields.get(n - 3).and_then(|v| v.parse().ok());
+        let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+        let line = |key: &str| status.lines().find_map(|l| l.strip_prefix(key)).and_then(|v| v.trim().parse().ok());
+        Some(Self {
+            minor_faults: field(10)?,
+            major_faults: field(12)?,
+            voluntary_switches: line("voluntary_ctxt_switches:")?,
+            involuntary_switches: line("nonvoluntary_ctxt_switches:")?,
+        })
+    }
+
+    /// What happened since `before`.
+    pub fn since(&self, before: &Self) -> Self {
+        Self {
+            minor_faults: self.minor_faults.saturating_sub(before.minor_faults),
+            major_faults: self.major_faults.saturating_sub(before.major_faults),
+            voluntary_switches: self.voluntary_switches.saturating_sub(before.voluntary_switches),
+            involuntary_switches: self.involuntary_switches.saturating_sub(before.involuntary_switches),
+        }
+    }
+}
+
+/// Every process of the stack with its pid and counters now (the supervisor as `supervisor`).
+fn kernel_snapshot(children: &Children) -> Vec<(String, u32, ProcCounters)> {
+    let me = std::process::id();
+    std::iter::once(("supervisor".to_owned(), me))
+        .chain(children.procs.iter().map(|(r, c, _)| (r.name().to_owned(), c.id())))
+        .filter_map(|(name, pid)| ProcCounters::read(pid).map(|c| (name, pid, c)))
+        .collect()
+}
+
+/// The counters over a run from the snapshots at its start and end, for the processes that kept
+/// their pid.
+fn kernel_counters(
+    start: &[(String, u32, ProcCounters)],
+    end: &[(String, u32, ProcCounters)],
+) -> BTreeMap<String, ProcCounters> {
+    end.iter()
+        .filter_map(|(name, pid, c)| {
+            let (_, _, b) = start.iter().find(|(n, p, _)| n == name && p == pid)?;
+            Some((name.clone(), c.since(b)))
+        })
+        .collect()
 }
 
 /// Options of a stack run.
@@ -369,6 +439,59 @@ impl<T: Message> Follow<T> {
     }
 }
 
+/// One slot per cycle for the cycles in flight, allocated once: the realtime loop allocates nothing
+/// per cycle (a map keyed by cycle grows and frees nodes as the cycles slide by, and each fresh node
+/// is a page fault). Holds [`CycleWindow::SLOTS`] cycles; a slot taken by another cycle is
+/// overwritten (the supervisor keeps no more than 256 cycles in flight).
+struct CycleWindow<T> {
+    slots: Vec<Option<(u64, T)>>,
+}
+
+impl<T: Default> CycleWindow<T> {
+    const SLOTS: usize = 512;
+
+    fn new() -> Self {
+        Self { slots: (0..Self::SLOTS).map(|_| None).collect() }
+    }
+
+    fn index(c: u64) -> usize {
+        (c % Self::SLOTS as u64) as usize
+    }
+
+    fn get(&self, c: u64) -> Option<&T> {
+        match &self.slots[Self::index(c)] {
+            Some((k, v)) if *k == c => Some(v),
+            _ => None,
+        }
+    }
+
+    /// Cycle `c`'s slot, started empty if it held no or another cycle.
+    fn entry(&mut self, c: u64) -> &mut T {
+        let slot = &mut self.slots[Self::index(c)];
+        if !matches!(slot, Some((k, _)) if *k == c) {
+            *slot = Some((c, T::default()));
+        }
+        &mut slot.as_mut().expect("just filled").1
+    }
+
+    fn insert(&mut self, c: u64, v: T) {
+        self.slots[Self::index(c)] = Some((c, v));
+    }
+
+    fn remove(&mut self, c: u64) -> Option<T> {
+        let slot = &mut self.slots[Self::index(c)];
+        match slot {
+            Some((k, _)) if *k == c => slot.take().map(|(_, v)| v),
+            _ => None,
+        }
+    }
+
+    /// The cycles held, in no order.
+    fn iter(&self) -> impl Iterator<Item = (u64, &T)> {
+        self.slots.iter().filter_map(|s| s.as_ref().map(|(k, v)| (*k, v)))
+    }
+}
+
 /// The messages of the cycle being collected.
 #[derive(Default)]
 struct Collect {
@@ -471,6 +594,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
         mission.set_cycles(n)?;
     }
     let mut rec = Recorder::new(cfg, &v)?;
+    rec.reserve(mission.cycles());
     let (cleaned, failed) = bus::port::cleanup_dead_nodes()?;
     if cleaned > 0 {
         eprintln!("removed the resources of {cleaned} dead dfuav-stack node(s)");
@@ -509,20 +633,24 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     let startup = Waiter::new()?;
     let on_status = startup.attach(&status.sub)?;
     let mut ready = Vec::new();
-    let mut fifo = 0usize;
+    let (mut fifo, mut locked) = (0usize, 0usize);
     let supervisor_fifo = opts.realtime_hz.is_some()
         && opts.fifo
         && crate::roles::request_fifo("supervisor", crate::roles::SUPERVISOR_FIFO);
-    // Whatever the way out, the supervisor's thread leaves SCHED_FIFO with the run.
-    struct Normal(bool);
+    // Whatever the way out, the supervisor's thread leaves SCHED_FIFO with the run and its memory
+    // is unlocked.
+    struct Normal(bool, bool);
     impl Drop for Normal {
         fn drop(&mut self) {
             if self.0 {
                 crate::roles::release_fifo();
             }
+            if self.1 {
+                crate::roles::unlock_memory();
+            }
         }
     }
-    let _normal = Normal(supervisor_fifo);
+    let mut normal = Normal(supervisor_fifo, false);
     while ready.len() < Role::ALL.len() {
         match startup.wait(Duration::from_millis(200))? {
             Wake::Terminate => bail!("terminated during start-up"),
@@ -533,6 +661,9 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                 ready.push(s.header.source);
                 if s.header.flags & msg::flags::FIFO != 0 {
                     fifo += 1;
+                }
+                if s.header.flags & msg::flags::MLOCKED != 0 {
+                    locked += 1;
                 }
             }
         })?;
@@ -559,7 +690,18 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     if let Some(r) = &mut recovery {
         r.start();
     }
-    let mut lat = Latencies::default();
+    let mut lat = Latencies::with(&[
+        "e2e",
+        "e2e.transport",
+        "hop.actuator_cmd",
+        "hop.attitude_setpoint",
+        "hop.measurement",
+        "hop.state_estimate",
+        "plant.lateness",
+        "stage.estimator",
+        "stage.mpc-inner",
+        "stage.mpc-outer",
+    ]);
     let mut lost_cycles = 0u64;
     // Realtime: wake at least every two periods (a dead plant sends nothing to wake on).
     let idle = opts
@@ -579,13 +721,17 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     // out while the controllers still work on cycle j (lockstep: the plant measures j + 1 only
     // after it has applied command j; realtime: the reference must be there before the plant's
     // next boundary, so it is issued as the measurements come, whatever the recording lags).
-    let mut pending: BTreeMap<u64, Collect> = BTreeMap::new();
+    let mut pending: CycleWindow<Collect> = CycleWindow::new();
     let cycles = mission.cycles();
-    let mut sent: BTreeMap<u64, msg::Reference> = BTreeMap::new();
+    let mut sent: CycleWindow<msg::Reference> = CycleWindow::new();
     let first = mission.reference(0)?;
     ref_pub.send(first)?;
     sent.insert(0, first);
     let mut last_sent = 0u64;
+    // Realtime: the supervisor's pages stay in RAM too, everything the cycles use being allocated
+    // by now (the log's rows reserved, the cycle windows and histograms built).
+    normal.1 = opts.realtime_hz.is_some() && opts.fifo && crate::roles::lock_memory("supervisor");
+    let kernel_start = kernel_snapshot(&children);
     'cycles: for k in 0..cycles {
         let mut last_progress = Instant::now();
         let rejects_before = truth_rejects(&truth.sub);
@@ -598,13 +744,13 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                 .iter()
                 .filter_map(|(j, c)| match (c.meas.is_some(), c.truth.is_some()) {
                     (_, true) if realtime => Some(j + 1),
-                    (true, _) => Some(*j),
+                    (true, _) => Some(j),
                     _ => None,
                 })
                 .max();
             while newest.is_some_and(|j| last_sent <= j) && last_sent + 1 < cycles {
-                if let Some(m) = pending.get(&last_sent).and_then(|c| c.meas) {
-                    mission.observe(&m, &sent[&last_sent]);
+                if let (Some(m), Some(r)) = (pending.get(last_sent).and_then(|c| c.meas), sent.get(last_sent)) {
+                    mission.observe(&m, r);
                 }
                 let n = mission.reference(last_sent + 1)?;
                 crate::inject::pause(cfg.inject.transport_delay("reference"));
@@ -612,21 +758,21 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                 last_sent += 1;
                 sent.insert(last_sent, n);
             }
-            let c = pending.entry(k).or_default();
+            let c = pending.entry(k);
             let issued = last_sent > k || last_sent + 1 == cycles;
             if issued && c.complete() {
                 break;
             }
             // Realtime: a stage that fell behind skips to the newest data, so some messages of cycle k
             // never come. The plant's truth of k and of k + 2 settle it: record what there is.
-            if realtime && issued && c.truth.is_some() && pending.range(k + 2..).any(|(_, l)| l.truth.is_some()) {
+            if realtime && issued && c.truth.is_some() && pending.iter().any(|(j, l)| j >= k + 2 && l.truth.is_some()) {
                 break;
             }
             // Realtime: a truth that never comes (lost) while later ones do is a gap in the log.
-            let no_truth = pending.get(&k).is_none_or(|c| c.truth.is_none());
-            if realtime && issued && no_truth && pending.range(k + 4..).any(|(_, l)| l.truth.is_some()) {
-                pending.remove(&k);
-                sent.remove(&k);
+            let no_truth = pending.get(k).is_none_or(|c| c.truth.is_none());
+            if realtime && issued && no_truth && pending.iter().any(|(j, l)| j >= k + 4 && l.truth.is_some()) {
+                pending.remove(k);
+                sent.remove(k);
                 lost_cycles += 1;
                 continue 'cycles;
             }
@@ -634,7 +780,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                 Wake::Terminate => bail!("terminated at cycle {k}"),
                 Wake::Timeout | Wake::Notified => {}
             }
-            let before = pending.get(&k).map_or(0, Collect::have);
+            let before = pending.get(k).map_or(0, Collect::have);
             // Messages of cycle k and of the cycles already started (lockstep: k + 1 at most; realtime:
             // the plant does not wait for the supervisor).
             let slot = |h: &msg::Header| (h.cycle >= k && h.cycle < k + 256).then_some(h.cycle);
@@ -643,7 +789,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
             meas.drain(|m| {
                 if let Some(r) = &mut recovery {
                     // It follows the mission's reference of the cycle.
-                    let follow = sent.get(&m.header.cycle).map(|r| r.now);
+                    let follow = sent.get(m.header.cycle).map(|r| r.now);
                     if let Some(fb) = r.on_measurement(m, follow.as_ref(), &mut children) {
                         if let Err(e) = fallback_pub.send(fb) {
                             send_err.get_or_insert(e);
@@ -651,7 +797,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                     }
                 }
                 if let Some(c) = slot(&m.header) {
-                    pending.entry(c).or_default().meas.get_or_insert(*m);
+                    pending.entry(c).meas.get_or_insert(*m);
                 }
             })?;
             if let Some(e) = send_err {
@@ -662,7 +808,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                     r.on_estimate(m);
                 }
                 if let Some(c) = slot(&m.header) {
-                    pending.entry(c).or_default().est.get_or_insert(*m);
+                    pending.entry(c).est.get_or_insert(*m);
                 }
             })?;
             sp.drain(|m| {
@@ -670,13 +816,13 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                     r.on_setpoint(m);
                 }
                 if let Some(c) = slot(&m.header) {
-                    pending.entry(c).or_default().sp.get_or_insert(*m);
+                    pending.entry(c).sp.get_or_insert(*m);
                 }
             })?;
             cmd.drain(|m| {
                 if let Some(c) = slot(&m.header) {
                     // The fallback's command is the one the plant applies.
-                    let e = pending.entry(c).or_default();
+                    let e = pending.entry(c);
                     if e.cmd.is_none() || crate::roles::is_fallback(m) {
                         e.cmd = Some(*m);
                     }
@@ -689,7 +835,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                     resend = resend.or(r.on_status(s));
                 }
                 let Some(c) = slot(&s.header).filter(|_| s.state != 0) else { return };
-                let c = pending.entry(c).or_default();
+                let c = pending.entry(c);
                 match s.header.source {
                     x if x == Source::MpcOuter as u32 => c.outer = Some(*s),
                     x if x == Source::MpcInner as u32 => c.inner = Some(*s),
@@ -707,13 +853,13 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                 }
                 let _ = truth_hop.record(msg::monotonic_ns().saturating_sub(m.header.publish_ns).max(1));
                 if let Some(c) = slot(&m.header) {
-                    pending.entry(c).or_default().truth.get_or_insert(*m);
+                    pending.entry(c).truth.get_or_insert(*m);
                 }
             })?;
             if let Some(r) = &mut recovery {
                 // A restarted plant goes on at cycle j: it needs that cycle's reference.
                 if let Some(j) = resend {
-                    let rj = match sent.get(&j) {
+                    let rj = match sent.get(j) {
                         Some(rj) => *rj,
                         None => mission.reference(j)?,
                     };
@@ -731,10 +877,10 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                 }
                 r.poll(&mut children)?;
             }
-            let c = pending.entry(k).or_default();
+            let c = pending.entry(k);
             if truth_rejects(&truth.sub) > rejects_before {
                 // The plant's state is no longer a valid message: the flight diverged.
-                rec.record(&sent[&k], &placeholder(c), None);
+                rec.record(sent.get(k).expect("sent"), &placeholder(c), None);
                 break 'cycles;
             }
             if c.have() != before {
@@ -745,7 +891,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                 bail!("the stack stalled at cycle {k}: no {missing} within {} s", STALL_TIMEOUT.as_secs());
             }
         }
-        let c = pending.remove(&k).expect("collected");
+        let c = pending.remove(k).expect("collected");
         flown += 1;
         if !c.complete() {
             stale_cycles += 1;
@@ -792,16 +938,18 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
             deadline_misses += 1;
             first_miss_cycle = first_miss_cycle.or(Some(k));
         }
-        let r = sent.remove(&k).expect("sent");
+        let r = sent.remove(k).expect("sent");
         if !rec.record(&r, &msgs, Some(&t)) {
             break;
         }
     }
     let wall_s = t0.elapsed().as_secs_f64();
+    let kernel = kernel_counters(&kernel_start, &kernel_snapshot(&children));
     // Shutdown: every role leaves its loop on this tick and drops its ports.
     tick_pub.send(mission.shutdown_tick(mission.cycles()))?;
     let exits = children.reap(Duration::from_secs(5));
     drop(attached);
+    lat.hist.retain(|_, h| !h.is_empty());
     lat.hist.insert("hop.ground_truth".to_owned(), truth_hop);
     let hops: BTreeMap<String, Percentiles> = lat
         .hist
@@ -832,9 +980,11 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
         stale_cycles,
         first_miss_cycle,
         sched_fifo_processes: fifo + usize::from(supervisor_fifo),
+        memory_locked_processes: locked + usize::from(normal.1),
         topics,
         processes,
         exits,
+        kernel,
     };
     let failed: Vec<String> =
         report.exits.iter().filter(|(_, s)| s.as_str() != "exit status: 0").map(|(r, s)| format!("{r}: {s}")).collect();
