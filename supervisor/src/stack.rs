@@ -185,7 +185,7 @@ impl PinPlan {
         let ids: Vec<usize> = core_affinity::get_core_ids().unwrap_or_default().iter().map(|c| c.id).collect();
         let core = |c: &str| -> Result<usize> {
             let n: usize = c.trim().parse().map_err(|_| {
-                anyhow!("--pin `{s}` is invalid: give `none`, a core (e.g. 1), `split`, or PROCESS=CORE,... (e.g. plant=0,mpc-inner=1)")
+                anyhow!("--pin `{s}` is invalid: give `none`, a core (e.g. 1), `one`, `split`, or PROCESS=CORE,... (e.g. plant=0,mpc-inner=1)")
             })?;
             if !ids.contains(&n) {
                 bail!("--pin {n} is invalid: this machine has cores {ids:?}");
@@ -194,6 +194,9 @@ impl PinPlan {
         };
         match s {
             "none" => Ok(Self::default()),
+            // Every process on the last core: no hop wakes another CPU (on a VM, waking an idle
+            // vCPU costs tens of µs; `bench`'s default, see docs/stack.md).
+            "one" => Ok(Self::all(*ids.last().unwrap_or(&0))),
             "split" => {
                 let (first, last) = (*ids.first().unwrap_or(&0), *ids.last().unwrap_or(&0));
                 Ok(Self { supervisor: Some(first), roles: [Some(first), Some(last), Some(last), Some(last)] })
@@ -709,6 +712,13 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
         .map_or(Duration::from_millis(50), |hz| Duration::from_secs_f64(2.0 / hz).min(Duration::from_millis(50)));
     let mut seen = [crate::stack::Seen::default(); 4];
     let mut truth_hop = crate::latency::histogram_ns();
+    let mut pending: CycleWindow<Collect> = CycleWindow::new();
+    let mut sent: CycleWindow<msg::Reference> = CycleWindow::new();
+    // Realtime: the supervisor's pages stay in RAM too, everything the cycles use being allocated
+    // by now (the log's rows reserved, the cycle windows and histograms built), and before the
+    // first reference starts the plant's clock.
+    normal.1 = opts.realtime_hz.is_some() && opts.fifo && crate::roles::lock_memory("supervisor");
+    let kernel_start = kernel_snapshot(&children);
     let t0 = Instant::now();
     let mut flown = 0;
     let mut deadline_misses = 0;
@@ -721,17 +731,11 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     // out while the controllers still work on cycle j (lockstep: the plant measures j + 1 only
     // after it has applied command j; realtime: the reference must be there before the plant's
     // next boundary, so it is issued as the measurements come, whatever the recording lags).
-    let mut pending: CycleWindow<Collect> = CycleWindow::new();
     let cycles = mission.cycles();
-    let mut sent: CycleWindow<msg::Reference> = CycleWindow::new();
     let first = mission.reference(0)?;
     ref_pub.send(first)?;
     sent.insert(0, first);
     let mut last_sent = 0u64;
-    // Realtime: the supervisor's pages stay in RAM too, everything the cycles use being allocated
-    // by now (the log's rows reserved, the cycle windows and histograms built).
-    normal.1 = opts.realtime_hz.is_some() && opts.fifo && crate::roles::lock_memory("supervisor");
-    let kernel_start = kernel_snapshot(&children);
     'cycles: for k in 0..cycles {
         let mut last_progress = Instant::now();
         let rejects_before = truth_rejects(&truth.sub);

@@ -93,6 +93,17 @@ fn bench_reports_the_stack_against_a_raw_ping_pong_of_the_same_run() {
     }
     assert!(j["overhead_ratio"].as_f64().unwrap().is_finite());
     assert!(j["deadline_misses"].is_u64());
+    // The machine's part: hypervisor steal sampled over the run, and each process's kernel counters.
+    assert!(j["machine"]["steal"]["windows"].as_u64().is_some_and(|n| n > 0), "{}", j["machine"]);
+    let stack: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("stack.json")).unwrap()).unwrap();
+    for p in ["supervisor", "plant", "estimator", "mpc-outer", "mpc-inner"] {
+        assert!(stack["kernel"][p]["voluntary_switches"].as_u64().is_some_and(|n| n > 0), "{p}: {}", stack["kernel"]);
+    }
+    // bench pins every process on the last core by default.
+    let one = supervisor::stack::PinPlan::parse("one").unwrap();
+    assert_eq!(stack["pin"], serde_json::to_value(one).unwrap());
+    assert!(one.supervisor.is_some() && one.roles.iter().all(|c| *c == one.supervisor));
 }
 
 #[test]
