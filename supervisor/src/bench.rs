@@ -99,8 +99,8 @@ fn watch_steal(
 
 /// One-way latency of a raw iceoryx2 hop: `n` round trips ping → pong process → back, paced at
 /// `rate_hz` like the stack's cycles, each woken by a WaitSet; one-way = round trip / 2. The ping
-/// runs on the caller's core, the pong on `pong_core` (the pin plan's estimator core: a hop from
-/// the supervisor's side to a stage's).
+/// runs on the caller's core (`bench`: the pin plan's plant core), the pong on `pong_core` (the
+/// estimator's): the first hop of the chain.
 pub fn raw_ping_pong(
     exe: &Path,
     config: &Path,
@@ -187,7 +187,9 @@ pub fn run(opts: &BenchOptions) -> Result<(String, StackReport)> {
     let steal = watcher.join().ok().flatten();
     let (_, report) = stack?;
     let config = opts.out.join("config.toml").canonicalize()?;
-    crate::stack::pin_current(opts.pin.supervisor)?;
+    // Like for like: the raw hop goes from the plant's core to the estimator's, the first hop of
+    // the chain (the same core under `chain`, across under `split`).
+    crate::stack::pin_current(opts.pin.core_of(crate::roles::Role::Plant))?;
     let pong_core = opts.pin.core_of(crate::roles::Role::Estimator);
     let raw = raw_ping_pong(&opts.exe, &config, &opts.out.join("logs"), opts.cycles, opts.rate_hz, pong_core)?;
     crate::stack::pin_current(None)?;

@@ -175,8 +175,8 @@ enum Command {
         /// Run id of the stack (isolates its topics from other stacks) [default: r<pid>].
         #[arg(long)]
         run_id: Option<String>,
-        /// Core plan: `none` (the OS places them), a core for every process, `one` (every process on
-        /// the last core), `split` (plant and supervisor on the first core, the stages on the last),
+        /// Core plan: `none` (the OS places them), a core for every process, `chain` (plant and stages
+        /// on the last core, the supervisor on the first), `split` (plant and supervisor on the first core, the stages on the last),
         /// or PROCESS=CORE,... [default: none].
         #[arg(long)]
         pin: Option<String>,
@@ -207,9 +207,9 @@ enum Command {
         /// Cycles to fly (and raw round trips); past the scenario's end its last reference is held.
         #[arg(long, default_value_t = 3000)]
         cycles: u64,
-        /// Core plan: `none`, a core for every process, `one`, `split`, or PROCESS=CORE,... (as for
-        /// run) [default: one: on 2 vCPUs it measured fewer misses and a third of the hop
-        /// latency of `none` and `split`, docs/stack.md].
+        /// Core plan: `none`, a core for every process, `chain`, `split`, or PROCESS=CORE,... (as
+        /// for run) [default: chain: on 2 vCPUs it measured the fewest misses and a third of the
+        /// hop latency of `none` and `split`, docs/stack.md].
         #[arg(long)]
         pin: Option<String>,
         /// Find the highest rate (from 100 Hz, doubling) with zero deadline misses in --cycles cycles.
@@ -445,7 +445,7 @@ results in {}",
                 rate.is_finite() && (1.0..=20_000.0).contains(&rate),
                 "--rate {rate} is invalid: use 1 to 20000 Hz"
             );
-            let pin = crate::stack::PinPlan::parse(pin.as_deref().unwrap_or("one"))?;
+            let pin = crate::stack::PinPlan::parse(pin.as_deref().unwrap_or("chain"))?;
             crate::stack::check(&cfg)?;
             let v = Vehicle::new(cfg.vehicle.clone())?;
             crate::mission::Mission::new(&cfg, &v)?.set_cycles(cycles)?;

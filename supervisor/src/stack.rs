@@ -185,7 +185,7 @@ impl PinPlan {
         let ids: Vec<usize> = core_affinity::get_core_ids().unwrap_or_default().iter().map(|c| c.id).collect();
         let core = |c: &str| -> Result<usize> {
             let n: usize = c.trim().parse().map_err(|_| {
-                anyhow!("--pin `{s}` is invalid: give `none`, a core (e.g. 1), `one`, `split`, or PROCESS=CORE,... (e.g. plant=0,mpc-inner=1)")
+                anyhow!("--pin `{s}` is invalid: give `none`, a core (e.g. 1), `chain`, `split`, or PROCESS=CORE,... (e.g. plant=0,mpc-inner=1)")
             })?;
             if !ids.contains(&n) {
                 bail!("--pin {n} is invalid: this machine has cores {ids:?}");
@@ -194,9 +194,14 @@ impl PinPlan {
         };
         match s {
             "none" => Ok(Self::default()),
-            // Every process on the last core: no hop wakes another CPU (on a VM, waking an idle
-            // vCPU costs tens of µs; `bench`'s default, see docs/stack.md).
-            "one" => Ok(Self::all(*ids.last().unwrap_or(&0))),
+            // The chain (plant and stages) on the last core, the supervisor on the first: no hop
+            // of the chain wakes another CPU (on a VM, waking an idle vCPU costs tens of µs), and
+            // the supervisor, lowest in priority, is not starved by it (`bench`'s default; see
+            // docs/stack.md).
+            "chain" => {
+                let (first, last) = (*ids.first().unwrap_or(&0), *ids.last().unwrap_or(&0));
+                Ok(Self { supervisor: Some(first), roles: [Some(last); 4] })
+            }
             "split" => {
                 let (first, last) = (*ids.first().unwrap_or(&0), *ids.last().unwrap_or(&0));
                 Ok(Self { supervisor: Some(first), roles: [Some(first), Some(last), Some(last), Some(last)] })

@@ -100,10 +100,10 @@ fn bench_reports_the_stack_against_a_raw_ping_pong_of_the_same_run() {
     for p in ["supervisor", "plant", "estimator", "mpc-outer", "mpc-inner"] {
         assert!(stack["kernel"][p]["voluntary_switches"].as_u64().is_some_and(|n| n > 0), "{p}: {}", stack["kernel"]);
     }
-    // bench pins every process on the last core by default.
-    let one = supervisor::stack::PinPlan::parse("one").unwrap();
-    assert_eq!(stack["pin"], serde_json::to_value(one).unwrap());
-    assert!(one.supervisor.is_some() && one.roles.iter().all(|c| *c == one.supervisor));
+    // bench pins the chain on the last core and the supervisor on the first by default.
+    let chain = supervisor::stack::PinPlan::parse("chain").unwrap();
+    assert_eq!(stack["pin"], serde_json::to_value(chain).unwrap());
+    assert!(chain.supervisor.is_some() && chain.roles.iter().all(|c| c.is_some() && *c == chain.roles[0]));
 }
 
 #[test]
