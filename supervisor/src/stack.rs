@@ -450,16 +450,18 @@ impl<T: Message> Follow<T> {
 /// One slot per cycle for the cycles in flight, allocated once: the realtime loop allocates nothing
 /// per cycle (a map keyed by cycle grows and frees nodes as the cycles slide by, and each fresh node
 /// is a page fault). Holds [`CycleWindow::SLOTS`] cycles; a slot taken by another cycle is
-/// overwritten (the supervisor keeps no more than 256 cycles in flight).
+/// overwritten (the supervisor keeps no more than 256 cycles in flight). The cycle of each slot is
+/// kept apart from the values, so that a scan reads 4 kB, not every message.
 struct CycleWindow<T> {
-    slots: Vec<Option<(u64, T)>>,
+    cycles: Vec<Option<u64>>,
+    values: Vec<T>,
 }
 
 impl<T: Default> CycleWindow<T> {
     const SLOTS: usize = 512;
 
     fn new() -> Self {
-        Self { slots: (0..Self::SLOTS).map(|_| None).collect() }
+        Self { cycles: vec![None; Self::SLOTS], values: (0..Self::SLOTS).map(|_| T::default()).collect() }
     }
 
     fn index(c: u64) -> usize {
@@ -467,36 +469,37 @@ impl<T: Default> CycleWindow<T> {
     }
 
     fn get(&self, c: u64) -> Option<&T> {
-        match &self.slots[Self::index(c)] {
-            Some((k, v)) if *k == c => Some(v),
-            _ => None,
-        }
+        let i = Self::index(c);
+        (self.cycles[i] == Some(c)).then(|| &self.values[i])
     }
 
     /// Cycle `c`'s slot, started empty if it held no or another cycle.
     fn entry(&mut self, c: u64) -> &mut T {
-        let slot = &mut self.slots[Self::index(c)];
-        if !matches!(slot, Some((k, _)) if *k == c) {
-            *slot = Some((c, T::default()));
+        let i = Self::index(c);
+        if self.cycles[i] != Some(c) {
+            self.cycles[i] = Some(c);
+            self.values[i] = T::default();
         }
-        &mut slot.as_mut().expect("just filled").1
+        &mut self.values[i]
     }
 
     fn insert(&mut self, c: u64, v: T) {
-        self.slots[Self::index(c)] = Some((c, v));
+        let i = Self::index(c);
+        self.cycles[i] = Some(c);
+        self.values[i] = v;
     }
 
     fn remove(&mut self, c: u64) -> Option<T> {
-        let slot = &mut self.slots[Self::index(c)];
-        match slot {
-            Some((k, _)) if *k == c => slot.take().map(|(_, v)| v),
-            _ => None,
-        }
+        let i = Self::index(c);
+        (self.cycles[i] == Some(c)).then(|| {
+            self.cycles[i] = None;
+            std::mem::take(&mut self.values[i])
+        })
     }
 
     /// The cycles held, in no order.
     fn iter(&self) -> impl Iterator<Item = (u64, &T)> {
-        self.slots.iter().filter_map(|s| s.as_ref().map(|(k, v)| (*k, v)))
+        self.cycles.iter().zip(&self.values).filter_map(|(c, v)| c.map(|c| (c, v)))
     }
 }
 
