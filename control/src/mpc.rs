@@ -41,6 +41,26 @@ pub struct MpcProblem {
     pub move_block: usize,
 }
 
+impl MpcProblem {
+    /// A small example: a double integrator (position, velocity; one acceleration input) at
+    /// T_s = 0.1 s with horizon `horizon`, |Δu| ≤ 0.5 per step, no state bounds. For examples,
+    /// tests and benchmarks of the solver.
+    pub fn double_integrator(horizon: usize) -> Self {
+        let ts = 0.1;
+        Self {
+            A: DMatrix::from_row_slice(2, 2, &[1.0, ts, 0.0, 1.0]),
+            B: DMatrix::from_row_slice(2, 1, &[0.5 * ts * ts, ts]),
+            Q: DMatrix::from_diagonal(&DVector::from_vec(vec![1.0, 0.1])),
+            R: DMatrix::from_element(1, 1, 0.01),
+            R_delta: DMatrix::from_element(1, 1, 0.1),
+            horizon,
+            du_max: DVector::from_element(1, 0.5),
+            state_bounds: None,
+            move_block: 1,
+        }
+    }
+}
+
 /// Why an MPC could not be built.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum MpcError {
@@ -577,21 +597,6 @@ impl MpcSolver {
 mod tests {
     use super::*;
 
-    pub(crate) fn double_integrator_problem(n_h: usize) -> MpcProblem {
-        let ts = 0.1;
-        MpcProblem {
-            A: DMatrix::from_row_slice(2, 2, &[1.0, ts, 0.0, 1.0]),
-            B: DMatrix::from_row_slice(2, 1, &[0.5 * ts * ts, ts]),
-            Q: DMatrix::from_diagonal(&DVector::from_vec(vec![1.0, 0.1])),
-            R: DMatrix::from_element(1, 1, 0.01),
-            R_delta: DMatrix::from_element(1, 1, 0.1),
-            horizon: n_h,
-            du_max: DVector::from_element(1, 0.5),
-            state_bounds: None,
-            move_block: 1,
-        }
-    }
-
     fn kkt_residuals(s: &MpcSolver) -> (f64, f64, f64) {
         // Stationarity P U + q + A_cᵀ z = 0, primal A_c U ≤ b, complementarity z ∘ (b - A_c U) = 0.
         let sol = &s.solver.solution;
@@ -608,7 +613,7 @@ mod tests {
 
     #[test]
     fn solution_satisfies_the_kkt_conditions_with_active_bounds() {
-        let qp = MpcQp::condense(&double_integrator_problem(20)).unwrap();
+        let qp = MpcQp::condense(&MpcProblem::double_integrator(20)).unwrap();
         let mut s = MpcSolver::new(qp, &MpcSettings::default()).unwrap();
         let mut p = MpcParams::zeros(2, 1, 20, DVector::from_element(1, -1.0), DVector::from_element(1, 1.0));
         p.x0 = DVector::from_vec(vec![5.0, 0.0]); // far away: input and rate bounds active
@@ -628,7 +633,7 @@ mod tests {
     #[test]
     fn unconstrained_solution_equals_the_lqr_law_with_a_lqr_terminal_cost() {
         // With R_Δ = 0, no active bound and P = DARE, the first move of any horizon is the LQR move.
-        let mut prob = double_integrator_problem(5);
+        let mut prob = MpcProblem::double_integrator(5);
         prob.R_delta = DMatrix::zeros(1, 1);
         prob.du_max = DVector::from_element(1, 100.0);
         let qp = MpcQp::condense(&prob).unwrap();
@@ -643,7 +648,7 @@ mod tests {
 
     #[test]
     fn an_infeasible_state_bound_falls_back_to_the_shifted_plan_then_lqr() {
-        let mut prob = double_integrator_problem(4);
+        let mut prob = MpcProblem::double_integrator(4);
         prob.state_bounds = Some((DVector::from_vec(vec![-1.0, -1.0]), DVector::from_vec(vec![1.0, 1.0])));
         let qp = MpcQp::condense(&prob).unwrap();
         let mut s = MpcSolver::new(qp, &MpcSettings::default()).unwrap();
@@ -673,7 +678,7 @@ mod tests {
     #[test]
     fn a_previewed_disturbance_moves_the_plan_before_it_arrives() {
         // A push w that starts at step 10: with preview the optimal plan already reacts at step 0.
-        let prob = double_integrator_problem(20);
+        let prob = MpcProblem::double_integrator(20);
         let qp = MpcQp::condense(&prob).unwrap();
         let mut s = MpcSolver::new(qp, &MpcSettings::default()).unwrap();
         let mut p = MpcParams::zeros(2, 1, 20, DVector::from_element(1, -1.0), DVector::from_element(1, 1.0));
@@ -691,7 +696,7 @@ mod tests {
 
     #[test]
     fn move_blocking_holds_each_decision_and_keeps_the_bounds() {
-        let mut prob = double_integrator_problem(20);
+        let mut prob = MpcProblem::double_integrator(20);
         prob.move_block = 3;
         let qp = MpcQp::condense(&prob).unwrap();
         assert_eq!(qp.hessian.nrows(), 7); // ⌈20 / 3⌉ blocks of one input
@@ -710,11 +715,11 @@ mod tests {
 
     #[test]
     fn invalid_problems_are_refused_with_the_offending_value() {
-        let mut prob = double_integrator_problem(10);
+        let mut prob = MpcProblem::double_integrator(10);
         prob.du_max = DVector::from_element(1, f64::NAN);
         let e = MpcQp::condense(&prob).unwrap_err().to_string();
         assert!(e.contains("du_max[0] = NaN"), "{e}");
-        let mut prob = double_integrator_problem(0);
+        let mut prob = MpcProblem::double_integrator(0);
         prob.horizon = 0;
         assert!(MpcQp::condense(&prob).unwrap_err().to_string().contains("horizon = 0"));
     }

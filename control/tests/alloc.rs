@@ -40,21 +40,6 @@ pub fn clarabel_allocations_per_solve() -> u64 {
     last
 }
 
-fn double_integrator(horizon: usize) -> MpcProblem {
-    let ts = 0.1;
-    MpcProblem {
-        A: DMatrix::from_row_slice(2, 2, &[1.0, ts, 0.0, 1.0]),
-        B: DMatrix::from_row_slice(2, 1, &[0.5 * ts * ts, ts]),
-        Q: DMatrix::from_diagonal(&DVector::from_vec(vec![1.0, 0.1])),
-        R: DMatrix::from_element(1, 1, 0.01),
-        R_delta: DMatrix::from_element(1, 1, 0.1),
-        horizon,
-        du_max: DVector::from_element(1, 0.5),
-        state_bounds: None,
-        move_block: 1,
-    }
-}
-
 #[test]
 fn an_mpc_tick_allocates_what_its_clarabel_solve_does_and_nothing_more_on_every_path() {
     let per_solve = clarabel_allocations_per_solve();
@@ -63,7 +48,7 @@ fn an_mpc_tick_allocates_what_its_clarabel_solve_does_and_nothing_more_on_every_
     // `timers.reset_timer("solve")`). A ratchet: a clarabel that allocates more fails here.
     assert!(per_solve <= 1, "clarabel now allocates {per_solve} times per solve");
 
-    let mut prob = double_integrator(8);
+    let mut prob = MpcProblem::double_integrator(8);
     prob.state_bounds = Some((DVector::from_vec(vec![-1.0, -1.0]), DVector::from_vec(vec![1.0, 1.0])));
     let mut s = MpcSolver::new(MpcQp::condense(&prob).unwrap(), &MpcSettings::default()).unwrap();
     let mut p = MpcParams::zeros(2, 1, 8, DVector::from_element(1, -1.0), DVector::from_element(1, 1.0));
@@ -86,7 +71,7 @@ fn an_mpc_tick_allocates_what_its_clarabel_solve_does_and_nothing_more_on_every_
 #[test]
 fn tracker_observer_and_target_ticks_allocate_nothing_but_the_solve() {
     let per_solve = clarabel_allocations_per_solve();
-    let prob = double_integrator(10);
+    let prob = MpcProblem::double_integrator(10);
     let settings = MpcSettings::default();
     let w = LoopWeights { q: &[1.0, 0.1], r: &[0.01], r_delta: &[0.1], q_int: &[5.0] };
     for kind in [ControllerKind::Mpc, ControllerKind::Lqti] {
