@@ -301,10 +301,6 @@ enum Command {
     },
 }
 
-fn parse_pin(pin: Option<&str>) -> Result<crate::stack::PinPlan> {
-    crate::stack::PinPlan::parse(pin.unwrap_or("none"))
-}
-
 fn parse_mode(s: &str) -> Result<FlightMode, String> {
     s.parse()
 }
@@ -362,7 +358,7 @@ fn run(cli: Cli) -> Result<()> {
                 "--rate {rate} is invalid: use 1 to 20000 Hz"
             );
             let realtime_hz = (schedule == Schedule::Realtime).then_some(rate);
-            let pin = parse_pin(pin.as_deref())?;
+            let pin = crate::stack::PinPlan::parse(pin.as_deref().unwrap_or("none"))?;
             let (cfg, out) = flight.resolve(Scenario::Autonomous, "-stack")?;
             if !cfg.fault.is_empty() && realtime_hz.is_none() {
                 bail!(
