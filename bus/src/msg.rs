@@ -7,10 +7,10 @@ use iceoryx2::prelude::*;
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 /// Layout version of every message; part of every topic name and type name.
-pub const LAYOUT_VERSION: u32 = 2;
+pub const LAYOUT_VERSION: u32 = 3;
 
 /// Preview points a [`Reference`] carries (the position loop's horizon must not exceed it).
-pub const MAX_PREVIEW: usize = 32;
+pub const MAX_PREVIEW: usize = 64;
 
 /// First field of every message.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
@@ -90,7 +90,7 @@ pub enum Source {
 
 /// Schedule and shutdown (supervisor → all). Not sent per cycle: the Reference starts a lockstep cycle.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Tick.v2")]
+#[type_name("dfuav.Tick.v3")]
 #[repr(C)]
 pub struct Tick {
     /// Common header.
@@ -114,14 +114,29 @@ pub struct PreviewPoint {
     pub heading_rad: f64,
     /// [m/s] [0, 50] scheduling speed (the trim's level-flight speed).
     pub speed_m_s: f64,
+    /// [m/s²] [NED] reference acceleration (feedforward; valid when `has_feedforward` = 1).
+    pub acc_ned_m_s2: [f64; 3],
+    /// [-] accelerated trim attitude, body → path frame, unit quaternion (w, x, y, z).
+    pub trim_att_wxyz: [f64; 4],
+    /// [rad/s] [body] accelerated trim body rates.
+    pub trim_omega_body_rad_s: [f64; 3],
+    /// [rad/s²] [body] accelerated trim angular acceleration.
+    pub trim_omega_dot_body_rad_s2: [f64; 3],
+    /// [-, rad, rad, rad] accelerated trim actuator positions (δ_t, δ_a, δ_e, δ_r).
+    pub trim_inputs: [f64; 4],
+    /// 1 = the point carries the accelerated trim of the nominal vehicle (the loops fly about it);
+    /// 0 = no feedforward (the loops fly about the level trim of the scheduling speed).
+    pub has_feedforward: u32,
+    /// Padding (zero).
+    pub _pad: u32,
 }
-const _: () = assert!(core::mem::size_of::<PreviewPoint>() == 64);
+const _: () = assert!(core::mem::size_of::<PreviewPoint>() == 208);
 
 /// The reference of a cycle (supervisor → plant, estimator, mpc-outer, mpc-inner); it starts the
 /// lockstep cycle (the plant measures on it). The header's
 /// [`flags::DISARMED`] tells the controllers the vehicle has landed (idle actuators, no steps).
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Reference.v2")]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("dfuav.Reference.v3")]
 #[repr(C)]
 pub struct Reference {
     /// Common header.
@@ -135,11 +150,23 @@ pub struct Reference {
     /// `preview[j]` is the reference at t + j · (position-loop period); j = 0 is now.
     pub preview: [PreviewPoint; MAX_PREVIEW],
 }
-const _: () = assert!(core::mem::size_of::<Reference>() == 56 + 64 * (1 + MAX_PREVIEW));
+const _: () = assert!(core::mem::size_of::<Reference>() == 56 + 208 * (1 + MAX_PREVIEW));
+
+impl Default for Reference {
+    fn default() -> Self {
+        Self {
+            header: Header::default(),
+            flight_mode: 0,
+            preview_len: 0,
+            now: PreviewPoint::default(),
+            preview: [PreviewPoint::default(); MAX_PREVIEW],
+        }
+    }
+}
 
 /// Sensor data (plant → estimator, supervisor).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Measurement.v2")]
+#[type_name("dfuav.Measurement.v3")]
 #[repr(C)]
 pub struct Measurement {
     /// Common header.
@@ -158,7 +185,7 @@ const _: () = assert!(core::mem::size_of::<Measurement>() == 152);
 /// The true state after the plant's step of a cycle (plant → supervisor; a simulator's ground
 /// truth, for the flight log and the metrics; no controller reads it).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.GroundTruth.v2")]
+#[type_name("dfuav.GroundTruth.v3")]
 #[repr(C)]
 pub struct GroundTruth {
     /// Common header.
@@ -188,7 +215,7 @@ const _: () = assert!(core::mem::size_of::<GroundTruth>() == 240);
 
 /// The estimate (estimator → mpc-outer, mpc-inner).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.StateEstimate.v2")]
+#[type_name("dfuav.StateEstimate.v3")]
 #[repr(C)]
 pub struct StateEstimate {
     /// Common header.
@@ -204,7 +231,7 @@ const _: () = assert!(core::mem::size_of::<StateEstimate>() == 200);
 
 /// What the position loop asks of the attitude loop (mpc-outer → mpc-inner).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.AttitudeSetpoint.v2")]
+#[type_name("dfuav.AttitudeSetpoint.v3")]
 #[repr(C)]
 pub struct AttitudeSetpoint {
     /// Common header.
@@ -220,7 +247,7 @@ const _: () = assert!(core::mem::size_of::<AttitudeSetpoint>() == 88);
 
 /// Actuator command (mpc-inner → plant).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.ActuatorCmd.v2")]
+#[type_name("dfuav.ActuatorCmd.v3")]
 #[repr(C)]
 pub struct ActuatorCmd {
     /// Common header.
@@ -244,7 +271,7 @@ const _: () = assert!(core::mem::size_of::<ActuatorCmd>() == 136);
 
 /// Health and cost of one process's last cycle (every process → supervisor).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Status.v2")]
+#[type_name("dfuav.Status.v3")]
 #[repr(C)]
 pub struct Status {
     /// Common header (`source` names the process).
@@ -272,7 +299,7 @@ const _: () = assert!(core::mem::size_of::<Status>() == 104);
 
 /// A fault the supervisor injects (supervisor → one process).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Fault.v2")]
+#[type_name("dfuav.Fault.v3")]
 #[repr(C)]
 pub struct Fault {
     /// Common header.
@@ -365,8 +392,47 @@ impl PreviewPoint {
             vel_ned_m_s: r.vel_ned_m_s.into(),
             heading_rad: r.heading_rad,
             speed_m_s: r.speed_m_s,
+            ..Self::default()
         }
     }
+
+    /// The point of a model reference with its accelerated trim.
+    pub fn with_feedforward(r: &dfuav::loops::Reference, ff: &dfuav::feedforward::Feedforward) -> Self {
+        let q = ff.att_path_from_body.quaternion();
+        Self {
+            acc_ned_m_s2: ff.acc_ned_m_s2.into(),
+            trim_att_wxyz: [q.w, q.i, q.j, q.k],
+            trim_omega_body_rad_s: ff.omega_body_rad_s.into(),
+            trim_omega_dot_body_rad_s2: ff.omega_dot_body_rad_s2.into(),
+            trim_inputs: ff.inputs.to_vector().into(),
+            has_feedforward: 1,
+            ..Self::from_reference(r)
+        }
+    }
+
+    /// The accelerated trim the point carries, if any, bit for bit what was written.
+    pub fn feedforward(&self) -> Option<dfuav::feedforward::Feedforward> {
+        (self.has_feedforward == 1).then(|| {
+            let [w, x, y, z] = self.trim_att_wxyz;
+            dfuav::feedforward::Feedforward {
+                acc_ned_m_s2: Vector3::from(self.acc_ned_m_s2),
+                att_path_from_body: UnitQuaternion::new_unchecked(Quaternion::new(w, x, y, z)),
+                omega_body_rad_s: Vector3::from(self.trim_omega_body_rad_s),
+                omega_dot_body_rad_s2: Vector3::from(self.trim_omega_dot_body_rad_s2),
+                inputs: Inputs::from_vector(&self.trim_inputs.into()),
+            }
+        })
+    }
+
+    /// The operating point of this point: its accelerated trim when it carries one, else `level`
+    /// (the level trim of its scheduling speed).
+    pub fn trim(&self, level: &dfuav::trim::Trim) -> dfuav::trim::Trim {
+        match self.feedforward() {
+            Some(ff) => ff.trim(&self.reference()),
+            None => *level,
+        }
+    }
+
     /// The model reference, bit for bit what was written.
     pub fn reference(&self) -> dfuav::loops::Reference {
         dfuav::loops::Reference {
@@ -453,7 +519,24 @@ fn check_point(p: &PreviewPoint) -> Result<(), Reject> {
     finite("heading_rad", &[p.heading_rad])?;
     finite("speed_m_s", &[p.speed_m_s])?;
     within("heading_rad", p.heading_rad, -std::f64::consts::PI, std::f64::consts::PI)?;
-    within("speed_m_s", p.speed_m_s, 0.0, 50.0)
+    within("speed_m_s", p.speed_m_s, 0.0, 50.0)?;
+    if p.has_feedforward > 1 {
+        return Err(Reject::OutOfRange("has_feedforward"));
+    }
+    if p.has_feedforward == 1 {
+        finite("acc_ned_m_s2", &p.acc_ned_m_s2)?;
+        finite("trim_att_wxyz", &p.trim_att_wxyz)?;
+        finite("trim_omega_body_rad_s", &p.trim_omega_body_rad_s)?;
+        finite("trim_omega_dot_body_rad_s2", &p.trim_omega_dot_body_rad_s2)?;
+        finite("trim_inputs", &p.trim_inputs)?;
+        let norm: f64 = p.trim_att_wxyz.iter().map(|q| q * q).sum::<f64>().sqrt();
+        within("trim_att_wxyz", norm, 1.0 - 1e-6, 1.0 + 1e-6)?;
+        for (i, a) in p.acc_ned_m_s2.iter().enumerate() {
+            within(["acc_ned_m_s2[0]", "acc_ned_m_s2[1]", "acc_ned_m_s2[2]"][i], *a, -100.0, 100.0)?;
+        }
+        within("trim_inputs[0]", p.trim_inputs[0], -1.0, 2.0)?;
+    }
+    Ok(())
 }
 
 impl Validate for Reference {
@@ -614,7 +697,19 @@ mod tests {
         assert_eq!(r.check(), Err(Reject::OutOfRange("speed_m_s")));
         r.preview_len = 1;
         assert_eq!(r.check(), Ok(()), "entries past preview_len are not read");
-        r.preview_len = 33;
+        r.preview_len = MAX_PREVIEW as u32 + 1;
         assert_eq!(r.check(), Err(Reject::OutOfRange("preview_len")));
+        // A feedforward is read only when flagged, and then checked.
+        let mut r = Reference::default();
+        r.now.trim_att_wxyz = [f64::NAN; 4];
+        assert_eq!(r.check(), Ok(()));
+        r.now.has_feedforward = 1;
+        assert_eq!(r.check(), Err(Reject::NotFinite("trim_att_wxyz")));
+        r.now.trim_att_wxyz = [2.0, 0.0, 0.0, 0.0];
+        assert_eq!(r.check(), Err(Reject::OutOfRange("trim_att_wxyz")));
+        r.now.trim_att_wxyz = [1.0, 0.0, 0.0, 0.0];
+        assert_eq!(r.check(), Ok(()));
+        r.now.has_feedforward = 2;
+        assert_eq!(r.check(), Err(Reject::OutOfRange("has_feedforward")));
     }
 }

@@ -4,7 +4,9 @@
 
 use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
 
-use bus::msg::{ActuatorCmd, AttitudeSetpoint, Measurement, PreviewPoint, Reference, Reject, StateEstimate, Validate};
+use bus::msg::{
+    ActuatorCmd, AttitudeSetpoint, MAX_PREVIEW, Measurement, PreviewPoint, Reference, Reject, StateEstimate, Validate,
+};
 use proptest::prelude::*;
 
 /// Values that stress a validator: plain ones, the non-finite ones, extremes, and the bounds.
@@ -105,27 +107,58 @@ proptest! {
 
     #[test]
     fn references_never_read_past_their_preview_and_pass_only_valid_points(
-        mode in 0u32..6, len in prop_oneof![0u32..=33, any::<u32>()], pos in arr::<3>(), vel in arr::<3>(),
+        mode in 0u32..6, len in prop_oneof![0u32..=(MAX_PREVIEW as u32 + 1), any::<u32>()], pos in arr::<3>(), vel in arr::<3>(),
         heading in value(), speed in value()
     ) {
-        let p = PreviewPoint { pos_ned_m: pos, vel_ned_m_s: vel, heading_rad: heading, speed_m_s: speed };
+        let p = PreviewPoint { pos_ned_m: pos, vel_ned_m_s: vel, heading_rad: heading, speed_m_s: speed, ..Default::default() };
         let ok = PreviewPoint::default();
         let mut r = Reference { flight_mode: mode, preview_len: len, now: p, ..Default::default() };
         let v = r.check();
         prop_assert!(verdict_is_typed(&v));
         let point_ok = finite(&pos) && finite(&vel) && heading.is_finite() && speed.is_finite()
             && inside(heading, -PI, PI) && inside(speed, 0.0, 50.0);
-        prop_assert_eq!(v.is_ok(), mode <= 2 && len <= 32 && point_ok);
+        let max = MAX_PREVIEW as u32;
+        prop_assert_eq!(v.is_ok(), mode <= 2 && len <= max && point_ok);
         // A bad point inside the preview is found; one past its length is not read.
         r.now = ok;
-        if (1..=32).contains(&len) && mode <= 2 {
+        if (1..=max).contains(&len) && mode <= 2 {
             r.preview[len as usize - 1] = p;
             prop_assert_eq!(r.check().is_ok(), point_ok);
-            if len < 32 {
+            if len < max {
                 r.preview[len as usize - 1] = ok;
                 r.preview[len as usize] = p;
                 prop_assert!(r.check().is_ok());
             }
+        }
+    }
+
+    #[test]
+    fn a_preview_point_feedforward_passes_only_when_flagged_finite_and_a_unit_attitude(
+        flag in 0u32..4, acc in arr::<3>(), q in arr::<4>(), unit in any::<bool>(), w in arr::<3>(),
+        wdot in arr::<3>(), u in arr::<4>()
+    ) {
+        let n: f64 = q.iter().map(|x| x * x).sum::<f64>().sqrt();
+        let q = if unit && n.is_finite() && n > 1e-3 { q.map(|x| x / n) } else { q };
+        let p = PreviewPoint {
+            acc_ned_m_s2: acc, trim_att_wxyz: q, trim_omega_body_rad_s: w, trim_omega_dot_body_rad_s2: wdot,
+            trim_inputs: u, has_feedforward: flag, ..Default::default()
+        };
+        let r = Reference { now: p, ..Default::default() };
+        let v = r.check();
+        prop_assert!(verdict_is_typed(&v));
+        let norm: f64 = q.iter().map(|x| x * x).sum::<f64>().sqrt();
+        let expect = match flag {
+            0 => true,
+            1 => finite(&acc) && finite(&q) && finite(&w) && finite(&wdot) && finite(&u)
+                && inside(norm, 1.0 - 1e-6, 1.0 + 1e-6) && acc.iter().all(|a| inside(*a, -100.0, 100.0))
+                && inside(u[0], -1.0, 2.0),
+            _ => false,
+        };
+        prop_assert_eq!(v.is_ok(), expect);
+        // Accepted feedforward reads back bit for bit.
+        if flag == 1 && expect {
+            let ff = p.feedforward().expect("flagged");
+            prop_assert_eq!(PreviewPoint::with_feedforward(&p.reference(), &ff), p);
         }
     }
 }

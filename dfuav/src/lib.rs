@@ -21,6 +21,7 @@
 pub mod angles;
 pub mod delay;
 pub mod dynamics;
+pub mod feedforward;
 pub mod linear;
 pub mod loops;
 pub mod params;

@@ -7,7 +7,8 @@
 //! known term k = V*_path - ṗ_ref,path (the trim velocity minus the reference velocity).
 //!
 //! - **estimator**: all 12 states, inputs u (4), 6 disturbances (body forces [N] into the velocity
-//!   rows by 1/m, body torques [N·m] into the rate rows by J⁻¹), known input k.
+//!   rows by 1/m, body torques [N·m] into the rate rows by J⁻¹), known rates k of all 12 coordinates
+//!   (δξ's reference-velocity term, and the drift of an accelerated trim held over the step).
 //! - **outer** (position): states (δξ, δV), inputs (δ_t, e_x, e_y), disturbance d_F, known input k, and
 //!   a coupling input (δ_a, δ_e, δ_r, e_z): the side force of the vanes and the heading error.
 //! - **inner** (attitude): states (e, δω), inputs (δ_a, δ_e, δ_r), disturbance d_M, and a coupling input
@@ -140,8 +141,9 @@ impl LoopModels {
         bd_c[(9, 3)] = 1.0 / p.ixx_kg_m2;
         bd_c[(10, 4)] = 1.0 / p.iyy_kg_m2;
         bd_c[(11, 5)] = 1.0 / p.izz_kg_m2;
-        let mut bk_c = DMatrix::<f64>::zeros(12, 3);
-        bk_c.view_mut((0, 0), (3, 3)).fill_with_identity();
+        // Known rates of every coordinate (the estimator's: the reference-velocity term of δξ and
+        // the drift of an accelerated trim held fixed over a step); the outer loop uses δξ's.
+        let bk_c = DMatrix::<f64>::identity(12, 12);
         let (ae, blocks) = discretise(&a, &[b.clone(), bd_c.clone(), bk_c.clone()], ts_inner_s);
         let estimator = DiscreteLoop {
             ts_s: ts_inner_s,

@@ -79,9 +79,7 @@ pub struct Trim {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum TrimError {
     /// Newton stalled or hit its iteration cap.
-    #[error(
-        "trim at {what} did not converge: residual {residual:.3e} after {iterations} iterations (tolerance {TRIM_TOL:.0e})"
-    )]
+    #[error("trim at {what} did not converge: residual {residual:.3e} after {iterations} iterations")]
     NotConverged {
         /// The operating point asked for.
         what: String,

@@ -11,7 +11,7 @@ pub mod stage;
 use control::observer::{AugmentedModel, KalmanObserver, ObserverError};
 use dfuav::Vehicle;
 use dfuav::loops::LoopModels;
-use nalgebra::{DMatrix, DVector, SVector, Vector3};
+use nalgebra::{DMatrix, DVector, SVector};
 use serde::{Deserialize, Serialize};
 
 /// Noise model of the filter `[A]` (per control step of the estimator).
@@ -115,7 +115,7 @@ impl Estimator {
         Ok(Self {
             obs,
             u: DVector::zeros(4),
-            k: DVector::zeros(3),
+            k: DVector::zeros(12),
             y: DVector::zeros(12),
             dx: DVector::zeros(12),
             d: DVector::zeros(6),
@@ -144,9 +144,10 @@ impl Estimator {
     }
 
     /// One cycle: predict with the input applied over the last cycle `u_prev` (deviations) and the
-    /// known term `k_prev` held over it, then update with the measurement `y` (deviations).
+    /// known rates `k_prev` of the 12 coordinates held over it, then update with the measurement `y`
+    /// (deviations).
     /// The first call initialises the state from `y` and d̂ = 0.
-    pub fn step(&mut self, y: &SVector<f64, 12>, u_prev: &SVector<f64, 4>, k_prev: &Vector3<f64>) -> StateEstimate {
+    pub fn step(&mut self, y: &SVector<f64, 12>, u_prev: &SVector<f64, 4>, k_prev: &SVector<f64, 12>) -> StateEstimate {
         self.y.copy_from_slice(y.as_slice());
         if self.initialised {
             self.u.copy_from_slice(u_prev.as_slice());
@@ -194,7 +195,7 @@ mod tests {
         let mut est = None;
         for _ in 0..3000 {
             let y = SVector::<f64, 12>::from_iterator(x.iter().copied());
-            est = Some(e.step(&y, &u, &Vector3::zeros()));
+            est = Some(e.step(&y, &u, &SVector::zeros()));
             x = &m.A * &x + &m.Bd * &d;
             if x.norm() > 1e3 {
                 break; // open loop is unstable; the estimate converges long before

@@ -9,7 +9,7 @@ use dfuav::linear::linearise;
 use dfuav::loops::{LoopModels, deviation, known_rate};
 use dfuav::schedule::Schedule;
 use dfuav::trim::{FlightMode, Trim, TrimError};
-use nalgebra::{SMatrix, SVector, Vector3};
+use nalgebra::{SMatrix, SVector};
 
 use crate::{Estimator, EstimatorConfig, StateEstimate};
 
@@ -29,7 +29,7 @@ struct Point {
     a: SMatrix<f64, 12, 12>,
     b: SMatrix<f64, 12, 4>,
     bd: SMatrix<f64, 12, 6>,
-    bk: SMatrix<f64, 12, 3>,
+    bk: SMatrix<f64, 12, 12>,
 }
 
 /// Timing of the cascade the stage serves.
@@ -49,7 +49,7 @@ pub struct EstimatorStage {
     points: Vec<Point>,
     trim: Trim,
     u_prev_dev: SVector<f64, 4>,
-    k_prev: Vector3<f64>,
+    k_prev: SVector<f64, 12>,
     in_flight: DelayLine<SVector<f64, 4>>,
     last: Option<StateEstimate>,
     seed: Option<SVector<f64, 6>>,
@@ -85,7 +85,7 @@ impl EstimatorStage {
             points,
             trim,
             u_prev_dev: SVector::zeros(),
-            k_prev: Vector3::zeros(),
+            k_prev: SVector::zeros(),
             in_flight: DelayLine::new(input_delay_cycles, SVector::zeros()),
             last: None,
             seed: None,
@@ -116,6 +116,8 @@ impl EstimatorStage {
         dx.fixed_rows_mut::<3>(3).copy_from(&dv);
         let de = (new.state.att_ned_from_body.inverse() * old.state.att_ned_from_body).scaled_axis();
         dx.fixed_rows_mut::<3>(6).copy_from(&de);
+        let dw = old.state.omega_body_rad_s - new.state.omega_body_rad_s;
+        dx.fixed_rows_mut::<3>(9).copy_from(&dw);
         self.points[self.schedule.active()].est.shift(&dx);
         let du = old.inputs.to_vector() - new.inputs.to_vector();
         self.u_prev_dev += du;
@@ -132,7 +134,8 @@ impl EstimatorStage {
             return msg::StateEstimate { header, ..Default::default() };
         }
         let reference = r.now.reference();
-        let (trim, switch) = self.schedule.select(&reference);
+        let (level, switch) = self.schedule.select(&reference);
+        let trim = r.now.trim(&level);
         if let (Some(sw), Some(last)) = (switch, self.last) {
             self.points[sw.to].est.reset(&last.x, &last.d);
         }
@@ -147,7 +150,9 @@ impl EstimatorStage {
         // The input applied over the last cycle is the command issued h_s cycles before it.
         let applied = self.in_flight.push(self.u_prev_dev);
         let est = p.est.step(&y, &applied, &self.k_prev);
-        let known = known_rate(&self.trim, &reference);
+        // Known rates: δξ's reference-velocity term, and the drift of an accelerated trim.
+        let mut known = r.now.feedforward().map_or_else(SVector::zeros, |ff| ff.drift(&reference));
+        known.fixed_rows_mut::<3>(0).copy_from(&known_rate(&self.trim, &reference));
         // Predict over the commands still in flight (oldest first).
         let mut x_pred = est.x;
         for u in self.in_flight.iter() {

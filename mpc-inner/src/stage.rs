@@ -72,7 +72,8 @@ impl InnerStage {
         if r.header.disarmed() {
             return Ok((msg::ActuatorCmd { header, ..Default::default() }, status));
         }
-        let (trim, switch) = self.schedule.select(&r.now.reference());
+        let (level, switch) = self.schedule.select(&r.now.reference());
+        let trim = r.now.trim(&level);
         if let Some(sw) = switch.filter(|_| self.stepped) {
             self.handover.copy_from(self.points[sw.from].u_prev());
             let target = self.points[sw.from].target_vanes_dev();

@@ -121,7 +121,8 @@ impl OuterStage {
             return Ok((msg::AttitudeSetpoint { header, ..Default::default() }, status));
         }
         let reference = r.now.reference();
-        let (trim, switch) = self.schedule.select(&reference);
+        let (level, switch) = self.schedule.select(&reference);
+        let trim = r.now.trim(&level);
         if let Some(sw) = switch.filter(|_| self.cycle > 0) {
             self.handover.copy_from(self.points[sw.from].u_prev());
             let to = &mut self.points[sw.to];
@@ -141,10 +142,16 @@ impl OuterStage {
             self.known_seq.clear();
             self.known_seq.push(known);
             let path_from_ned = reference.ned_from_path().inverse();
-            // The trim of a previewed reference flies at its scheduling speed along the path.
+            // The trim of a previewed reference flies the reference velocity (an accelerated trim)
+            // or its scheduling speed along the path (a level trim).
             self.known_seq.extend(r.preview[..r.preview_len as usize].iter().skip(1).map(|p| {
+                let ff = p.has_feedforward == 1;
                 let p = p.reference();
-                Vector3::new(p.speed_m_s, 0.0, 0.0) - (path_from_ned * p.vel_ned_m_s)
+                if ff {
+                    Vector3::zeros()
+                } else {
+                    Vector3::new(p.speed_m_s, 0.0, 0.0) - (path_from_ned * p.vel_ned_m_s)
+                }
             }));
             let lp = &mut self.points[active];
             let (sp, out) = lp.step(&est.x, &est.d, &self.known_seq, &self.vanes_target)?;

@@ -15,9 +15,13 @@ use mpc_outer::OuterConfig;
 use mpc_outer::stage::OuterStage;
 
 /// Tuning of the whole cascade.
-#[derive(Debug, Clone, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CascadeConfig {
+    /// Fly about the reference's accelerated trim (its acceleration, tilt, throttle and vanes on
+    /// the nominal model, fed forward to every stage) rather than about the level trim of its
+    /// scheduling speed; false is the paper's LQTI + KF baseline structure.
+    pub feedforward: bool,
     /// Estimator noise model.
     pub estimator: EstimatorConfig,
     /// Position loop.
@@ -31,6 +35,19 @@ pub struct CascadeConfig {
     /// Set by the run from its disturbance set (not a tuning key).
     #[serde(skip)]
     pub input_delay_cycles: usize,
+}
+
+impl Default for CascadeConfig {
+    fn default() -> Self {
+        Self {
+            feedforward: true,
+            estimator: EstimatorConfig::default(),
+            outer: OuterConfig::default(),
+            inner: InnerConfig::default(),
+            solver: MpcSettings::default(),
+            input_delay_cycles: 0,
+        }
+    }
 }
 
 /// Why the cascade could not be built or stepped.

@@ -4,6 +4,7 @@
 
 use anyhow::{Context, Result, bail};
 use bus::msg::{self, MAX_PREVIEW, Source, Validate};
+use dfuav::feedforward::FeedforwardTable;
 use dfuav::loops::attitude_of;
 use dfuav::schedule::Schedule;
 use dfuav::trajectory::Scenario;
@@ -31,6 +32,7 @@ pub struct Mission {
     cycles: u64,
     airborne: bool,
     landed: bool,
+    feedforward: Option<std::sync::Arc<FeedforwardTable>>,
 }
 
 impl Mission {
@@ -52,6 +54,7 @@ impl Mission {
             cycles: (cfg.scenario.duration_s() / ts_s).round() as u64,
             airborne: false,
             landed: false,
+            feedforward: cfg.feedforward_table(v, cfg.scenario.duration_s())?.map(std::sync::Arc::new),
         })
     }
 
@@ -102,7 +105,13 @@ impl Mission {
     /// refuse is an error of the scenario, named here rather than lost on the way.
     pub fn reference(&self, k: u64) -> Result<msg::Reference> {
         let t = k as f64 * self.ts_s;
-        let at = |s: f64| msg::PreviewPoint::from_reference(&self.scenario.reference(s, self.speed));
+        let at = |s: f64| {
+            let r = self.scenario.reference(s, self.speed);
+            match &self.feedforward {
+                Some(ff) => msg::PreviewPoint::with_feedforward(&r, ff.at(s)),
+                None => msg::PreviewPoint::from_reference(&r),
+            }
+        };
         let mut r = msg::Reference {
             header: self.header(k),
             flight_mode: self.scenario.mode() as u32,
@@ -208,7 +217,8 @@ impl Recorder {
         };
         if armed {
             let reference = r.now.reference();
-            let (trim, _) = self.schedule.select(&reference);
+            let (level, _) = self.schedule.select(&reference);
+            let trim = r.now.trim(&level);
             let want = attitude_of(&trim, &reference, &Vector3::from(c.setpoint.att_err_cmd_rad));
             let e = (want.inverse() * b.att_ned_from_body).scaled_axis();
             // Paper axes: x_p = -z_b (duct axis, φ), y_p = y_b (θ), z_p = x_b (ψ).

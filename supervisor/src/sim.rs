@@ -8,6 +8,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use bus::msg::Validate;
 use control::tracker::ControllerKind;
+use dfuav::feedforward::FeedforwardTable;
 use dfuav::schedule::Schedule;
 use dfuav::trajectory::Scenario;
 use dfuav::trim::{FlightMode, trim_mode};
@@ -158,15 +159,44 @@ impl SimConfig {
     pub fn plant(&self, v: &Vehicle) -> Result<Plant> {
         let schedule = Schedule::new(v, self.schedule_mode()).context("the operating points of the run")?;
         let r0 = self.scenario.reference(0.0, self.cruise_speed(v)?);
-        let trim0 = schedule.trim_for(&r0);
+        // Trimmed on the reference at t = 0: its accelerated trim (velocity, acceleration, rates)
+        // when the run feeds it forward, else the level trim of its scheduling speed.
+        let level = schedule.trim_for(&r0);
+        let (trim0, omega0) = match self.feedforward_table(v, 0.0)? {
+            Some(tab) => {
+                let ff = tab.at(0.0);
+                (ff.trim(&r0), ff.omega_body_rad_s)
+            }
+            None => (level, Vector3::zeros()),
+        };
         let att0 = r0.trim_attitude(&trim0);
         let s0 = State {
             pos_ned_m: r0.pos_ned_m,
             vel_body_m_s: att0.inverse() * r0.vel_ned_m_s,
             att_ned_from_body: att0,
-            omega_body_rad_s: Vector3::zeros(),
+            omega_body_rad_s: omega0,
         };
         Plant::new(&self.plant_config(), s0, trim0.inputs).context("building the plant")
+    }
+
+    /// The accelerated trims of the nominal vehicle along the run's reference over [0, `t_end_s`]
+    /// (one per control cycle), when the run feeds them forward (`cascade.feedforward`).
+    pub fn feedforward_table(&self, v: &Vehicle, t_end_s: f64) -> Result<Option<FeedforwardTable>> {
+        if !self.cascade.feedforward {
+            return Ok(None);
+        }
+        let schedule = Schedule::new(v, self.schedule_mode()).context("the operating points of the run")?;
+        let speed = self.cruise_speed(v)?;
+        let sc = self.scenario;
+        let dt = self.cascade.inner.ts_s;
+        FeedforwardTable::new(v, |t| sc.reference(t, speed), |r| schedule.trim_for(r), dt, t_end_s.max(dt))
+            .map(Some)
+            .with_context(|| {
+                format!(
+                    "the {} reference asks for more than the vehicle can fly (set `cascade.feedforward = false` to fly it without feedforward)",
+                    sc.name()
+                )
+            })
     }
 
     /// The plant of this run.

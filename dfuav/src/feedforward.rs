@@ -1,0 +1,430 @@
+//! Dynamically consistent references: the trim of the nominal vehicle along a reference.
+//!
+//! A reference gives position, velocity and heading over time. To *follow* it, the vehicle needs
+//! the attitude, throttle and vanes that produce the reference's acceleration (and its heading's
+//! rate and acceleration) on the nonlinear model: the **accelerated trim** of each instant. Fed to
+//! both laws as their operating point, it makes the loops regulate deviations about the flight the
+//! reference asks for, instead of about a steady level trim whose tilt the weights then fight.
+//!
+//! Each point solves six equations (body acceleration and angular acceleration as the reference
+//! asks) in six unknowns: throttle, the three vanes, and the tilt (e_x, e_y) of the attitude about
+//! a base attitude (the level trim of the reference's scheduling speed, turned to its heading).
+//! Body rates come from the attitude trajectory itself (a second pass differentiates the first
+//! pass's attitudes), so the trim's attitude moves at the rate it declares.
+
+use nalgebra::{SMatrix, SVector, UnitQuaternion, Vector3};
+use serde::Serialize;
+
+use crate::loops::Reference;
+use crate::params::Vehicle;
+use crate::state::{Inputs, State, Wind};
+use crate::trim::{TRIM_ALTITUDE_M, Trim, TrimError};
+
+/// [m/s², rad/s²] residual norm at which an accelerated trim is converged.
+pub const FEEDFORWARD_TOL: f64 = 1e-9;
+/// Newton iterations allowed per point.
+pub const FEEDFORWARD_MAX_ITER: usize = 40;
+
+/// The accelerated trim of one reference instant, in the path frame (NED turned by the heading).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Feedforward {
+    /// [m/s²] [NED] the reference's acceleration.
+    pub acc_ned_m_s2: Vector3<f64>,
+    /// Trim attitude, body → path frame.
+    pub att_path_from_body: UnitQuaternion<f64>,
+    /// [rad/s] [body] trim body rates.
+    pub omega_body_rad_s: Vector3<f64>,
+    /// [rad/s²] [body] trim angular acceleration.
+    pub omega_dot_body_rad_s2: Vector3<f64>,
+    /// Trim actuator positions.
+    pub inputs: Inputs,
+}
+
+impl Feedforward {
+    /// The operating point this feedforward defines for reference `r` (scheduling speed and
+    /// velocity from `r`), in the [`Trim`] form the loops use (path frame, heading 0).
+    pub fn trim(&self, r: &Reference) -> Trim {
+        let vel_path = r.ned_from_path().inverse() * r.vel_ned_m_s;
+        let att = self.att_path_from_body;
+        let (_, pitch, _) = att.euler_angles();
+        Trim {
+            speed_m_s: r.speed_m_s,
+            state: State {
+                pos_ned_m: Vector3::new(0.0, 0.0, -TRIM_ALTITUDE_M),
+                vel_body_m_s: att.inverse() * vel_path,
+                att_ned_from_body: att,
+                omega_body_rad_s: self.omega_body_rad_s,
+            },
+            inputs: self.inputs,
+            body_pitch_rad: pitch,
+            alpha_rad: f64::NAN,
+            residual: f64::NAN,
+            iterations: 0,
+        }
+    }
+
+    /// The rate of the 12 deviation coordinates of a vehicle riding this trim, about the trim held
+    /// fixed: position rows from the reference (zero: the trim flies the reference velocity),
+    /// body-velocity rows its body acceleration, attitude rows its body rates, rate rows its
+    /// angular acceleration. What a frozen operating point drifts by while the trim moves on.
+    pub fn drift(&self, r: &Reference) -> SVector<f64, 12> {
+        let t = self.trim(r);
+        let w = self.omega_body_rad_s;
+        let path_from_ned = r.ned_from_path().inverse();
+        let acc_body = self.att_path_from_body.inverse() * (path_from_ned * self.acc_ned_m_s2);
+        let vdot = acc_body - w.cross(&t.state.vel_body_m_s);
+        let mut k = SVector::<f64, 12>::zeros();
+        k.fixed_rows_mut::<3>(3).copy_from(&vdot);
+        k.fixed_rows_mut::<3>(6).copy_from(&w);
+        k.fixed_rows_mut::<3>(9).copy_from(&self.omega_dot_body_rad_s2);
+        k
+    }
+}
+
+/// Unknowns z = (throttle, aileron, elevator, rudder, e_x, e_y).
+type Z = SVector<f64, 6>;
+
+struct Point<'a> {
+    v: &'a Vehicle,
+    base_ned: UnitQuaternion<f64>,
+    vel_ned: Vector3<f64>,
+    acc_ned: Vector3<f64>,
+    omega: Vector3<f64>,
+    omega_dot: Vector3<f64>,
+}
+
+/// Bisection steps on the fed-forward fraction of a point beyond the actuators' authority.
+const FEEDFORWARD_BISECTIONS: usize = 12;
+/// Fraction of the vanes' travel a feedforward may use (the rest is the loops' margin).
+pub const FEEDFORWARD_VANE_MARGIN: f64 = 0.95;
+
+/// The trim inputs lie inside the throttle range and within the vane margin.
+fn within_authority(v: &Vehicle, z: &Z) -> bool {
+    let vane = FEEDFORWARD_VANE_MARGIN * v.vane_limit_rad;
+    (0.0..=1.0).contains(&z[0]) && (1..4).all(|i| z[i].abs() <= vane)
+}
+
+/// One solved point: attitude, inputs, and the accelerations it balances (scaled).
+struct Solved {
+    att_ned: UnitQuaternion<f64>,
+    inputs: Inputs,
+    acc_ned: Vector3<f64>,
+    omega: Vector3<f64>,
+    omega_dot: Vector3<f64>,
+    scale: f64,
+}
+
+impl<'a> Point<'a> {
+    /// The same point asking for `k` times its accelerations and rates.
+    fn scaled(&self, k: f64) -> Point<'a> {
+        Point {
+            v: self.v,
+            base_ned: self.base_ned,
+            vel_ned: self.vel_ned,
+            acc_ned: self.acc_ned * k,
+            omega: self.omega * k,
+            omega_dot: self.omega_dot * k,
+        }
+    }
+
+    fn attitude(&self, z: &Z) -> UnitQuaternion<f64> {
+        self.base_ned * UnitQuaternion::from_scaled_axis(Vector3::new(z[4], z[5], 0.0))
+    }
+
+    fn state(&self, z: &Z) -> (State, Inputs) {
+        let att = self.attitude(z);
+        let s = State {
+            pos_ned_m: Vector3::new(0.0, 0.0, -TRIM_ALTITUDE_M),
+            vel_body_m_s: att.inverse() * self.vel_ned,
+            att_ned_from_body: att,
+            omega_body_rad_s: self.omega,
+        };
+        let u = Inputs { throttle: z[0], aileron_rad: z[1], elevator_rad: z[2], rudder_rad: z[3] };
+        (s, u)
+    }
+
+    fn residual(&self, z: &Z) -> Z {
+        let (s, u) = self.state(z);
+        let d = self.v.state_derivative(&s, &u, &Wind::calm());
+        let want_v = s.att_ned_from_body.inverse() * self.acc_ned - self.omega.cross(&s.vel_body_m_s);
+        Z::from_iterator((0..3).map(|i| d[3 + i] - want_v[i]).chain((0..3).map(|i| d[10 + i] - self.omega_dot[i])))
+    }
+
+    fn solve(&self, guess: Z, what: impl Fn() -> String) -> Result<Z, TrimError> {
+        let mut z = guess;
+        let mut r = self.residual(&z);
+        let mut iterations = 0;
+        while r.norm() > FEEDFORWARD_TOL {
+            if iterations == FEEDFORWARD_MAX_ITER || !r.norm().is_finite() {
+                return Err(TrimError::NotConverged { what: what(), residual: r.norm(), iterations });
+            }
+            iterations += 1;
+            let mut jac = SMatrix::<f64, 6, 6>::zeros();
+            for j in 0..6 {
+                let h = 1e-7 * (1.0 + z[j].abs());
+                let (mut zp, mut zm) = (z, z);
+                zp[j] += h;
+                zm[j] -= h;
+                jac.set_column(j, &((self.residual(&zp) - self.residual(&zm)) / (2.0 * h)));
+            }
+            let step = jac.lu().solve(&(-r)).ok_or_else(|| TrimError::Singular { what: what() })?;
+            let mut t = 1.0;
+            loop {
+                let zn = z + step * t;
+                let rn = self.residual(&zn);
+                if rn.norm() < r.norm() || t < 1e-6 {
+                    z = zn;
+                    r = rn;
+                    break;
+                }
+                t *= 0.5;
+            }
+        }
+        Ok(z)
+    }
+}
+
+/// The accelerated trims of a reference on a uniform time grid, built once before a flight.
+#[derive(Debug, Clone)]
+pub struct FeedforwardTable {
+    dt_s: f64,
+    points: Vec<Feedforward>,
+    scales: Vec<f64>,
+}
+
+/// The heading difference b − a, wrapped to (−π, π].
+fn heading_diff(b: f64, a: f64) -> f64 {
+    let d = (b - a).rem_euclid(std::f64::consts::TAU);
+    if d > std::f64::consts::PI { d - std::f64::consts::TAU } else { d }
+}
+
+impl FeedforwardTable {
+    /// Trims of the nominal vehicle `v` along `reference` at t = 0, dt, …, ≤ `t_end_s`; `base`
+    /// gives each reference's level trim (the attitude the tilt is measured from, the first guess).
+    pub fn new(
+        v: &Vehicle,
+        reference: impl Fn(f64) -> Reference,
+        base: impl Fn(&Reference) -> Trim,
+        dt_s: f64,
+        t_end_s: f64,
+    ) -> Result<Self, TrimError> {
+        // The grid stays inside the reference's span: past its end a scenario holds its position,
+        // not its velocity, and differences across the end would ask for an infeasible jerk.
+        let n = (t_end_s / dt_s + 1e-9).floor() as usize + 1;
+        let t_of = |i: usize| i as f64 * dt_s;
+        let refs: Vec<Reference> = (0..n).map(|i| reference(t_of(i))).collect();
+        // Central differences on the grid (one-sided at its ends).
+        let span = |i: usize| (i.saturating_sub(1), (i + 1).min(n - 1));
+        let acc: Vec<Vector3<f64>> = (0..n)
+            .map(|i| {
+                let (a, b) = span(i);
+                if a == b { Vector3::zeros() } else { (refs[b].vel_ned_m_s - refs[a].vel_ned_m_s) / t_of(b - a) }
+            })
+            .collect();
+        let heading_rate: Vec<f64> = (0..n)
+            .map(|i| {
+                let (a, b) = span(i);
+                if a == b { 0.0 } else { heading_diff(refs[b].heading_rad, refs[a].heading_rad) / t_of(b - a) }
+            })
+            .collect();
+        let heading_acc: Vec<f64> = (0..n)
+            .map(|i| {
+                let (a, b) = span(i);
+                if a == b { 0.0 } else { (heading_rate[b] - heading_rate[a]) / t_of(b - a) }
+            })
+            .collect();
+        let bases: Vec<(Trim, UnitQuaternion<f64>)> = refs
+            .iter()
+            .map(|r| {
+                let t = base(r);
+                (t, r.ned_from_path() * t.state.att_ned_from_body)
+            })
+            .collect();
+        // Pass 1: body rates from the heading alone.
+        let mut rates: Vec<(Vector3<f64>, Vector3<f64>)> = (0..n)
+            .map(|i| {
+                let q = bases[i].1.inverse();
+                (q * Vector3::new(0.0, 0.0, heading_rate[i]), q * Vector3::new(0.0, 0.0, heading_acc[i]))
+            })
+            .collect();
+        let mut sol = Self::solve_all(v, &refs, &acc, &bases, &rates)?;
+        // Pass 2: the rates of the pass-1 attitude trajectory.
+        let atts: Vec<UnitQuaternion<f64>> = sol.iter().map(|p| p.att_ned).collect();
+        let omega: Vec<Vector3<f64>> = (0..n)
+            .map(|i| {
+                let (a, b) = span(i);
+                if a == b { Vector3::zeros() } else { (atts[a].inverse() * atts[b]).scaled_axis() / t_of(b - a) }
+            })
+            .collect();
+        for i in 0..n {
+            let (a, b) = span(i);
+            let dot = if a == b { Vector3::zeros() } else { (omega[b] - omega[a]) / t_of(b - a) };
+            rates[i] = (omega[i], dot);
+        }
+        sol = Self::solve_all(v, &refs, &acc, &bases, &rates)?;
+        let points = (0..n)
+            .map(|i| {
+                let p = &sol[i];
+                Feedforward {
+                    acc_ned_m_s2: p.acc_ned,
+                    att_path_from_body: refs[i].ned_from_path().inverse() * p.att_ned,
+                    omega_body_rad_s: p.omega,
+                    omega_dot_body_rad_s2: p.omega_dot,
+                    inputs: p.inputs,
+                }
+            })
+            .collect();
+        let scales = sol.iter().map(|p| p.scale).collect();
+        Ok(Self { dt_s, points, scales })
+    }
+
+    fn solve_all(
+        v: &Vehicle,
+        refs: &[Reference],
+        acc: &[Vector3<f64>],
+        bases: &[(Trim, UnitQuaternion<f64>)],
+        rates: &[(Vector3<f64>, Vector3<f64>)],
+    ) -> Result<Vec<Solved>, TrimError> {
+        let mut out = Vec::with_capacity(refs.len());
+        let mut guess: Option<(Z, UnitQuaternion<f64>)> = None;
+        for i in 0..refs.len() {
+            let (base, base_ned) = &bases[i];
+            let p = Point {
+                v,
+                base_ned: *base_ned,
+                vel_ned: refs[i].vel_ned_m_s,
+                acc_ned: acc[i],
+                omega: rates[i].0,
+                omega_dot: rates[i].1,
+            };
+            // Warm start from the previous point, its tilt re-expressed about this base.
+            let z0 = match guess {
+                Some((z, att)) => {
+                    let e = (base_ned.inverse() * att).scaled_axis();
+                    Z::new(z[0], z[1], z[2], z[3], e.x, e.y)
+                }
+                None => Z::new(
+                    base.inputs.throttle,
+                    base.inputs.aileron_rad,
+                    base.inputs.elevator_rad,
+                    base.inputs.rudder_rad,
+                    0.0,
+                    0.0,
+                ),
+            };
+            let what = || {
+                format!(
+                    "reference point {i} (velocity {:?} m/s, acceleration {:?} m/s²)",
+                    refs[i].vel_ned_m_s.as_slice(),
+                    acc[i].as_slice()
+                )
+            };
+            // A warm start that fails is retried from the level trim.
+            let cold = || {
+                let u = base.inputs;
+                Z::new(u.throttle, u.aileron_rad, u.elevator_rad, u.rudder_rad, 0.0, 0.0)
+            };
+            // A point that does not solve, or solves outside the authority, is cut back below.
+            let full = p.solve(z0, what).or_else(|_| p.solve(cold(), what)).ok();
+            let mut z = full.unwrap_or(z0);
+            let mut scale = 1.0;
+            if full.is_none() || !within_authority(v, &z) {
+                // Beyond the actuators' authority: feed forward the largest fraction of the
+                // reference's accelerations that stays inside it (bisection; 0 is a level trim's
+                // acceleration-free balance, inside by the branch's construction).
+                let (mut lo, mut hi) = (0.0, 1.0);
+                let mut best = None;
+                for _ in 0..FEEDFORWARD_BISECTIONS {
+                    let mid = 0.5 * (lo + hi);
+                    let q = p.scaled(mid);
+                    match q.solve(z, what).or_else(|_| q.solve(cold(), what)) {
+                        Ok(zq) if within_authority(v, &zq) => {
+                            lo = mid;
+                            best = Some(zq);
+                        }
+                        _ => hi = mid,
+                    }
+                }
+                scale = lo;
+                z = match best {
+                    Some(zq) => zq,
+                    None => p.scaled(0.0).solve(cold(), what)?,
+                };
+            }
+            let p = p.scaled(scale);
+            let (s, u) = p.state(&z);
+            guess = Some((z, s.att_ned_from_body));
+            out.push(Solved {
+                att_ned: s.att_ned_from_body,
+                inputs: u,
+                acc_ned: p.acc_ned,
+                omega: p.omega,
+                omega_dot: p.omega_dot,
+                scale,
+            });
+        }
+        Ok(out)
+    }
+
+    /// Points whose feedforward was cut to the actuators' authority, and the smallest fraction of
+    /// the reference's accelerations fed forward there.
+    pub fn limited(&self) -> (usize, f64) {
+        let n = self.scales.iter().filter(|s| **s < 1.0).count();
+        (n, self.scales.iter().copied().fold(1.0, f64::min))
+    }
+
+    /// [s] grid step.
+    pub fn dt_s(&self) -> f64 {
+        self.dt_s
+    }
+
+    /// The feedforward at `t_s` (the nearest grid point; held beyond the ends).
+    pub fn at(&self, t_s: f64) -> &Feedforward {
+        let i = (t_s / self.dt_s).round().max(0.0) as usize;
+        &self.points[i.min(self.points.len() - 1)]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::schedule::Schedule;
+    use crate::trajectory::Scenario;
+    use crate::trim::{FlightMode, trim_mode};
+
+    #[test]
+    fn hover_at_rest_is_the_hover_trim() {
+        let v = Vehicle::nominal();
+        let hover = trim_mode(&v, FlightMode::Hover).unwrap();
+        let r = Reference { pos_ned_m: Vector3::new(0.0, 0.0, -20.0), ..Reference::default() };
+        let tab = FeedforwardTable::new(&v, |_| r, |_| hover, 0.01, 0.05).unwrap();
+        let ff = tab.at(0.02);
+        assert!(ff.att_path_from_body.angle_to(&hover.state.att_ned_from_body) < 1e-9);
+        assert!((ff.inputs.to_vector() - hover.inputs.to_vector()).norm() < 1e-9);
+        assert!(ff.drift(&r).norm() < 1e-9);
+    }
+
+    #[test]
+    fn an_accelerating_reference_tilts_the_trim_and_raises_the_throttle() {
+        // fb: north = 10 sin(t/2); at t = π the acceleration is −2.5 m/s² (north), at rest.
+        let v = Vehicle::nominal();
+        let sc = Scenario::Fb;
+        let sched = Schedule::new(&v, FlightMode::Hover).unwrap();
+        let tab = FeedforwardTable::new(&v, |t| sc.reference(t, 0.0), |r| sched.trim_for(r), 0.01, 8.0).unwrap();
+        let ff = tab.at(std::f64::consts::PI);
+        assert!((ff.acc_ned_m_s2 - Vector3::new(-2.5, 0.0, 0.0)).norm() < 1e-3, "{:?}", ff.acc_ned_m_s2);
+        // The thrust (body −z) must point back and up: tilt atan(2.5 / g) ≈ 14.3°.
+        let thrust_dir = ff.att_path_from_body * Vector3::new(0.0, 0.0, -1.0);
+        let tilt = thrust_dir.x.atan2(-thrust_dir.z).to_degrees();
+        assert!((-16.0..-12.0).contains(&tilt), "tilt {tilt} deg");
+        let hover = trim_mode(&v, FlightMode::Hover).unwrap();
+        assert!(ff.inputs.throttle > hover.inputs.throttle, "{} vs {}", ff.inputs.throttle, hover.inputs.throttle);
+        // The nonlinear model at the trim gives the reference's acceleration.
+        let r = sc.reference(std::f64::consts::PI, 0.0);
+        let t = ff.trim(&r);
+        let d = v.state_derivative(&t.state, &t.inputs, &Wind::calm());
+        let a_ned = t.state.att_ned_from_body
+            * (Vector3::new(d[3], d[4], d[5]) + t.state.omega_body_rad_s.cross(&t.state.vel_body_m_s));
+        assert!((a_ned - ff.acc_ned_m_s2).norm() < 1e-6, "{a_ned:?}");
+    }
+}
