@@ -114,6 +114,42 @@ impl TrackerDesign {
     }
 }
 
+/// [s] equivalent first-order lag of each tracked output of the unconstrained LQR tracker of
+/// (A, B, Q, R) with target calculator on H: the area above its unit step response,
+/// τ_i = Σ_k (1 − y_i(k)) · ts over `steps` samples (exactly τ for a first-order response; an
+/// overshooting response counts its overshoot against its rise). What an outer loop sees of this one.
+pub fn step_response_lag(
+    A: &DMatrix<f64>,
+    B: &DMatrix<f64>,
+    H: &DMatrix<f64>,
+    Q: &DMatrix<f64>,
+    R: &DMatrix<f64>,
+    ts_s: f64,
+    steps: usize,
+) -> Result<Vec<f64>, DareError> {
+    let k = crate::dare::dare(A, B, Q, R)?.k;
+    let mut target = TargetCalculator::new(A, B, H);
+    let n = A.nrows();
+    let outputs = H.nrows();
+    let w = vec![0.0; n];
+    (0..outputs)
+        .map(|i| {
+            let mut r = vec![0.0; outputs];
+            r[i] = 1.0;
+            let (xt, ut) = target.targets(&w, &r);
+            let (xt, ut) = (DVector::from_column_slice(xt), DVector::from_column_slice(ut));
+            let mut x = DVector::<f64>::zeros(n);
+            let mut area = 0.0;
+            for _ in 0..steps {
+                area += (1.0 - (H.row(i) * &x)[0]) * ts_s;
+                let u = &ut - &k * (&x - &xt);
+                x = A * &x + B * u;
+            }
+            Ok(area)
+        })
+        .collect()
+}
+
 /// Why a loop could not be designed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum TrackerError {
@@ -329,5 +365,22 @@ impl Tracker {
             }
             (None, None) => unreachable!("a tracker is built with one law"),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_lag_of_a_first_order_closed_loop_is_its_time_constant() {
+        // x+ = a x + b u under its LQR u = ū - k (x - x̄): the output steps as 1 - p^k with p = a - b k,
+        // so the area above it is ts / (1 - p).
+        let (a, b, ts) = (0.98, 0.05, 0.01);
+        let m = |v: f64| DMatrix::from_element(1, 1, v);
+        let lag = step_response_lag(&m(a), &m(b), &m(1.0), &m(3.0), &m(0.5), ts, 20_000).unwrap();
+        let k = crate::dare::dare(&m(a), &m(b), &m(3.0), &m(0.5)).unwrap().k[(0, 0)];
+        let p = a - b * k;
+        assert!((lag[0] - ts / (1.0 - p)).abs() < 1e-9, "{} vs {}", lag[0], ts / (1.0 - p));
     }
 }

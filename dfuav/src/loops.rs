@@ -197,6 +197,43 @@ impl LoopModels {
     }
 }
 
+/// The position loop's model with the attitude loop's response in it: states (δξ, δV, e_x, e_y),
+/// inputs (δ_t, e_x command, e_y command), the tilt following its command as a first-order lag of
+/// `lag_s` [s] per axis (the attitude loop's closed-loop response, see
+/// `control::tracker::step_response_lag`); disturbance, known and coupling inputs as
+/// [`LoopModels`]' outer model. Exact ZOH at `ts_outer_s`.
+pub fn outer_with_lag(v: &Vehicle, model: &LinearModel, ts_outer_s: f64, lag_s: [f64; 2]) -> DiscreteLoop {
+    let a = model.a_dyn();
+    let b = model.b_dyn();
+    let p = v.params();
+    let mut a8 = DMatrix::<f64>::zeros(8, 8);
+    a8.view_mut((0, 0), (6, 8)).copy_from(&a.view((0, 0), (6, 8)));
+    let mut b8 = DMatrix::<f64>::zeros(8, 3);
+    b8.view_mut((0, 0), (6, 1)).copy_from(&b.view((0, 0), (6, 1)));
+    for (i, tau) in lag_s.iter().enumerate() {
+        a8[(6 + i, 6 + i)] = -1.0 / tau;
+        b8[(6 + i, 1 + i)] = 1.0 / tau;
+    }
+    let mut bd = DMatrix::<f64>::zeros(8, 3);
+    for i in 0..3 {
+        bd[(3 + i, i)] = 1.0 / p.mass_kg;
+    }
+    let mut bk = DMatrix::<f64>::zeros(8, 3);
+    bk.view_mut((0, 0), (3, 3)).fill_with_identity();
+    let mut bc = DMatrix::<f64>::zeros(8, 4);
+    bc.view_mut((0, 0), (6, 3)).copy_from(&b.view((0, 1), (6, 3)));
+    bc.view_mut((0, 3), (6, 1)).copy_from(&a.view((0, 8), (6, 1)));
+    let (ad, blocks) = discretise(&a8, &[b8, bd, bk, bc], ts_outer_s);
+    DiscreteLoop {
+        ts_s: ts_outer_s,
+        A: ad,
+        B: blocks[0].clone(),
+        Bd: blocks[1].clone(),
+        Bk: blocks[2].clone(),
+        Bc: blocks[3].clone(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -10,7 +10,7 @@ pub mod stage;
 
 use control::mpc::MpcSettings;
 use control::tracker::{ControllerKind, LoopWeights, Tracker, TrackerDesign, TrackerError, TrackerOutput};
-use dfuav::loops::LoopModels;
+use dfuav::loops::DiscreteLoop;
 use dfuav::trim::Trim;
 use nalgebra::{DMatrix, DVector, Vector3};
 use serde::{Deserialize, Serialize};
@@ -43,6 +43,12 @@ pub struct OuterConfig {
     pub throttle_max: f64,
     /// [1/s] throttle-command rate limit.
     pub throttle_rate_max_per_s: f64,
+    /// Model the attitude loop's response (a first-order lag per tilt axis, from its closed loop
+    /// at each operating point) instead of taking the tilt command as the tilt.
+    pub inner_lag: bool,
+    /// [-] weight of the tilt states (e_x, e_y) when `inner_lag` is on (the tilt is also weighed
+    /// through its command in `r`).
+    pub q_tilt: f64,
 }
 
 impl Default for OuterConfig {
@@ -62,6 +68,10 @@ impl Default for OuterConfig {
             throttle_min: 0.3,
             throttle_max: 1.0,
             throttle_rate_max_per_s: 2.0,
+            // Measured (docs/control.md): with the default weights the lag model costs the LQTI
+            // ltoh and the autonomous mission in wind; an option until a tuning earns it.
+            inner_lag: false,
+            q_tilt: 0.0,
         }
     }
 }
@@ -89,6 +99,7 @@ pub struct OuterLoop {
     throttle_max: f64,
     trim_throttle: f64,
     enforced_floor: f64,
+    n: usize,
     x0: DVector<f64>,
     w: DVector<f64>,
     w_seq: DVector<f64>,
@@ -103,13 +114,15 @@ impl OuterLoop {
     pub fn new(
         kind: ControllerKind,
         trim: &Trim,
-        models: &LoopModels,
+        m: &DiscreteLoop,
         cfg: &OuterConfig,
         settings: &MpcSettings,
     ) -> Result<Self, TrackerError> {
-        let m = &models.outer;
+        let n = m.A.nrows();
         let tilt_step = cfg.tilt_rate_max_deg_s.to_radians() * cfg.ts_s;
-        let w = LoopWeights { q: &cfg.q, r: &cfg.r, r_delta: &cfg.r_delta, q_int: &cfg.q_int };
+        // The tilt states of a model with the attitude loop's lag are weighed by q_tilt.
+        let q: Vec<f64> = cfg.q.iter().copied().chain(std::iter::repeat_n(cfg.q_tilt, n - 6)).collect();
+        let w = LoopWeights { q: &q, r: &cfg.r, r_delta: &cfg.r_delta, q_int: &cfg.q_int };
         let du_max = DVector::from_vec(vec![cfg.throttle_rate_max_per_s * cfg.ts_s, tilt_step, tilt_step]);
         let design = TrackerDesign::tracking_leading_states(
             &m.A,
@@ -134,9 +147,10 @@ impl OuterLoop {
             throttle_max: cfg.throttle_max,
             trim_throttle: f64::NAN,
             enforced_floor: 0.0,
-            x0: DVector::zeros(6),
-            w: DVector::zeros(6),
-            w_seq: DVector::zeros(6 * cfg.horizon.max(1)),
+            n,
+            x0: DVector::zeros(n),
+            w: DVector::zeros(n),
+            w_seq: DVector::zeros(n * cfg.horizon.max(1)),
             r: DVector::zeros(3),
             d_f: DVector::zeros(3),
             c: DVector::zeros(4),
@@ -196,18 +210,20 @@ impl OuterLoop {
         vanes_target_dev: &Vector3<f64>,
     ) -> Result<(AttitudeSetpoint, TrackerOutput), TrackerError> {
         assert!(!known.is_empty(), "at least the current known term");
-        self.x0.copy_from_slice(&x_hat[0..6]);
+        // (δξ, δV) and, with the attitude loop's lag modelled, the tilt (e_x, e_y): x̂'s first n.
+        let n = self.n;
+        self.x0.copy_from_slice(&x_hat[0..n]);
         // Preallocated buffers: no heap allocation per cycle here.
         self.d_f.copy_from_slice(&d_hat[0..3]);
         self.c.copy_from_slice(&[vanes_target_dev.x, vanes_target_dev.y, vanes_target_dev.z, x_hat[8]]);
         // The part of w common to every step: disturbance and coupling.
         self.w.gemv(1.0, &self.bd, &self.d_f, 0.0);
         self.w.gemv(1.0, &self.bc, &self.c, 1.0);
-        let steps = self.w_seq.len() / 6;
+        let steps = self.w_seq.len() / n;
         for k in 0..steps {
             let kk = known[k.min(known.len() - 1)];
             self.k3.copy_from_slice(kk.as_slice());
-            let mut wk = self.w_seq.rows_mut(k * 6, 6);
+            let mut wk = self.w_seq.rows_mut(k * n, n);
             wk.copy_from(&self.w);
             wk.gemv(1.0, &self.bk, &self.k3, 1.0);
         }

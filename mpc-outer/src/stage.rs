@@ -6,7 +6,7 @@ use control::mpc::MpcSettings;
 use control::tracker::{ControllerKind, TrackerError};
 use dfuav::Vehicle;
 use dfuav::linear::linearise;
-use dfuav::loops::{LoopModels, known_rate};
+use dfuav::loops::{LoopModels, known_rate, outer_with_lag};
 use dfuav::schedule::Schedule;
 use dfuav::trim::{FlightMode, Trim, TrimError};
 use nalgebra::Vector3;
@@ -34,6 +34,31 @@ pub enum StageError {
     },
 }
 
+/// What the position loop knows of the attitude loop's design: its period and weights, from which
+/// it computes the attitude loop's closed-loop response at each operating point.
+#[derive(Debug, Clone, Copy)]
+pub struct AttitudeLoopDesign<'a> {
+    /// [s] the attitude loop's period.
+    pub ts_s: f64,
+    /// Its state weights (e 3, δω 3).
+    pub q: &'a [f64; 6],
+    /// Its input weights (vanes).
+    pub r: &'a [f64; 3],
+}
+
+impl AttitudeLoopDesign<'_> {
+    /// [s] the equivalent first-order lag of each attitude axis (x, y, z) at the operating point
+    /// of `models`: the unconstrained LQR of the attitude loop's model and weights, stepped.
+    pub fn lag(&self, models: &LoopModels) -> Result<Vec<f64>, TrackerError> {
+        let m = &models.inner;
+        let mut h = nalgebra::DMatrix::<f64>::zeros(3, 6);
+        h.view_mut((0, 0), (3, 3)).fill_with_identity();
+        let q = control::tracker::diag(self.q);
+        let r = control::tracker::diag(self.r);
+        Ok(control::tracker::step_response_lag(&m.A, &m.B, &h, &q, &r, self.ts_s, (3.0 / self.ts_s) as usize)?)
+    }
+}
+
 /// The scheduled position loop.
 pub struct OuterStage {
     schedule: Schedule,
@@ -58,9 +83,10 @@ impl OuterStage {
         v: &Vehicle,
         mode: FlightMode,
         cfg: &OuterConfig,
-        inner_ts_s: f64,
+        inner: &AttitudeLoopDesign,
         settings: &MpcSettings,
     ) -> Result<Self, StageError> {
+        let inner_ts_s = inner.ts_s;
         let ratio = cfg.ts_s / inner_ts_s;
         if !(ratio >= 1.0 && (ratio - ratio.round()).abs() < 1e-9) {
             return Err(StageError::Setting {
@@ -79,8 +105,15 @@ impl OuterStage {
         let schedule = Schedule::new(v, mode)?;
         let mut points = Vec::with_capacity(schedule.points().len());
         for t in schedule.points() {
-            let models = LoopModels::new(v, &linearise(v, t), inner_ts_s, cfg.ts_s);
-            points.push(OuterLoop::new(kind, t, &models, cfg, settings)?);
+            let lin = linearise(v, t);
+            let models = LoopModels::new(v, &lin, inner_ts_s, cfg.ts_s);
+            let outer = if cfg.inner_lag {
+                let lag = inner.lag(&models)?;
+                outer_with_lag(v, &lin, cfg.ts_s, [lag[0], lag[1]])
+            } else {
+                models.outer.clone()
+            };
+            points.push(OuterLoop::new(kind, t, &outer, cfg, settings)?);
         }
         let trim = schedule.points()[0];
         Ok(Self {

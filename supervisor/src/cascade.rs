@@ -73,7 +73,8 @@ impl CascadeConfig {
 
     /// The position-loop stage of this tuning.
     pub fn outer_stage(&self, kind: ControllerKind, v: &Vehicle, mode: FlightMode) -> Result<OuterStage, CascadeError> {
-        Ok(OuterStage::new(kind, v, mode, &self.outer, self.inner.ts_s, &self.solver)?)
+        let inner = mpc_outer::stage::AttitudeLoopDesign { ts_s: self.inner.ts_s, q: &self.inner.q, r: &self.inner.r };
+        Ok(OuterStage::new(kind, v, mode, &self.outer, &inner, &self.solver)?)
     }
 
     /// The attitude-loop stage of this tuning.

@@ -253,9 +253,13 @@ enum Command {
         /// Output directory.
         #[arg(long, default_value = "runs/compare")]
         out: PathBuf,
-        /// Seed of every run.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
+        /// One seed for every run (the same as `--seeds N`).
+        #[arg(long, conflicts_with = "seeds")]
+        seed: Option<u64>,
+        /// Seeds to fly every cell on (comma-separated); the tables are their means. The default
+        /// seeds were not used to choose the default tuning.
+        #[arg(long, value_delimiter = ',', default_values_t = crate::compare::DEFAULT_SEEDS)]
+        seeds: Vec<u64>,
         /// Parallel runs (the machine has 2 cores).
         #[arg(long, default_value_t = 2)]
         jobs: usize,
@@ -484,11 +488,13 @@ results in {}",
             }
             println!("results in {}", out.display());
         }
-        Command::Compare { out, seed, jobs } => {
+        Command::Compare { out, seed, seeds, jobs } => {
             anyhow::ensure!((1..=64).contains(&jobs), "--jobs = {jobs} is invalid: must be in [1, 64]");
+            let seeds = seed.map_or(seeds, |s| vec![s]);
+            anyhow::ensure!(!seeds.is_empty(), "--seeds is empty: give at least one seed, e.g. --seeds 11,12");
             let started = std::time::Instant::now();
-            let cells = crate::compare::run_matrix(&out, seed, jobs)?;
-            let md = crate::compare::write(&out, &cells, seed)?;
+            let cells = crate::compare::run_matrix(&out, &seeds, jobs)?;
+            let md = crate::compare::write(&out, &cells)?;
             println!("{md}");
             println!("{} runs in {:.1} s; tables in {}", cells.len(), started.elapsed().as_secs_f64(), out.display());
         }

@@ -1,5 +1,11 @@
-//! `dfuav-stack compare`: every scenario × {MPC, LQTI} × {wind, wind+uncertainty}, our versions of
-//! the paper's Tables 2-4, and the paper's claims checked against the numbers.
+//! `dfuav-stack compare`: every scenario × {MPC, LQTI, LQTI paper} × {wind, wind+uncertainty} ×
+//! seeds, our versions of the paper's Tables 2-4, and the paper's claims checked against the numbers.
+//!
+//! The laws: the offset-free **MPC** and the **LQTI** fly the same structure (models, estimator,
+//! Q/R, the reference's accelerated trim fed forward); the **LQTI paper** baseline is the paper's
+//! LQTI + KF, flying about the level trims without reference feedforward. The MPC against the LQTI
+//! says what the law contributes; the LQTI against its paper form what the structure does. Every
+//! figure is the mean over the seeds; claims also count, seed by seed, how often the MPC wins.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -14,37 +20,70 @@ use serde_json::Value;
 use crate::sim::{Disturbance, SimConfig, SimResult, run};
 
 const AXES: [&str; 6] = ["n", "e", "d", "phi", "theta", "psi"];
-const CONTROLLERS: [ControllerKind; 2] = [ControllerKind::Mpc, ControllerKind::Lqti];
 const SETS: [Disturbance; 2] = [Disturbance::Wind, Disturbance::WindUncertainty];
+
+/// [default held-out seeds] the seeds `compare` flies unless told: none of them was used to choose
+/// the default tuning (seed 1 was).
+pub const DEFAULT_SEEDS: [u64; 4] = [11, 12, 13, 14];
+
+/// A law as compared: the controller and the structure it flies in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Law {
+    /// Offset-free MPC with the reference's accelerated trim fed forward.
+    Mpc,
+    /// LQTI + KF in the same structure as the MPC (same models, estimator, Q/R, feedforward).
+    Lqti,
+    /// The paper's LQTI + KF baseline: level trims, no reference feedforward.
+    LqtiPaper,
+}
+
+/// The laws of the comparison, in table order.
+pub const LAWS: [Law; 3] = [Law::Mpc, Law::Lqti, Law::LqtiPaper];
+
+impl Law {
+    /// Name in tables and run directories.
+    pub fn name(self) -> &'static str {
+        match self {
+            Law::Mpc => "mpc",
+            Law::Lqti => "lqti",
+            Law::LqtiPaper => "lqti-paper",
+        }
+    }
+
+    /// The run of this law: `base` with its controller and structure.
+    pub fn config(self, base: &SimConfig) -> SimConfig {
+        let mut c = base.clone();
+        c.controller = if self == Law::Mpc { ControllerKind::Mpc } else { ControllerKind::Lqti };
+        c.cascade.feedforward = self != Law::LqtiPaper;
+        c
+    }
+}
 
 /// One finished run of the matrix.
 pub struct Cell {
     /// Scenario.
     pub scenario: Scenario,
     /// Law.
-    pub controller: ControllerKind,
+    pub law: Law,
     /// Disturbance set.
     pub disturbance: Disturbance,
+    /// Seed.
+    pub seed: u64,
     /// Its summary.
     pub summary: Value,
-    /// Its flight log.
+    /// Its flight log (kept for the first seed only, for the figures).
     pub rows: Vec<crate::sim::FlightRow>,
 }
 
-fn cname(c: ControllerKind) -> &'static str {
-    match c {
-        ControllerKind::Mpc => "mpc",
-        ControllerKind::Lqti => "lqti",
-    }
-}
-
 /// Runs the whole matrix on `threads` workers; each run also writes its own run directory.
-pub fn run_matrix(out: &Path, seed: u64, threads: usize) -> Result<Vec<Cell>> {
+pub fn run_matrix(out: &Path, seeds: &[u64], threads: usize) -> Result<Vec<Cell>> {
     let mut jobs = Vec::new();
     for sc in Scenario::COMPARED {
         for d in SETS {
-            for c in CONTROLLERS {
-                jobs.push((sc, c, d));
+            for law in LAWS {
+                for &seed in seeds {
+                    jobs.push((sc, law, d, seed));
+                }
             }
         }
     }
@@ -60,19 +99,19 @@ pub fn run_matrix(out: &Path, seed: u64, threads: usize) -> Result<Vec<Cell>> {
             s.spawn(|| {
                 loop {
                     let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-                    let Some(&(scenario, controller, disturbance)) = jobs.get(i) else { break };
-                    let cfg = SimConfig::new(scenario, controller, disturbance, seed);
+                    let Some(&(scenario, law, disturbance, seed)) = jobs.get(i) else { break };
+                    let cfg = law.config(&SimConfig::new(scenario, ControllerKind::Mpc, disturbance, seed));
                     let r = run(&cfg).and_then(|r| {
                         let dir = out.join("runs").join(format!(
-                            "{}-{}-{}",
+                            "{}-{}-{}-s{seed}",
                             scenario.name(),
-                            cname(controller),
+                            law.name(),
                             disturbance.name()
                         ));
                         r.write(&dir)?;
                         Ok(r)
                     });
-                    bar.set_message(format!("{} {} {}", scenario.name(), cname(controller), disturbance.name()));
+                    bar.set_message(format!("{} {} {} s{seed}", scenario.name(), law.name(), disturbance.name()));
                     bar.inc(1);
                     results.lock().expect("no worker panicked").push((i, r));
                 }
@@ -85,15 +124,24 @@ pub fn run_matrix(out: &Path, seed: u64, threads: usize) -> Result<Vec<Cell>> {
     results
         .into_iter()
         .map(|(i, r)| {
-            let (scenario, controller, disturbance) = jobs[i];
-            let r = r.with_context(|| format!("{} {} {}", scenario.name(), cname(controller), disturbance.name()))?;
-            Ok(Cell { scenario, controller, disturbance, summary: r.summary, rows: r.rows })
+            let (scenario, law, disturbance, seed) = jobs[i];
+            let r =
+                r.with_context(|| format!("{} {} {} seed {seed}", scenario.name(), law.name(), disturbance.name()))?;
+            let rows = if seed == seeds[0] { r.rows } else { Vec::new() };
+            Ok(Cell { scenario, law, disturbance, seed, summary: r.summary, rows })
         })
         .collect()
 }
 
-fn get(cells: &[Cell], sc: Scenario, c: ControllerKind, d: Disturbance) -> &Value {
-    &cells.iter().find(|x| x.scenario == sc && x.controller == c && x.disturbance == d).expect("every cell ran").summary
+fn cells_of<'a>(cells: &'a [Cell], sc: Scenario, law: Law, d: Disturbance) -> impl Iterator<Item = &'a Cell> + 'a {
+    cells.iter().filter(move |x| x.scenario == sc && x.law == law && x.disturbance == d)
+}
+
+/// Mean over the seeds of `f` of each run's summary (a missing key is an error of the summary:
+/// NaN, shown as such, never a silent zero).
+fn mean(cells: &[Cell], sc: Scenario, law: Law, d: Disturbance, f: impl Fn(&Value) -> f64) -> f64 {
+    let v: Vec<f64> = cells_of(cells, sc, law, d).map(|c| f(&c.summary)).collect();
+    if v.is_empty() { f64::NAN } else { v.iter().sum::<f64>() / v.len() as f64 }
 }
 
 /// Angles to degrees (squared for MSE) for the tables.
@@ -106,19 +154,23 @@ fn shown(metric: &str, axis: &str, v: f64) -> f64 {
     }
 }
 
-/// A table: rows scenario × axis, columns MPC and LQTI for each listed set.
+fn metric_of(s: &Value, metric: &str, axis: &str) -> f64 {
+    s[metric][axis].as_f64().unwrap_or(f64::NAN)
+}
+
+/// A table: rows scenario × axis, columns every law for each listed set (means over the seeds).
 fn table(cells: &[Cell], metric: &str, sets: &[Disturbance]) -> (String, String) {
     let mut md = String::new();
     let mut csv = String::from("scenario,axis");
     let _ = write!(md, "| scenario | axis |");
     for d in sets {
-        for c in CONTROLLERS {
-            let _ = write!(md, " {} {} |", cname(c).to_uppercase(), d.name());
-            let _ = write!(csv, ",{}_{}", cname(c), d.name());
+        for law in LAWS {
+            let _ = write!(md, " {} {} |", law.name().to_uppercase(), d.name());
+            let _ = write!(csv, ",{}_{}", law.name(), d.name());
         }
     }
     csv.push('\n');
-    let _ = writeln!(md, "\n|---|---|{}", "---|".repeat(sets.len() * 2));
+    let _ = writeln!(md, "\n|---|---|{}", "---|".repeat(sets.len() * LAWS.len()));
     for sc in Scenario::COMPARED {
         for ax in AXES {
             let unit = match (metric, ax) {
@@ -130,8 +182,8 @@ fn table(cells: &[Cell], metric: &str, sets: &[Disturbance]) -> (String, String)
             let _ = write!(md, "| {} | {ax} [{unit}] |", sc.name());
             let _ = write!(csv, "{},{ax}", sc.name());
             for d in sets {
-                for c in CONTROLLERS {
-                    let v = get(cells, sc, c, *d)[metric][ax].as_f64().unwrap_or(f64::NAN);
+                for law in LAWS {
+                    let v = mean(cells, sc, law, *d, |s| metric_of(s, metric, ax));
                     let _ = write!(md, " {:.4e} |", shown(metric, ax, v));
                     let _ = write!(csv, ",{v}");
                 }
@@ -143,16 +195,31 @@ fn table(cells: &[Cell], metric: &str, sets: &[Disturbance]) -> (String, String)
     (md, csv)
 }
 
-fn pos_mse(s: &Value) -> f64 {
-    ["n", "e", "d"].iter().map(|k| s["mse"][*k].as_f64().unwrap_or(f64::INFINITY)).sum()
+/// Position MSE [m²] of a run (NaN when the summary lacks it).
+pub fn pos_mse(s: &Value) -> f64 {
+    ["n", "e", "d"].iter().map(|k| metric_of(s, "mse", k)).sum()
 }
 
 fn total_variation(s: &Value) -> f64 {
     // Throttle and vanes in their own units; the sum is a smoothness score per run.
-    s["input_total_variation"].as_array().map_or(f64::INFINITY, |a| a.iter().filter_map(Value::as_f64).sum())
+    s["input_total_variation"].as_array().map_or(f64::NAN, |a| a.iter().filter_map(Value::as_f64).sum())
 }
 
-/// The paper's claims (spec/control.md, Metrics), each decided from the numbers.
+/// Seeds on which `a` has a smaller `f` than `b` (paired by seed), and the number of pairs.
+fn wins(cells: &[Cell], sc: Scenario, d: Disturbance, a: Law, b: Law, f: impl Fn(&Value) -> f64) -> (usize, usize) {
+    let mut n = 0;
+    let mut won = 0;
+    for ca in cells_of(cells, sc, a, d) {
+        if let Some(cb) = cells_of(cells, sc, b, d).find(|c| c.seed == ca.seed) {
+            n += 1;
+            won += usize::from(f(&ca.summary) < f(&cb.summary));
+        }
+    }
+    (won, n)
+}
+
+/// The paper's claims (docs/control.md, Results), each decided from the numbers: the MPC against
+/// the LQTI in the same structure, and against the paper's LQTI baseline.
 fn claims(cells: &[Cell]) -> String {
     // The autonomous mission mixes phases: it is in the tables, not in the per-phase claims.
     let of_mode = |m: FlightMode| -> Vec<Scenario> {
@@ -161,79 +228,104 @@ fn claims(cells: &[Cell]) -> String {
     let (hover, transition, cruise) =
         (of_mode(FlightMode::Hover), of_mode(FlightMode::Transition), of_mode(FlightMode::Cruise));
     let mut s = String::from("| claim | verdict | evidence |\n|---|---|---|\n");
-    let mut row = |claim: &str, holds: Option<bool>, evidence: String| {
-        let verdict = match holds {
-            Some(true) => "holds",
-            Some(false) => "does not hold",
-            None => "not tested",
-        };
+    let mut row = |claim: &str, holds: bool, evidence: String| {
+        let verdict = if holds { "holds" } else { "does not hold" };
         let _ = writeln!(s, "| {claim} | {verdict} | {evidence} |");
     };
-    for d in SETS {
-        for (phase, list) in [("hover", &hover), ("transition", &transition)] {
+    for baseline in [Law::Lqti, Law::LqtiPaper] {
+        for d in SETS {
+            for (phase, list) in [("hover", &hover), ("transition", &transition)] {
+                let mut ev = Vec::new();
+                let mut all = true;
+                for &sc in list {
+                    let m = mean(cells, sc, Law::Mpc, d, pos_mse);
+                    let l = mean(cells, sc, baseline, d, pos_mse);
+                    let (w, n) = wins(cells, sc, d, Law::Mpc, baseline, pos_mse);
+                    all &= m <= l;
+                    ev.push(format!("{}: {m:.3} vs {l:.3} (MPC ahead on {w}/{n} seeds)", sc.name()));
+                }
+                row(
+                    &format!("MPC position MSE <= {} in {phase}, {}", baseline.name().to_uppercase(), d.name()),
+                    all,
+                    ev.join("; ") + " (m², mean over seeds)",
+                );
+            }
             let mut ev = Vec::new();
             let mut all = true;
-            for &sc in list {
-                let (m, l) =
-                    (pos_mse(get(cells, sc, ControllerKind::Mpc, d)), pos_mse(get(cells, sc, ControllerKind::Lqti, d)));
-                all &= m <= l;
-                ev.push(format!("{}: {m:.3} vs {l:.3}", sc.name()));
+            for &sc in &cruise {
+                let m = mean(cells, sc, Law::Mpc, d, pos_mse);
+                let l = mean(cells, sc, baseline, d, pos_mse);
+                let ratio = m / l;
+                all &= (0.8..=1.25).contains(&ratio);
+                ev.push(format!("{}: {m:.4} vs {l:.4} (ratio {ratio:.2})", sc.name()));
             }
             row(
-                &format!("MPC position MSE <= LQTI in {phase}, {}", d.name()),
-                Some(all),
-                ev.join("; ") + " (m², MPC vs LQTI)",
+                &format!(
+                    "near-equal to {} in cruise (ratio within 0.8-1.25), {}",
+                    baseline.name().to_uppercase(),
+                    d.name()
+                ),
+                all,
+                ev.join("; "),
             );
         }
         let mut ev = Vec::new();
         let mut all = true;
-        for &sc in &cruise {
-            let (m, l) =
-                (pos_mse(get(cells, sc, ControllerKind::Mpc, d)), pos_mse(get(cells, sc, ControllerKind::Lqti, d)));
-            let ratio = m / l;
-            all &= (0.8..=1.25).contains(&ratio);
-            ev.push(format!("{}: {m:.4} vs {l:.4} (ratio {ratio:.2})", sc.name()));
+        for sc in Scenario::COMPARED {
+            for d in SETS {
+                let m = mean(cells, sc, Law::Mpc, d, total_variation);
+                let l = mean(cells, sc, baseline, d, total_variation);
+                all &= m < l;
+                ev.push(format!("{} {}: {m:.2} vs {l:.2}", sc.name(), d.name()));
+            }
         }
-        row(&format!("near-equal in cruise (ratio within 0.8-1.25), {}", d.name()), Some(all), ev.join("; "));
-    }
-    let mut ev = Vec::new();
-    let mut all = true;
-    for sc in Scenario::COMPARED {
-        for d in SETS {
-            let (m, l) = (
-                total_variation(get(cells, sc, ControllerKind::Mpc, d)),
-                total_variation(get(cells, sc, ControllerKind::Lqti, d)),
-            );
-            all &= m < l;
-            ev.push(format!("{} {}: {m:.2} vs {l:.2}", sc.name(), d.name()));
+        row(
+            &format!("MPC inputs smoother than {} (total variation of the commands)", baseline.name().to_uppercase()),
+            all,
+            ev.join("; "),
+        );
+        let mut ev = Vec::new();
+        let mut all = true;
+        for sc in [Scenario::Adh, Scenario::Slf] {
+            for d in SETS {
+                let m = mean(cells, sc, Law::Mpc, d, |s| metric_of(s, "mae", "d"));
+                let l = mean(cells, sc, baseline, d, |s| metric_of(s, "mae", "d"));
+                all &= l > m;
+                ev.push(format!("{} {}: {m:.3} vs {l:.3} m", sc.name(), d.name()));
+            }
         }
+        row(
+            &format!("{} slower in ADH and SLF (altitude MAE: larger = slower)", baseline.name().to_uppercase()),
+            all,
+            ev.join("; "),
+        );
     }
-    row("MPC inputs smoother (total variation of the commands)", Some(all), ev.join("; "));
-    let mut ev = Vec::new();
-    let mut all = true;
-    for sc in [Scenario::Adh, Scenario::Slf] {
-        for d in SETS {
-            let (m, l) = (
-                get(cells, sc, ControllerKind::Mpc, d)["mae"]["d"].as_f64().unwrap_or(f64::NAN),
-                get(cells, sc, ControllerKind::Lqti, d)["mae"]["d"].as_f64().unwrap_or(f64::NAN),
-            );
-            all &= l > m;
-            ev.push(format!("{} {}: {m:.3} vs {l:.3} m", sc.name(), d.name()));
-        }
-    }
-    row("LQTI slower in ADH and SLF (altitude MAE as the measure: larger = slower)", Some(all), ev.join("; "));
     s
 }
 
+fn seeds_of(cells: &[Cell]) -> Vec<u64> {
+    let mut v: Vec<u64> = cells.iter().map(|c| c.seed).collect();
+    v.sort_unstable();
+    v.dedup();
+    v
+}
+
 /// Writes the tables (Markdown + CSV), the claims and the index.
-pub fn write(out: &Path, cells: &[Cell], seed: u64) -> Result<String> {
+pub fn write(out: &Path, cells: &[Cell]) -> Result<String> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let seeds = seeds_of(cells);
     let (t2, c2) = table(cells, "mse", &[Disturbance::Wind]);
     let (t3, c3) = table(cells, "mse", &[Disturbance::WindUncertainty]);
     let (t4, c4) = table(cells, "mae", &SETS);
     let cl = claims(cells);
     let mut md = String::new();
-    let _ = writeln!(md, "# MPC vs LQTI (seed {seed})\n");
+    let seed_list: Vec<String> = seeds.iter().map(u64::to_string).collect();
+    let _ = writeln!(md, "# MPC vs LQTI (means over seeds {})\n", seed_list.join(", "));
+    let _ = writeln!(
+        md,
+        "Laws: MPC and LQTI in the same structure (models, estimator, Q/R, reference feedforward); LQTI-PAPER \
+         is the paper's LQTI + KF about the level trims, no feedforward.\n"
+    );
     let _ =
         writeln!(md, "Errors: position against the reference; attitude against the commanded attitude, paper axes.\n");
     let _ = writeln!(md, "## Table 2: MSE with disturbances (wind)\n\n{t2}");
@@ -243,7 +335,7 @@ pub fn write(out: &Path, cells: &[Cell], seed: u64) -> Result<String> {
     let mut diverged = Vec::new();
     for c in cells {
         if c.summary["diverged"].as_bool() == Some(true) {
-            diverged.push(format!("{} {} {}", c.scenario.name(), cname(c.controller), c.disturbance.name()));
+            diverged.push(format!("{} {} {} s{}", c.scenario.name(), c.law.name(), c.disturbance.name(), c.seed));
         }
     }
     let _ =
@@ -252,20 +344,24 @@ pub fn write(out: &Path, cells: &[Cell], seed: u64) -> Result<String> {
     std::fs::create_dir_all(&figs).with_context(|| format!("creating {}", figs.display()))?;
     for sc in Scenario::COMPARED {
         for d in SETS {
-            let find =
-                |c| cells.iter().find(|x| x.scenario == sc && x.controller == c && x.disturbance == d).expect("ran");
+            let flights: Vec<(&str, &[crate::sim::FlightRow])> = LAWS
+                .iter()
+                .filter_map(|law| {
+                    cells_of(cells, sc, *law, d).find(|c| c.seed == seeds[0]).map(|c| (law.name(), c.rows.as_slice()))
+                })
+                .collect();
             let name = format!("{}_{}.png", sc.name(), d.name().replace('+', "_"));
             crate::figures::comparison_figure(
                 &figs.join(&name),
-                &format!("{} {}: MPC vs LQTI", sc.name(), d.name()),
-                &find(ControllerKind::Mpc).rows,
-                &find(ControllerKind::Lqti).rows,
+                &format!("{} {} seed {}: MPC vs LQTI", sc.name(), d.name(), seeds[0]),
+                &flights,
             )?;
         }
     }
     let _ = writeln!(
         md,
-        "Figures: `figures/<scenario>_<set>.png` (position errors, MPC vs LQTI); each run's own figures under `runs/`.\n"
+        "Figures: `figures/<scenario>_<set>.png` (position errors of every law, seed {}); each run's own figures under `runs/`.\n",
+        seeds[0]
     );
     let files = [
         ("comparison.md", md.clone()),

@@ -162,17 +162,20 @@ fn path_3d(path: &Path, title: &str, rows: &[FlightRow]) -> Result<()> {
     Ok(())
 }
 
-/// MPC against LQTI on one scenario and disturbance set: position errors over time.
-pub fn comparison_figure(path: &Path, title: &str, mpc: &[FlightRow], lqti: &[FlightRow]) -> Result<()> {
+/// The laws compared on one scenario and disturbance set: position errors over time, one line per
+/// named flight log (at most four).
+pub fn comparison_figure(path: &Path, title: &str, flights: &[(&str, &[FlightRow])]) -> Result<()> {
     let axes = ["north error", "east error", "down error"];
+    let colours = [BLUE, RED, GREEN, MAGENTA];
     let panels: Vec<Panel> = (0..3)
         .map(|i| Panel {
             title: axes[i],
             y_label: "[m]",
-            series: vec![
-                ("MPC".into(), BLUE, ts(mpc, |r| r.pos_ned_m[i] - r.ref_ned_m[i])),
-                ("LQTI".into(), RED, ts(lqti, |r| r.pos_ned_m[i] - r.ref_ned_m[i])),
-            ],
+            series: flights
+                .iter()
+                .zip(colours)
+                .map(|((name, rows), c)| ((*name).to_owned(), c, ts(rows, |r| r.pos_ned_m[i] - r.ref_ned_m[i])))
+                .collect(),
         })
         .collect();
     draw_panels(path, title, &panels)
