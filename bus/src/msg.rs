@@ -52,6 +52,11 @@ impl Header {
     pub fn disarmed(&self) -> bool {
         self.flags & flags::DISARMED != 0
     }
+
+    /// The cycle is in the landing phase ([`flags::LANDING`]).
+    pub fn landing(&self) -> bool {
+        self.flags & flags::LANDING != 0
+    }
 }
 
 /// Header flag bits.
@@ -70,6 +75,9 @@ pub mod flags {
     /// (Status announcement) the process has locked its memory (mlockall: no page fault on what
     /// it has mapped).
     pub const MLOCKED: u32 = 1 << 5;
+    /// (Reference) the landing phase: the reference is on its final descent to the ground (no
+    /// throttle floor; a touchdown disarms on contact).
+    pub const LANDING: u32 = 1 << 6;
 }
 
 /// Who published a message.

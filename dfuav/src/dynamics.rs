@@ -157,6 +157,19 @@ impl Vehicle {
         self.params().ground.lip_offset_m
     }
 
+    /// [m] height of the lowest foot above the ground plane (negative: pressed into it): the
+    /// landing gear's clearance, zero at contact whatever the attitude.
+    pub fn foot_clearance_m(&self, s: &State) -> f64 {
+        let g = &self.params().ground;
+        let r = g.gear_radius_m;
+        [(r, 0.0), (-r, 0.0), (0.0, r), (0.0, -r)]
+            .into_iter()
+            .map(|(x, y)| {
+                self.ground_plane_z_m() - (s.pos_ned_m + s.att_ned_from_body * Vector3::new(x, y, g.lip_offset_m)).z
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+
     /// Spring-damper-friction forces of the ground contacts (feet and top lip), body axes.
     fn ground_loads(&self, s: &State) -> (Vector3<f64>, Vector3<f64>) {
         let g = &self.params().ground;

@@ -115,6 +115,11 @@ impl Scenario {
         }
     }
 
+    /// [s] when the landing phase starts (the final descent to the ground), for scenarios that land.
+    pub fn landing_from_s(self) -> Option<f64> {
+        (self == Scenario::Autonomous).then_some(AUTONOMOUS_LANDING_FROM_S)
+    }
+
     /// True when the vehicle starts standing on the ground (altitude 0, actuators idle).
     pub fn starts_on_ground(self) -> bool {
         self == Scenario::Autonomous
@@ -209,18 +214,28 @@ fn speed_ramp(t: f64, t0: f64, dur: f64, v0: f64, v1: f64) -> (f64, f64) {
     (v0 + (v1 - v0) * s, v0 * t0 + d_ramp + after)
 }
 
+/// [m] altitude of the autonomous mission's flare: the descent stops here before touchdown `[A]`.
+pub const FLARE_ALTITUDE_M: f64 = 1.0;
+/// [s] the autonomous mission's landing phase: from the flare hold to touchdown and standing `[A]`.
+pub const AUTONOMOUS_LANDING_FROM_S: f64 = 48.0;
+
 /// The autonomous mission: climb 0 → 30 m over 12 s, hover 3 s, west: accelerate to 6.25 m/s over
-/// 8 s and decelerate over 8 s (50 m), hover 4 s, descend to the ground over 15 s, stand 6 s.
+/// 8 s and decelerate over 8 s (50 m), hover 4 s, descend to the flare altitude (1 m) over 13 s,
+/// hold it 2 s, touch down over 4 s (at most 0.47 m/s), stand 2 s.
 fn autonomous(t: f64) -> Reference {
     let alt_top = 30.0;
+    let flare = FLARE_ALTITUDE_M;
     let (alt, vup) = if t < 12.0 {
         let (s, ds) = smooth_step(t / 12.0);
         (alt_top * s, alt_top * ds / 12.0)
     } else if t < 35.0 {
         (alt_top, 0.0)
+    } else if t < 50.0 {
+        let (s, ds) = smooth_step((t - 35.0) / 13.0);
+        (alt_top - (alt_top - flare) * s, -(alt_top - flare) * ds / 13.0)
     } else {
-        let (s, ds) = smooth_step((t - 35.0) / 15.0);
-        (alt_top * (1.0 - s), -alt_top * ds / 15.0)
+        let (s, ds) = smooth_step((t - 50.0) / 4.0);
+        (flare * (1.0 - s), -flare * ds / 4.0)
     };
     let v_top = 6.25;
     let (mut v, mut west) = speed_ramp(t, 15.0, 8.0, 0.0, v_top);

@@ -99,6 +99,7 @@ pub struct OuterLoop {
     throttle_max: f64,
     trim_throttle: f64,
     enforced_floor: f64,
+    landing: bool,
     n: usize,
     x0: DVector<f64>,
     w: DVector<f64>,
@@ -147,6 +148,7 @@ impl OuterLoop {
             throttle_max: cfg.throttle_max,
             trim_throttle: f64::NAN,
             enforced_floor: 0.0,
+            landing: false,
             n,
             x0: DVector::zeros(n),
             w: DVector::zeros(n),
@@ -164,11 +166,25 @@ impl OuterLoop {
     /// throttle bounds follow it; the previous throttle command keeps its absolute value.
     pub fn set_trim(&mut self, trim: &Trim) {
         let thr = trim.inputs.throttle;
-        let floor = self.throttle_min.min(0.5 * thr);
         if self.trim_throttle.is_finite() {
             self.u_prev[0] += self.trim_throttle - thr;
         }
         self.trim_throttle = thr;
+        self.set_throttle_bounds();
+    }
+
+    /// The landing phase (or not): no throttle floor while landing, so that the loop may cut the
+    /// thrust of a vehicle settling on its feet; the floor of `throttle_min` otherwise.
+    pub fn set_landing(&mut self, landing: bool) {
+        if landing != self.landing {
+            self.landing = landing;
+            self.set_throttle_bounds();
+        }
+    }
+
+    fn set_throttle_bounds(&mut self) {
+        let thr = self.trim_throttle;
+        let floor = if self.landing { 0.0 } else { self.throttle_min.min(0.5 * thr) };
         self.u_min[0] = floor - thr;
         self.u_max[0] = self.throttle_max - thr;
     }

@@ -187,6 +187,7 @@ impl OuterStage {
                 }
             }));
             let lp = &mut self.points[active];
+            lp.set_landing(r.header.landing());
             let (sp, out) = lp.step(&est.x, &est.d, &self.known_seq, &self.vanes_target)?;
             status.compute_ns = msg::monotonic_ns().saturating_sub(t0);
             self.setpoint = sp;

@@ -16,6 +16,9 @@ use serde_json::json;
 use crate::cascade::CycleMsgs;
 use crate::sim::{FlightRow, SimConfig, SimResult, SolverStats, summarise};
 
+/// [m] touchdown: the lowest foot this close to the ground.
+pub const TOUCHDOWN_HEIGHT_M: f64 = 0.05;
+
 /// [ns] simulated time of cycle `k` at period `ts_s`.
 pub fn sim_time_ns(k: u64, ts_s: f64) -> u64 {
     (k as f64 * ts_s * 1e9).round() as u64
@@ -33,6 +36,7 @@ pub struct Mission {
     airborne: bool,
     landed: bool,
     feedforward: Option<std::sync::Arc<FeedforwardTable>>,
+    vehicle: Vehicle,
 }
 
 impl Mission {
@@ -55,6 +59,7 @@ impl Mission {
             airborne: false,
             landed: false,
             feedforward: cfg.feedforward_table(v, cfg.scenario.duration_s())?.map(std::sync::Arc::new),
+            vehicle: v.clone(),
         })
     }
 
@@ -87,11 +92,14 @@ impl Mission {
     }
 
     fn header(&self, k: u64) -> msg::Header {
+        let t = k as f64 * self.ts_s;
+        let landing = self.scenario.landing_from_s().is_some_and(|t0| t >= t0);
+        let flags = if self.landed { msg::flags::DISARMED } else { 0 } | if landing { msg::flags::LANDING } else { 0 };
         msg::Header {
             cycle: k,
             sim_time_ns: sim_time_ns(k, self.ts_s),
             source: Source::Supervisor as u32,
-            flags: if self.landed { msg::flags::DISARMED } else { 0 },
+            flags,
             ..Default::default()
         }
     }
@@ -128,16 +136,25 @@ impl Mission {
         Ok(r)
     }
 
-    /// Mission logic after cycle `r.header.cycle` with its measurement `meas`: a touchdown on a
-    /// reference that is on the ground disarms the vehicle from the next cycle (idle throttle, centred
-    /// vanes; the controllers are no longer stepped).
+    /// Mission logic after cycle `r.header.cycle` with its measurement `meas`: a touchdown disarms
+    /// the vehicle from the next cycle (idle throttle, centred vanes; the controllers are no longer
+    /// stepped). In the landing phase the touchdown is the contact itself (a foot within
+    /// [`TOUCHDOWN_HEIGHT_M`] of the ground, whatever the attitude): thrust that keeps pushing a
+    /// vehicle standing on one foot only tips it. Otherwise a touchdown on a reference that is on
+    /// the ground.
     pub fn observe(&mut self, meas: &msg::Measurement, r: &msg::Reference) {
         let s = meas.state();
         self.airborne |= s.pos_ned_m.z < -1.0;
-        let (rp, rv) = (Vector3::from(r.now.pos_ned_m), Vector3::from(r.now.vel_ned_m_s));
-        if self.airborne && !self.landed && rp.z > -0.05 && rv.norm() < 0.05 {
-            self.landed = s.pos_ned_m.z > -0.05 && s.vel_ned_m_s().z.abs() < 0.5;
+        if !self.airborne || self.landed {
+            return;
         }
+        let contact = self.vehicle.foot_clearance_m(&s) < TOUCHDOWN_HEIGHT_M;
+        let (rp, rv) = (Vector3::from(r.now.pos_ned_m), Vector3::from(r.now.vel_ned_m_s));
+        self.landed = if r.header.landing() {
+            contact
+        } else {
+            rp.z > -0.05 && rv.norm() < 0.05 && contact && s.vel_ned_m_s().z.abs() < 0.5
+        };
     }
 }
 
