@@ -251,3 +251,63 @@ impl OuterLoop {
         Ok((sp, out))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dfuav::Vehicle;
+    use dfuav::linear::linearise;
+    use dfuav::loops::{LoopModels, outer_with_lag};
+    use dfuav::trim::{FlightMode, trim_mode};
+
+    fn hover_loop(kind: ControllerKind, lag: bool) -> OuterLoop {
+        let v = Vehicle::nominal();
+        let trim = trim_mode(&v, FlightMode::Hover).unwrap();
+        let cfg = OuterConfig::default();
+        let lin = linearise(&v, &trim);
+        let m = if lag {
+            outer_with_lag(&v, &lin, cfg.ts_s, [0.2, 0.2])
+        } else {
+            LoopModels::new(&v, &lin, 0.01, cfg.ts_s).outer
+        };
+        OuterLoop::new(kind, &trim, &m, &cfg, &MpcSettings::default()).unwrap()
+    }
+
+    #[test]
+    fn the_mpc_moves_ahead_of_a_previewed_reference_change_and_the_lqti_does_not() {
+        // On the reference, at rest; the reference will move north at 2 m/s in 0.2 s (the known
+        // rate of δξ, trim velocity minus reference velocity, becomes -2 m/s from step 10).
+        let mut known = vec![Vector3::zeros(); 10];
+        known.extend(std::iter::repeat_n(Vector3::new(-2.0, 0.0, 0.0), 15));
+        for lag in [false, true] {
+            for kind in [ControllerKind::Mpc, ControllerKind::Lqti] {
+                let mut lp = hover_loop(kind, lag);
+                let (sp, _) = lp.step(&[0.0; 12], &[0.0; 6], &known, &Vector3::zeros()).unwrap();
+                let tilt = sp.att_err_cmd_rad.norm();
+                match kind {
+                    // The MPC tilts now to be moving when the reference does.
+                    ControllerKind::Mpc => assert!(tilt > 1e-3, "lag {lag}: MPC tilt {tilt}"),
+                    // The LQTI acts on the present only: nothing to do yet.
+                    ControllerKind::Lqti => assert!(tilt < 1e-12 && sp.throttle_dev.abs() < 1e-12, "lag {lag}: {sp:?}"),
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_landing_phase_lifts_the_throttle_floor() {
+        let mut lp = hover_loop(ControllerKind::Mpc, false);
+        // Well above the reference: the loop wants less thrust than the floor allows in flight.
+        let mut x = [0.0; 12];
+        x[2] = -5.0;
+        lp.step(&x, &[0.0; 6], &[Vector3::zeros()], &Vector3::zeros()).unwrap();
+        let floor = lp.enforced_throttle_floor();
+        assert!(floor > 0.2, "floor in flight {floor}");
+        lp.set_landing(true);
+        lp.step(&x, &[0.0; 6], &[Vector3::zeros()], &Vector3::zeros()).unwrap();
+        assert_eq!(lp.enforced_throttle_floor(), 0.0);
+        lp.set_landing(false);
+        lp.step(&x, &[0.0; 6], &[Vector3::zeros()], &Vector3::zeros()).unwrap();
+        assert_eq!(lp.enforced_throttle_floor(), floor);
+    }
+}

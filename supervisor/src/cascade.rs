@@ -226,4 +226,82 @@ mod tests {
             assert!(h.att_track_err_rad < 1e-4, "{kind:?}: attitude error {} rad", h.att_track_err_rad);
         }
     }
+
+    /// Worst position error over the second half of a constant-acceleration reference (0.5 m/s²
+    /// north from rest at 40 m, 6 s) in still air with a perfect model: nominal vehicle, no sensor
+    /// noise, actuators without lag; cycle `ts` [s] (position loop at 2 ts).
+    fn constant_acceleration(kind: ControllerKind, feedforward: bool, ts: f64) -> f64 {
+        use dfuav::feedforward::FeedforwardTable;
+        let mut vp = dfuav::VehicleParams::default();
+        vp.actuators.lag_time_constant_s = 2e-3;
+        let v = Vehicle::new(vp.clone()).unwrap();
+        let hover = trim_mode(&v, FlightMode::Hover).unwrap();
+        let a = 0.5;
+        let reference = |t: f64| Reference {
+            pos_ned_m: Vector3::new(0.5 * a * t * t, 0.0, -40.0),
+            vel_ned_m_s: Vector3::new(a * t, 0.0, 0.0),
+            ..Reference::default()
+        };
+        let mut cfg = CascadeConfig::default();
+        cfg.inner.ts_s = ts;
+        cfg.outer.ts_s = 2.0 * ts;
+        let horizon = cfg.outer.horizon;
+        let table = FeedforwardTable::new(&v, reference, |_| hover, ts, 8.0).unwrap();
+        let point = |t: f64| {
+            let r = reference(t);
+            if feedforward {
+                msg::PreviewPoint::with_feedforward(&r, table.at(t))
+            } else {
+                msg::PreviewPoint::from_reference(&r)
+            }
+        };
+        let mut c = Cascade::new(kind, &v, FlightMode::Hover, &cfg).unwrap();
+        let r0 = reference(0.0);
+        let trim0 = point(0.0).trim(&hover);
+        let att0 = r0.trim_attitude(&trim0);
+        let s0 = dfuav::State {
+            pos_ned_m: r0.pos_ned_m,
+            vel_body_m_s: att0.inverse() * r0.vel_ned_m_s,
+            att_ned_from_body: att0,
+            omega_body_rad_s: trim0.state.omega_body_rad_s,
+        };
+        let pc = PlantConfig {
+            vehicle: vp,
+            noise: plant::SensorNoise { pos_m: 0.0, vel_m_s: 0.0, att_deg: 0.0, rate_deg_s: 0.0 },
+            plant_steps_per_cycle: (ts / dfuav::PLANT_DT_S).round() as u32,
+            ..Default::default()
+        };
+        let mut p = Plant::new(&pc, s0, trim0.inputs).unwrap();
+        let cycles = (6.0 / ts).round() as usize;
+        let mut worst = 0.0f64;
+        for k in 0..cycles {
+            let t = k as f64 * ts;
+            let mut r = msg::Reference { now: point(t), preview_len: horizon as u32, ..Default::default() };
+            for (j, pp) in r.preview.iter_mut().take(horizon).enumerate() {
+                *pp = point(t + j as f64 * 2.0 * ts);
+            }
+            r.header.cycle = k as u64;
+            let m = p.measure_msg(&r.header);
+            let out = c.step(&m, &r).unwrap();
+            p.apply(&out.cmd);
+            if k >= cycles / 2 {
+                worst = worst.max((p.state().body.pos_ned_m - reference(t + ts).pos_ned_m).norm());
+            }
+        }
+        worst
+    }
+
+    #[test]
+    fn the_feedforward_tracks_a_constant_acceleration_with_an_error_that_shrinks_with_the_step() {
+        for kind in [ControllerKind::Mpc, ControllerKind::Lqti] {
+            let without = constant_acceleration(kind, false, 0.01);
+            let coarse = constant_acceleration(kind, true, 0.01);
+            let fine = constant_acceleration(kind, true, 0.005);
+            println!(
+                "{kind:?}: worst error without feedforward {without:.4} m, with {coarse:.2e} m (10 ms), {fine:.2e} m (5 ms)"
+            );
+            assert!(coarse < without / 20.0, "{kind:?}: {coarse} vs {without} without feedforward");
+            assert!(fine < 0.75 * coarse, "{kind:?}: {fine} (5 ms) vs {coarse} (10 ms)");
+        }
+    }
 }
