@@ -98,10 +98,13 @@ const FEEDFORWARD_BISECTIONS: usize = 12;
 /// Fraction of the vanes' travel a feedforward may use (the rest is the loops' margin).
 pub const FEEDFORWARD_VANE_MARGIN: f64 = 0.95;
 
-/// The trim inputs lie inside the throttle range and within the vane margin.
+/// [-] the largest throttle a feedforward may ask for (the rest is the loops' margin).
+pub const FEEDFORWARD_THROTTLE_MAX: f64 = 0.9;
+
+/// The trim inputs lie inside the throttle margin and within the vane margin.
 fn within_authority(v: &Vehicle, z: &Z) -> bool {
     let vane = FEEDFORWARD_VANE_MARGIN * v.vane_limit_rad;
-    (0.0..=1.0).contains(&z[0]) && (1..4).all(|i| z[i].abs() <= vane)
+    (0.0..=FEEDFORWARD_THROTTLE_MAX).contains(&z[0]) && (1..4).all(|i| z[i].abs() <= vane)
 }
 
 /// One solved point: attitude, inputs, and the accelerations it balances (scaled).
@@ -406,12 +409,14 @@ mod tests {
 
     #[test]
     fn an_accelerating_reference_tilts_the_trim_and_raises_the_throttle() {
-        // fb: north = 10 sin(t/2); at t = π the acceleration is −2.5 m/s² (north), at rest.
+        // fb: north = 10 sin(t/2); near t = π (the grid point 3.14 s) the acceleration is −2.5 m/s²
+        // (north), nearly at rest.
         let v = Vehicle::nominal();
         let sc = Scenario::Fb;
         let sched = Schedule::new(&v, FlightMode::Hover).unwrap();
         let tab = FeedforwardTable::new(&v, |t| sc.reference(t, 0.0), |r| sched.trim_for(r), 0.01, 8.0).unwrap();
-        let ff = tab.at(std::f64::consts::PI);
+        let t_grid = 3.14;
+        let ff = tab.at(t_grid);
         assert!((ff.acc_ned_m_s2 - Vector3::new(-2.5, 0.0, 0.0)).norm() < 1e-3, "{:?}", ff.acc_ned_m_s2);
         // The thrust (body −z) must point back and up: tilt atan(2.5 / g) ≈ 14.3°.
         let thrust_dir = ff.att_path_from_body * Vector3::new(0.0, 0.0, -1.0);
@@ -420,7 +425,7 @@ mod tests {
         let hover = trim_mode(&v, FlightMode::Hover).unwrap();
         assert!(ff.inputs.throttle > hover.inputs.throttle, "{} vs {}", ff.inputs.throttle, hover.inputs.throttle);
         // The nonlinear model at the trim gives the reference's acceleration.
-        let r = sc.reference(std::f64::consts::PI, 0.0);
+        let r = sc.reference(t_grid, 0.0);
         let t = ff.trim(&r);
         let d = v.state_derivative(&t.state, &t.inputs, &Wind::calm());
         let a_ned = t.state.att_ned_from_body

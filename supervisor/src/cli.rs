@@ -263,6 +263,22 @@ enum Command {
         /// Parallel runs (the machine has 2 cores).
         #[arg(long, default_value_t = 2)]
         jobs: usize,
+        /// Tuned run files of the laws (`DIR/mpc.toml`, `DIR/lqti.toml`, from `tune`); default tuning otherwise.
+        #[arg(long)]
+        tuning: Option<PathBuf>,
+    },
+    /// Tune both laws by one automatic procedure on training seeds: the shared position weight,
+    /// then each law's own knobs (MPC horizon and r_delta, LQTI integral weights); writes run files.
+    Tune {
+        /// Output directory (mpc.toml, lqti.toml, report.md, pareto.png).
+        #[arg(long, default_value = "runs/tuning")]
+        out: PathBuf,
+        /// Training seeds (comma-separated); keep them apart from compare's.
+        #[arg(long, value_delimiter = ',', default_values_t = crate::tune::TRAINING_SEEDS)]
+        seeds: Vec<u64>,
+        /// Parallel runs (the machine has 2 cores).
+        #[arg(long, default_value_t = 2)]
+        jobs: usize,
     },
     /// List the topics of the stacks running on this machine.
     Topics,
@@ -488,15 +504,30 @@ results in {}",
             }
             println!("results in {}", out.display());
         }
-        Command::Compare { out, seed, seeds, jobs } => {
+        Command::Compare { out, seed, seeds, jobs, tuning } => {
             anyhow::ensure!((1..=64).contains(&jobs), "--jobs = {jobs} is invalid: must be in [1, 64]");
             let seeds = seed.map_or(seeds, |s| vec![s]);
             anyhow::ensure!(!seeds.is_empty(), "--seeds is empty: give at least one seed, e.g. --seeds 11,12");
+            let tunings = match &tuning {
+                Some(dir) => {
+                    crate::compare::Tunings::from_dir(dir).with_context(|| format!("--tuning {}", dir.display()))?
+                }
+                None => crate::compare::Tunings::default(),
+            };
             let started = std::time::Instant::now();
-            let cells = crate::compare::run_matrix(&out, &seeds, jobs)?;
+            let cells = crate::compare::run_matrix(&out, &seeds, jobs, &tunings)?;
             let md = crate::compare::write(&out, &cells)?;
             println!("{md}");
             println!("{} runs in {:.1} s; tables in {}", cells.len(), started.elapsed().as_secs_f64(), out.display());
+        }
+        Command::Tune { out, seeds, jobs } => {
+            anyhow::ensure!((1..=64).contains(&jobs), "--jobs = {jobs} is invalid: must be in [1, 64]");
+            anyhow::ensure!(!seeds.is_empty(), "--seeds is empty: give at least one seed, e.g. --seeds 101,102");
+            let started = std::time::Instant::now();
+            let t = crate::tune::tune(&seeds, jobs)?;
+            let md = crate::tune::write(&out, &t, &seeds)?;
+            println!("{md}");
+            println!("tuned in {:.1} s; run files in {}", started.elapsed().as_secs_f64(), out.display());
         }
         Command::Topics => print!("{}", crate::inspect::topics()?),
         Command::Echo { topic, run_id, count, seconds } => {

@@ -75,19 +75,10 @@ pub struct Cell {
     pub rows: Vec<crate::sim::FlightRow>,
 }
 
-/// Runs the whole matrix on `threads` workers; each run also writes its own run directory.
-pub fn run_matrix(out: &Path, seeds: &[u64], threads: usize) -> Result<Vec<Cell>> {
-    let mut jobs = Vec::new();
-    for sc in Scenario::COMPARED {
-        for d in SETS {
-            for law in LAWS {
-                for &seed in seeds {
-                    jobs.push((sc, law, d, seed));
-                }
-            }
-        }
-    }
-    let bar = ProgressBar::new(jobs.len() as u64);
+/// Flies `runs` (run configuration, run directory or none) on `threads` workers with a progress
+/// bar; the results in the order of `runs`.
+pub fn fly_all(runs: &[(SimConfig, Option<std::path::PathBuf>)], threads: usize) -> Vec<Result<SimResult>> {
+    let bar = ProgressBar::new(runs.len() as u64);
     bar.set_style(
         ProgressStyle::with_template("{bar:40} {pos}/{len} runs, {elapsed} elapsed, eta {eta} {msg}")
             .expect("valid template"),
@@ -99,19 +90,20 @@ pub fn run_matrix(out: &Path, seeds: &[u64], threads: usize) -> Result<Vec<Cell>
             s.spawn(|| {
                 loop {
                     let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-                    let Some(&(scenario, law, disturbance, seed)) = jobs.get(i) else { break };
-                    let cfg = law.config(&SimConfig::new(scenario, ControllerKind::Mpc, disturbance, seed));
-                    let r = run(&cfg).and_then(|r| {
-                        let dir = out.join("runs").join(format!(
-                            "{}-{}-{}-s{seed}",
-                            scenario.name(),
-                            law.name(),
-                            disturbance.name()
-                        ));
-                        r.write(&dir)?;
+                    let Some((cfg, dir)) = runs.get(i) else { break };
+                    let r = run(cfg).and_then(|r| {
+                        if let Some(dir) = dir {
+                            r.write(dir)?;
+                        }
                         Ok(r)
                     });
-                    bar.set_message(format!("{} {} {} s{seed}", scenario.name(), law.name(), disturbance.name()));
+                    bar.set_message(format!(
+                        "{} {:?} {} s{}",
+                        cfg.scenario.name(),
+                        cfg.controller,
+                        cfg.disturbance.name(),
+                        cfg.seed
+                    ));
                     bar.inc(1);
                     results.lock().expect("no worker panicked").push((i, r));
                 }
@@ -121,10 +113,59 @@ pub fn run_matrix(out: &Path, seeds: &[u64], threads: usize) -> Result<Vec<Cell>
     bar.finish();
     let mut results = results.into_inner().expect("no worker panicked");
     results.sort_by_key(|(i, _)| *i);
-    results
+    results.into_iter().map(|(_, r)| r).collect()
+}
+
+/// The tunings of the laws: the MPC's and the LQTI's run files (`[cascade]` taken from each; the
+/// paper's LQTI flies the LQTI's with the feedforward off), or the defaults.
+#[derive(Debug, Clone, Default)]
+pub struct Tunings {
+    /// The MPC's cascade.
+    pub mpc: crate::cascade::CascadeConfig,
+    /// The LQTI's cascade.
+    pub lqti: crate::cascade::CascadeConfig,
+}
+
+impl Tunings {
+    /// Reads `DIR/mpc.toml` and `DIR/lqti.toml` (as written by `dfuav-stack tune`).
+    pub fn from_dir(dir: &Path) -> Result<Self> {
+        let read = |name: &str| -> Result<crate::cascade::CascadeConfig> {
+            Ok(SimConfig::from_toml_file(&dir.join(name))?.cascade)
+        };
+        Ok(Self { mpc: read("mpc.toml")?, lqti: read("lqti.toml")? })
+    }
+
+    /// The cascade a law flies.
+    pub fn of(&self, law: Law) -> &crate::cascade::CascadeConfig {
+        if law == Law::Mpc { &self.mpc } else { &self.lqti }
+    }
+}
+
+/// Runs the whole matrix on `threads` workers; each run also writes its own run directory.
+pub fn run_matrix(out: &Path, seeds: &[u64], threads: usize, tunings: &Tunings) -> Result<Vec<Cell>> {
+    let mut jobs = Vec::new();
+    for sc in Scenario::COMPARED {
+        for d in SETS {
+            for law in LAWS {
+                for &seed in seeds {
+                    jobs.push((sc, law, d, seed));
+                }
+            }
+        }
+    }
+    let runs: Vec<(SimConfig, Option<std::path::PathBuf>)> = jobs
+        .iter()
+        .map(|&(sc, law, d, seed)| {
+            let mut base = SimConfig::new(sc, ControllerKind::Mpc, d, seed);
+            base.cascade = tunings.of(law).clone();
+            let dir = out.join("runs").join(format!("{}-{}-{}-s{seed}", sc.name(), law.name(), d.name()));
+            (law.config(&base), Some(dir))
+        })
+        .collect();
+    fly_all(&runs, threads)
         .into_iter()
-        .map(|(i, r)| {
-            let (scenario, law, disturbance, seed) = jobs[i];
+        .zip(jobs)
+        .map(|(r, (scenario, law, disturbance, seed))| {
             let r =
                 r.with_context(|| format!("{} {} {} seed {seed}", scenario.name(), law.name(), disturbance.name()))?;
             let rows = if seed == seeds[0] { r.rows } else { Vec::new() };

@@ -181,6 +181,19 @@ pub fn comparison_figure(path: &Path, title: &str, flights: &[(&str, &[FlightRow
     draw_panels(path, title, &panels)
 }
 
+/// Each law's tracking error against its input activity over a sweep of its own knobs: one line
+/// per law through its candidates (x: mean input total variation, y: geometric-mean position MSE).
+pub fn pareto_figure(path: &Path, caption: &str, laws: &[(&str, Vec<(f64, f64)>)]) -> Result<()> {
+    let colours = [BLUE, RED, GREEN, MAGENTA];
+    let series = laws.iter().zip(colours).map(|((name, pts), c)| ((*name).to_owned(), c, pts.clone())).collect();
+    let panel = Panel {
+        title: "position MSE against input activity (lower left is better)",
+        y_label: "geo. mean position MSE [m²]",
+        series,
+    };
+    draw_panels_x(path, caption, std::slice::from_ref(&panel), "mean input total variation")
+}
+
 /// Latency percentile distributions (HdrHistogram style: x = log10 of 1/(1 − percentile), so 1 = p90,
 /// 2 = p99, 3 = p99.9), one line per histogram, values in µs, into `path`.
 pub fn latency_figure(path: &Path, caption: &str, hists: &[(String, &hdrhistogram::Histogram<u64>)]) -> Result<()> {

@@ -18,3 +18,4 @@ pub mod recovery;
 pub mod roles;
 pub mod sim;
 pub mod stack;
+pub mod tune;

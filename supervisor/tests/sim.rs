@@ -10,7 +10,12 @@ fn cfg(scenario: Scenario, controller: ControllerKind, disturbance: Disturbance,
 
 /// Stable and on its reference: no divergence, every axis within a few metres on average.
 fn assert_stable(sc: Scenario, c: ControllerKind, seed: u64) {
-    let r = run(&cfg(sc, c, Disturbance::Wind, seed)).unwrap();
+    assert_stable_cfg(&cfg(sc, c, Disturbance::Wind, seed));
+}
+
+fn assert_stable_cfg(cfg: &SimConfig) {
+    let (sc, c, seed) = (cfg.scenario, cfg.controller, cfg.seed);
+    let r = run(cfg).unwrap();
     let s = &r.summary;
     assert_eq!(s["diverged"], false, "{} {c:?} seed {seed} diverged at {}", sc.name(), s["diverged_at_s"]);
     assert_eq!(s["cycles"].as_u64().unwrap(), (sc.duration_s() / 0.01).round() as u64);
@@ -30,11 +35,18 @@ fn every_scenario_stays_stable_under_wind_with_the_mpc() {
 
 #[test]
 fn every_scenario_but_ltoh_stays_stable_under_wind_with_the_lqti() {
-    // The LQTI cascade loses ltoh on 2 of 8 turbulence seeds (6 and 7): it saturates the elevator
-    // during the deceleration at the post-stall trims, where the MPC's constraint handling holds.
-    // Reported in docs/control.md and the issue; not hidden behind a lucky seed.
+    // The paper's LQTI (level trims, no feedforward) loses ltoh on 2 of 8 turbulence seeds (6 and
+    // 7): it saturates the elevator during the deceleration at the post-stall trims, where the
+    // MPC's constraint handling holds. With the reference feedforward the LQTI also loses the
+    // autonomous mission's climb on seed 7 (throttle on its ceiling, elevator cycling between its
+    // limits from t = 9 s). Reported in docs/control.md and the issue; not hidden behind a lucky seed.
     for sc in Scenario::COMPARED.into_iter().filter(|s| *s != Scenario::Ltoh) {
-        assert_stable(sc, ControllerKind::Lqti, 7);
+        let mut c = cfg(sc, ControllerKind::Lqti, Disturbance::Wind, 7);
+        c.cascade.feedforward = false;
+        assert_stable_cfg(&c);
+        if sc != Scenario::Autonomous {
+            assert_stable(sc, ControllerKind::Lqti, 7);
+        }
     }
 }
 

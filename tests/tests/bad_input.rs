@@ -21,8 +21,8 @@ fn bad_input_to_run_echo_and_hz_exits_2_naming_the_problem() {
     fails_with_2(&["run", "--config", "/nonexistent/run.toml", "--out", out], &["/nonexistent/run.toml"]);
     std::fs::create_dir_all(&dir).unwrap();
     let bad = dir.join("horizon.toml");
-    std::fs::write(&bad, "scenario = \"fb\"\n[cascade.outer]\nhorizon = 40\n").unwrap();
-    fails_with_2(&["run", "--config", bad.to_str().unwrap(), "--out", out], &["cascade.outer.horizon", "40", "32"]);
+    std::fs::write(&bad, "scenario = \"fb\"\n[cascade.outer]\nhorizon = 80\n").unwrap();
+    fails_with_2(&["run", "--config", bad.to_str().unwrap(), "--out", out], &["cascade.outer.horizon", "80", "64"]);
     fails_with_2(&["run", "--pin", "999", "--out", out], &["--pin 999", "cores"]);
     fails_with_2(&["run", "--run-id", "a/b", "--out", out], &["run id", "a/b"]);
     fails_with_2(&["echo", "thrust", "--run-id", "nobody"], &["unknown topic `thrust`", "actuator_cmd"]);

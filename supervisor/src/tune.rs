@@ -1,0 +1,215 @@
+//! `dfuav-stack tune`: one documented, automatic tuning procedure for both laws, on training seeds.
+//!
+//! 1. **Shared weights.** The position weight of the position loop (a multiplier on
+//!    `cascade.outer.q`'s position entries) is swept; each value is flown by the MPC and the LQTI
+//!    with their own knobs at their defaults, and the value with the smallest sum of both laws'
+//!    scores is kept for both: the laws share Q and R.
+//! 2. **Each law's own knobs**, by the same grid search at the shared weights: the MPC's horizon
+//!    and input-increment weight `r_delta`; the LQTI's integral weights `q_int` (both loops).
+//!
+//! A score is the mean over every compared scenario × training seed (wind set) of ln(position MSE
+//! [m²]), a diverged flight counting as ln(1000): a geometric mean, so that no one scenario
+//! dominates and a failure costs more than any flight. The chosen tunings are written as run files
+//! (`mpc.toml`, `lqti.toml`), with `report.md` (every candidate's score, geometric-mean MSE,
+//! input total variation and failures) and `pareto.png` (each law's error against its input
+//! activity over its own knobs). `compare --tuning DIR` flies them on other seeds.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use control::tracker::ControllerKind;
+use dfuav::trajectory::Scenario;
+
+use crate::cascade::CascadeConfig;
+use crate::compare::{Law, fly_all, pos_mse};
+use crate::sim::{Disturbance, SimConfig};
+
+/// [default training seeds] disjoint from `compare`'s default held-out seeds.
+pub const TRAINING_SEEDS: [u64; 3] = [101, 102, 103];
+
+/// Position-weight multipliers of step 1.
+const POSITION_WEIGHT: [f64; 4] = [0.5, 1.0, 2.0, 4.0];
+/// MPC horizons of step 2 [steps of the position loop].
+const MPC_HORIZON: [usize; 3] = [15, 25, 40];
+/// MPC `r_delta` multipliers of step 2.
+const MPC_R_DELTA: [f64; 3] = [0.25, 1.0, 4.0];
+/// LQTI `q_int` multipliers of step 2.
+const LQTI_Q_INT: [f64; 4] = [0.25, 1.0, 4.0, 16.0];
+/// [m²] the position MSE a diverged flight counts as.
+const FAILED_MSE: f64 = 1000.0;
+
+/// What one candidate tuning scored.
+#[derive(Debug, Clone)]
+pub struct Score {
+    /// The candidate, in words.
+    pub what: String,
+    /// Mean ln(position MSE) over scenarios × seeds (lower is better).
+    pub score: f64,
+    /// Mean input total variation (the effort the score was bought with).
+    pub total_variation: f64,
+    /// Flights that diverged.
+    pub failures: usize,
+    /// The tuning.
+    pub cascade: CascadeConfig,
+}
+
+impl Score {
+    /// exp(score): the geometric-mean position MSE [m²].
+    pub fn geometric_mse(&self) -> f64 {
+        self.score.exp()
+    }
+}
+
+fn evaluate(law: Law, what: String, cascade: &CascadeConfig, seeds: &[u64], jobs: usize) -> Result<Score> {
+    let runs: Vec<(SimConfig, Option<std::path::PathBuf>)> = Scenario::COMPARED
+        .iter()
+        .flat_map(|&sc| seeds.iter().map(move |&seed| (sc, seed)))
+        .map(|(sc, seed)| {
+            let mut c = SimConfig::new(sc, ControllerKind::Mpc, Disturbance::Wind, seed);
+            c.cascade = cascade.clone();
+            (law.config(&c), None)
+        })
+        .collect();
+    let mut sum = 0.0;
+    let mut tv = 0.0;
+    let mut failures = 0;
+    let n = runs.len();
+    for (r, (cfg, _)) in fly_all(&runs, jobs).into_iter().zip(&runs) {
+        // A tuning the design refuses is an error of the procedure's grid, named with its run.
+        let r = r.with_context(|| format!("{what}: {} seed {}", cfg.scenario.name(), cfg.seed))?;
+        let failed = r.summary["diverged"].as_bool() != Some(false);
+        let mse = if failed { FAILED_MSE } else { pos_mse(&r.summary).clamp(1e-6, FAILED_MSE) };
+        failures += usize::from(failed);
+        sum += mse.ln();
+        tv += r.summary["input_total_variation"].as_array().map_or(0.0, |a| a.iter().filter_map(|v| v.as_f64()).sum());
+    }
+    Ok(Score { what, score: sum / n as f64, total_variation: tv / n as f64, failures, cascade: cascade.clone() })
+}
+
+fn best(scores: &[Score]) -> &Score {
+    scores.iter().min_by(|a, b| a.score.total_cmp(&b.score)).expect("a non-empty grid")
+}
+
+/// The outcome of the procedure.
+pub struct Tuned {
+    /// Step 1: the shared position weight, per candidate: (MPC score, LQTI score).
+    pub shared: Vec<(f64, Score, Score)>,
+    /// Step 2: the MPC's candidates.
+    pub mpc: Vec<Score>,
+    /// Step 2: the LQTI's candidates.
+    pub lqti: Vec<Score>,
+}
+
+/// Runs the procedure on `seeds` with `jobs` workers, from the default tuning.
+pub fn tune(seeds: &[u64], jobs: usize) -> Result<Tuned> {
+    let base = CascadeConfig::default();
+    let mut shared = Vec::new();
+    for k in POSITION_WEIGHT {
+        let mut c = base.clone();
+        for q in &mut c.outer.q[0..3] {
+            *q *= k;
+        }
+        let what = format!("position weight x{k}");
+        let m = evaluate(Law::Mpc, what.clone(), &c, seeds, jobs)?;
+        let l = evaluate(Law::Lqti, what, &c, seeds, jobs)?;
+        shared.push((k, m, l));
+    }
+    let (_, m0, _) = shared
+        .iter()
+        .min_by(|a, b| (a.1.score + a.2.score).total_cmp(&(b.1.score + b.2.score)))
+        .expect("a non-empty grid");
+    let chosen = m0.cascade.clone();
+    let mut mpc = Vec::new();
+    for h in MPC_HORIZON {
+        for k in MPC_R_DELTA {
+            let mut c = chosen.clone();
+            c.outer.horizon = h;
+            for r in c.outer.r_delta.iter_mut().chain(c.inner.r_delta.iter_mut()) {
+                *r *= k;
+            }
+            mpc.push(evaluate(Law::Mpc, format!("horizon {h}, r_delta x{k}"), &c, seeds, jobs)?);
+        }
+    }
+    let mut lqti = Vec::new();
+    for k in LQTI_Q_INT {
+        let mut c = chosen.clone();
+        for q in c.outer.q_int.iter_mut().chain(c.inner.q_int.iter_mut()) {
+            *q *= k;
+        }
+        lqti.push(evaluate(Law::Lqti, format!("q_int x{k}"), &c, seeds, jobs)?);
+    }
+    Ok(Tuned { shared, mpc, lqti })
+}
+
+fn score_row(md: &mut String, s: &Score) {
+    let _ = writeln!(
+        md,
+        "| {} | {:.3} | {:.4} | {:.1} | {} |",
+        s.what,
+        s.score,
+        s.geometric_mse(),
+        s.total_variation,
+        s.failures
+    );
+}
+
+/// Writes the run files, the report and the Pareto figure into `out`; returns the report.
+pub fn write(out: &Path, t: &Tuned, seeds: &[u64]) -> Result<String> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let seed_list: Vec<String> = seeds.iter().map(u64::to_string).collect();
+    let mut md = format!(
+        "# Tuning (dfuav-stack tune, training seeds {}, wind set, every compared scenario)\n\n",
+        seed_list.join(", ")
+    );
+    md.push_str("Score: mean ln(position MSE [m²]) over scenarios × seeds (a diverged flight counts as ln 1000); lower is better.\n\n");
+    md.push_str("## Step 1: the shared position weight (both laws)\n\n| candidate | MPC score | MPC geo. MSE [m²] | LQTI score | LQTI geo. MSE [m²] | sum |\n|---|---|---|---|---|---|\n");
+    for (_, m, l) in &t.shared {
+        let _ = writeln!(
+            md,
+            "| {} | {:.3} | {:.4} | {:.3} | {:.4} | {:.3} |",
+            m.what,
+            m.score,
+            m.geometric_mse(),
+            l.score,
+            l.geometric_mse(),
+            m.score + l.score
+        );
+    }
+    for (name, list) in [("MPC (horizon, r_delta)", &t.mpc), ("LQTI (q_int)", &t.lqti)] {
+        let _ = writeln!(
+            md,
+            "\n## Step 2: {name}\n\n| candidate | score | geo. MSE [m²] | input total variation | diverged |\n|---|---|---|---|---|"
+        );
+        for s in list {
+            score_row(&mut md, s);
+        }
+        let _ = writeln!(md, "\nChosen: **{}**.", best(list).what);
+    }
+    for (file, law, s) in [("mpc.toml", Law::Mpc, best(&t.mpc)), ("lqti.toml", Law::Lqti, best(&t.lqti))] {
+        let mut c = law.config(&SimConfig::new(Scenario::Autonomous, ControllerKind::Mpc, Disturbance::Wind, seeds[0]));
+        c.cascade = s.cascade.clone();
+        let text = format!(
+            "# Written by `dfuav-stack tune` (training seeds {}): {}.\n# Fly any scenario with it: sim --config {} --scenario fb\n{}",
+            seed_list.join(", "),
+            s.what,
+            out.join(file).display(),
+            toml::to_string(&c).context("serialising the tuned run file")?
+        );
+        let p = out.join(file);
+        std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))?;
+    }
+    let pareto = |list: &[Score]| {
+        let mut pts: Vec<(f64, f64)> = list.iter().map(|s| (s.total_variation, s.geometric_mse())).collect();
+        pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+        pts
+    };
+    crate::figures::pareto_figure(
+        &out.join("pareto.png"),
+        &format!("tracking error against input activity over each law's own knobs (seeds {})", seed_list.join(", ")),
+        &[("MPC: horizon x r_delta", pareto(&t.mpc)), ("LQTI: q_int", pareto(&t.lqti))],
+    )?;
+    let p = out.join("report.md");
+    std::fs::write(&p, &md).with_context(|| format!("writing {}", p.display()))?;
+    Ok(md)
+}
