@@ -216,26 +216,19 @@ impl FeedforwardTable {
         let n = (t_end_s / dt_s + 1e-9).floor() as usize + 1;
         let t_of = |i: usize| i as f64 * dt_s;
         let refs: Vec<Reference> = (0..n).map(|i| reference(t_of(i))).collect();
-        // Central differences on the grid (one-sided at its ends).
-        let span = |i: usize| (i.saturating_sub(1), (i + 1).min(n - 1));
-        let acc: Vec<Vector3<f64>> = (0..n)
-            .map(|i| {
-                let (a, b) = span(i);
-                if a == b { Vector3::zeros() } else { (refs[b].vel_ned_m_s - refs[a].vel_ned_m_s) / t_of(b - a) }
-            })
-            .collect();
-        let heading_rate: Vec<f64> = (0..n)
-            .map(|i| {
-                let (a, b) = span(i);
-                if a == b { 0.0 } else { heading_diff(refs[b].heading_rad, refs[a].heading_rad) / t_of(b - a) }
-            })
-            .collect();
-        let heading_acc: Vec<f64> = (0..n)
-            .map(|i| {
-                let (a, b) = span(i);
-                if a == b { 0.0 } else { (heading_rate[b] - heading_rate[a]) / t_of(b - a) }
-            })
-            .collect();
+        // Central differences on the grid (one-sided at its ends; zero on a one-point grid):
+        // `d(a, b)` is the change from point a to point b.
+        let rate = |d: &dyn Fn(usize, usize) -> Vector3<f64>| -> Vec<Vector3<f64>> {
+            (0..n)
+                .map(|i| {
+                    let (a, b) = (i.saturating_sub(1), (i + 1).min(n - 1));
+                    if a == b { Vector3::zeros() } else { d(a, b) / t_of(b - a) }
+                })
+                .collect()
+        };
+        let acc = rate(&|a, b| refs[b].vel_ned_m_s - refs[a].vel_ned_m_s);
+        let heading_rate = rate(&|a, b| Vector3::new(0.0, 0.0, heading_diff(refs[b].heading_rad, refs[a].heading_rad)));
+        let heading_acc = rate(&|a, b| heading_rate[b] - heading_rate[a]);
         let bases: Vec<(Trim, UnitQuaternion<f64>)> = refs
             .iter()
             .map(|r| {
@@ -247,22 +240,16 @@ impl FeedforwardTable {
         let mut rates: Vec<(Vector3<f64>, Vector3<f64>)> = (0..n)
             .map(|i| {
                 let q = bases[i].1.inverse();
-                (q * Vector3::new(0.0, 0.0, heading_rate[i]), q * Vector3::new(0.0, 0.0, heading_acc[i]))
+                (q * heading_rate[i], q * heading_acc[i])
             })
             .collect();
         let mut sol = Self::solve_all(v, &refs, &acc, &bases, &rates)?;
         // Pass 2: the rates of the pass-1 attitude trajectory.
         let atts: Vec<UnitQuaternion<f64>> = sol.iter().map(|p| p.att_ned).collect();
-        let omega: Vec<Vector3<f64>> = (0..n)
-            .map(|i| {
-                let (a, b) = span(i);
-                if a == b { Vector3::zeros() } else { (atts[a].inverse() * atts[b]).scaled_axis() / t_of(b - a) }
-            })
-            .collect();
+        let omega = rate(&|a, b| (atts[a].inverse() * atts[b]).scaled_axis());
+        let omega_dot = rate(&|a, b| omega[b] - omega[a]);
         for i in 0..n {
-            let (a, b) = span(i);
-            let dot = if a == b { Vector3::zeros() } else { (omega[b] - omega[a]) / t_of(b - a) };
-            rates[i] = (omega[i], dot);
+            rates[i] = (omega[i], omega_dot[i]);
         }
         sol = Self::solve_all(v, &refs, &acc, &bases, &rates)?;
         let points = (0..n)
