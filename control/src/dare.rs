@@ -10,6 +10,8 @@
 
 use nalgebra::DMatrix;
 
+use crate::linalg::{LinalgError, spectral_radius};
+
 /// The stabilising solution and the gain that goes with it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Dare {
@@ -21,6 +23,8 @@ pub struct Dare {
     pub iterations: usize,
     /// Relative residual ‖Riccati(X)‖ / max(1, ‖X‖).
     pub residual: f64,
+    /// Spectral radius of the closed loop A - B K (below 1: the solution is stabilising).
+    pub closed_loop_spectral_radius: f64,
 }
 
 /// Why a DARE has no acceptable solution.
@@ -47,6 +51,18 @@ pub enum DareError {
         /// Iteration of the failure.
         iters: usize,
     },
+    /// The solution does not stabilise the closed loop A - B K: no stabilising solution exists
+    /// (a mode on or outside the unit circle that the weight Q does not see, or that B cannot move).
+    #[error(
+        "DARE: the closed loop A - B K has spectral radius {rho:.9} >= 1: no stabilising solution (is every marginal or unstable mode weighted in Q and reachable through B?)"
+    )]
+    NotStabilising {
+        /// Spectral radius of A - B K.
+        rho: f64,
+    },
+    /// The closed loop's eigenvalues could not be computed.
+    #[error("DARE closed loop: {0}")]
+    Eigen(LinalgError),
     /// The iteration did not settle or its residual is too large.
     #[error("DARE did not converge after {iters} iterations (residual {residual:.2e} > {tol:.1e})")]
     NotConverged {
@@ -114,13 +130,17 @@ pub fn dare(a: &DMatrix<f64>, b: &DMatrix<f64>, q: &DMatrix<f64>, r: &DMatrix<f6
     let btx = b.transpose() * &h;
     let s = &r_sym + &btx * b;
     let k = s.lu().solve(&(&btx * a)).ok_or(DareError::Singular { iters })?;
-    Ok(Dare { x: h, k, iterations: iters, residual })
+    // A solution of the equation need not be the stabilising one (a mode that Q does not see keeps
+    // its eigenvalue): refuse it rather than hand on a gain that leaves the loop marginal.
+    let rho = spectral_radius(&(a - b * &k)).map_err(DareError::Eigen)?;
+    if rho.is_nan() || rho >= STABLE_RADIUS {
+        return Err(DareError::NotStabilising { rho });
+    }
+    Ok(Dare { x: h, k, iterations: iters, residual, closed_loop_spectral_radius: rho })
 }
 
-/// Spectral radius of a square matrix.
-pub fn spectral_radius(m: &DMatrix<f64>) -> f64 {
-    m.clone().complex_eigenvalues().iter().map(|c| c.norm()).fold(0.0, f64::max)
-}
+/// The largest spectral radius of a closed loop the DARE accepts as stabilised.
+pub const STABLE_RADIUS: f64 = 1.0 - 1e-9;
 
 #[cfg(test)]
 mod tests {
@@ -150,7 +170,8 @@ mod tests {
         let r = DMatrix::identity(2, 2) * 0.1;
         let s = dare(&a, &b, &q, &r).unwrap();
         assert!(s.residual < 1e-12, "{}", s.residual);
-        assert!(spectral_radius(&(&a - &b * &s.k)) < 1.0);
+        assert!(spectral_radius(&(&a - &b * &s.k)).unwrap() < 1.0);
+        assert_eq!(s.closed_loop_spectral_radius, spectral_radius(&(&a - &b * &s.k)).unwrap());
         // Symmetric positive definite.
         assert!((&s.x - s.x.transpose()).norm() < 1e-12);
         assert!(s.x.clone().cholesky().is_some());
@@ -162,6 +183,21 @@ mod tests {
         let b = DMatrix::from_row_slice(2, 1, &[0.0, 1.0]);
         let err = dare(&a, &b, &DMatrix::identity(2, 2), &DMatrix::identity(1, 1)).unwrap_err();
         assert!(matches!(err, DareError::NotConverged { .. } | DareError::Singular { .. }), "{err}");
+    }
+
+    #[test]
+    fn an_unweighted_integrator_is_refused_in_bounded_time() {
+        // LQTI of a double integrator with a zero integral weight: the integrator's eigenvalue 1
+        // is invisible to Q, the equation has a solution but no stabilising one.
+        let ts = 0.01;
+        let a = DMatrix::from_row_slice(3, 3, &[1.0, ts, 0.0, 0.0, 1.0, 0.0, -ts, 0.0, 1.0]);
+        let b = DMatrix::from_row_slice(3, 1, &[0.5 * ts * ts, ts, 0.0]);
+        let q = DMatrix::from_diagonal(&nalgebra::DVector::from_vec(vec![1.0, 1.0, 0.0]));
+        let err = dare(&a, &b, &q, &DMatrix::identity(1, 1)).unwrap_err();
+        assert!(
+            matches!(err, DareError::NotStabilising { .. } | DareError::NotConverged { .. } | DareError::Eigen(_)),
+            "{err}"
+        );
     }
 
     #[test]

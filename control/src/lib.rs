@@ -1,6 +1,6 @@
 //! # control: the controller maths of dfuav-stack
 //!
-//! Robust DARE ([`dare`]), the disturbance-augmented model and its steady-state Kalman observer
+//! Robust DARE ([`dare`]), bounded eigenvalue and singular-value computations ([`linalg`]), the disturbance-augmented model and its steady-state Kalman observer
 //! ([`observer`]), the target calculator ([`target`]), the condensed offset-free MPC on clarabel
 //! ([`mpc`]) and the LQTI baseline ([`lqti`]). Problem data is built once per operating point; a tick
 //! only updates vectors. Independent of the vehicle and of IPC.
@@ -16,6 +16,7 @@
 #![warn(missing_docs)]
 
 pub mod dare;
+pub mod linalg;
 pub mod lqti;
 pub mod mpc;
 pub mod observer;

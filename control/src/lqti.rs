@@ -8,7 +8,7 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use crate::dare::{DareError, dare, spectral_radius};
+use crate::dare::{DareError, dare};
 
 /// LQTI design data.
 #[derive(Debug, Clone, PartialEq)]
@@ -69,7 +69,7 @@ impl Lqti {
         qi.view_mut((0, 0), (n, n)).copy_from(&p.Q);
         qi.view_mut((n, n), (r, r)).copy_from(&p.Q_int);
         let sol = dare(&ai, &bi, &qi, &p.R)?;
-        let rho = spectral_radius(&(&ai - &bi * &sol.k));
+        let rho = sol.closed_loop_spectral_radius;
         Ok(Self {
             kx: sol.k.columns(0, n).into_owned(),
             kq: sol.k.columns(n, r).into_owned(),

@@ -100,6 +100,8 @@ pub struct MpcQp {
     pub terminal: DMatrix<f64>,
     /// LQR gain of (A, B, Q, R) (u = -K x), the last fallback.
     pub lqr_gain: DMatrix<f64>,
+    /// Spectral radius of the LQR closed loop A - B K (below 1).
+    pub lqr_spectral_radius: f64,
 }
 
 impl MpcQp {
@@ -234,6 +236,7 @@ impl MpcQp {
             state_bounds: p.state_bounds.clone(),
             terminal,
             lqr_gain: lqr.k,
+            lqr_spectral_radius: lqr.closed_loop_spectral_radius,
         })
     }
 

@@ -9,7 +9,8 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use crate::dare::{DareError, dare, spectral_radius};
+use crate::dare::{DareError, dare};
+use crate::linalg::{LinalgError, spectral_radius};
 
 /// A discrete linear model with additive disturbances.
 #[derive(Debug, Clone, PartialEq)]
@@ -59,6 +60,14 @@ pub enum ObserverError {
         /// The DARE failure.
         source: DareError,
     },
+    /// A rank test or an eigenvalue computation gave no answer (non-finite model, no convergence).
+    #[error("{what}: {source}")]
+    Linalg {
+        /// Which model.
+        what: String,
+        /// The failure.
+        source: LinalgError,
+    },
     /// The resulting error dynamics are not stable.
     #[error("{what}: observer error dynamics have spectral radius {rho:.6} >= 1")]
     Unstable {
@@ -101,17 +110,16 @@ impl AugmentedModel {
         }
     }
 
-    /// rank [[A - I, B_d], [C, C_d]] (SVD, singular values above 1e-9 of the largest).
-    pub fn detectability_rank(&self) -> usize {
+    /// rank [[A - I, B_d], [C, C_d]] (SVD, singular values above 1e-9 of the largest); an error
+    /// when the model is not finite or the SVD does not converge within its cap.
+    pub fn detectability_rank(&self) -> Result<usize, LinalgError> {
         let (n, _, nd, p) = self.dims();
         let mut m = DMatrix::<f64>::zeros(n + p, n + nd);
         m.view_mut((0, 0), (n, n)).copy_from(&(&self.A - DMatrix::identity(n, n)));
         m.view_mut((0, n), (n, nd)).copy_from(&self.Bd);
         m.view_mut((n, 0), (p, n)).copy_from(&self.C);
         m.view_mut((n, n), (p, nd)).copy_from(&self.Cd);
-        let sv = m.svd(false, false).singular_values;
-        let smax = sv.max();
-        sv.iter().filter(|&&s| s > 1e-9 * smax).count()
+        crate::linalg::rank(&m, 1e-9)
     }
 
     /// The augmented matrices (A_a, B_a, C_a) on z = [x; d].
@@ -161,7 +169,8 @@ impl KalmanObserver {
     ) -> Result<Self, ObserverError> {
         model.check(what)?;
         let (n, _, nd, p) = model.dims();
-        let rank = model.detectability_rank();
+        let linalg = |source| ObserverError::Linalg { what: what.into(), source };
+        let rank = model.detectability_rank().map_err(linalg)?;
         if rank != n + nd {
             return Err(ObserverError::NotDetectable { what: what.into(), rank, needed: n + nd });
         }
@@ -181,7 +190,7 @@ impl KalmanObserver {
             detail: "singular innovation covariance".into(),
         })?;
         let eye = DMatrix::<f64>::identity(n + nd, n + nd);
-        let rho = spectral_radius(&(&aa * (&eye - &gain * &ca)));
+        let rho = spectral_radius(&(&aa * (&eye - &gain * &ca))).map_err(linalg)?;
         if rho.is_nan() || rho >= 1.0 {
             return Err(ObserverError::Unstable { what: what.into(), rho });
         }

@@ -21,8 +21,9 @@ pub struct TargetCalculator {
 }
 
 impl TargetCalculator {
-    /// Builds the solver for (A, B) and the tracked-state selection H (r × n).
-    pub fn new(A: &DMatrix<f64>, B: &DMatrix<f64>, H: &DMatrix<f64>) -> Self {
+    /// Builds the solver for (A, B) and the tracked-state selection H (r × n); an error when the
+    /// model is not finite or its pseudo-inverse does not converge within its cap.
+    pub fn new(A: &DMatrix<f64>, B: &DMatrix<f64>, H: &DMatrix<f64>) -> Result<Self, crate::linalg::LinalgError> {
         let n = A.nrows();
         let m = B.ncols();
         let r = H.nrows();
@@ -33,9 +34,9 @@ impl TargetCalculator {
         let square = r == m;
         let (solve, exact) = match (square, k.clone().try_inverse()) {
             (true, Some(inv)) => (inv, true),
-            _ => (k.pseudo_inverse(1e-10).expect("SVD of a finite matrix"), false),
+            _ => (crate::linalg::pseudo_inverse(&k, 1e-10)?, false),
         };
-        Self { n, solve, exact, rhs: DVector::zeros(n + r), sol: DVector::zeros(n + m) }
+        Ok(Self { n, solve, exact, rhs: DVector::zeros(n + r), sol: DVector::zeros(n + m) })
     }
 
     /// (x̄, ū) for the affine term `w` per step (n) and the reference `r` of the tracked states,
@@ -63,7 +64,7 @@ mod tests {
         let b = DMatrix::from_row_slice(2, 1, &[0.0, ts]);
         let bd = b.clone();
         let h = DMatrix::from_row_slice(1, 2, &[1.0, 0.0]);
-        let mut t = TargetCalculator::new(&a, &b, &h);
+        let mut t = TargetCalculator::new(&a, &b, &h).unwrap();
         assert!(t.exact);
         let d = DVector::from_element(1, 0.4);
         let r = DVector::from_element(1, 2.5);

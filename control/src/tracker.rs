@@ -128,7 +128,7 @@ pub fn step_response_lag(
     steps: usize,
 ) -> Result<Vec<f64>, DareError> {
     let k = crate::dare::dare(A, B, Q, R)?.k;
-    let mut target = TargetCalculator::new(A, B, H);
+    let mut target = TargetCalculator::new(A, B, H).map_err(DareError::Eigen)?;
     let n = A.nrows();
     let outputs = H.nrows();
     let w = vec![0.0; n];
@@ -159,6 +159,9 @@ pub enum TrackerError {
     /// The LQTI design failed.
     #[error("LQTI design: {0}")]
     Lqti(#[from] DareError),
+    /// The target calculator could not be built.
+    #[error("target calculator: {0}")]
+    Target(#[from] crate::linalg::LinalgError),
 }
 
 /// Result of one tick. The input to apply and the target input are [`Tracker::u`] and
@@ -219,7 +222,7 @@ impl Tracker {
     pub fn new(kind: ControllerKind, d: &TrackerDesign) -> Result<Self, TrackerError> {
         let n = d.A.nrows();
         let m = d.B.ncols();
-        let target = TargetCalculator::new(&d.A, &d.B, &d.H);
+        let target = TargetCalculator::new(&d.A, &d.B, &d.H)?;
         let (mpc, lqti) = match kind {
             ControllerKind::Mpc => {
                 let qp = MpcQp::condense(&MpcProblem {
@@ -250,7 +253,7 @@ impl Tracker {
             }
         };
         let closed_loop_spectral_radius = match (&mpc, &lqti) {
-            (Some(s), _) => crate::dare::spectral_radius(&(&d.A - &d.B * &s.qp().lqr_gain)),
+            (Some(s), _) => s.qp().lqr_spectral_radius,
             (_, Some(l)) => l.closed_loop_spectral_radius,
             (None, None) => unreachable!("one law is built"),
         };

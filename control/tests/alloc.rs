@@ -112,7 +112,7 @@ fn tracker_observer_and_target_ticks_allocate_nothing_but_the_solve() {
     };
     let wcov = DMatrix::from_diagonal(&DVector::from_vec(vec![1e-6, 1e-6, 1e-4]));
     let mut obs = KalmanObserver::design(model, &wcov, &DMatrix::identity(2, 2), "test").unwrap();
-    let mut tc = TargetCalculator::new(&prob.A, &prob.B, &DMatrix::from_row_slice(1, 2, &[1.0, 0.0]));
+    let mut tc = TargetCalculator::new(&prob.A, &prob.B, &DMatrix::from_row_slice(1, 2, &[1.0, 0.0])).unwrap();
     let (x, xt, ut, r) = (DVector::from_vec(vec![0.3, 0.1]), DVector::zeros(2), DVector::zeros(1), DVector::zeros(1));
     let (lo, hi, u) = (DVector::from_element(1, -1.0), DVector::from_element(1, 1.0), DVector::zeros(1));
     let (y, kn) = (DVector::from_vec(vec![0.1, 0.0]), DVector::zeros(0));

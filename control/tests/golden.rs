@@ -88,7 +88,7 @@ fn kalman_gain_of_the_augmented_hover_model_matches_scipy() {
         Cd: DMatrix::zeros(12, 6),
         Bk: DMatrix::zeros(12, 0),
     };
-    assert_eq!(model.detectability_rank(), 18);
+    assert_eq!(model.detectability_rank().unwrap(), 18);
     let obs = KalmanObserver::design(model, &diag(&g["kf_W"]), &diag(&g["kf_V"]), "hover").unwrap();
     let ep = rel(&obs.p_prior, &mat(&g["kf_P"]));
     let em = rel(&obs.gain, &mat(&g["kf_M"]));

@@ -160,28 +160,21 @@ impl Vehicle {
     /// [m] height of the lowest foot above the ground plane (negative: pressed into it): the
     /// landing gear's clearance, zero at contact whatever the attitude.
     pub fn foot_clearance_m(&self, s: &State) -> f64 {
-        let g = &self.params().ground;
-        let r = g.gear_radius_m;
-        [(r, 0.0), (-r, 0.0), (0.0, r), (0.0, -r)]
-            .into_iter()
-            .map(|(x, y)| {
-                self.ground_plane_z_m() - (s.pos_ned_m + s.att_ned_from_body * Vector3::new(x, y, g.lip_offset_m)).z
-            })
+        self.contact_points()[..4]
+            .iter()
+            .map(|rb| self.ground_plane_z_m() - (s.pos_ned_m + s.att_ned_from_body * rb).z)
             .fold(f64::INFINITY, f64::min)
     }
 
-    /// Spring-damper-friction forces of the ground contacts (feet and top lip), body axes.
-    fn ground_loads(&self, s: &State) -> (Vector3<f64>, Vector3<f64>) {
+    /// [m] [body] the ground contact points: four feet in the lip plane, and four points on the
+    /// top lip of the duct (so that a vehicle that tipped over rests on its side instead of
+    /// sinking through the ground).
+    fn contact_points(&self) -> [Vector3<f64>; 8] {
         let g = &self.params().ground;
         let r = g.gear_radius_m;
-        let z_ground = self.ground_plane_z_m();
-        let mut force = Vector3::zeros();
-        let mut moment = Vector3::zeros();
-        // Four feet in the lip plane, and four points on the top lip of the duct (so that a vehicle
-        // that tipped over rests on its side instead of sinking through the ground).
         let top = -g.lip_offset_m;
         let rd = self.duct_radius_m;
-        let points = [
+        [
             Vector3::new(r, 0.0, g.lip_offset_m),
             Vector3::new(-r, 0.0, g.lip_offset_m),
             Vector3::new(0.0, r, g.lip_offset_m),
@@ -190,8 +183,27 @@ impl Vehicle {
             Vector3::new(-rd, 0.0, top),
             Vector3::new(0.0, rd, top),
             Vector3::new(0.0, -rd, top),
-        ];
-        for rb in points {
+        ]
+    }
+
+    /// [m] height of the lowest contact point (foot or duct lip) above the ground plane: ≤ 0 when
+    /// the vehicle touches the ground (the contacts are springs: a vehicle at rest sinks in a
+    /// little). Allocates nothing.
+    pub fn ground_clearance_m(&self, s: &State) -> f64 {
+        let z_ground = self.ground_plane_z_m();
+        self.contact_points()
+            .iter()
+            .map(|rb| z_ground - (s.pos_ned_m + s.att_ned_from_body * rb).z)
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    /// Spring-damper-friction forces of the ground contacts (feet and top lip), body axes.
+    fn ground_loads(&self, s: &State) -> (Vector3<f64>, Vector3<f64>) {
+        let g = &self.params().ground;
+        let z_ground = self.ground_plane_z_m();
+        let mut force = Vector3::zeros();
+        let mut moment = Vector3::zeros();
+        for rb in self.contact_points() {
             let p_ned = s.pos_ned_m + s.att_ned_from_body * rb;
             let depth = p_ned.z - z_ground;
             if depth <= 0.0 {

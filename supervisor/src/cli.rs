@@ -128,7 +128,8 @@ impl FlightArgs {
     }
 }
 
-/// Prints what a flight produced; a diverged flight is an error (exit 1).
+/// Prints what a flight produced; a diverged flight, or one that failed its outcome criteria, is an
+/// error (exit 1).
 fn report_flight(result: &sim::SimResult, dir: &std::path::Path, wall: f64) -> Result<()> {
     print!("{}", result.summary_md());
     let simulated = result.summary["duration_s"].as_f64().unwrap_or(0.0);
@@ -137,6 +138,26 @@ fn report_flight(result: &sim::SimResult, dir: &std::path::Path, wall: f64) -> R
     if result.summary["diverged"].as_bool() == Some(true) {
         return Err(anyhow::Error::new(FlightFailed).context(format!(
             "the vehicle left its reference by more than 200 m: the run diverged (see {})",
+            dir.display()
+        )));
+    }
+    if result.summary["outcome"]["passed"].as_bool() != Some(true) {
+        let reasons: Vec<String> = result.summary["outcome"]["failures"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .map(|f| {
+                format!(
+                    "{} at {:.2} s ({})",
+                    f["reason"].as_str().unwrap_or("?"),
+                    f["at_s"].as_f64().unwrap_or(f64::NAN),
+                    f["detail"].as_str().unwrap_or("")
+                )
+            })
+            .collect();
+        return Err(anyhow::Error::new(FlightFailed).context(format!(
+            "the flight failed its outcome criteria (`[outcome]` in the run file): {} (see {})",
+            reasons.join("; "),
             dir.display()
         )));
     }
@@ -554,7 +575,8 @@ results in {}",
     Ok(())
 }
 
-/// A run that completed but failed in flight (diverged): exit 1, unlike bad input (exit 2).
+/// A run that completed but failed in flight (diverged, or failed its outcome criteria): exit 1,
+/// unlike bad input (exit 2).
 #[derive(Debug, thiserror::Error)]
 #[error("the flight failed")]
 struct FlightFailed;

@@ -381,6 +381,31 @@ pub fn write(out: &Path, cells: &[Cell]) -> Result<String> {
     }
     let _ =
         writeln!(md, "Diverged runs: {}\n", if diverged.is_empty() { "none".to_owned() } else { diverged.join(", ") });
+    let failed: Vec<String> = cells
+        .iter()
+        .filter(|c| c.summary["outcome"]["passed"].as_bool() != Some(true))
+        .map(|c| {
+            format!(
+                "- {} {} {} s{}: {}",
+                c.scenario.name(),
+                c.law.name(),
+                c.disturbance.name(),
+                c.seed,
+                crate::outcome::verdict(&c.summary)
+            )
+        })
+        .collect();
+    if failed.is_empty() {
+        let _ = writeln!(md, "Failed runs (outcome criteria): none\n");
+    } else {
+        let _ = writeln!(
+            md,
+            "Failed runs (outcome criteria), {} of {}:\n\n{}\n",
+            failed.len(),
+            cells.len(),
+            failed.join("\n")
+        );
+    }
     let figs = out.join("figures");
     std::fs::create_dir_all(&figs).with_context(|| format!("creating {}", figs.display()))?;
     for sc in Scenario::COMPARED {

@@ -14,6 +14,7 @@ pub mod latency;
 pub mod matrix;
 pub mod mission;
 pub mod models;
+pub mod outcome;
 pub mod recovery;
 pub mod roles;
 pub mod sim;

@@ -176,6 +176,7 @@ pub struct Recorder {
     it_inner: Histogram<u64>,
     failures: (u64, u64),
     diverged_at: Option<f64>,
+    outcome: crate::outcome::Outcome,
 }
 
 impl Recorder {
@@ -196,6 +197,7 @@ impl Recorder {
             it_inner: histogram(10_000),
             failures: (0, 0),
             diverged_at: None,
+            outcome: crate::outcome::Outcome::new(&cfg.outcome, cfg.cascade.inner.ts_s),
         })
     }
 
@@ -253,8 +255,46 @@ impl Recorder {
             self.it_inner.record(c.inner.solver_iterations.clamp(1, 10_000)).expect("in range");
             self.failures = (c.inner.solver_failures, c.outer.solver_failures);
         }
+        let pos_err = (b.pos_ned_m - Vector3::from(r.now.pos_ned_m)).norm();
+        let on_bound = armed.then(|| {
+            // Box bounds of the command: the throttle floor the position loop enforced and its
+            // ceiling, the vanes' travel.
+            let u = row.cmd;
+            let side = |x: f64, lo: f64, hi: f64| -> i8 {
+                const TOL: f64 = 1e-6;
+                if x >= hi - TOL {
+                    1
+                } else if x <= lo + TOL {
+                    -1
+                } else {
+                    0
+                }
+            };
+            let lim = self.v.vane_limit_rad;
+            [
+                side(u.throttle, row.throttle_floor, self.cfg.cascade.outer.throttle_max),
+                side(u.aileron_rad, -lim, lim),
+                side(u.elevator_rad, -lim, lim),
+                side(u.rudder_rad, -lim, lim),
+            ]
+        });
+        let duct_down = b.att_ned_from_body * Vector3::z();
+        self.outcome.observe(&crate::outcome::CycleObservation {
+            t_s: row.t_s,
+            // The state after the step against the reference of the same instant (the flight
+            // log's pair; the divergence check keeps comparing with the cycle's reference).
+            position_error_m: (row.pos_ned_m - row.ref_ned_m).norm(),
+            attitude_error_rad: armed.then(|| row.att_err_paper_rad.norm()),
+            altitude_m: -b.pos_ned_m.z,
+            reference_altitude_m: -r.now.pos_ned_m[2],
+            ground_clearance_m: self.v.ground_clearance_m(&b),
+            vel_down_m_s: row.vel_ned_m_s.z,
+            tilt_rad: duct_down.z.clamp(-1.0, 1.0).acos(),
+            on_bound,
+            solver_failures: self.failures.0 + self.failures.1,
+        });
         self.rows.push(row);
-        if (b.pos_ned_m - Vector3::from(r.now.pos_ned_m)).norm() > 200.0 {
+        if pos_err > 200.0 {
             self.diverged_at = Some(t);
             return false;
         }
@@ -289,6 +329,7 @@ impl Recorder {
             None => None,
         };
         let mut summary = summarise(&self.cfg, &self.v, &self.rows, self.diverged_at, solver, perturbation.as_ref());
+        summary["outcome"] = self.outcome.to_json(self.diverged_at);
         summary["schedule"] = json!({
             "operating_points_m_s": self.schedule.points().iter().map(|t| t.speed_m_s).collect::<Vec<_>>(),
             "switches": self.schedule.switches,

@@ -81,6 +81,9 @@ pub struct SimConfig {
     /// Detection and recovery policy (realtime schedule).
     #[serde(default)]
     pub recovery: crate::recovery::RecoveryConfig,
+    /// What counts as a failed flight (`[outcome]`).
+    #[serde(default)]
+    pub outcome: crate::outcome::OutcomeConfig,
     /// The fault plan (`[[fault]]`; realtime schedule only).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub fault: Vec<crate::faults::Fault>,
@@ -112,6 +115,7 @@ impl SimConfig {
             cascade: CascadeConfig::default(),
             inject: crate::inject::Inject::default(),
             recovery: crate::recovery::RecoveryConfig::default(),
+            outcome: crate::outcome::OutcomeConfig::default(),
             fault: Vec::new(),
         }
     }
@@ -124,6 +128,8 @@ impl SimConfig {
         cfg.inject.validate().with_context(|| format!("in {}", path.display()))?;
         crate::faults::validate(&cfg.fault).with_context(|| format!("in {}", path.display()))?;
         cfg.recovery.validate().with_context(|| format!("in {}", path.display()))?;
+        cfg.cascade.validate().with_context(|| format!("in {}", path.display()))?;
+        cfg.outcome.validate().with_context(|| format!("in {}", path.display()))?;
         Ok(cfg)
     }
 
@@ -292,6 +298,8 @@ impl SolverStats {
 /// Flies the scenario in-process: the same stages, mission and recorder as the multi-process
 /// stack, called in the order the stack's lockstep schedule runs them.
 pub fn run(cfg: &SimConfig) -> Result<SimResult> {
+    cfg.cascade.validate()?;
+    cfg.outcome.validate()?;
     let v = Vehicle::new(cfg.vehicle.clone()).context("nominal vehicle")?;
     let mut cascade = Cascade::new(cfg.controller, &v, cfg.schedule_mode(), &cfg.tuning())
         .with_context(|| format!("designing the controllers of the {} scenario", cfg.scenario.name()))?;
@@ -445,6 +453,50 @@ impl SimResult {
             j["cycles"],
             j["duration_s"].as_f64().unwrap_or(0.0),
             j["diverged"]
+        );
+        let o = &j["outcome"];
+        let _ = writeln!(s, "outcome: {}\n", crate::outcome::verdict(j));
+        for f in o["failures"].as_array().into_iter().flatten() {
+            let _ = writeln!(
+                s,
+                "- {} at {:.2} s: {}",
+                f["reason"].as_str().unwrap_or(""),
+                f["at_s"].as_f64().unwrap_or(f64::NAN),
+                f["detail"].as_str().unwrap_or("")
+            );
+        }
+        let bounds = |k: &str| {
+            crate::outcome::ACTUATORS
+                .iter()
+                .map(|a| format!("{a} {:.2}", o[k][*a].as_f64().unwrap_or(f64::NAN)))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        let touchdown = match o["touchdown"].as_object() {
+            Some(t) => format!(
+                "at {:.2} s, {:.2} m/s down, tilt {:.1} deg",
+                t["at_s"].as_f64().unwrap_or(f64::NAN),
+                t["vertical_speed_m_s"].as_f64().unwrap_or(f64::NAN),
+                t["tilt_deg"].as_f64().unwrap_or(f64::NAN)
+            ),
+            None => "none".to_owned(),
+        };
+        let _ = writeln!(
+            s,
+            "{}max position error {:.3} m at {:.2} s, max attitude error {:.2} deg at {:.2} s; touchdown {touchdown}; max tilt on the ground {:.1} deg",
+            if o["failures"].as_array().is_some_and(|a| !a.is_empty()) { "\n" } else { "" },
+            o["max_position_error_m"].as_f64().unwrap_or(f64::NAN),
+            o["max_position_error_at_s"].as_f64().unwrap_or(f64::NAN),
+            o["max_attitude_error_deg"].as_f64().unwrap_or(f64::NAN),
+            o["max_attitude_error_at_s"].as_f64().unwrap_or(f64::NAN),
+            o["max_ground_tilt_deg"].as_f64().unwrap_or(f64::NAN),
+        );
+        let _ = writeln!(s, "time on actuator bounds [s]: {}", bounds("time_on_bounds_s"));
+        let _ = writeln!(
+            s,
+            "worst {} s window on bounds [-]: {}\n",
+            o["criteria"]["actuator_window_s"],
+            bounds("worst_window_fraction_on_bounds")
         );
         let _ = writeln!(
             s,

@@ -588,9 +588,14 @@ pub fn live_nodes(run_id: &str) -> Result<usize> {
 /// Refuses a configuration the stack cannot fly, before any process starts (bad input: the
 /// error names the key, the value and the fix).
 pub fn check(cfg: &SimConfig) -> Result<()> {
+    cfg.cascade.validate()?;
+    cfg.outcome.validate()?;
     let v = Vehicle::new(cfg.vehicle.clone()).context("nominal vehicle")?;
     Mission::new(cfg, &v)?;
-    cfg.tuning().outer_stage(cfg.controller, &v, cfg.schedule_mode()).context("the position loop")?;
+    // Every stage designs here, before a process starts: a tuning that cannot be designed is
+    // refused as bad input (the processes would only fail one by one).
+    crate::cascade::Cascade::new(cfg.controller, &v, cfg.schedule_mode(), &cfg.tuning())
+        .context("designing the controllers")?;
     Ok(())
 }
 

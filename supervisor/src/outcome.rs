@@ -1,0 +1,433 @@
+//! The flight's outcome: declared criteria (`[outcome]` in the run file) and the per-cycle
+//! accumulators that decide whether a flight passed.
+//!
+//! A flight fails when it diverges (as before: the state is no longer valid, or the position error
+//! exceeds 200 m), and also when it
+//! - leaves its reference by more than `max_position_error_m`;
+//! - is more than `max_attitude_error_deg` from the commanded attitude while armed;
+//! - touches the ground after take-off while the reference is still above
+//!   `crash_reference_altitude_m` (a crash: ground contact before the landing phase);
+//! - touches down faster than `max_touchdown_speed_m_s` (vertical, at the first contact);
+//! - stands on the ground with its duct axis more than `max_ground_tilt_deg` from vertical
+//!   (tipped over, at touchdown or at any time after);
+//! - keeps an actuator (throttle, aileron, elevator, rudder) on a box bound for more than
+//!   `max_saturated_fraction` of a sliding window of `actuator_window_s`, or reverses it between
+//!   its two bounds more than `max_bound_reversals` times in that window (a saturated limit cycle);
+//! - has more than `max_solver_failures` failed QP solves (both loops).
+//!
+//! The accumulators are fixed-size (the sliding window is a ring allocated once, before the
+//! flight), so recording a cycle allocates nothing.
+
+use anyhow::{Result, bail};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+/// The outcome criteria of a run (`[outcome]`): every bound a flight must keep to pass.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OutcomeConfig {
+    /// [m] largest distance from the reference position, at any time of the flight.
+    pub max_position_error_m: f64,
+    /// [deg] largest attitude error against the commanded attitude (rotation angle), while armed.
+    pub max_attitude_error_deg: f64,
+    /// [m] reference altitude above which a ground contact after take-off is a crash; the
+    /// vehicle counts as having taken off once above it.
+    pub crash_reference_altitude_m: f64,
+    /// [m/s] largest vertical speed at touchdown (the first ground contact after take-off).
+    pub max_touchdown_speed_m_s: f64,
+    /// [deg] largest angle of the duct axis from vertical while on the ground (tip-over).
+    pub max_ground_tilt_deg: f64,
+    /// [s] sliding window of the actuator checks.
+    pub actuator_window_s: f64,
+    /// [-] largest fraction of the window an actuator may sit on one of its box bounds.
+    pub max_saturated_fraction: f64,
+    /// Largest number of reversals of one actuator between its two bounds within the window.
+    pub max_bound_reversals: u32,
+    /// Largest number of failed QP solves (attitude and position loops together).
+    pub max_solver_failures: u64,
+}
+
+impl Default for OutcomeConfig {
+    fn default() -> Self {
+        Self {
+            max_position_error_m: 5.0,
+            max_attitude_error_deg: 30.0,
+            crash_reference_altitude_m: 1.0,
+            max_touchdown_speed_m_s: 1.0,
+            max_ground_tilt_deg: 20.0,
+            actuator_window_s: 2.0,
+            max_saturated_fraction: 0.8,
+            max_bound_reversals: 2,
+            max_solver_failures: 10,
+        }
+    }
+}
+
+impl OutcomeConfig {
+    /// Checks every key, naming the first one out of range.
+    pub fn validate(&self) -> Result<()> {
+        for (k, v, lo, hi) in [
+            ("max_position_error_m", self.max_position_error_m, 0.0, 1e4),
+            ("max_attitude_error_deg", self.max_attitude_error_deg, 0.0, 180.0),
+            ("crash_reference_altitude_m", self.crash_reference_altitude_m, 0.0, 1e4),
+            ("max_touchdown_speed_m_s", self.max_touchdown_speed_m_s, 0.0, 1e3),
+            ("max_ground_tilt_deg", self.max_ground_tilt_deg, 0.0, 180.0),
+            ("actuator_window_s", self.actuator_window_s, 0.0, 600.0),
+            ("max_saturated_fraction", self.max_saturated_fraction, 0.0, 1.0),
+        ] {
+            // `lo < v && v <= hi` is false for NaN.
+            if !(v > lo && v <= hi) {
+                bail!("`outcome.{k}` = {v} is invalid: use a finite value in ({lo}, {hi}]");
+            }
+        }
+        if self.max_bound_reversals > 100_000 {
+            bail!("`outcome.max_bound_reversals` = {} is invalid: use 0 to 100000", self.max_bound_reversals);
+        }
+        Ok(())
+    }
+}
+
+/// The actuators in the order of the command vector.
+pub const ACTUATORS: [&str; 4] = ["throttle", "aileron", "elevator", "rudder"];
+
+/// What a cycle tells the outcome.
+#[derive(Debug, Clone, Copy)]
+pub struct CycleObservation {
+    /// [s] time at the end of the cycle (the state after the plant's step).
+    pub t_s: f64,
+    /// [m] distance from the reference position.
+    pub position_error_m: f64,
+    /// [rad] attitude error against the commanded attitude (rotation angle); `None` when disarmed.
+    pub attitude_error_rad: Option<f64>,
+    /// [m] altitude of the CG.
+    pub altitude_m: f64,
+    /// [m] altitude of the reference.
+    pub reference_altitude_m: f64,
+    /// [m] lowest contact point above the ground (≤ 0: on the ground).
+    pub ground_clearance_m: f64,
+    /// [m/s] [NED] vertical velocity (down positive).
+    pub vel_down_m_s: f64,
+    /// [rad] angle of the duct axis from vertical.
+    pub tilt_rad: f64,
+    /// Which actuators sit on their lower (-1) or upper (+1) bound (0: inside); `None` when disarmed.
+    pub on_bound: Option<[i8; 4]>,
+    /// Failed QP solves so far (both loops).
+    pub solver_failures: u64,
+}
+
+/// A value beyond its bound (NaN is beyond every bound).
+fn exceeds(v: f64, bound: f64) -> bool {
+    v.is_nan() || v > bound
+}
+
+/// The first violation of one criterion: when, and the value then.
+#[derive(Debug, Clone, Copy, Default)]
+struct First {
+    at_s: Option<f64>,
+    value: f64,
+}
+
+impl First {
+    fn mark(&mut self, t: f64, value: f64) {
+        if self.at_s.is_none() {
+            *self = First { at_s: Some(t), value };
+        }
+    }
+}
+
+/// The touchdown: the first ground contact after take-off.
+#[derive(Debug, Clone, Copy)]
+struct Touchdown {
+    at_s: f64,
+    vel_down_m_s: f64,
+    tilt_rad: f64,
+}
+
+/// The per-cycle accumulators of the outcome criteria (fixed size: recording allocates nothing).
+#[derive(Debug, Clone)]
+pub struct Outcome {
+    cfg: OutcomeConfig,
+    ts_s: f64,
+    max_pos: (f64, f64),
+    max_att: (f64, f64),
+    max_ground_tilt: f64,
+    airborne: bool,
+    touchdown: Option<Touchdown>,
+    window: Vec<u8>,
+    head: usize,
+    on: [u32; 4],
+    reversals: [u32; 4],
+    last_side: [i8; 4],
+    on_total: [u64; 4],
+    worst_on: [u32; 4],
+    worst_reversals: [u32; 4],
+    solver_failures: u64,
+    position: First,
+    attitude: First,
+    crash: First,
+    tip_over: First,
+    saturated: [First; 4],
+    cycling: [First; 4],
+    solver: First,
+}
+
+impl Outcome {
+    /// Accumulators for a run of control period `ts_s` (the window's ring is allocated here).
+    pub fn new(cfg: &OutcomeConfig, ts_s: f64) -> Self {
+        let n = ((cfg.actuator_window_s / ts_s).round() as usize).max(1);
+        Self {
+            cfg: cfg.clone(),
+            ts_s,
+            max_pos: (0.0, 0.0),
+            max_att: (0.0, 0.0),
+            max_ground_tilt: 0.0,
+            airborne: false,
+            touchdown: None,
+            window: vec![0; n],
+            head: 0,
+            on: [0; 4],
+            reversals: [0; 4],
+            last_side: [0; 4],
+            on_total: [0; 4],
+            worst_on: [0; 4],
+            worst_reversals: [0; 4],
+            solver_failures: 0,
+            position: First::default(),
+            attitude: First::default(),
+            crash: First::default(),
+            tip_over: First::default(),
+            saturated: [First::default(); 4],
+            cycling: [First::default(); 4],
+            solver: First::default(),
+        }
+    }
+
+    /// Accounts for one cycle (allocates nothing).
+    pub fn observe(&mut self, o: &CycleObservation) {
+        let c = &self.cfg;
+        let t = o.t_s;
+        if o.position_error_m > self.max_pos.0 || o.position_error_m.is_nan() {
+            self.max_pos = (o.position_error_m, t);
+        }
+        if exceeds(o.position_error_m, c.max_position_error_m) {
+            self.position.mark(t, o.position_error_m);
+        }
+        if let Some(e) = o.attitude_error_rad {
+            let deg = e.to_degrees();
+            if deg > self.max_att.0 || deg.is_nan() {
+                self.max_att = (deg, t);
+            }
+            if exceeds(deg, c.max_attitude_error_deg) {
+                self.attitude.mark(t, deg);
+            }
+        }
+        // Ground: a crash is a contact after take-off while the reference is still airborne; the
+        // first other contact after take-off is the touchdown.
+        let contact = o.ground_clearance_m <= 0.0;
+        if contact {
+            let tilt = o.tilt_rad.to_degrees();
+            self.max_ground_tilt = self.max_ground_tilt.max(tilt);
+            if exceeds(tilt, c.max_ground_tilt_deg) {
+                self.tip_over.mark(t, tilt);
+            }
+            if self.airborne {
+                if o.reference_altitude_m > c.crash_reference_altitude_m {
+                    self.crash.mark(t, o.vel_down_m_s);
+                } else if self.touchdown.is_none() {
+                    self.touchdown = Some(Touchdown { at_s: t, vel_down_m_s: o.vel_down_m_s, tilt_rad: o.tilt_rad });
+                }
+            }
+        }
+        self.airborne |= o.altitude_m > c.crash_reference_altitude_m;
+        // Actuators: the sliding window's ring holds, per cycle, bit i (on a bound) and bit 4 + i
+        // (reversed from the other bound) of actuator i.
+        let old = self.window[self.head];
+        let mut bits = 0u8;
+        if let Some(sides) = o.on_bound {
+            for (i, &side) in sides.iter().enumerate() {
+                if side != 0 {
+                    bits |= 1 << i;
+                    if self.last_side[i] == -side {
+                        bits |= 1 << (4 + i);
+                    }
+                    self.last_side[i] = side;
+                }
+            }
+        }
+        self.window[self.head] = bits;
+        self.head = (self.head + 1) % self.window.len();
+        let n = self.window.len() as f64;
+        for i in 0..4 {
+            let (was_on, was_rev) = (u32::from(old >> i & 1), u32::from(old >> (4 + i) & 1));
+            let (is_on, is_rev) = (u32::from(bits >> i & 1), u32::from(bits >> (4 + i) & 1));
+            self.on[i] = self.on[i] - was_on + is_on;
+            self.reversals[i] = self.reversals[i] - was_rev + is_rev;
+            self.on_total[i] += u64::from(is_on);
+            self.worst_on[i] = self.worst_on[i].max(self.on[i]);
+            self.worst_reversals[i] = self.worst_reversals[i].max(self.reversals[i]);
+            let frac = f64::from(self.on[i]) / n;
+            if frac > c.max_saturated_fraction {
+                self.saturated[i].mark(t, frac);
+            }
+            if self.reversals[i] > c.max_bound_reversals {
+                self.cycling[i].mark(t, f64::from(self.reversals[i]));
+            }
+        }
+        self.solver_failures = o.solver_failures;
+        if o.solver_failures > c.max_solver_failures {
+            self.solver.mark(t, o.solver_failures as f64);
+        }
+    }
+
+    /// The failures, in order of time: `(reason, at_s, detail)`.
+    pub fn failures(&self, diverged_at_s: Option<f64>) -> Vec<(&'static str, f64, String)> {
+        let c = &self.cfg;
+        let mut f = Vec::new();
+        if let Some(t) = diverged_at_s {
+            f.push(("diverged", t, "the state is no longer valid or the position error exceeds 200 m".to_owned()));
+        }
+        if let Some(t) = self.position.at_s {
+            f.push((
+                "position_error",
+                t,
+                format!(
+                    "position error {:.2} m > {} m (`outcome.max_position_error_m`); largest {:.2} m at {:.2} s",
+                    self.position.value, c.max_position_error_m, self.max_pos.0, self.max_pos.1
+                ),
+            ));
+        }
+        if let Some(t) = self.attitude.at_s {
+            f.push((
+                "attitude_error",
+                t,
+                format!(
+                    "attitude error {:.1} deg > {} deg against the commanded attitude (`outcome.max_attitude_error_deg`); largest {:.1} deg at {:.2} s",
+                    self.attitude.value, c.max_attitude_error_deg, self.max_att.0, self.max_att.1
+                ),
+            ));
+        }
+        if let Some(t) = self.crash.at_s {
+            f.push((
+                "crash",
+                t,
+                format!(
+                    "ground contact at {:.2} m/s down while the reference is above {} m (`outcome.crash_reference_altitude_m`)",
+                    self.crash.value, c.crash_reference_altitude_m
+                ),
+            ));
+        }
+        if let Some(td) = self.touchdown.filter(|td| exceeds(td.vel_down_m_s.abs(), c.max_touchdown_speed_m_s)) {
+            f.push((
+                "hard_touchdown",
+                td.at_s,
+                format!(
+                    "touchdown at {:.2} m/s vertical > {} m/s (`outcome.max_touchdown_speed_m_s`)",
+                    td.vel_down_m_s.abs(),
+                    c.max_touchdown_speed_m_s
+                ),
+            ));
+        }
+        if let Some(t) = self.tip_over.at_s {
+            f.push((
+                "tip_over",
+                t,
+                format!(
+                    "on the ground with the duct axis {:.1} deg from vertical > {} deg (`outcome.max_ground_tilt_deg`); largest {:.1} deg",
+                    self.tip_over.value, c.max_ground_tilt_deg, self.max_ground_tilt
+                ),
+            ));
+        }
+        for (i, name) in ACTUATORS.iter().enumerate() {
+            if let Some(t) = self.saturated[i].at_s {
+                f.push((
+                    "actuator_saturated",
+                    t,
+                    format!(
+                        "{} on a bound {:.1} % of {} s > {:.1} % (`outcome.max_saturated_fraction`)",
+                        name,
+                        100.0 * self.saturated[i].value,
+                        c.actuator_window_s,
+                        100.0 * c.max_saturated_fraction
+                    ),
+                ));
+            }
+            if let Some(t) = self.cycling[i].at_s {
+                f.push((
+                    "actuator_limit_cycle",
+                    t,
+                    format!(
+                        "{} reversed between its bounds {} times in {} s > {} (`outcome.max_bound_reversals`)",
+                        name, self.cycling[i].value, c.actuator_window_s, c.max_bound_reversals
+                    ),
+                ));
+            }
+        }
+        if let Some(t) = self.solver.at_s {
+            f.push((
+                "solver_failures",
+                t,
+                format!(
+                    "{} failed QP solves > {} (`outcome.max_solver_failures`); {} in all",
+                    self.solver.value, c.max_solver_failures, self.solver_failures
+                ),
+            ));
+        }
+        f.sort_by(|a, b| a.1.total_cmp(&b.1));
+        f
+    }
+
+    /// summary.json's `outcome`: the verdict, the failures and the quantities the criteria use.
+    pub fn to_json(&self, diverged_at_s: Option<f64>) -> serde_json::Value {
+        let failures = self.failures(diverged_at_s);
+        let n = self.window.len() as f64;
+        let per = |a: &[u32; 4], scale: Option<f64>| -> serde_json::Map<String, serde_json::Value> {
+            let value = |v: u32| match scale {
+                Some(s) => json!(f64::from(v) * s),
+                None => json!(v),
+            };
+            ACTUATORS.iter().zip(a).map(|(k, v)| ((*k).to_owned(), value(*v))).collect()
+        };
+        json!({
+            "passed": failures.is_empty(),
+            "failures": failures.iter().map(|(r, t, d)| json!({ "reason": r, "at_s": t, "detail": d })).collect::<Vec<_>>(),
+            "max_position_error_m": self.max_pos.0,
+            "max_position_error_at_s": self.max_pos.1,
+            "max_attitude_error_deg": self.max_att.0,
+            "max_attitude_error_at_s": self.max_att.1,
+            "touchdown": self.touchdown.map(|td| json!({
+                "at_s": td.at_s,
+                "vertical_speed_m_s": td.vel_down_m_s,
+                "tilt_deg": td.tilt_rad.to_degrees(),
+            })),
+            "max_ground_tilt_deg": self.max_ground_tilt,
+            "time_on_bounds_s": ACTUATORS.iter().zip(self.on_total).map(|(k, v)| ((*k).to_owned(), json!(v as f64 * self.ts_s))).collect::<serde_json::Map<_, _>>(),
+            "worst_window_fraction_on_bounds": per(&self.worst_on, Some(1.0 / n)),
+            "worst_window_bound_reversals": per(&self.worst_reversals, None),
+            "solver_failures": self.solver_failures,
+            "criteria": self.cfg,
+        })
+    }
+}
+
+/// The verdict of a summary as one line: `passed`, or the reasons with their times.
+pub fn verdict(summary: &serde_json::Value) -> String {
+    let o = &summary["outcome"];
+    if o["passed"].as_bool() == Some(true) {
+        return "passed".to_owned();
+    }
+    let reasons: Vec<String> = o["failures"]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .map(|f| {
+                    format!(
+                        "{} at {:.2} s",
+                        f["reason"].as_str().unwrap_or("?"),
+                        f["at_s"].as_f64().unwrap_or(f64::NAN)
+                    )
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    format!("FAILED: {}", reasons.join(", "))
+}
