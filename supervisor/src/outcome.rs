@@ -431,3 +431,90 @@ pub fn verdict(summary: &serde_json::Value) -> String {
         .unwrap_or_default();
     format!("FAILED: {}", reasons.join(", "))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A flight at 20 m that descends to the ground (reference following it down from `land_s`)
+    /// and touches down at `vz` m/s with the duct axis `tilt_deg` from vertical.
+    fn landing(vz: f64, tilt_deg: f64) -> Outcome {
+        let mut o = Outcome::new(&OutcomeConfig::default(), 0.01);
+        for k in 0..3000 {
+            let t = k as f64 * 0.01;
+            let alt = (20.0 - t).max(0.0);
+            let contact = alt <= 0.0;
+            o.observe(&CycleObservation {
+                t_s: t,
+                position_error_m: 0.1,
+                attitude_error_rad: (!contact).then_some(0.02),
+                altitude_m: alt,
+                reference_altitude_m: alt,
+                ground_clearance_m: if contact { -0.001 } else { alt },
+                vel_down_m_s: if contact { vz } else { 1.0 },
+                tilt_rad: if contact { tilt_deg.to_radians() } else { 0.01 },
+                on_bound: (!contact).then_some([0; 4]),
+                solver_failures: 0,
+            });
+        }
+        o
+    }
+
+    fn reasons(o: &Outcome) -> Vec<&'static str> {
+        o.failures(None).iter().map(|f| f.0).collect()
+    }
+
+    #[test]
+    fn an_upright_soft_landing_passes() {
+        let o = landing(0.2, 1.0);
+        assert!(reasons(&o).is_empty(), "{:?}", o.failures(None));
+        let j = o.to_json(None);
+        assert_eq!(j["passed"], true);
+        assert!((j["touchdown"]["vertical_speed_m_s"].as_f64().unwrap() - 0.2).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_tipped_over_landing_fails() {
+        let o = landing(0.2, 80.0);
+        assert_eq!(reasons(&o), ["tip_over"]);
+        assert_eq!(o.to_json(None)["passed"], false);
+    }
+
+    #[test]
+    fn a_hard_touchdown_fails() {
+        assert_eq!(reasons(&landing(2.5, 1.0)), ["hard_touchdown"]);
+    }
+
+    #[test]
+    fn a_vane_banging_between_its_bounds_is_a_limit_cycle() {
+        let mut o = Outcome::new(&OutcomeConfig::default(), 0.01);
+        for k in 0..400 {
+            // Aileron alternating between its bounds every 0.25 s, airborne.
+            let side = if (k / 25) % 2 == 0 { 1 } else { -1 };
+            o.observe(&CycleObservation {
+                t_s: k as f64 * 0.01,
+                position_error_m: 0.1,
+                attitude_error_rad: Some(0.01),
+                altitude_m: 20.0,
+                reference_altitude_m: 20.0,
+                ground_clearance_m: 19.6,
+                vel_down_m_s: 0.0,
+                tilt_rad: 0.0,
+                on_bound: Some([0, side, 0, 0]),
+                solver_failures: 0,
+            });
+        }
+        let r = reasons(&o);
+        assert!(r.contains(&"actuator_limit_cycle") && r.contains(&"actuator_saturated"), "{r:?}");
+        assert_eq!(o.to_json(None)["worst_window_fraction_on_bounds"]["aileron"], 1.0);
+    }
+
+    #[test]
+    fn the_criteria_are_validated_naming_the_key() {
+        assert!(OutcomeConfig::default().validate().is_ok());
+        let bad = OutcomeConfig { max_attitude_error_deg: f64::NAN, ..Default::default() };
+        assert!(bad.validate().unwrap_err().to_string().contains("outcome.max_attitude_error_deg"));
+        let bad = OutcomeConfig { actuator_window_s: 0.0, ..Default::default() };
+        assert!(bad.validate().unwrap_err().to_string().contains("outcome.actuator_window_s"));
+    }
+}

@@ -110,6 +110,11 @@ fn in_still_air_the_autonomous_mission_lands_upright_on_its_site_with_both_laws(
             let site = nalgebra::Vector3::new(0.0, -50.0, 0.0);
             assert!((last.pos_ned_m - site).norm() < 0.1, "{c:?} seed {seed} ends at {:?}", last.pos_ned_m);
             assert!(!last.armed, "{c:?} seed {seed} did not disarm");
+            // A nominal flight passes its outcome criteria, with the touchdown measured.
+            let o = &r.summary["outcome"];
+            assert_eq!(o["passed"], true, "{c:?} seed {seed}: {}", o["failures"]);
+            assert!(o["touchdown"]["vertical_speed_m_s"].as_f64().unwrap().abs() < 0.5, "{c:?} seed {seed}: {o}");
+            assert!(o["touchdown"]["tilt_deg"].as_f64().unwrap() < 5.0, "{c:?} seed {seed}: {o}");
         }
     }
 }
@@ -151,6 +156,16 @@ fn the_run_directory_holds_the_documented_files_and_summary_keys() {
         assert!(s["mse"][k].is_number() && s["mae"][k].is_number(), "mse/mae lack {k}");
     }
     assert_eq!(s["input_total_variation"].as_array().unwrap().len(), 4);
+    let o = &s["outcome"];
+    assert_eq!(o["passed"], true, "{o}");
+    assert!(o["failures"].as_array().unwrap().is_empty());
+    for k in ["max_position_error_m", "max_attitude_error_deg", "max_ground_tilt_deg", "solver_failures"] {
+        assert!(o[k].is_number(), "outcome.{k}");
+    }
+    for a in ["throttle", "aileron", "elevator", "rudder"] {
+        assert!(o["time_on_bounds_s"][a].is_number(), "outcome.time_on_bounds_s.{a}");
+    }
+    assert!(o["touchdown"].is_null(), "slf does not land");
     for lp in ["inner", "outer"] {
         for k in ["p50_us", "p99_us", "max_us", "iterations_p50", "failures"] {
             assert!(s["solver"][lp][k].is_number(), "solver.{lp}.{k}");
