@@ -402,7 +402,7 @@ mod tests {
         let sc = Scenario::Fb;
         let sched = Schedule::new(&v, FlightMode::Hover).unwrap();
         let tab = FeedforwardTable::new(&v, |t| sc.reference(t, 0.0), |r| sched.trim_for(r), 0.01, 8.0).unwrap();
-        let t_grid = 3.14;
+        let t_grid = 314.0 * 0.01;
         let ff = tab.at(t_grid);
         assert!((ff.acc_ned_m_s2 - Vector3::new(-2.5, 0.0, 0.0)).norm() < 1e-3, "{:?}", ff.acc_ned_m_s2);
         // The thrust (body −z) must point back and up: tilt atan(2.5 / g) ≈ 14.3°.

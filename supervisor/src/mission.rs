@@ -290,6 +290,8 @@ impl Recorder {
             ground_clearance_m: self.v.ground_clearance_m(&b),
             vel_down_m_s: row.vel_ned_m_s.z,
             tilt_rad: duct_down.z.clamp(-1.0, 1.0).acos(),
+            speed_m_s: row.vel_ned_m_s.norm(),
+            rate_rad_s: b.omega_body_rad_s.norm(),
             on_bound,
             solver_failures: self.failures.0 + self.failures.1,
         });

@@ -8,8 +8,9 @@
 //! - touches the ground after take-off while the reference is still above
 //!   `crash_reference_altitude_m` (a crash: ground contact before the landing phase);
 //! - touches down faster than `max_touchdown_speed_m_s` (vertical, at the first contact);
-//! - stands on the ground with its duct axis more than `max_ground_tilt_deg` from vertical
-//!   (tipped over, at touchdown or at any time after);
+//! - comes to rest on the ground (speed below [`AT_REST_M_S`], body rates below
+//!   [`AT_REST_RAD_S`]) with its duct axis more than `max_ground_tilt_deg` from vertical (tipped
+//!   over; a vehicle that touches down on one foot and settles on all four is not);
 //! - keeps an actuator (throttle, aileron, elevator, rudder) on a box bound for more than
 //!   `max_saturated_fraction` of a sliding window of `actuator_window_s`, or reverses it between
 //!   its two bounds more than `max_bound_reversals` times in that window (a saturated limit cycle);
@@ -35,7 +36,7 @@ pub struct OutcomeConfig {
     pub crash_reference_altitude_m: f64,
     /// [m/s] largest vertical speed at touchdown (the first ground contact after take-off).
     pub max_touchdown_speed_m_s: f64,
-    /// [deg] largest angle of the duct axis from vertical while on the ground (tip-over).
+    /// [deg] largest angle of the duct axis from vertical at rest on the ground (tip-over).
     pub max_ground_tilt_deg: f64,
     /// [s] sliding window of the actuator checks.
     pub actuator_window_s: f64,
@@ -90,6 +91,11 @@ impl OutcomeConfig {
 /// The actuators in the order of the command vector.
 pub const ACTUATORS: [&str; 4] = ["throttle", "aileron", "elevator", "rudder"];
 
+/// [m/s] below this speed a vehicle on the ground is at rest (tip-over is judged at rest).
+pub const AT_REST_M_S: f64 = 0.05;
+/// [rad/s] below this body rate a vehicle on the ground is at rest.
+pub const AT_REST_RAD_S: f64 = 0.05;
+
 /// What a cycle tells the outcome.
 #[derive(Debug, Clone, Copy)]
 pub struct CycleObservation {
@@ -109,6 +115,10 @@ pub struct CycleObservation {
     pub vel_down_m_s: f64,
     /// [rad] angle of the duct axis from vertical.
     pub tilt_rad: f64,
+    /// [m/s] speed (NED velocity norm).
+    pub speed_m_s: f64,
+    /// [rad/s] body rate norm.
+    pub rate_rad_s: f64,
     /// Which actuators sit on their lower (-1) or upper (+1) bound (0: inside); `None` when disarmed.
     pub on_bound: Option<[i8; 4]>,
     /// Failed QP solves so far (both loops).
@@ -227,7 +237,8 @@ impl Outcome {
         if contact {
             let tilt = o.tilt_rad.to_degrees();
             self.max_ground_tilt = self.max_ground_tilt.max(tilt);
-            if exceeds(tilt, c.max_ground_tilt_deg) {
+            let at_rest = o.speed_m_s < AT_REST_M_S && o.rate_rad_s < AT_REST_RAD_S;
+            if at_rest && exceeds(tilt, c.max_ground_tilt_deg) {
                 self.tip_over.mark(t, tilt);
             }
             if self.airborne {
@@ -453,6 +464,9 @@ mod tests {
                 ground_clearance_m: if contact { -0.001 } else { alt },
                 vel_down_m_s: if contact { vz } else { 1.0 },
                 tilt_rad: if contact { tilt_deg.to_radians() } else { 0.01 },
+                // At rest half a second after the contact.
+                speed_m_s: if alt > 0.0 || t < 20.5 { 1.0 } else { 0.0 },
+                rate_rad_s: 0.0,
                 on_bound: (!contact).then_some([0; 4]),
                 solver_failures: 0,
             });
@@ -481,6 +495,33 @@ mod tests {
     }
 
     #[test]
+    fn a_touchdown_on_one_foot_that_settles_upright_passes() {
+        let mut o = Outcome::new(&OutcomeConfig::default(), 0.01);
+        for k in 0..600 {
+            let t = k as f64 * 0.01;
+            let alt = (2.0 - t).max(0.0);
+            let contact = alt <= 0.0;
+            // 25° at the contact, upright and at rest from 3 s.
+            let settled = t >= 3.0;
+            o.observe(&CycleObservation {
+                t_s: t,
+                position_error_m: 0.1,
+                attitude_error_rad: (!contact).then_some(0.02),
+                altitude_m: alt,
+                reference_altitude_m: alt,
+                ground_clearance_m: if contact { -0.001 } else { alt },
+                vel_down_m_s: if contact { 0.3 } else { 0.5 },
+                tilt_rad: if settled { 0.01 } else { 25f64.to_radians() },
+                speed_m_s: if settled { 0.0 } else { 0.5 },
+                rate_rad_s: if settled { 0.0 } else { 1.0 },
+                on_bound: (!contact).then_some([0; 4]),
+                solver_failures: 0,
+            });
+        }
+        assert!(reasons(&o).is_empty(), "{:?}", o.failures(None));
+    }
+
+    #[test]
     fn a_hard_touchdown_fails() {
         assert_eq!(reasons(&landing(2.5, 1.0)), ["hard_touchdown"]);
     }
@@ -500,6 +541,8 @@ mod tests {
                 ground_clearance_m: 19.6,
                 vel_down_m_s: 0.0,
                 tilt_rad: 0.0,
+                speed_m_s: 0.0,
+                rate_rad_s: 0.0,
                 on_bound: Some([0, side, 0, 0]),
                 solver_failures: 0,
             });
