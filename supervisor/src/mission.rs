@@ -17,7 +17,7 @@ use crate::cascade::CycleMsgs;
 use crate::sim::{FlightRow, SimConfig, SimResult, SolverStats, summarise};
 
 /// [m] touchdown: the lowest foot this close to the ground.
-pub const TOUCHDOWN_HEIGHT_M: f64 = 0.05;
+pub const TOUCHDOWN_HEIGHT_M: f64 = 0.002;
 
 /// [ns] simulated time of cycle `k` at period `ts_s`.
 pub fn sim_time_ns(k: u64, ts_s: f64) -> u64 {

@@ -16,6 +16,8 @@ fn fails_with_2(args: &[&str], expect: &[&str]) {
 #[test]
 fn bad_input_to_run_echo_and_hz_exits_2_naming_the_problem() {
     let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("bad-input");
+    // A run directory left by an earlier (failed) test run would fake a started stack.
+    let _ = std::fs::remove_dir_all(&dir);
     let out = dir.to_str().unwrap();
     fails_with_2(&["run", "--scenario", "loop-the-loop", "--out", out], &["loop-the-loop", "autonomous"]);
     fails_with_2(&["run", "--config", "/nonexistent/run.toml", "--out", out], &["/nonexistent/run.toml"]);
