@@ -442,3 +442,27 @@ pub fn write(out: &Path, cells: &[Cell]) -> Result<String> {
     }
     Ok(md)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_laws_differ_only_in_controller_and_feedforward_and_read_the_committed_tunings() {
+        let t = Tunings::from_dir(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/tuning")).unwrap();
+        let base = SimConfig::new(Scenario::Fb, ControllerKind::Mpc, Disturbance::Wind, 11);
+        for law in LAWS {
+            let mut b = base.clone();
+            b.cascade = t.of(law).clone();
+            let c = law.config(&b);
+            assert_eq!(c.controller == ControllerKind::Mpc, law == Law::Mpc);
+            assert_eq!(c.cascade.feedforward, law != Law::LqtiPaper);
+            // Everything else is the law's tuning as read: the same Q and R for every law.
+            assert_eq!(c.cascade.outer.q, t.mpc.outer.q, "{}", law.name());
+            assert_eq!(c.cascade.outer.r, t.mpc.outer.r, "{}", law.name());
+            assert_eq!((c.scenario, c.seed, c.disturbance), (Scenario::Fb, 11, Disturbance::Wind));
+        }
+        // The paper's LQTI flies the LQTI's own knobs.
+        assert_eq!(t.of(Law::LqtiPaper).outer.q_int, t.lqti.outer.q_int);
+    }
+}
