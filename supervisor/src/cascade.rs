@@ -164,6 +164,12 @@ impl CascadeConfig {
         c.weights("cascade.outer.q", &o.q, true, "state weights");
         c.weights("cascade.outer.r", &o.r, false, "the input weight must be positive definite");
         c.weights("cascade.outer.r_delta", &o.r_delta, true, "input-increment weights");
+        c.scalar(
+            "cascade.outer.q_tilt",
+            o.q_tilt,
+            o.q_tilt.is_finite() && (0.0..=1e6).contains(&o.q_tilt),
+            "use a finite tilt-state weight in [0, 1e6] (used with inner_lag)",
+        );
         c.weights(
             "cascade.outer.q_int",
             &o.q_int,
