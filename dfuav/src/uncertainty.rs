@@ -40,9 +40,127 @@ pub struct Perturbation {
     pub factors: Vec<(&'static str, f64)>,
 }
 
-impl Uncertainty {
-    /// Perturbs `nominal`; the result is validated like any parameter set.
+/// Explicit factors of the true vehicle's parameters (1 = nominal), one per entry of
+/// [`PERTURBED`]: what a seeded [`Uncertainty`] draws, or what a campaign sample states in its
+/// run file (`[plant.vehicle_factors]`), so the sample re-flies without its sampler.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VehicleFactors {
+    /// [-] on `mass_kg`.
+    pub mass: f64,
+    /// [-] on `ixx_kg_m2` and `iyy_kg_m2` together (the body stays axisymmetric).
+    pub transverse_inertia: f64,
+    /// [-] on `izz_kg_m2`.
+    pub axial_inertia: f64,
+    /// [-] on `vane_lift_slope_per_rad`.
+    pub vane_lift_slope: f64,
+    /// [-] on `duct_lift_slope_per_rad`.
+    pub duct_lift_slope: f64,
+    /// [-] on `ram_drag_gain`.
+    pub ram_drag: f64,
+    /// [-] on `cd_x`.
+    pub cd_x: f64,
+    /// [-] on `cd_y`.
+    pub cd_y: f64,
+    /// [-] on `cd_z`.
+    pub cd_z: f64,
+}
+
+impl Default for VehicleFactors {
+    fn default() -> Self {
+        Self::from_array([1.0; PERTURBED.len()])
+    }
+}
+
+impl VehicleFactors {
+    /// The key of each factor in run files, in [`PERTURBED`] order.
+    pub const KEYS: [&'static str; 9] = [
+        "mass",
+        "transverse_inertia",
+        "axial_inertia",
+        "vane_lift_slope",
+        "duct_lift_slope",
+        "ram_drag",
+        "cd_x",
+        "cd_y",
+        "cd_z",
+    ];
+
+    /// The factors from an array in [`PERTURBED`] order.
+    pub fn from_array(f: [f64; 9]) -> Self {
+        Self {
+            mass: f[0],
+            transverse_inertia: f[1],
+            axial_inertia: f[2],
+            vane_lift_slope: f[3],
+            duct_lift_slope: f[4],
+            ram_drag: f[5],
+            cd_x: f[6],
+            cd_y: f[7],
+            cd_z: f[8],
+        }
+    }
+
+    /// The factors in [`PERTURBED`] order.
+    pub fn to_array(&self) -> [f64; 9] {
+        [
+            self.mass,
+            self.transverse_inertia,
+            self.axial_inertia,
+            self.vane_lift_slope,
+            self.duct_lift_slope,
+            self.ram_drag,
+            self.cd_x,
+            self.cd_y,
+            self.cd_z,
+        ]
+    }
+
+    /// `nominal` with every factor applied; each factor must be finite and in [0.1, 1.9], and the
+    /// result is validated like any parameter set.
     pub fn apply(&self, nominal: &VehicleParams) -> Result<(VehicleParams, Perturbation), ParamsError> {
+        let f = self.to_array();
+        let bad: Vec<_> = Self::KEYS
+            .iter()
+            .zip(f)
+            .filter(|(_, v)| !(0.1..=1.9).contains(v))
+            .map(|(k, v)| crate::params::FieldError {
+                field: format!("vehicle_factors.{k}"),
+                value: v,
+                allowed: "finite and in [0.1, 1.9] (1 = nominal, 1.3 = +30 %)".into(),
+            })
+            .collect();
+        if !bad.is_empty() {
+            return Err(ParamsError::Invalid(bad));
+        }
+        let mut p = nominal.clone();
+        p.mass_kg *= f[0];
+        // One factor for both transverse moments: independent factors would break
+        // Ixx + Izz >= Iyy (Izz is small).
+        p.iyy_kg_m2 *= f[1];
+        p.ixx_kg_m2 *= f[1];
+        p.izz_kg_m2 *= f[2];
+        p.vane_lift_slope_per_rad *= f[3];
+        p.duct_lift_slope_per_rad *= f[4];
+        p.ram_drag_gain *= f[5];
+        p.cd_x *= f[6];
+        p.cd_y *= f[7];
+        p.cd_z *= f[8];
+        p.validate()?;
+        Ok((p, Perturbation { factors: PERTURBED.iter().copied().zip(f).collect() }))
+    }
+
+    /// The true vehicle.
+    pub fn vehicle(&self, nominal: &VehicleParams) -> Result<(Vehicle, Perturbation), ParamsError> {
+        let (p, pert) = self.apply(nominal)?;
+        Ok((Vehicle::new(p)?, pert))
+    }
+}
+
+impl Uncertainty {
+    /// The factors drawn from the seed: each 1 + ε, ε uniform in [-max, +max], in
+    /// [`PERTURBED`] order.
+    pub fn factors(&self) -> Result<VehicleFactors, ParamsError> {
         if !(self.max_relative >= 0.0 && self.max_relative <= 0.9) {
             return Err(ParamsError::Invalid(vec![crate::params::FieldError {
                 field: "uncertainty.max_relative".into(),
@@ -51,31 +169,16 @@ impl Uncertainty {
             }]));
         }
         let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
-        let mut p = nominal.clone();
-        let mut factors = Vec::with_capacity(PERTURBED.len());
-        for name in PERTURBED {
-            let f = 1.0 + rng.random_range(-self.max_relative..=self.max_relative);
-            let slot = match name {
-                "mass_kg" => &mut p.mass_kg,
-                "ixx_kg_m2=iyy_kg_m2" => {
-                    // One factor for both transverse moments: the body stays axisymmetric, and
-                    // independent factors would break Ixx + Izz >= Iyy (Izz is small).
-                    p.iyy_kg_m2 *= f;
-                    &mut p.ixx_kg_m2
-                }
-                "izz_kg_m2" => &mut p.izz_kg_m2,
-                "vane_lift_slope_per_rad" => &mut p.vane_lift_slope_per_rad,
-                "duct_lift_slope_per_rad" => &mut p.duct_lift_slope_per_rad,
-                "ram_drag_gain" => &mut p.ram_drag_gain,
-                "cd_x" => &mut p.cd_x,
-                "cd_y" => &mut p.cd_y,
-                _ => &mut p.cd_z,
-            };
-            *slot *= f;
-            factors.push((name, f));
+        let mut f = [1.0; PERTURBED.len()];
+        for x in &mut f {
+            *x = 1.0 + rng.random_range(-self.max_relative..=self.max_relative);
         }
-        p.validate()?;
-        Ok((p, Perturbation { factors }))
+        Ok(VehicleFactors::from_array(f))
+    }
+
+    /// Perturbs `nominal`; the result is validated like any parameter set.
+    pub fn apply(&self, nominal: &VehicleParams) -> Result<(VehicleParams, Perturbation), ParamsError> {
+        self.factors()?.apply(nominal)
     }
 
     /// The perturbed vehicle.

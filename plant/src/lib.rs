@@ -7,7 +7,7 @@
 //! measurement of the (delayed) state comes out. Every random stream derives from the run's seed.
 #![warn(missing_docs)]
 
-use dfuav::uncertainty::{Perturbation, Uncertainty};
+use dfuav::uncertainty::{Perturbation, Uncertainty, VehicleFactors};
 use dfuav::wind::{WindField, WindParams};
 use dfuav::{DelayLine, Inputs, Measurement, ParamsError, PlantState, State, Vehicle, VehicleParams};
 use nalgebra::{UnitQuaternion, Vector3};
@@ -44,6 +44,10 @@ pub struct PlantConfig {
     pub vehicle: VehicleParams,
     /// Parametric uncertainty of the true vehicle; `None` = the nominal vehicle.
     pub uncertainty: Option<Uncertainty>,
+    /// Explicit factors of the true vehicle (a campaign sample); when set they replace
+    /// `uncertainty`'s seeded draw.
+    #[serde(default)]
+    pub vehicle_factors: Option<VehicleFactors>,
     /// The air.
     pub wind: WindParams,
     /// Sensor noise.
@@ -66,11 +70,28 @@ pub struct PlantConfig {
     pub external_moment_body_n_m: [f64; 3],
 }
 
+impl PlantConfig {
+    /// The true vehicle and the factors that made it from the nominal one: the explicit
+    /// `vehicle_factors`, else the seeded `uncertainty`, else the nominal vehicle.
+    pub fn true_vehicle(&self) -> Result<(Vehicle, Option<Perturbation>), PlantError> {
+        let drawn = match (&self.vehicle_factors, &self.uncertainty) {
+            (Some(f), _) => Some(f.vehicle(&self.vehicle)?),
+            (None, Some(u)) => Some(u.vehicle(&self.vehicle)?),
+            (None, None) => None,
+        };
+        Ok(match drawn {
+            Some((v, p)) => (v, Some(p)),
+            None => (Vehicle::new(self.vehicle.clone())?, None),
+        })
+    }
+}
+
 impl Default for PlantConfig {
     fn default() -> Self {
         Self {
             vehicle: VehicleParams::default(),
             uncertainty: None,
+            vehicle_factors: None,
             wind: WindParams::default(),
             noise: SensorNoise::default(),
             plant_dt_s: dfuav::PLANT_DT_S,
@@ -178,13 +199,7 @@ impl Plant {
                 allowed: "valid Dryden settings (w20_kt in [0, 100], span_m and min_airspeed_m_s positive)",
             })?;
         }
-        let (truth, perturbation) = match &cfg.uncertainty {
-            Some(u) => {
-                let (v, p) = u.vehicle(&cfg.vehicle)?;
-                (v, Some(p))
-            }
-            None => (Vehicle::new(cfg.vehicle.clone())?, None),
-        };
+        let (truth, perturbation) = cfg.true_vehicle()?;
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
         rng.set_stream(1); // the sensor-noise stream; the turbulence uses stream 0 of its own seed
         Ok(Self {

@@ -164,6 +164,101 @@ fn report_flight(result: &sim::SimResult, dir: &std::path::Path, wall: f64) -> R
     Ok(())
 }
 
+/// Options of `campaign` that override the campaign file.
+#[derive(Debug, clap::Args)]
+struct CampaignOverrides {
+    /// Samples (draws), replacing the file's.
+    #[arg(long)]
+    samples: Option<usize>,
+    /// Scenarios (comma-separated), replacing the file's.
+    #[arg(long, value_delimiter = ',', value_parser = parse_scenario)]
+    scenario: Vec<Scenario>,
+    /// Laws (comma-separated: mpc, lqti, lqti-paper), replacing the file's.
+    #[arg(long, value_delimiter = ',', value_parser = parse_law)]
+    controller: Vec<crate::compare::Law>,
+    /// Seed of the draws, replacing the file's.
+    #[arg(long)]
+    seed: Option<u64>,
+}
+
+/// `campaign` flying a campaign.
+#[derive(Debug, clap::Args)]
+struct CampaignArgs {
+    /// Campaign file (TOML), e.g. scenarios/campaigns/quick.toml [default: the built-in
+    /// robustness set, scenarios/campaigns/robustness.toml without its tuning].
+    file: Option<PathBuf>,
+    #[command(flatten)]
+    overrides: CampaignOverrides,
+    /// Output directory [default: runs/campaign-<name>, with -shard-K-of-N for a shard].
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Worker threads [default: every core of the machine].
+    #[arg(long)]
+    workers: Option<usize>,
+    /// Finish the campaign already in --out (the same file and options): flies only what its
+    /// journal does not hold.
+    #[arg(long)]
+    resume: bool,
+    /// Fly one slice, K/N (samples i with i mod N = K - 1), for a batch system's array job.
+    #[arg(long)]
+    shard: Option<String>,
+}
+
+/// `campaign`'s other actions.
+#[derive(Debug, Subcommand)]
+enum CampaignAction {
+    /// Combine the shard directories of one campaign into one report.
+    Merge {
+        /// Shard directories.
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Write the run file of one sample (`sim --config` re-flies it bit for bit).
+    Sample {
+        /// Campaign file.
+        file: Option<PathBuf>,
+        #[command(flatten)]
+        overrides: CampaignOverrides,
+        /// Sample index (0-based).
+        #[arg(long)]
+        index: usize,
+        /// Where to write the run file [default: standard output].
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+}
+
+fn parse_law(s: &str) -> Result<crate::compare::Law, String> {
+    crate::compare::LAWS
+        .into_iter()
+        .find(|l| l.name() == s)
+        .ok_or_else(|| format!("unknown law `{s}`: expected one of mpc, lqti, lqti-paper"))
+}
+
+fn campaign_file(file: &Option<PathBuf>, o: &CampaignOverrides) -> Result<crate::campaign::CampaignFile> {
+    let mut c = match file {
+        Some(p) => crate::campaign::CampaignFile::from_toml_file(p)?,
+        None => crate::campaign::robustness(),
+    };
+    if let Some(n) = o.samples {
+        c.samples = n;
+    }
+    if !o.scenario.is_empty() {
+        c.scenarios = o.scenario.clone();
+    }
+    if !o.controller.is_empty() {
+        c.controllers = o.controller.clone();
+    }
+    if let Some(s) = o.seed {
+        c.seed = s;
+    }
+    c.validate().context("the campaign with the command line's options")?;
+    Ok(c)
+}
+
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Trim state and input, continuous A and B, eigenvalues and controllability of a flight mode.
@@ -300,6 +395,17 @@ enum Command {
         /// Parallel runs (the machine has 2 cores).
         #[arg(long, default_value_t = 2)]
         jobs: usize,
+    },
+    /// Monte-Carlo campaign: every scenario × law of a campaign file flown on N sampled draws
+    /// (vehicle factors, turbulence, delays, initial offset) on every core; writes samples.csv,
+    /// report.md, report.json and figures. `campaign merge DIR... --out DIR` combines shards;
+    /// `campaign sample FILE --index I ...` writes the run file of one sample.
+    #[command(args_conflicts_with_subcommands = true)]
+    Campaign {
+        #[command(subcommand)]
+        action: Option<CampaignAction>,
+        #[command(flatten)]
+        args: CampaignArgs,
     },
     /// List the topics of the stacks running on this machine.
     Topics,
@@ -549,6 +655,60 @@ results in {}",
             let md = crate::tune::write(&out, &t, &seeds)?;
             println!("{md}");
             println!("tuned in {:.1} s; run files in {}", started.elapsed().as_secs_f64(), out.display());
+        }
+        Command::Campaign { action: None, args } => {
+            let c = campaign_file(&args.file, &args.overrides)?;
+            let shard = match &args.shard {
+                Some(s) => crate::campaign::Shard::parse(s)?,
+                None => crate::campaign::Shard::ALL,
+            };
+            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+            let workers = args.workers.unwrap_or(cores);
+            anyhow::ensure!((1..=256).contains(&workers), "--workers = {workers} is invalid: use 1 to 256");
+            let out = args.out.unwrap_or_else(|| {
+                let suffix = if shard == crate::campaign::Shard::ALL {
+                    String::new()
+                } else {
+                    format!("-shard-{}-of-{}", shard.index, shard.count)
+                };
+                PathBuf::from("runs").join(format!("campaign-{}{suffix}", c.name))
+            });
+            let started = std::time::Instant::now();
+            let opts =
+                crate::campaign::RunOptions { out: out.clone(), workers, resume: args.resume, shard, progress: true };
+            let md = crate::campaign::run(&c, &opts)?;
+            println!("{md}");
+            println!(
+                "campaign in {:.1} s on {workers} workers; report in {}",
+                started.elapsed().as_secs_f64(),
+                out.display()
+            );
+        }
+        Command::Campaign { action: Some(CampaignAction::Merge { dirs, out }), .. } => {
+            let md = crate::campaign::merge(&dirs, &out)?;
+            println!("{md}");
+            println!("merged {} shards into {}", dirs.len(), out.display());
+        }
+        Command::Campaign { action: Some(CampaignAction::Sample { file, overrides, index, out }), .. } => {
+            let c = campaign_file(&file, &overrides)?;
+            anyhow::ensure!(
+                index < c.samples,
+                "--index {index} is invalid: the campaign has {} samples (0 to {})",
+                c.samples,
+                c.samples - 1
+            );
+            anyhow::ensure!(
+                c.scenarios.len() == 1 && c.controllers.len() == 1,
+                "a sample is one flight: give one --scenario and one --controller (the campaign has {} and {})",
+                c.scenarios.len(),
+                c.controllers.len()
+            );
+            let draws = crate::campaign::Draws::new(&c);
+            let cfg = c.run_config(&draws, c.scenarios[0], c.controllers[0], index, &c.tunings()?);
+            match out {
+                Some(p) => sim::write_run_file(&cfg, &p)?,
+                None => print!("{}", toml::to_string(&cfg)?),
+            }
         }
         Command::Topics => print!("{}", crate::inspect::topics()?),
         Command::Echo { topic, run_id, count, seconds } => {

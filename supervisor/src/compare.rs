@@ -27,7 +27,8 @@ const SETS: [Disturbance; 2] = [Disturbance::Wind, Disturbance::WindUncertainty]
 pub const DEFAULT_SEEDS: [u64; 4] = [11, 12, 13, 14];
 
 /// A law as compared: the controller and the structure it flies in.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum Law {
     /// Offset-free MPC with the reference's accelerated trim fed forward.
     Mpc,

@@ -2,6 +2,7 @@
 #![warn(missing_docs)]
 
 pub mod bench;
+pub mod campaign;
 pub mod cascade;
 pub mod cli;
 pub mod compare;

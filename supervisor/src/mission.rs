@@ -55,7 +55,7 @@ impl Mission {
             ts_s,
             outer_ts_s: cfg.cascade.outer.ts_s,
             n_preview,
-            cycles: (cfg.scenario.duration_s() / ts_s).round() as u64,
+            cycles: (cfg.flight_duration_s() / ts_s).round() as u64,
             airborne: false,
             landed: false,
             feedforward: cfg.feedforward_table(v, cfg.scenario.duration_s())?.map(std::sync::Arc::new),
@@ -326,12 +326,10 @@ impl Recorder {
             stats(&self.h_inner, &self.it_inner, self.failures.0),
             stats(&self.h_outer, &self.it_outer, self.failures.1),
         );
-        let perturbation = match self.cfg.plant_config().uncertainty {
-            Some(u) => Some(u.vehicle(&self.cfg.vehicle).context("the perturbed vehicle")?.1),
-            None => None,
-        };
+        let perturbation = self.cfg.plant_config().true_vehicle().context("the perturbed vehicle")?.1;
         let mut summary = summarise(&self.cfg, &self.v, &self.rows, self.diverged_at, solver, perturbation.as_ref());
         summary["outcome"] = self.outcome.to_json(self.diverged_at);
+        crate::outcome::check_constraints(&mut summary, &self.cfg.outcome);
         summary["schedule"] = json!({
             "operating_points_m_s": self.schedule.points().iter().map(|t| t.speed_m_s).collect::<Vec<_>>(),
             "switches": self.schedule.switches,

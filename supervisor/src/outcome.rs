@@ -46,6 +46,10 @@ pub struct OutcomeConfig {
     pub max_bound_reversals: u32,
     /// Largest number of failed QP solves (attitude and position loops together).
     pub max_solver_failures: u64,
+    /// [-] largest violation of the commands' box and rate bounds (rad, rad per cycle or throttle
+    /// fraction: summary.json's `max_constraint_violation`); above it the flight fails
+    /// `constraint_violated`. The default allows rounding only.
+    pub max_constraint_violation: f64,
 }
 
 impl Default for OutcomeConfig {
@@ -60,6 +64,7 @@ impl Default for OutcomeConfig {
             max_saturated_fraction: 0.8,
             max_bound_reversals: 2,
             max_solver_failures: 10,
+            max_constraint_violation: 1e-9,
         }
     }
 }
@@ -75,6 +80,7 @@ impl OutcomeConfig {
             ("max_ground_tilt_deg", self.max_ground_tilt_deg, 0.0, 180.0),
             ("actuator_window_s", self.actuator_window_s, 0.0, 600.0),
             ("max_saturated_fraction", self.max_saturated_fraction, 0.0, 1.0),
+            ("max_constraint_violation", self.max_constraint_violation, 0.0, 1e3),
         ] {
             // `lo < v && v <= hi` is false for NaN.
             if !(v > lo && v <= hi) {
@@ -417,6 +423,25 @@ impl Outcome {
             "solver_failures": self.solver_failures,
             "criteria": self.cfg,
         })
+    }
+}
+
+/// Adds the `constraint_violated` failure to a summary whose commands broke their bounds by more
+/// than the criteria allow (the violation is measured over the whole log, after the flight).
+pub fn check_constraints(summary: &mut serde_json::Value, cfg: &OutcomeConfig) {
+    let v = summary["max_constraint_violation"].as_f64().unwrap_or(f64::INFINITY);
+    if v <= cfg.max_constraint_violation {
+        return;
+    }
+    let at = summary["max_constraint_violation_at_s"].clone();
+    let o = &mut summary["outcome"];
+    o["passed"] = json!(false);
+    let detail = format!(
+        "the commands broke their box or rate bounds by {v:.3e} > {:.1e} (`outcome.max_constraint_violation`)",
+        cfg.max_constraint_violation
+    );
+    if let Some(f) = o["failures"].as_array_mut() {
+        f.push(json!({ "reason": "constraint_violated", "at_s": at, "detail": detail }));
     }
 }
 

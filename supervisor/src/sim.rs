@@ -87,6 +87,43 @@ pub struct SimConfig {
     /// The fault plan (`[[fault]]`; realtime schedule only).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub fault: Vec<crate::faults::Fault>,
+    /// [s] fly only the first `duration_s` of the scenario (absent: all of it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub duration_s: Option<f64>,
+    /// The world of the plant where it departs from the disturbance set's (`[plant]`: a campaign
+    /// sample's drawn vehicle, turbulence and initial offset).
+    #[serde(default, skip_serializing_if = "PlantOverrides::is_default")]
+    pub plant: PlantOverrides,
+}
+
+/// What a run file may state about the plant's world beyond its disturbance set (`[plant]`).
+/// Every key is optional; an absent key leaves the disturbance set's choice.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlantOverrides {
+    /// The true vehicle's parameter factors (1 = nominal), replacing the disturbance set's seeded
+    /// ±30 % draw (under any disturbance set).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vehicle_factors: Option<dfuav::uncertainty::VehicleFactors>,
+    /// [kt] Dryden wind speed at 20 ft, W20 (15 = light, 30 = moderate), replacing the wind set's
+    /// 15 kt; only with a disturbance set that has wind.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub turbulence_w20_kt: Option<f64>,
+    /// [m/s] [NED] the step gust at 1 s, replacing the wind set's 1.2 m/s on each component; only
+    /// with a disturbance set that has wind.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gust_ned_m_s: Option<[f64; 3]>,
+    /// [m] [NED] the vehicle's position at t = 0 relative to the reference's; the down component
+    /// must be 0 when the reference starts on the ground.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub initial_offset_ned_m: Option<[f64; 3]>,
+}
+
+impl PlantOverrides {
+    /// Nothing overridden (the section is then left out of written run files).
+    pub fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
 }
 
 fn default_controller() -> ControllerKind {
@@ -117,7 +154,72 @@ impl SimConfig {
             recovery: crate::recovery::RecoveryConfig::default(),
             outcome: crate::outcome::OutcomeConfig::default(),
             fault: Vec::new(),
+            duration_s: None,
+            plant: PlantOverrides::default(),
         }
+    }
+
+    /// Checks the keys no section checks alone: `duration_s` and `[plant]`, against the scenario
+    /// and the disturbance set; every problem named with its key and the fix.
+    pub fn validate_run(&self) -> Result<()> {
+        let mut errs = Vec::new();
+        if let Some(t) = self.duration_s {
+            let full = self.scenario.duration_s();
+            if !(t > 0.0 && t <= full) {
+                errs.push(format!(
+                    "`duration_s` = {t} is invalid: the {} scenario lasts {full:.2} s; use a time in (0, {full:.2}] or leave it out",
+                    self.scenario.name()
+                ));
+            }
+        }
+        let p = &self.plant;
+        if let Some(f) = &p.vehicle_factors
+            && let Err(e) = f.apply(&self.vehicle)
+        {
+            errs.push(format!("`plant.vehicle_factors`: {e}"));
+        }
+        let windy = self.disturbance != Disturbance::None;
+        if let Some(w) = p.turbulence_w20_kt {
+            if !windy {
+                errs.push(format!(
+                    "`plant.turbulence_w20_kt` = {w} needs wind: set `disturbance` to \"wind\" or \"wind+uncertainty\", or leave the key out"
+                ));
+            } else if !(0.0..=100.0).contains(&w) {
+                errs.push(format!("`plant.turbulence_w20_kt` = {w} is invalid: use a wind speed in [0, 100] kt (15 = light, 30 = moderate)"));
+            }
+        }
+        if let Some(g) = p.gust_ned_m_s {
+            if !windy {
+                errs.push(format!(
+                    "`plant.gust_ned_m_s` = {g:?} needs wind: set `disturbance` to \"wind\" or \"wind+uncertainty\", or leave the key out"
+                ));
+            } else if g.iter().any(|x| !x.is_finite() || x.abs() > 20.0) {
+                errs.push(format!("`plant.gust_ned_m_s` = {g:?} is invalid: each component finite and within ±20 m/s"));
+            }
+        }
+        if let Some(o) = p.initial_offset_ned_m {
+            if o.iter().any(|x| !x.is_finite() || x.abs() > 50.0) {
+                errs.push(format!(
+                    "`plant.initial_offset_ned_m` = {o:?} is invalid: each component finite and within ±50 m"
+                ));
+            } else if o[2] != 0.0 && self.starts_on_ground() {
+                errs.push(format!(
+                    "`plant.initial_offset_ned_m` = {o:?} is invalid: the {} reference starts on the ground, so the down offset must be 0 (it would start the vehicle in or above the ground)",
+                    self.scenario.name()
+                ));
+            }
+        }
+        if errs.is_empty() { Ok(()) } else { anyhow::bail!("{}", errs.join("\n")) }
+    }
+
+    /// The reference starts on the ground (the vehicle stands on its feet at t = 0).
+    pub fn starts_on_ground(&self) -> bool {
+        self.scenario.reference(0.0, 0.0).pos_ned_m.z > -0.5
+    }
+
+    /// [s] how long the run flies.
+    pub fn flight_duration_s(&self) -> f64 {
+        self.duration_s.unwrap_or(self.scenario.duration_s())
     }
 
     /// Reads a run file; the vehicle parameters are validated.
@@ -130,6 +232,7 @@ impl SimConfig {
         cfg.recovery.validate().with_context(|| format!("in {}", path.display()))?;
         cfg.cascade.validate().with_context(|| format!("in {}", path.display()))?;
         cfg.outcome.validate().with_context(|| format!("in {}", path.display()))?;
+        cfg.validate_run().with_context(|| format!("in {}", path.display()))?;
         Ok(cfg)
     }
 
@@ -177,7 +280,10 @@ impl SimConfig {
         };
         let att0 = r0.trim_attitude(&trim0);
         let s0 = State {
-            pos_ned_m: r0.pos_ned_m,
+            pos_ned_m: match self.plant.initial_offset_ned_m {
+                Some(o) => r0.pos_ned_m + Vector3::from(o),
+                None => r0.pos_ned_m,
+            },
             vel_body_m_s: att0.inverse() * r0.vel_ned_m_s,
             att_ned_from_body: att0,
             omega_body_rad_s: omega0,
@@ -207,19 +313,24 @@ impl SimConfig {
 
     /// The plant of this run.
     pub fn plant_config(&self) -> PlantConfig {
+        let p = &self.plant;
         let wind = match self.disturbance {
             Disturbance::None => WindParams::default(),
             Disturbance::Wind | Disturbance::WindUncertainty => WindParams {
                 mean_ned_m_s: [0.0; 3],
                 gust_start_s: 1.0,
-                gust_ned_m_s: [1.2, 1.2, 1.2],
-                dryden: Some(DrydenParams::default()),
+                gust_ned_m_s: p.gust_ned_m_s.unwrap_or([1.2, 1.2, 1.2]),
+                dryden: Some(DrydenParams {
+                    w20_kt: p.turbulence_w20_kt.unwrap_or(DrydenParams::default().w20_kt),
+                    ..DrydenParams::default()
+                }),
             },
         };
         let uncertain = self.disturbance == Disturbance::WindUncertainty;
         PlantConfig {
             vehicle: self.vehicle.clone(),
             uncertainty: uncertain.then_some(Uncertainty { max_relative: 0.3, seed: self.seed }),
+            vehicle_factors: p.vehicle_factors,
             wind,
             input_delay_cycles: self.input_delay(),
             state_delay_cycles: self.inject.state_delay_cycles.unwrap_or(if uncertain { 1 } else { 0 }),
@@ -300,6 +411,7 @@ impl SolverStats {
 pub fn run(cfg: &SimConfig) -> Result<SimResult> {
     cfg.cascade.validate()?;
     cfg.outcome.validate()?;
+    cfg.validate_run()?;
     let v = Vehicle::new(cfg.vehicle.clone()).context("nominal vehicle")?;
     let mut cascade = Cascade::new(cfg.controller, &v, cfg.schedule_mode(), &cfg.tuning())
         .with_context(|| format!("designing the controllers of the {} scenario", cfg.scenario.name()))?;
@@ -351,23 +463,28 @@ pub(crate) fn summarise(
     let vane_step = v.vane_rate_limit_rad_s * cfg.cascade.inner.ts_s;
     let thr_step = cfg.cascade.outer.throttle_rate_max_per_s * cfg.cascade.outer.ts_s;
     let mut viol = 0.0f64;
+    let mut viol_at: Option<f64> = None;
     let mut tv = [0.0f64; 4];
     let mut prev: Option<Inputs> = None;
     for r in rows.iter().filter(|r| r.armed) {
         let u = r.cmd;
-        viol = viol.max(r.throttle_floor - u.throttle).max(u.throttle - cfg.cascade.outer.throttle_max);
+        let mut v = (r.throttle_floor - u.throttle).max(u.throttle - cfg.cascade.outer.throttle_max);
         for d in [u.aileron_rad, u.elevator_rad, u.rudder_rad] {
-            viol = viol.max(d.abs() - lim);
+            v = v.max(d.abs() - lim);
         }
         if let Some(p) = prev {
             let du = u.to_vector() - p.to_vector();
-            viol = viol.max(du[0].abs() - thr_step);
+            v = v.max(du[0].abs() - thr_step);
             for i in 1..4 {
-                viol = viol.max(du[i].abs() - vane_step);
+                v = v.max(du[i].abs() - vane_step);
             }
             for i in 0..4 {
                 tv[i] += du[i].abs();
             }
+        }
+        if v > viol {
+            viol = v;
+            viol_at = Some(r.t_s);
         }
         prev = Some(u);
     }
@@ -387,6 +504,7 @@ pub(crate) fn summarise(
         "mae": obj(&ae),
         "units": "mse/mae: m², m and rad², rad; attitude errors against the commanded attitude, paper axes",
         "max_constraint_violation": viol.max(0.0),
+        "max_constraint_violation_at_s": viol_at,
         "input_total_variation": tv,
         "solver": { "inner": solver.0, "outer": solver.1 },
         "perturbation": perturbation.map(|p| p.factors.iter().map(|(k, f)| json!({ "parameter": k, "factor": f })).collect::<Vec<_>>()),
