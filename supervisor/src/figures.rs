@@ -313,13 +313,14 @@ pub fn campaign_figures(
             "log10 position MSE [m²]",
         )?;
     }
-    // Failures against the drawn quantities.
+    // Failures against the drawn quantities: a line per scenario and law.
     let mut names: Vec<&str> = Vec::new();
     for p in &rep.parameters {
         if !names.contains(&p.parameter.as_str()) {
             names.push(&p.parameter);
         }
     }
+    let palette = [BLUE, RED, GREEN, MAGENTA, CYAN, BLACK, RGBColor(255, 140, 0), RGBColor(128, 0, 128)];
     if !names.is_empty() {
         let panels: Vec<Panel> = names
             .iter()
@@ -330,12 +331,17 @@ pub fn campaign_figures(
                     .parameters
                     .iter()
                     .filter(|p| p.parameter == *n)
-                    .map(|p| {
-                        let col = colours[c.controllers.iter().position(|l| *l == p.law).unwrap_or(0) % colours.len()];
+                    .enumerate()
+                    .map(|(i, p)| {
                         (
-                            p.law.name().to_owned(),
-                            col,
-                            p.bin_upper.iter().copied().zip(p.failure_rate.iter().copied()).collect(),
+                            format!("{} {}", p.scenario.name(), p.law.name()),
+                            palette[i % palette.len()],
+                            p.bin_upper
+                                .iter()
+                                .copied()
+                                .zip(p.failure_rate.iter().copied())
+                                .filter(|(x, _)| x.is_finite())
+                                .collect(),
                         )
                     })
                     .collect(),
@@ -346,7 +352,7 @@ pub fn campaign_figures(
             &format!("campaign {}: failure rate per quartile of each drawn quantity", c.name),
             &panels,
             "quartile upper edge",
-            3,
+            4,
         )?;
     }
     Ok(())

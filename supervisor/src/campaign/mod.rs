@@ -623,6 +623,11 @@ pub struct SampleRecord {
     /// [s] simulated.
     #[serde(with = "nonfinite")]
     pub duration_s: f64,
+    /// [-] the largest vane deflection the *true* vehicle's level trims need along the reference,
+    /// as a fraction of the vane limit ([`trim_authority`]): above 1 the drawn vehicle cannot fly
+    /// the reference's speeds, whatever the law.
+    #[serde(with = "nonfinite")]
+    pub trim_authority: f64,
     /// [µs] compute p99 (inner, outer): timing, not in `samples.csv`.
     #[serde(with = "nonfinite::array")]
     pub solver_p99_us: [f64; 2],
@@ -675,6 +680,7 @@ impl SampleRecord {
             iterations_p50: ["inner", "outer"].map(|l| s["solver"][l]["iterations_p50"].as_u64().unwrap_or(0)),
             solver_failures: ["inner", "outer"].map(|l| s["solver"][l]["failures"].as_u64().unwrap_or(0)).iter().sum(),
             duration_s: num(&s["duration_s"]),
+            trim_authority: f64::NAN,
             solver_p99_us: ["inner", "outer"].map(|l| num(&s["solver"][l]["p99_us"])),
             wall_s,
         }
@@ -702,6 +708,7 @@ impl SampleRecord {
             iterations_p50: [0; 2],
             solver_failures: 0,
             duration_s: 0.0,
+            trim_authority: f64::NAN,
             solver_p99_us: [f64::NAN; 2],
             wall_s: 0.0,
         }
@@ -734,10 +741,36 @@ pub fn fly(
     let cfg = c.run_config(draws, scenario, law, index, tunings);
     let draw = draws.samples[index].clone();
     let t0 = std::time::Instant::now();
-    match sim::run(&cfg) {
+    let mut rec = match sim::run(&cfg) {
         Ok(r) => SampleRecord::of_summary(scenario, law, draw, &r.summary, t0.elapsed().as_secs_f64()),
         Err(e) => SampleRecord::of_error(scenario, law, draw, &e),
-    }
+    };
+    rec.trim_authority = trim_authority(&cfg);
+    rec
+}
+
+/// [-] The largest vane deflection the run's *true* vehicle needs in level trim at the reference's
+/// speeds (every 0.05 s of the flight, on the true vehicle's own operating points), as a fraction of
+/// its vane limit; ∞ when the true vehicle has no trim there. A lower bound of what the flight
+/// needs (accelerating and turning need more): above 1 no law can fly the reference level.
+pub fn trim_authority(cfg: &SimConfig) -> f64 {
+    let run = || -> Result<f64> {
+        let nominal = dfuav::Vehicle::new(cfg.vehicle.clone())?;
+        let speed = cfg.cruise_speed(&nominal)?;
+        let truth = cfg.plant_config().true_vehicle()?.0;
+        let schedule = dfuav::schedule::Schedule::new(&truth, cfg.schedule_mode())?;
+        let steps = (cfg.flight_duration_s() / 0.05).round() as usize;
+        let mut worst = 0.0f64;
+        for k in 0..=steps {
+            let r = cfg.scenario.reference(k as f64 * 0.05, speed);
+            let u = schedule.trim_for(&r).inputs;
+            for d in [u.aileron_rad, u.elevator_rad, u.rudder_rad] {
+                worst = worst.max(d.abs() / truth.vane_limit_rad);
+            }
+        }
+        Ok(worst)
+    };
+    run().unwrap_or(f64::INFINITY)
 }
 
 /// How to run a campaign.

@@ -106,6 +106,13 @@ pub struct CellReport {
     pub failures_by_reason: Vec<(String, usize)>,
     /// [µs] inner and outer compute p99, the largest over the samples (timing: varies run to run).
     pub worst_solver_p99_us: [f64; 2],
+    /// Draws whose true vehicle has the vane authority for the reference's level trims
+    /// (`trim_authority` ≤ 1).
+    pub feasible: usize,
+    /// Of those, the ones that passed.
+    pub feasible_passed: usize,
+    /// 95 % Wilson interval of the success rate among the feasible draws.
+    pub feasible_success_ci95: (f64, f64),
 }
 
 /// The first law against another on the same draws.
@@ -155,17 +162,20 @@ pub struct WorstSample {
     pub command: String,
 }
 
-/// Failure rate of one law against one drawn quantity, in four equal-count bins (quartiles of
-/// the draw).
+/// Failure rate of one law on one scenario against one drawn quantity (or the true vehicle's
+/// `trim_authority`), in four equal-count bins (quartiles).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ParameterEffect {
+    /// Scenario.
+    pub scenario: Scenario,
     /// Law.
     pub law: Law,
     /// The drawn quantity ([`DIMENSIONS`]).
     pub parameter: String,
     /// Upper edge of each bin.
+    #[serde(with = "finite_or_text")]
     pub bin_upper: Vec<f64>,
-    /// Failure rate in each bin (all scenarios).
+    /// Failure rate in each bin.
     pub failure_rate: Vec<f64>,
     /// Largest minus smallest bin rate: how much the failures cluster on this quantity.
     pub spread: f64,
@@ -188,6 +198,22 @@ pub struct CampaignReport {
     pub worst: Vec<WorstSample>,
     /// Failures against each drawn quantity that varies.
     pub parameters: Vec<ParameterEffect>,
+}
+
+/// Serde for a list of numbers that may hold ±∞ (a trim authority where the true vehicle has no trim).
+mod finite_or_text {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    #[derive(Serialize, Deserialize)]
+    struct One(#[serde(with = "super::super::nonfinite")] f64);
+
+    pub fn serialize<S: Serializer>(v: &[f64], s: S) -> Result<S::Ok, S::Error> {
+        v.iter().map(|x| One(*x)).collect::<Vec<_>>().serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+        Ok(Vec::<One>::deserialize(d)?.into_iter().map(|o| o.0).collect())
+    }
 }
 
 /// The value of drawn quantity `d` in a record (NaN where not drawn).
@@ -219,7 +245,7 @@ pub fn samples_csv(records: &[SampleRecord]) -> String {
         }
     }
     s.push_str(",max_position_error_m,max_attitude_error_deg,touchdown_speed_m_s,touchdown_tilt_deg,max_ground_tilt_deg,max_constraint_violation");
-    s.push_str(",tv_throttle,tv_aileron_rad,tv_elevator_rad,tv_rudder_rad,inner_iterations_p50,outer_iterations_p50,solver_failures,duration_s\n");
+    s.push_str(",tv_throttle,tv_aileron_rad,tv_elevator_rad,tv_rudder_rad,inner_iterations_p50,outer_iterations_p50,solver_failures,duration_s,trim_authority\n");
     for r in records {
         let _ = write!(s, "{},{},{},{}", r.scenario.name(), r.law.name(), r.draw.index, r.draw.seed);
         for d in 0..DIMENSIONS.len() {
@@ -243,7 +269,11 @@ pub fn samples_csv(records: &[SampleRecord]) -> String {
         for v in r.input_total_variation {
             let _ = write!(s, ",{v}");
         }
-        let _ = writeln!(s, ",{},{},{},{}", r.iterations_p50[0], r.iterations_p50[1], r.solver_failures, r.duration_s);
+        let _ = writeln!(
+            s,
+            ",{},{},{},{},{}",
+            r.iterations_p50[0], r.iterations_p50[1], r.solver_failures, r.duration_s, r.trim_authority
+        );
     }
     s
 }
@@ -287,6 +317,8 @@ pub fn build(c: &CampaignFile, records: &[SampleRecord], dir: &Path) -> Campaign
             reasons.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
             let mse: Vec<f64> = rs.iter().map(|r| r.pos_mse()).collect();
             let maxe: Vec<f64> = rs.iter().map(|r| r.max_position_error_m).collect();
+            let feasible = rs.iter().filter(|r| r.trim_authority <= 1.0).count();
+            let feasible_passed = rs.iter().filter(|r| r.trim_authority <= 1.0 && r.passed).count();
             let worst_p99 =
                 |i: usize| rs.iter().map(|r| r.solver_p99_us[i]).filter(|x| x.is_finite()).fold(0.0, f64::max);
             cells.push(CellReport {
@@ -300,6 +332,9 @@ pub fn build(c: &CampaignFile, records: &[SampleRecord], dir: &Path) -> Campaign
                 max_position_error_m: Spread::of(&maxe),
                 failures_by_reason: reasons,
                 worst_solver_p99_us: [worst_p99(0), worst_p99(1)],
+                feasible,
+                feasible_passed,
+                feasible_success_ci95: wilson(feasible_passed, feasible),
             });
             let mut ranked = rs.clone();
             // Failed first, then by position MSE (NaN as the worst).
@@ -367,30 +402,41 @@ pub fn build(c: &CampaignFile, records: &[SampleRecord], dir: &Path) -> Campaign
     }
     let mut parameters = Vec::new();
     let dists = c.dists();
-    for law in &c.controllers {
-        let rs: Vec<&SampleRecord> = records.iter().filter(|r| r.law == *law).collect();
-        for (d, name) in DIMENSIONS.iter().enumerate() {
-            if !dists[d].is_some_and(|x| x.varies()) || rs.is_empty() {
+    for sc in &c.scenarios {
+        for law in &c.controllers {
+            let rs: Vec<&SampleRecord> = records.iter().filter(|r| r.scenario == *sc && r.law == *law).collect();
+            if rs.is_empty() {
                 continue;
             }
-            let mut v: Vec<(f64, bool)> = rs.iter().map(|r| (dim_value(r, d), r.passed)).collect();
-            v.sort_by(|a, b| a.0.total_cmp(&b.0));
-            let bins = 4usize.min(v.len());
-            let (mut upper, mut rate) = (Vec::new(), Vec::new());
-            for b in 0..bins {
-                let chunk = &v[b * v.len() / bins..(b + 1) * v.len() / bins];
-                upper.push(chunk.last().map_or(f64::NAN, |x| x.0));
-                rate.push(chunk.iter().filter(|x| !x.1).count() as f64 / chunk.len().max(1) as f64);
+            let quantities = DIMENSIONS
+                .iter()
+                .enumerate()
+                .filter(|(d, _)| dists[*d].is_some_and(|x| x.varies()))
+                .map(|(d, n)| ((*n).to_owned(), rs.iter().map(|r| (dim_value(r, d), r.passed)).collect::<Vec<_>>()))
+                .chain(std::iter::once((
+                    "trim_authority".to_owned(),
+                    rs.iter().map(|r| (r.trim_authority, r.passed)).collect(),
+                )));
+            for (name, mut v) in quantities {
+                v.sort_by(|a, b| a.0.total_cmp(&b.0));
+                let bins = 4usize.min(v.len());
+                let (mut upper, mut rate) = (Vec::new(), Vec::new());
+                for b in 0..bins {
+                    let chunk = &v[b * v.len() / bins..(b + 1) * v.len() / bins];
+                    upper.push(chunk.last().map_or(f64::NAN, |x| x.0));
+                    rate.push(chunk.iter().filter(|x| !x.1).count() as f64 / chunk.len().max(1) as f64);
+                }
+                let hi = rate.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                let lo = rate.iter().copied().fold(f64::INFINITY, f64::min);
+                parameters.push(ParameterEffect {
+                    scenario: *sc,
+                    law: *law,
+                    parameter: name,
+                    bin_upper: upper,
+                    failure_rate: rate,
+                    spread: hi - lo,
+                });
             }
-            let spread = rate.iter().copied().fold(f64::NEG_INFINITY, f64::max)
-                - rate.iter().copied().fold(f64::INFINITY, f64::min);
-            parameters.push(ParameterEffect {
-                law: *law,
-                parameter: (*name).to_owned(),
-                bin_upper: upper,
-                failure_rate: rate,
-                spread,
-            });
         }
     }
     CampaignReport {
@@ -464,6 +510,34 @@ pub fn markdown(rep: &CampaignReport) -> String {
             if why.is_empty() { "-".to_owned() } else { why.join(", ") }
         );
     }
+    let _ = writeln!(s, "\n## Success among the draws the true vehicle can fly\n");
+    let _ = writeln!(
+        s,
+        "A draw is feasible when its true vehicle's level trims along the reference need at most the vane limit \
+         (`trim_authority` <= 1, a lower bound of what the flight needs): above it no law can fly the reference.\n"
+    );
+    let _ = writeln!(
+        s,
+        "| scenario | law | feasible draws | passed of those | success [95 % CI] | infeasible draws passed |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|");
+    for x in &rep.cells {
+        let rate = if x.feasible == 0 { f64::NAN } else { x.feasible_passed as f64 / x.feasible as f64 };
+        let _ = writeln!(
+            s,
+            "| {} | {} | {}/{} | {} | {} [{}, {}] | {}/{} |",
+            x.scenario.name(),
+            x.law.name(),
+            x.feasible,
+            x.samples,
+            x.feasible_passed,
+            pct(rate),
+            pct(x.feasible_success_ci95.0),
+            pct(x.feasible_success_ci95.1),
+            x.passed - x.feasible_passed,
+            x.samples - x.feasible
+        );
+    }
     if !rep.paired.is_empty() {
         let _ = writeln!(s, "\n## Paired on the same draws\n");
         let _ = writeln!(
@@ -498,16 +572,20 @@ pub fn markdown(rep: &CampaignReport) -> String {
     if clusters.is_empty() {
         let _ = writeln!(s, "No drawn quantity changes the failure rate (no failures, or none varies).");
     } else {
+        let _ = writeln!(
+            s,
+            "Failure rate per quartile of each drawn quantity and of the true vehicle's trim authority, per scenario and law, largest spread first (at most 16 rows; all in report.json).\n"
+        );
         let _ =
-            writeln!(s, "Failure rate per quartile of each drawn quantity (all scenarios), largest spread first.\n");
-        let _ = writeln!(s, "| law | quantity | quartile upper edges | failure rate per quartile | spread |");
-        let _ = writeln!(s, "|---|---|---|---|---|");
-        for p in clusters.iter().take(12) {
+            writeln!(s, "| scenario | law | quantity | quartile upper edges | failure rate per quartile | spread |");
+        let _ = writeln!(s, "|---|---|---|---|---|---|");
+        for p in clusters.iter().take(16) {
             let edges: Vec<String> = p.bin_upper.iter().map(|x| format!("{x:.3}")).collect();
             let rates: Vec<String> = p.failure_rate.iter().map(|x| pct(*x)).collect();
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} |",
+                "| {} | {} | {} | {} | {} | {} |",
+                p.scenario.name(),
                 p.law.name(),
                 p.parameter,
                 edges.join(", "),
