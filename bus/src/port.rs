@@ -357,6 +357,24 @@ impl Waiter {
     }
 }
 
+/// Nodes of stack `run_id` alive now (every node a [`Node`] of that run id opened and has not
+/// dropped, in any process).
+pub fn live_nodes(run_id: &str) -> Result<usize, BusError> {
+    use iceoryx2::node::NodeView;
+    let prefix = format!("dfuav-{run_id}-");
+    let mut n = 0;
+    iceoryx2::node::Node::<ipc::Service>::list(Config::global_config(), |s| {
+        if let NodeState::Alive(v) = s {
+            if v.details().as_ref().is_some_and(|d| d.name().as_str().starts_with(&prefix)) {
+                n += 1;
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| bus_err("list nodes", &format!("{prefix}*"), e))?;
+    Ok(n)
+}
+
 /// Removes what dead nodes of any stack left in shared memory (a crashed or killed process), and
 /// dead nodes whose details are no longer readable (a process killed while it created its node).
 /// Returns how many dead nodes were cleaned, and why the others could not be.

@@ -569,20 +569,7 @@ impl Collect {
 
 /// Nodes of stack `run_id` alive now.
 pub fn live_nodes(run_id: &str) -> Result<usize> {
-    use iceoryx2::node::NodeView;
-    use iceoryx2::prelude::*;
-    let prefix = format!("dfuav-{run_id}-");
-    let mut n = 0;
-    iceoryx2::node::Node::<ipc::Service>::list(Config::global_config(), |s| {
-        if let NodeState::Alive(v) = s {
-            if v.details().as_ref().is_some_and(|d| d.name().as_str().starts_with(&prefix)) {
-                n += 1;
-            }
-        }
-        CallbackProgression::Continue
-    })
-    .map_err(|e| anyhow!("listing iceoryx2 nodes: {e:?}"))?;
-    Ok(n)
+    bus::port::live_nodes(run_id).map_err(|e| anyhow!("listing iceoryx2 nodes: {}", e.reason))
 }
 
 /// Refuses a configuration the stack cannot fly, before any process starts (bad input: the
