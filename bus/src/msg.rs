@@ -1,6 +1,6 @@
-//! Every message of the stack (DESIGN.md §4): `#[repr(C)]`, `Copy`, fixed size, SI units, a common
-//! [`Header`] first, an explicit versioned iceoryx2 type name, and a compile-time layout assert.
-//! Receivers check them with [`Validate`] before use.
+//! Every message of the stack (docs/stack.md; adding one: docs/architecture.md): `#[repr(C)]`,
+//! `Copy`, fixed size, SI units, a common [`Header`] first, an explicit versioned iceoryx2 type
+//! name, and a compile-time layout assert. Receivers check them with [`Validate`] before use.
 
 use dfuav::{Inputs, State};
 use iceoryx2::prelude::*;

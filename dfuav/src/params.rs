@@ -12,7 +12,8 @@ use serde::{Deserialize, Serialize};
 
 /// The airframe, aerodynamics, actuators and ground contact of the DFUAV.
 ///
-/// Defaults are the paper's values `[P]` and the assumptions of `spec/vehicle.md` `[A]`.
+/// Defaults are the paper's values `[P]` and our assumptions `[A]`, each with its reason in docs/model.md,
+/// "Assumptions" (tags: docs/model.md, "Conventions").
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct VehicleParams {

@@ -7,8 +7,9 @@ use crate::Vehicle;
 use crate::loops::Reference;
 use crate::trim::{FlightMode, Trim, TrimBranch, TrimError, trim_mode};
 
-/// [m/s] speeds of the operating points on the hover branch `[A]` (spec/control.md asks for at
-/// least 0, 3, 5, 8, 10, 15 m/s; this grid is finer and stays below the branch's fold at 19.75 m/s).
+/// [m/s] speeds of the operating points on the hover branch `[A]` (docs/control.md, "Corrections the
+/// prototype forced", asks for at least 0, 3, 5, 8, 10, 15 m/s; this grid is finer and stays below the
+/// branch's fold at 19.75 m/s: docs/model.md, "The level-flight branch folds in speed").
 pub const HOVER_BRANCH_SPEEDS_M_S: [f64; 8] = [0.0, 2.5, 5.0, 7.5, 10.0, 12.5, 15.0, 17.5];
 
 /// [m/s] hysteresis of a switch: the active point is left only for one nearer by this much.

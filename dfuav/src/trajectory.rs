@@ -1,4 +1,4 @@
-//! Reference trajectories of the paper's flight phases (spec/control.md, Scenarios).
+//! Reference trajectories of the paper's flight phases (definitions and reasons: docs/control.md, "Scenarios").
 //!
 //! Positions NED, altitude = -z; the paper's angles only at the interface. Each scenario starts on
 //! its reference in trim (the autonomous mission on the ground). The reference also carries the

@@ -288,7 +288,7 @@ impl TrimTable {
 
 /// The level-flight branch from hover up to its first speed fold, interpolated in speed: the
 /// operating point of a reference speed, continuous (the prototype lost the vehicle when it switched
-/// among a few trims abruptly).
+/// among a few trims abruptly: docs/control.md, "What the prototype showed").
 #[derive(Debug, Clone)]
 pub struct TrimBranch {
     points: Vec<Trim>,

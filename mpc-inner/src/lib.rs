@@ -15,7 +15,7 @@ use dfuav::trim::Trim;
 use nalgebra::{DMatrix, DVector, Vector3};
 use serde::{Deserialize, Serialize};
 
-/// Tuning of the attitude loop `[A]` (spec/control.md's starting tuning).
+/// Tuning of the attitude loop `[A]` (from the prototype's starting tuning: docs/control.md, "Starting tuning").
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct InnerConfig {
@@ -39,8 +39,9 @@ impl Default for InnerConfig {
     fn default() -> Self {
         Self {
             ts_s: 0.01,
-            // spec/control.md starts at N = 20; N = 10 (0.1 s with the LQR terminal cost) tracks as
-            // well in closed loop at a quarter of the QP time (`cargo bench -p supervisor --bench solver`).
+            // The starting tuning has N = 20 (docs/control.md, "Starting tuning"); N = 10 (0.1 s with
+            // the LQR terminal cost) tracks as well in closed loop at a quarter of the QP time
+            // (`cargo bench -p supervisor --bench solver`).
             horizon: 10,
             move_block: 1,
             q: [100.0, 100.0, 50.0, 1.0, 1.0, 0.5],

@@ -15,7 +15,8 @@ use dfuav::trim::Trim;
 use nalgebra::{DMatrix, DVector, Vector3};
 use serde::{Deserialize, Serialize};
 
-/// Tuning and limits of the position loop `[A]` (spec/control.md's starting tuning).
+/// Tuning and limits of the position loop `[A]` (from the prototype's starting tuning: docs/control.md,
+/// "Starting tuning").
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct OuterConfig {

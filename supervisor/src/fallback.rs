@@ -1,5 +1,5 @@
 //! The fallback controller: a precomputed LQR hold that the supervisor flies while a stage of
-//! the cascade is down or missing its deadlines (DESIGN §6, escalation).
+//! the cascade is down or missing its deadlines (docs/faults.md, "Detection and recovery").
 //!
 //! One full-state LQR per operating point of the run (the 12-state Jacobian model about each
 //! trim, ZOH at the control period, Bryson weights), designed before the flight. When it engages,

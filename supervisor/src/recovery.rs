@@ -1,4 +1,4 @@
-//! Detection and recovery under the realtime schedule (DESIGN §6, escalation), and the fault
+//! Detection and recovery under the realtime schedule (docs/faults.md, "Detection and recovery"), and the fault
 //! plan's process faults.
 //!
 //! - Hold: the plant holds the last valid command over a missed deadline (the plant does it).
