@@ -147,48 +147,56 @@ impl DrydenScales {
     }
 
     /// Continuous shaping filters: (A, G, C) with ẋ = A x + G n, y = C x, y = [u, v, w, p, q, r].
+    ///
+    /// The realisation is normalised: every lag is a state a with τ ȧ = -a + √τ n (or driven by
+    /// the previous lag), whose stationary variance, alone or in a cascade of two, does not depend
+    /// on τ, and the intensities σ are in C only. The scales move with altitude and airspeed during
+    /// a flight while the state is carried over, so this way the gusts keep the σ and the spectrum
+    /// that MIL-F-8785C gives at the current altitude and airspeed at every instant. (The
+    /// controllable canonical form of H_v and H_w used before has a state variance ∝ τ³ read
+    /// through a gain ∝ τ^-3/2: carried down the autonomous mission's descent from 30 m, it gave
+    /// σ_v 5.3 times the specified value at 3.4 m.)
     fn filters(&self) -> (SMatrix<f64, NS, NS>, SMatrix<f64, NS, NW>, SMatrix<f64, 6, NS>) {
         let v = self.airspeed_m_s;
         let b = self.span_m;
         let mut A = SMatrix::<f64, NS, NS>::zeros();
         let mut G = SMatrix::<f64, NS, NW>::zeros();
         let mut C = SMatrix::<f64, 6, NS>::zeros();
-        // u: K/(1 + τ s), state 0.
+        // u = σ_u √(2/π) a, a = √τ/(1 + τ s) n: H_u = σ_u √(2τ/π)/(1 + τ s), τ = L_u/V. State 0.
         let tau = self.l_uv_m / v;
-        let k = self.sigma_uv_m_s * (2.0 * self.l_uv_m / (PI * v)).sqrt();
         A[(0, 0)] = -1.0 / tau;
-        G[(0, 0)] = k / tau;
-        C[(0, 0)] = 1.0;
-        // v and w: K (1 + √3 τ s)/(1 + τ s)², controllable canonical form; then the rate filters
-        // r = (y - z)/(V τ_r) with ż = (y - z)/τ_r, i.e. (s/V)/(1 + τ_r s) applied to y.
+        G[(0, 0)] = 1.0 / tau.sqrt();
+        C[(0, 0)] = self.sigma_uv_m_s * (2.0 / PI).sqrt();
+        // v and w: a = √τ/(1 + τ s) n, b = a/(1 + τ s), y = σ/√π (√3 a + (1 - √3) b)
+        // = σ √(τ/π) (1 + √3 τ s)/(1 + τ s)²; then the rate filters r = (y - z)/(V τ_r) with
+        // ż = (y - z)/τ_r, i.e. (s/V)/(1 + τ_r s) applied to y.
         let mut second = |i0: usize, noise: usize, out: usize, rate_out: usize, sigma: f64, l: f64, tau_r: f64| {
             let tau = l / v;
-            let k = sigma * (l / (PI * v)).sqrt();
-            A[(i0, i0 + 1)] = 1.0;
-            A[(i0 + 1, i0)] = -1.0 / (tau * tau);
-            A[(i0 + 1, i0 + 1)] = -2.0 / tau;
-            G[(i0 + 1, noise)] = 1.0;
-            let c0 = k / (tau * tau);
-            let c1 = k * 3f64.sqrt() / tau;
-            C[(out, i0)] = c0;
-            C[(out, i0 + 1)] = c1;
+            A[(i0, i0)] = -1.0 / tau;
+            G[(i0, noise)] = 1.0 / tau.sqrt();
+            A[(i0 + 1, i0)] = 1.0 / tau;
+            A[(i0 + 1, i0 + 1)] = -1.0 / tau;
+            let ca = sigma / PI.sqrt() * 3f64.sqrt();
+            let cb = sigma / PI.sqrt() * (1.0 - 3f64.sqrt());
+            C[(out, i0)] = ca;
+            C[(out, i0 + 1)] = cb;
             let z = i0 + 2;
-            A[(z, i0)] = c0 / tau_r;
-            A[(z, i0 + 1)] = c1 / tau_r;
+            A[(z, i0)] = ca / tau_r;
+            A[(z, i0 + 1)] = cb / tau_r;
             A[(z, z)] = -1.0 / tau_r;
             let g = 1.0 / (v * tau_r);
-            C[(rate_out, i0)] = c0 * g;
-            C[(rate_out, i0 + 1)] = c1 * g;
+            C[(rate_out, i0)] = ca * g;
+            C[(rate_out, i0 + 1)] = cb * g;
             C[(rate_out, z)] = -g;
         };
         second(1, 1, 1, 5, self.sigma_uv_m_s, self.l_uv_m, 3.0 * b / (PI * v));
         second(4, 2, 2, 4, self.sigma_w_m_s, self.l_w_m, 4.0 * b / (PI * v));
-        // p: K/(1 + τ s), state 7.
+        // p = K/√τ_p a, a = √τ_p/(1 + τ_p s) n: H_p = K/(1 + τ_p s). State 7.
         let tau_p = 4.0 * b / (PI * v);
         let kp = self.sigma_w_m_s * (0.8 / v).sqrt() * (PI / (4.0 * b)).powf(1.0 / 6.0) / self.l_w_m.powf(1.0 / 3.0);
         A[(7, 7)] = -1.0 / tau_p;
-        G[(7, 3)] = kp / tau_p;
-        C[(3, 7)] = 1.0;
+        G[(7, 3)] = 1.0 / tau_p.sqrt();
+        C[(3, 7)] = kp / tau_p.sqrt();
         (A, G, C)
     }
 }
@@ -375,6 +383,61 @@ mod tests {
         let mut w = WindField::new(p, 0);
         assert_eq!(w.sample(0.999, 40.0, 0.0, 1e-3).wind_ned_m_s, Vector3::new(2.0, 0.0, 0.0));
         assert_eq!(w.sample(1.0, 40.0, 0.0, 1e-3).wind_ned_m_s, Vector3::new(3.5, 1.5, 1.5));
+    }
+
+    /// Φ P Φᵀ + Q_d = P by iteration.
+    fn stationary(phi: &SMatrix<f64, NS, NS>, l: &SMatrix<f64, NS, NS>) -> SMatrix<f64, NS, NS> {
+        let q = l * l.transpose();
+        let mut p = SMatrix::<f64, NS, NS>::zeros();
+        for _ in 0..400_000 {
+            let pn = phi * p * phi.transpose() + q;
+            if (pn - p).norm() <= 1e-14 * pn.norm() {
+                return pn;
+            }
+            p = pn;
+        }
+        p
+    }
+
+    #[test]
+    fn the_gusts_keep_the_specified_intensities_while_the_scales_move() {
+        // The covariance of the generator's state carried through the rediscretisations along
+        // (altitude, airspeed) profiles, against the stationary one at each instant: the
+        // autonomous mission's descent 30 → 1 m in hover (V floored at 5 m/s), its climb from the
+        // ground, and an acceleration 5 → 15 m/s at 40 m. MIL-F-8785C gives σ and L at the current
+        // altitude; a realisation whose state variance depends on the scales breaks this (the
+        // controllable canonical form: σ_v ×5.3 at 3.4 m in the descent).
+        let d = DrydenParams::default();
+        let dt = 1e-2;
+        let smooth = |x: f64| crate::trajectory::smooth_step(x).0;
+        let profiles: [(&str, f64, &dyn Fn(f64) -> (f64, f64)); 3] = [
+            ("descent", 13.0, &|t| (30.0 - 29.0 * smooth(t / 13.0), 5.0)),
+            ("climb", 12.0, &|t| (30.0 * smooth(t / 12.0), 5.0)),
+            ("acceleration", 12.0, &|t| (40.0, 5.0 + 10.0 * smooth(t / 12.0))),
+        ];
+        for (name, dur, at) in profiles {
+            let (h0, v0) = at(0.0);
+            let (a, g, _) = d.scales(h0, v0).filters();
+            let (phi, l) = discretise(&a, &g, dt);
+            let mut p = stationary(&phi, &l);
+            for k in 1..=(dur / dt).round() as usize {
+                let (h, v) = at(k as f64 * dt);
+                let (a, g, c) = d.scales(h, v).filters();
+                let (phi, l) = discretise(&a, &g, dt);
+                p = phi * p * phi.transpose() + l * l.transpose();
+                if k % 50 == 0 {
+                    let (var, want) = (c * p * c.transpose(), c * stationary(&phi, &l) * c.transpose());
+                    for (i, comp) in Component::ALL.into_iter().enumerate() {
+                        let ratio = (var[(i, i)] / want[(i, i)]).sqrt();
+                        assert!(
+                            (ratio - 1.0).abs() < 0.02,
+                            "{name} at {:.1} s ({h:.2} m, {v:.2} m/s): σ of {comp:?} {ratio:.3} × the specified",
+                            k as f64 * dt
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]
