@@ -9,8 +9,9 @@
 //!   `crash_reference_altitude_m` (a crash: ground contact before the landing phase);
 //! - touches down faster than `max_touchdown_speed_m_s` (vertical, at the first contact);
 //! - comes to rest on the ground (speed below [`AT_REST_M_S`], body rates below
-//!   [`AT_REST_RAD_S`]) with its duct axis more than `max_ground_tilt_deg` from vertical (tipped
-//!   over; a vehicle that touches down on one foot and settles on all four is not);
+//!   [`AT_REST_RAD_S`], for [`AT_REST_HOLD_S`] or until the end of the flight) with its duct axis
+//!   more than `max_ground_tilt_deg` from vertical (tipped over; a vehicle that touches down on
+//!   one foot and settles on all four is not, nor one that passes through the top of a rock);
 //! - keeps an actuator (throttle, aileron, elevator, rudder) on a box bound for more than
 //!   `max_saturated_fraction` of a sliding window of `actuator_window_s`, or reverses it between
 //!   its two bounds more than `max_bound_reversals` times in that window (a saturated limit cycle);
@@ -101,6 +102,11 @@ pub const ACTUATORS: [&str; 4] = ["throttle", "aileron", "elevator", "rudder"];
 pub const AT_REST_M_S: f64 = 0.05;
 /// [rad/s] below this body rate a vehicle on the ground is at rest.
 pub const AT_REST_RAD_S: f64 = 0.05;
+/// [s] how long a vehicle must stay below both rest thresholds to be at rest: a vehicle rocking
+/// on one foot after a tilted touchdown stops for a few cycles at the top of each swing (the
+/// autonomous mission, MPC, wind, seed 30: 25.6° for 2 cycles, then back on all four feet, at rest
+/// upright from 1.7 s later), which is not rest.
+pub const AT_REST_HOLD_S: f64 = 0.25;
 
 /// What a cycle tells the outcome.
 #[derive(Debug, Clone, Copy)]
@@ -169,6 +175,9 @@ pub struct Outcome {
     max_ground_tilt: f64,
     airborne: bool,
     touchdown: Option<Touchdown>,
+    /// Since when the vehicle has been on the ground below the rest thresholds, and its largest
+    /// tilt since then [deg].
+    rest: Option<(f64, f64)>,
     window: Vec<u8>,
     head: usize,
     on: [u32; 4],
@@ -199,6 +208,7 @@ impl Outcome {
             max_ground_tilt: 0.0,
             airborne: false,
             touchdown: None,
+            rest: None,
             window: vec![0; n],
             head: 0,
             on: [0; 4],
@@ -244,8 +254,16 @@ impl Outcome {
             let tilt = o.tilt_rad.to_degrees();
             self.max_ground_tilt = self.max_ground_tilt.max(tilt);
             let at_rest = o.speed_m_s < AT_REST_M_S && o.rate_rad_s < AT_REST_RAD_S;
-            if at_rest && exceeds(tilt, c.max_ground_tilt_deg) {
-                self.tip_over.mark(t, tilt);
+            self.rest = match (at_rest, self.rest) {
+                (false, _) => None,
+                (true, None) => Some((t, tilt)),
+                (true, Some((since, worst))) => Some((since, if tilt.is_nan() { tilt } else { worst.max(tilt) })),
+            };
+            if let Some((since, worst)) = self.rest
+                && t - since >= AT_REST_HOLD_S - 1e-9
+                && exceeds(worst, c.max_ground_tilt_deg)
+            {
+                self.tip_over.mark(since, worst);
             }
             if self.airborne {
                 if o.reference_altitude_m > c.crash_reference_altitude_m {
@@ -254,6 +272,8 @@ impl Outcome {
                     self.touchdown = Some(Touchdown { at_s: t, vel_down_m_s: o.vel_down_m_s, tilt_rad: o.tilt_rad });
                 }
             }
+        } else {
+            self.rest = None;
         }
         self.airborne |= o.altitude_m > c.crash_reference_altitude_m;
         // Actuators: the sliding window's ring holds, per cycle, bit i (on a bound) and bit 4 + i
@@ -344,13 +364,19 @@ impl Outcome {
                 ),
             ));
         }
-        if let Some(t) = self.tip_over.at_s {
+        // A rest shorter than AT_REST_HOLD_S counts when the flight ends in it.
+        let tip_over = self
+            .tip_over
+            .at_s
+            .map(|t| (t, self.tip_over.value))
+            .or(self.rest.filter(|&(_, worst)| exceeds(worst, c.max_ground_tilt_deg)));
+        if let Some((t, tilt)) = tip_over {
             f.push((
                 "tip_over",
                 t,
                 format!(
-                    "on the ground with the duct axis {:.1} deg from vertical > {} deg (`outcome.max_ground_tilt_deg`); largest {:.1} deg",
-                    self.tip_over.value, c.max_ground_tilt_deg, self.max_ground_tilt
+                    "at rest on the ground with the duct axis {tilt:.1} deg from vertical > {} deg (`outcome.max_ground_tilt_deg`); largest {:.1} deg",
+                    c.max_ground_tilt_deg, self.max_ground_tilt
                 ),
             ));
         }
@@ -544,6 +570,44 @@ mod tests {
             });
         }
         assert!(reasons(&o).is_empty(), "{:?}", o.failures(None));
+    }
+
+    /// A touchdown at `tilt_deg` that rocks on one foot: it stops at the top of a swing for
+    /// `apex_s` from 2.5 s, then settles upright (`settles`) or stays there to the end of the flight.
+    fn rocking(apex_s: f64, settles: bool) -> Outcome {
+        let mut o = Outcome::new(&OutcomeConfig::default(), 0.01);
+        // Settling: upright and at rest 0.5 s after the apex; otherwise the flight ends at rest.
+        let end_s = if settles { 5.0 + apex_s } else { 2.5 + apex_s - 0.01 };
+        for k in 0..=(end_s / 0.01).round() as usize {
+            let t = k as f64 * 0.01;
+            let alt = (2.0 - t).max(0.0);
+            let contact = alt <= 0.0;
+            let apex = (2.5..2.5 + apex_s).contains(&t);
+            let settled = settles && t >= 3.0 + apex_s;
+            o.observe(&CycleObservation {
+                t_s: t,
+                position_error_m: 0.1,
+                attitude_error_rad: (!contact).then_some(0.02),
+                altitude_m: alt,
+                reference_altitude_m: alt,
+                ground_clearance_m: if contact { -0.001 } else { alt },
+                vel_down_m_s: if contact { 0.3 } else { 0.5 },
+                tilt_rad: if settled { 0.01 } else { 25f64.to_radians() },
+                speed_m_s: if apex || settled { 0.0 } else { 0.5 },
+                rate_rad_s: if apex || settled { 0.0 } else { 1.0 },
+                on_bound: (!contact).then_some([0; 4]),
+                solver_failures: 0,
+            });
+        }
+        o
+    }
+
+    #[test]
+    fn the_top_of_a_rock_is_not_rest_but_a_tilted_rest_to_the_end_of_the_flight_is() {
+        assert!(reasons(&rocking(0.03, true)).is_empty(), "{:?}", rocking(0.03, true).failures(None));
+        assert_eq!(reasons(&rocking(AT_REST_HOLD_S + 0.05, true)), ["tip_over"]);
+        // The flight ends 0.1 s into a tilted rest: shorter than the hold, still a tip-over.
+        assert_eq!(reasons(&rocking(0.1, false)), ["tip_over"]);
     }
 
     #[test]
