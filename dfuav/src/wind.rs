@@ -410,7 +410,9 @@ mod tests {
         let d = DrydenParams::default();
         let dt = 1e-2;
         let smooth = |x: f64| crate::trajectory::smooth_step(x).0;
-        let profiles: [(&str, f64, &dyn Fn(f64) -> (f64, f64)); 3] = [
+        /// (altitude [m], airspeed [m/s]) at a time [s].
+        type Profile<'a> = &'a dyn Fn(f64) -> (f64, f64);
+        let profiles: [(&str, f64, Profile); 3] = [
             ("descent", 13.0, &|t| (30.0 - 29.0 * smooth(t / 13.0), 5.0)),
             ("climb", 12.0, &|t| (30.0 * smooth(t / 12.0), 5.0)),
             ("acceleration", 12.0, &|t| (40.0, 5.0 + 10.0 * smooth(t / 12.0))),
