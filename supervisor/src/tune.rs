@@ -1,5 +1,14 @@
 //! `dfuav-stack tune`: one documented, automatic tuning procedure for both laws, on training seeds.
 //!
+//! 0. **The attitude loop's rudder weight, for robustness.** The rudder turns the vehicle about
+//!    its duct axis, whose inertia is 6.4 times smaller than the transverse ones: with one weight
+//!    for all three vanes that axis gets by far the fastest loop, and on vehicles with more vane
+//!    lift than nominal it falls into a rudder limit cycle at transition speeds. A multiplier on
+//!    `cascade.inner.r`'s rudder entry is swept; each value is flown by both laws on a training
+//!    campaign of uncertain vehicles (the robustness set's ±30 % draws, campaign seed = the first
+//!    training seed, [`ROBUST_SAMPLES`] draws of htol, ltoh and fb), a flight that fails its
+//!    outcome criteria counting as ln(1000); the value with the smallest sum of both laws'
+//!    scores is kept for both.
 //! 1. **Shared weights.** The position weight of the position loop (a multiplier on
 //!    `cascade.outer.q`'s position entries) is swept; each value is flown by the MPC and the LQTI
 //!    with their own knobs at their defaults, and the value with the smallest sum of both laws'
@@ -27,6 +36,13 @@ use crate::sim::{Disturbance, SimConfig};
 
 /// [default training seeds] disjoint from `compare`'s default held-out seeds.
 pub const TRAINING_SEEDS: [u64; 3] = [101, 102, 103];
+
+/// Rudder-weight multipliers of step 0.
+const RUDDER_WEIGHT: [f64; 4] = [1.0, 2.0, 4.0, 8.0];
+/// Draws of step 0's training campaign.
+pub const ROBUST_SAMPLES: usize = 16;
+/// Scenarios of step 0's training campaign.
+const ROBUST_SCENARIOS: [Scenario; 3] = [Scenario::Htol, Scenario::Ltoh, Scenario::Fb];
 
 /// Position-weight multipliers of step 1.
 const POSITION_WEIGHT: [f64; 4] = [0.5, 1.0, 2.0, 4.0];
@@ -87,12 +103,42 @@ fn evaluate(law: Law, what: String, cascade: &CascadeConfig, seeds: &[u64], jobs
     Ok(Score { what, score: sum / n as f64, total_variation: tv / n as f64, failures, cascade: cascade.clone() })
 }
 
+/// Step 0's score: both laws' flights of a training campaign of uncertain vehicles, a flight that
+/// fails its outcome criteria counting as ln(1000).
+fn evaluate_robust(law: Law, what: String, cascade: &CascadeConfig, seed: u64, jobs: usize) -> Result<Score> {
+    let mut c = crate::campaign::robustness();
+    c.seed = seed;
+    c.samples = ROBUST_SAMPLES;
+    c.scenarios = ROBUST_SCENARIOS.to_vec();
+    let draws = crate::campaign::Draws::new(&c);
+    let tunings = crate::compare::Tunings { mpc: cascade.clone(), lqti: cascade.clone() };
+    let runs: Vec<(SimConfig, Option<std::path::PathBuf>)> = ROBUST_SCENARIOS
+        .iter()
+        .flat_map(|&sc| (0..ROBUST_SAMPLES).map(move |i| (sc, i)))
+        .map(|(sc, i)| (c.run_config(&draws, sc, law, i, &tunings), None))
+        .collect();
+    let (mut sum, mut tv, mut failures) = (0.0, 0.0, 0);
+    let n = runs.len();
+    for (r, (cfg, _)) in fly_all(&runs, jobs).into_iter().zip(&runs) {
+        let r = r.with_context(|| format!("{what}: {} sample seed {}", cfg.scenario.name(), cfg.seed))?;
+        let failed = r.summary["outcome"]["passed"].as_bool() != Some(true);
+        let mse = if failed { FAILED_MSE } else { pos_mse(&r.summary).clamp(1e-6, FAILED_MSE) };
+        failures += usize::from(failed);
+        sum += mse.ln();
+        tv += r.summary["input_total_variation"].as_array().map_or(0.0, |a| a.iter().filter_map(|v| v.as_f64()).sum());
+    }
+    Ok(Score { what, score: sum / n as f64, total_variation: tv / n as f64, failures, cascade: cascade.clone() })
+}
+
 fn best(scores: &[Score]) -> &Score {
     scores.iter().min_by(|a, b| a.score.total_cmp(&b.score)).expect("a non-empty grid")
 }
 
 /// The outcome of the procedure.
 pub struct Tuned {
+    /// Step 0: the shared rudder weight, per candidate: (MPC score, LQTI score) on the training
+    /// campaign (failures: flights that failed their outcome criteria).
+    pub rudder: Vec<(f64, Score, Score)>,
     /// Step 1: the shared position weight, per candidate: (MPC score, LQTI score).
     pub shared: Vec<(f64, Score, Score)>,
     /// Step 2: the MPC's candidates.
@@ -103,7 +149,20 @@ pub struct Tuned {
 
 /// Runs the procedure on `seeds` with `jobs` workers, from the default tuning.
 pub fn tune(seeds: &[u64], jobs: usize) -> Result<Tuned> {
-    let base = CascadeConfig::default();
+    let mut rudder = Vec::new();
+    for k in RUDDER_WEIGHT {
+        let mut c = CascadeConfig::default();
+        c.inner.r[2] *= k;
+        let what = format!("rudder weight x{k}");
+        let m = evaluate_robust(Law::Mpc, what.clone(), &c, seeds[0], jobs)?;
+        let l = evaluate_robust(Law::Lqti, what, &c, seeds[0], jobs)?;
+        rudder.push((k, m, l));
+    }
+    let (_, r0, _) = rudder
+        .iter()
+        .min_by(|a, b| (a.1.score + a.2.score).total_cmp(&(b.1.score + b.2.score)))
+        .expect("a non-empty grid");
+    let base = r0.cascade.clone();
     let mut shared = Vec::new();
     for k in POSITION_WEIGHT {
         let mut c = base.clone();
@@ -139,7 +198,7 @@ pub fn tune(seeds: &[u64], jobs: usize) -> Result<Tuned> {
         }
         lqti.push(evaluate(Law::Lqti, format!("q_int x{k}"), &c, seeds, jobs)?);
     }
-    Ok(Tuned { shared, mpc, lqti })
+    Ok(Tuned { rudder, shared, mpc, lqti })
 }
 
 fn score_row(md: &mut String, s: &Score) {
@@ -163,6 +222,24 @@ pub fn write(out: &Path, t: &Tuned, seeds: &[u64]) -> Result<String> {
         seed_list.join(", ")
     );
     md.push_str("Score: mean ln(position MSE [m²]) over scenarios × seeds (a diverged flight counts as ln 1000); lower is better.\n\n");
+    let _ = writeln!(
+        md,
+        "## Step 0: the shared rudder weight (both laws), on a training campaign\n\n{ROBUST_SAMPLES} uncertain vehicles (±30 %, Latin hypercube, campaign seed {}) × htol, ltoh, fb, wind + uncertainty; a flight that fails its outcome criteria counts as ln 1000.\n\n| candidate | MPC score | MPC failed | LQTI score | LQTI failed | sum |\n|---|---|---|---|---|---|",
+        seeds[0]
+    );
+    for (_, m, l) in &t.rudder {
+        let _ = writeln!(
+            md,
+            "| {} | {:.3} | {} | {:.3} | {} | {:.3} |",
+            m.what,
+            m.score,
+            m.failures,
+            l.score,
+            l.failures,
+            m.score + l.score
+        );
+    }
+    md.push('\n');
     md.push_str("## Step 1: the shared position weight (both laws)\n\n| candidate | MPC score | MPC geo. MSE [m²] | LQTI score | LQTI geo. MSE [m²] | sum |\n|---|---|---|---|---|---|\n");
     for (_, m, l) in &t.shared {
         let _ = writeln!(

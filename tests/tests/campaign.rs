@@ -83,7 +83,8 @@ fn a_sample_reflies_alone_and_the_worker_count_changes_nothing() {
         assert_eq!(back, cfg, "the run file does not hold the sample");
         assert!(back.plant.vehicle_factors.is_some() && back.plant.turbulence_w20_kt.is_some());
         let alone = supervisor::sim::run(&back).unwrap();
-        let rec = SampleRecord::of_summary(Scenario::Arbitrary, law, draws.samples[2].clone(), &alone.summary, 0.0);
+        let mut rec = SampleRecord::of_summary(Scenario::Arbitrary, law, draws.samples[2].clone(), &alone.summary, 0.0);
+        rec.trim_authority = campaign::trim_authority(&back);
         let inside = recorded.iter().find(|r| r.law == law && r.draw.index == 2).expect("sample 2 recorded");
         assert!(rec.same_flight(inside), "alone:\n{rec:?}\nin the campaign:\n{inside:?}");
     }
