@@ -87,20 +87,30 @@ fn evaluate(law: Law, what: String, cascade: &CascadeConfig, seeds: &[u64], jobs
             (law.config(&c), None)
         })
         .collect();
-    let mut sum = 0.0;
-    let mut tv = 0.0;
-    let mut failures = 0;
-    let n = runs.len();
-    for (r, (cfg, _)) in fly_all(&runs, jobs).into_iter().zip(&runs) {
-        // A tuning the design refuses is an error of the procedure's grid, named with its run.
+    // A tuning the design refuses is an error of the procedure's grid, named with its run.
+    score_runs(what, cascade, &runs, jobs, |s| s["diverged"].as_bool() != Some(false))
+}
+
+/// The score of flown `runs`: mean ln(position MSE), a flight `failed` judges failed counting as
+/// ln([`FAILED_MSE`]), with the mean input total variation.
+fn score_runs(
+    what: String,
+    cascade: &CascadeConfig,
+    runs: &[(SimConfig, Option<std::path::PathBuf>)],
+    jobs: usize,
+    failed: impl Fn(&serde_json::Value) -> bool,
+) -> Result<Score> {
+    let (mut sum, mut tv, mut failures) = (0.0, 0.0, 0);
+    for (r, (cfg, _)) in fly_all(runs, jobs).into_iter().zip(runs) {
         let r = r.with_context(|| format!("{what}: {} seed {}", cfg.scenario.name(), cfg.seed))?;
-        let failed = r.summary["diverged"].as_bool() != Some(false);
-        let mse = if failed { FAILED_MSE } else { pos_mse(&r.summary).clamp(1e-6, FAILED_MSE) };
-        failures += usize::from(failed);
+        let fail = failed(&r.summary);
+        let mse = if fail { FAILED_MSE } else { pos_mse(&r.summary).clamp(1e-6, FAILED_MSE) };
+        failures += usize::from(fail);
         sum += mse.ln();
         tv += r.summary["input_total_variation"].as_array().map_or(0.0, |a| a.iter().filter_map(|v| v.as_f64()).sum());
     }
-    Ok(Score { what, score: sum / n as f64, total_variation: tv / n as f64, failures, cascade: cascade.clone() })
+    let n = runs.len() as f64;
+    Ok(Score { what, score: sum / n, total_variation: tv / n, failures, cascade: cascade.clone() })
 }
 
 /// Step 0's score: both laws' flights of a training campaign of uncertain vehicles, a flight that
@@ -117,17 +127,7 @@ fn evaluate_robust(law: Law, what: String, cascade: &CascadeConfig, seed: u64, j
         .flat_map(|&sc| (0..ROBUST_SAMPLES).map(move |i| (sc, i)))
         .map(|(sc, i)| (c.run_config(&draws, sc, law, i, &tunings), None))
         .collect();
-    let (mut sum, mut tv, mut failures) = (0.0, 0.0, 0);
-    let n = runs.len();
-    for (r, (cfg, _)) in fly_all(&runs, jobs).into_iter().zip(&runs) {
-        let r = r.with_context(|| format!("{what}: {} sample seed {}", cfg.scenario.name(), cfg.seed))?;
-        let failed = r.summary["outcome"]["passed"].as_bool() != Some(true);
-        let mse = if failed { FAILED_MSE } else { pos_mse(&r.summary).clamp(1e-6, FAILED_MSE) };
-        failures += usize::from(failed);
-        sum += mse.ln();
-        tv += r.summary["input_total_variation"].as_array().map_or(0.0, |a| a.iter().filter_map(|v| v.as_f64()).sum());
-    }
-    Ok(Score { what, score: sum / n as f64, total_variation: tv / n as f64, failures, cascade: cascade.clone() })
+    score_runs(what, cascade, &runs, jobs, |s| s["outcome"]["passed"].as_bool() != Some(true))
 }
 
 fn best(scores: &[Score]) -> &Score {

@@ -239,7 +239,8 @@ pub struct CampaignFile {
     pub outcome: OutcomeConfig,
 }
 
-/// The drawn quantities, in the order of the hypercube's dimensions.
+/// The drawn quantities, in the order of the hypercube's dimensions: the vehicle factors
+/// ([`VehicleFactors::KEYS`], checked by a test), then the turbulence, delays and offset.
 pub const DIMENSIONS: [&str; 15] = [
     "mass",
     "transverse_inertia",
@@ -1122,5 +1123,40 @@ pub mod nonfinite {
             }
             Ok(out)
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_first_dimensions_are_the_vehicle_factors() {
+        assert_eq!(DIMENSIONS[..9], VehicleFactors::KEYS);
+    }
+
+    #[test]
+    fn a_shard_holds_every_kth_sample_and_bad_shards_are_refused() {
+        let s = Shard::parse("2/3").unwrap();
+        assert_eq!((0..9).filter(|i| s.holds(*i)).collect::<Vec<_>>(), vec![1, 4, 7]);
+        for bad in ["0/3", "4/3", "3", "a/b", "1/0"] {
+            assert!(Shard::parse(bad).unwrap_err().to_string().contains("--shard"), "{bad}");
+        }
+    }
+
+    #[test]
+    fn non_finite_numbers_survive_the_journal() {
+        #[derive(Serialize, Deserialize)]
+        struct T {
+            #[serde(with = "nonfinite")]
+            x: f64,
+            #[serde(with = "nonfinite::array")]
+            a: [f64; 3],
+        }
+        let t = T { x: f64::NAN, a: [f64::INFINITY, -1.5, f64::NEG_INFINITY] };
+        let text = serde_json::to_string(&t).unwrap();
+        let back: T = serde_json::from_str(&text).unwrap();
+        assert!(back.x.is_nan());
+        assert_eq!(back.a, t.a);
     }
 }
