@@ -510,6 +510,20 @@ pub fn markdown(rep: &CampaignReport) -> String {
             if why.is_empty() { "-".to_owned() } else { why.join(", ") }
         );
     }
+    if c.controllers.len() > 1 {
+        let _ = writeln!(s, "\n## Side by side\n");
+        let head: Vec<String> = c.controllers.iter().map(|l| format!("{} success", l.name())).collect();
+        let mse: Vec<String> = c.controllers.iter().map(|l| format!("{} MSE p50 / p90 [m²]", l.name())).collect();
+        let _ = writeln!(s, "| scenario | {} | {} |", head.join(" | "), mse.join(" | "));
+        let _ = writeln!(s, "|---|{}", "---|".repeat(2 * c.controllers.len()));
+        for sc in &c.scenarios {
+            let cells: Vec<&CellReport> = rep.cells.iter().filter(|x| x.scenario == *sc).collect();
+            let succ: Vec<String> = cells.iter().map(|x| format!("{} ({}/{})", pct(x.success_rate), x.passed, x.samples)).collect();
+            let err: Vec<String> =
+                cells.iter().map(|x| format!("{:.3} / {:.3}", x.position_mse_m2.p50, x.position_mse_m2.p90)).collect();
+            let _ = writeln!(s, "| {} | {} | {} |", sc.name(), succ.join(" | "), err.join(" | "));
+        }
+    }
     let _ = writeln!(s, "\n## Success among the draws the true vehicle can fly\n");
     let _ = writeln!(
         s,
