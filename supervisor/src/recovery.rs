@@ -16,8 +16,13 @@
 //!
 //! Every transition is an [`Event`] (events.csv) and each fault of the plan a [`FaultRecord`]
 //! (summary.json `faults`), with its detection and recovery times in wall-clock ms from its start.
+//!
+//! The ladder reads its time from a [`Clock`] and acts on the processes through a
+//! [`ProcessTable`]: the stack gives it the [`SystemClock`] and its `Children`, the unit tests a
+//! [`ManualClock`] and a recording table, so each rung and timer is tested in simulated time.
 
-use std::path::PathBuf;
+use std::cell::Cell;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{Result, bail};
@@ -29,7 +34,74 @@ use crate::fallback::LqrHold;
 use crate::faults::{Fault, FaultKind};
 use crate::roles::{Resume, Role};
 use crate::sim::SimConfig;
-use crate::stack::Children;
+
+/// Where the ladder's time comes from: the instants of its timers and events, and
+/// `CLOCK_MONOTONIC` in ns, the clock of the messages' `publish_ns` (a stage's heartbeat is timed
+/// from its input's publish time).
+pub trait Clock {
+    /// Now, for the timers (backoff, outage floor, plant heartbeat) and the events' wall time.
+    fn now(&self) -> Instant;
+    /// [ns] now on the messages' clock.
+    fn monotonic_ns(&self) -> u64;
+}
+
+/// The system's clocks: [`Instant::now`] and [`msg::monotonic_ns`] (the stack's).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SystemClock;
+
+impl Clock for SystemClock {
+    fn now(&self) -> Instant {
+        Instant::now()
+    }
+    fn monotonic_ns(&self) -> u64 {
+        msg::monotonic_ns()
+    }
+}
+
+/// A clock that moves only when told to (tests): both of its clocks advance together, from an
+/// instant taken when it was made and from `monotonic_ns` = `origin_ns`.
+#[derive(Debug, Clone)]
+pub struct ManualClock {
+    origin: Instant,
+    origin_ns: u64,
+    elapsed: Cell<Duration>,
+}
+
+impl ManualClock {
+    /// A clock standing at `origin_ns` on the messages' clock.
+    pub fn new(origin_ns: u64) -> Self {
+        Self { origin: Instant::now(), origin_ns, elapsed: Cell::new(Duration::ZERO) }
+    }
+    /// Moves both clocks on by `d`.
+    pub fn advance(&self, d: Duration) {
+        self.elapsed.set(self.elapsed.get() + d);
+    }
+    /// Time since the clock was made.
+    pub fn elapsed(&self) -> Duration {
+        self.elapsed.get()
+    }
+}
+
+impl Clock for ManualClock {
+    fn now(&self) -> Instant {
+        self.origin + self.elapsed.get()
+    }
+    fn monotonic_ns(&self) -> u64 {
+        self.origin_ns + self.elapsed.get().as_nanos() as u64
+    }
+}
+
+/// The processes of the stack as the ladder acts on them (`stack::Children` in a run).
+pub trait ProcessTable {
+    /// Sends `sig` to `role`'s process; returns its pid.
+    fn signal(&mut self, role: Role, sig: nix::sys::signal::Signal) -> Option<i32>;
+    /// Sends `sig` to `role`'s process if it is still the one of `pid` (not restarted since).
+    fn signal_pid(&mut self, role: Role, pid: i32, sig: nix::sys::signal::Signal) -> bool;
+    /// `role`'s process has exited: its status, reported once per process.
+    fn exited(&mut self, role: Role) -> Option<String>;
+    /// Kills `role`'s process if it still runs and starts it again with `--resume resume`.
+    fn respawn(&mut self, role: Role, resume: &Path) -> Result<()>;
+}
 
 /// The recovery policy (`[recovery]` in a run file).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -180,8 +252,9 @@ struct Proc {
     gave_up: bool,
 }
 
-/// The supervisor's detection and recovery state for one realtime run.
-pub struct Recovery {
+/// The supervisor's detection and recovery state for one realtime run, on clock `C`.
+pub struct Recovery<C: Clock = SystemClock> {
+    clock: C,
     cfg: RecoveryConfig,
     ts_s: f64,
     period: Duration,
@@ -237,15 +310,23 @@ fn role_of_source(source: u32) -> Option<Role> {
     Role::ALL.into_iter().find(|r| r.source() as u32 == source)
 }
 
-impl Recovery {
+impl Recovery<SystemClock> {
     /// The policy and the fault plan of `cfg`, the fallback designed for its operating points;
     /// `rate_hz` is the realtime rate, `out` the run directory (resume files go to `out/restarts`).
-    pub fn new(cfg: &SimConfig, v: &Vehicle, rate_hz: f64, out: &std::path::Path) -> Result<Self> {
+    pub fn new(cfg: &SimConfig, v: &Vehicle, rate_hz: f64, out: &Path) -> Result<Self> {
+        Self::with_clock(cfg, v, rate_hz, out, SystemClock)
+    }
+}
+
+impl<C: Clock> Recovery<C> {
+    /// [`Recovery::new`] on `clock`.
+    pub fn with_clock(cfg: &SimConfig, v: &Vehicle, rate_hz: f64, out: &Path, clock: C) -> Result<Self> {
         let schedule = dfuav::schedule::Schedule::new(v, cfg.schedule_mode())?;
         let ts_s = cfg.cascade.inner.ts_s;
         let hold = LqrHold::design(v, schedule.points(), ts_s)?;
-        let now = Instant::now();
+        let now = clock.now();
         Ok(Self {
+            clock,
             cfg: cfg.recovery.clone(),
             ts_s,
             period: Duration::from_secs_f64(1.0 / rate_hz),
@@ -279,14 +360,19 @@ impl Recovery {
         })
     }
 
+    /// The clock the ladder reads.
+    pub fn clock(&self) -> &C {
+        &self.clock
+    }
+
     /// The flight starts now (wall-clock origin of the events).
     pub fn start(&mut self) {
-        self.t0 = Instant::now();
+        self.t0 = self.clock.now();
         self.last_plant_at = self.t0;
     }
 
     fn event(&mut self, event: &'static str, target: &str, detail: String) {
-        let wall_ms = self.t0.elapsed().as_secs_f64() * 1e3;
+        let wall_ms = self.clock.now().duration_since(self.t0).as_secs_f64() * 1e3;
         eprintln!("[{wall_ms:9.1} ms] cycle {}: {event} {target}: {detail}", self.cycle);
         self.events.push(Event { wall_ms, cycle: self.cycle, event, target: target.to_owned(), detail });
     }
@@ -344,7 +430,7 @@ impl Recovery {
             return;
         }
         let backoff = Duration::from_millis(self.cfg.backoff_ms.saturating_mul(1 << p.restarts.min(16)));
-        p.due = Some(Instant::now() + backoff);
+        p.due = Some(self.clock.now() + backoff);
         self.event("restart", role.name(), format!("scheduled in {} ms: {why}", backoff.as_millis()));
     }
 
@@ -354,9 +440,9 @@ impl Recovery {
         &mut self,
         m: &msg::Measurement,
         follow: Option<&msg::PreviewPoint>,
-        children: &mut Children,
+        children: &mut (impl ProcessTable + ?Sized),
     ) -> Option<msg::ActuatorCmd> {
-        let now = Instant::now();
+        let now = self.clock.now();
         self.cycle = self.cycle.max(m.header.cycle);
         self.last_meas = Some(*m);
         self.last_plant_at = now;
@@ -371,8 +457,8 @@ impl Recovery {
     }
 
     /// Starts the plan's faults due by cycle `cycle` (the supervisor sends the signals).
-    fn begin_due(&mut self, cycle: u64, children: &mut Children) {
-        let now = Instant::now();
+    fn begin_due(&mut self, cycle: u64, children: &mut (impl ProcessTable + ?Sized)) {
+        let now = self.clock.now();
         let t = cycle as f64 * self.ts_s;
         for i in 0..self.plan.len() {
             let p = &self.plan[i];
@@ -432,19 +518,20 @@ impl Recovery {
 
     /// The plant's truth of a cycle: counts misses and loop commands in time; engages the
     /// fallback on a streak of misses, naming the stage behind.
-    pub fn on_truth(&mut self, t: &msg::GroundTruth, children: &mut Children) {
+    pub fn on_truth(&mut self, t: &msg::GroundTruth, children: &mut (impl ProcessTable + ?Sized)) {
         // The plant measures cycle k + 1 right after its truth of k (valid or not).
         self.begin_due(t.header.cycle + 1, children);
         self.last_truth = Some(*t);
-        self.last_plant_at = Instant::now();
+        self.last_plant_at = self.clock.now();
         if t.header.flags & msg::flags::HELD != 0 {
             if self.held_streak == 0 {
                 // The plant held from the boundary before this one: the outage began a period earlier.
-                self.streak_began = Instant::now().checked_sub(self.period).unwrap_or_else(Instant::now);
+                let now = self.clock.now();
+                self.streak_began = now.checked_sub(self.period).unwrap_or(now);
             }
             self.held_streak += 1;
             self.stage_streak = 0;
-            self.detect(Signal::Late, None, Instant::now());
+            self.detect(Signal::Late, None, self.clock.now());
         } else {
             self.held_streak = 0;
             if t.cmd_received_ns > 0 && t.header.flags & msg::flags::FALLBACK == 0 {
@@ -453,14 +540,14 @@ impl Recovery {
                     let e2e = t.cmd_received_ns.saturating_sub(origin);
                     if e2e as f64 > self.cfg.late_fraction * self.period.as_nanos() as f64 {
                         self.late_cycles += 1;
-                        self.detect(Signal::Late, None, Instant::now());
+                        self.detect(Signal::Late, None, self.clock.now());
                     }
                 }
             }
         }
         if t.header.flags & msg::flags::STAGE_CMD != 0 && t.header.flags & msg::flags::HELD == 0 {
             if self.stage_streak == 0 {
-                self.streak_start = Instant::now();
+                self.streak_start = self.clock.now();
             }
             self.stage_streak += 1;
         } else {
@@ -472,7 +559,8 @@ impl Recovery {
         // restarted when it has sat on a valid input for `heartbeat_ms` (`poll`) or died. (Under
         // the fallback a miss is the supervisor's own command late: no streak counts then.)
         let outage = Duration::from_secs_f64(self.cfg.fallback_min_outage_ms / 1e3);
-        if self.held_streak >= n && self.streak_began.elapsed() >= outage && !self.hold.engaged() {
+        let streak = self.clock.now().duration_since(self.streak_began);
+        if self.held_streak >= n && streak >= outage && !self.hold.engaged() {
             let behind = [Role::Estimator, Role::MpcOuter, Role::MpcInner].into_iter().find(|r| {
                 let i = index(*r);
                 self.last_input[i - 1].is_some_and(|c| c >= k) && self.last_out[i].is_none_or(|c| c < k)
@@ -482,7 +570,7 @@ impl Recovery {
                 Some(r) => format!("{m} consecutive deadline misses, {} behind", r.name()),
                 None => format!("{m} consecutive deadline misses, every stage answering"),
             };
-            self.detect(Signal::Misses, behind.map(Role::name), Instant::now());
+            self.detect(Signal::Misses, behind.map(Role::name), self.clock.now());
             self.engage(&why);
         }
     }
@@ -507,7 +595,7 @@ impl Recovery {
         self.last_out[i] = Some(self.cycle);
         self.waiting[i] = None;
         if role == Role::Plant {
-            self.last_plant_at = Instant::now();
+            self.last_plant_at = self.clock.now();
         }
         self.event("up", role.name(), "the restarted process is connected".into());
         (role == Role::Plant).then(|| self.last_truth.map_or(0, |t| t.header.cycle + 1))
@@ -515,7 +603,7 @@ impl Recovery {
 
     /// New sequence gaps or rejects on a process's output topic.
     pub fn on_anomaly(&mut self, role: Role, gaps: bool, rejects: bool) {
-        let now = Instant::now();
+        let now = self.clock.now();
         if gaps {
             self.detect(Signal::Gap, Some(role.name()), now);
         }
@@ -526,8 +614,8 @@ impl Recovery {
 
     /// Called on every wake: dead processes, a silent plant, restarts that are due, release of the
     /// fallback, recovered faults.
-    pub fn poll(&mut self, children: &mut Children) -> Result<()> {
-        let now = Instant::now();
+    pub fn poll(&mut self, children: &mut (impl ProcessTable + ?Sized)) -> Result<()> {
+        let now = self.clock.now();
         for role in Role::ALL {
             let i = index(role);
             if self.procs[i].due.is_none()
@@ -553,7 +641,7 @@ impl Recovery {
             let i = index(role);
             let p = self.procs[i];
             if let Some((c, since)) = self.waiting[i].filter(|_| p.due.is_none() && !p.starting && !p.gave_up) {
-                let waited = Duration::from_nanos(msg::monotonic_ns().saturating_sub(since));
+                let waited = Duration::from_nanos(self.clock.monotonic_ns().saturating_sub(since));
                 if waited > heartbeat {
                     self.waiting[i] = None;
                     let why = format!(
@@ -596,7 +684,7 @@ impl Recovery {
         Ok(())
     }
 
-    fn restart(&mut self, role: Role, children: &mut Children) -> Result<()> {
+    fn restart(&mut self, role: Role, children: &mut (impl ProcessTable + ?Sized)) -> Result<()> {
         let i = index(role);
         self.procs[i].due = None;
         self.procs[i].restarts += 1;
@@ -638,7 +726,7 @@ impl Recovery {
     }
 
     /// Writes events.csv.
-    pub fn write_events(&self, out: &std::path::Path) -> Result<()> {
+    pub fn write_events(&self, out: &Path) -> Result<()> {
         let mut s = String::from("wall_ms,cycle,event,target,detail\n");
         for e in &self.events {
             s += &format!("{:.3},{},{},{},\"{}\"\n", e.wall_ms, e.cycle, e.event, e.target, e.detail.replace('"', "'"));
@@ -656,3 +744,4 @@ fn truth_state(t: msg::GroundTruth) -> [f64; 13] {
     x[10..13].copy_from_slice(&t.omega_body_rad_s);
     x
 }
+

@@ -22,6 +22,7 @@ use serde_json::json;
 use crate::cascade::CycleMsgs;
 use crate::latency::{Latencies, Percentiles};
 use crate::mission::{Mission, Recorder};
+use crate::recovery::ProcessTable;
 use crate::roles::{Role, connect};
 use crate::sim::{SimConfig, SimResult};
 
@@ -305,55 +306,6 @@ impl Children {
         self.procs.iter_mut().find(|(r, _, _)| *r == role)
     }
 
-    /// Sends `sig` to `role`'s process; returns its pid.
-    pub fn signal(&mut self, role: Role, sig: nix::sys::signal::Signal) -> Option<i32> {
-        let (_, child, _) = self.find(role)?;
-        let pid = child.id() as i32;
-        nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid), sig).ok().map(|_| pid)
-    }
-
-    /// Sends `sig` to `role`'s process if it is still the one of `pid` (not restarted since).
-    pub fn signal_pid(&mut self, role: Role, pid: i32, sig: nix::sys::signal::Signal) -> bool {
-        match self.find(role) {
-            Some((_, child, _)) if child.id() as i32 == pid => self.signal(role, sig).is_some(),
-            _ => false,
-        }
-    }
-
-    /// `role`'s process has exited: its status, reported once per process.
-    pub fn exited(&mut self, role: Role) -> Option<String> {
-        let (_, child, reported) = self.find(role)?;
-        if *reported {
-            return None;
-        }
-        let status = child.try_wait().ok().flatten()?;
-        *reported = true;
-        Some(status.to_string())
-    }
-
-    /// Kills `role`'s process if it still runs, removes what it left in shared memory, and starts
-    /// it again with `--resume resume` (its log goes on in the same file).
-    pub fn respawn(&mut self, role: Role, resume: &Path) -> Result<()> {
-        if let Some((_, child, _)) = self.find(role) {
-            if matches!(child.try_wait(), Ok(None)) {
-                let _ = child.kill();
-            }
-            let _ = child.wait();
-        }
-        let (_, failed) = bus::port::cleanup_dead_nodes()?;
-        if !failed.is_empty() {
-            eprintln!("warning: could not clean {} dead node(s): {}", failed.len(), failed.join("; "));
-        }
-        let mut extra = self.args_of(role);
-        extra.push("--resume".into());
-        extra.push(resume.display().to_string());
-        let child = crate::roles::spawn_role(&self.exe, role, &self.run_id, &self.config, &self.logs, &extra, true)?;
-        if let Some(slot) = self.find(role) {
-            *slot = (role, child, false);
-        }
-        Ok(())
-    }
-
     /// An error naming every role process that has exited, with its log's last lines.
     fn check_alive(&mut self, logs: &Path) -> Result<()> {
         let mut dead = Vec::new();
@@ -391,6 +343,57 @@ impl Children {
             exits.insert(role.name().to_owned(), status);
         }
         exits
+    }
+}
+
+impl ProcessTable for Children {
+    /// Sends `sig` to `role`'s process; returns its pid.
+    fn signal(&mut self, role: Role, sig: nix::sys::signal::Signal) -> Option<i32> {
+        let (_, child, _) = self.find(role)?;
+        let pid = child.id() as i32;
+        nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid), sig).ok().map(|_| pid)
+    }
+
+    /// Sends `sig` to `role`'s process if it is still the one of `pid` (not restarted since).
+    fn signal_pid(&mut self, role: Role, pid: i32, sig: nix::sys::signal::Signal) -> bool {
+        match self.find(role) {
+            Some((_, child, _)) if child.id() as i32 == pid => self.signal(role, sig).is_some(),
+            _ => false,
+        }
+    }
+
+    /// `role`'s process has exited: its status, reported once per process.
+    fn exited(&mut self, role: Role) -> Option<String> {
+        let (_, child, reported) = self.find(role)?;
+        if *reported {
+            return None;
+        }
+        let status = child.try_wait().ok().flatten()?;
+        *reported = true;
+        Some(status.to_string())
+    }
+
+    /// Kills `role`'s process if it still runs, removes what it left in shared memory, and starts
+    /// it again with `--resume resume` (its log goes on in the same file).
+    fn respawn(&mut self, role: Role, resume: &Path) -> Result<()> {
+        if let Some((_, child, _)) = self.find(role) {
+            if matches!(child.try_wait(), Ok(None)) {
+                let _ = child.kill();
+            }
+            let _ = child.wait();
+        }
+        let (_, failed) = bus::port::cleanup_dead_nodes()?;
+        if !failed.is_empty() {
+            eprintln!("warning: could not clean {} dead node(s): {}", failed.len(), failed.join("; "));
+        }
+        let mut extra = self.args_of(role);
+        extra.push("--resume".into());
+        extra.push(resume.display().to_string());
+        let child = crate::roles::spawn_role(&self.exe, role, &self.run_id, &self.config, &self.logs, &extra, true)?;
+        if let Some(slot) = self.find(role) {
+            *slot = (role, child, false);
+        }
+        Ok(())
     }
 }
 
@@ -1034,3 +1037,4 @@ fn placeholder(c: &Collect) -> CycleMsgs {
         inner: c.inner.unwrap_or_default(),
     }
 }
+
