@@ -745,3 +745,549 @@ fn truth_state(t: msg::GroundTruth) -> [f64; 13] {
     x
 }
 
+#[cfg(test)]
+mod tests {
+    //! The ladder in simulated time: a [`ManualClock`] and a recording [`ProcessTable`], every
+    //! bound taken from [`RecoveryConfig`]'s keys.
+    use super::*;
+    use crate::sim::Disturbance;
+    use bus::msg::Source;
+    use control::tracker::ControllerKind;
+    use dfuav::trajectory::Scenario;
+    use dfuav::trim::{FlightMode, trim_mode};
+    use nix::sys::signal::Signal as Sig;
+
+    const NS: Duration = Duration::from_nanos(1);
+
+    /// A process table that records what the ladder did to it.
+    struct Table {
+        pids: [i32; 4],
+        /// Exit statuses still to report, per process.
+        exits: [Option<String>; 4],
+        signals: Vec<(Role, Sig)>,
+        respawns: Vec<(Role, PathBuf)>,
+        /// The next respawns fail.
+        fail_respawn: bool,
+    }
+
+    impl Table {
+        fn new() -> Self {
+            Self {
+                pids: [100, 101, 102, 103],
+                exits: Default::default(),
+                signals: Vec::new(),
+                respawns: Vec::new(),
+                fail_respawn: false,
+            }
+        }
+        fn kill(&mut self, role: Role) {
+            self.exits[index(role)] = Some("signal: 9 (SIGKILL)".into());
+        }
+        fn respawned(&self, role: Role) -> usize {
+            self.respawns.iter().filter(|(r, _)| *r == role).count()
+        }
+    }
+
+    impl ProcessTable for Table {
+        fn signal(&mut self, role: Role, sig: Sig) -> Option<i32> {
+            self.signals.push((role, sig));
+            if sig == Sig::SIGKILL {
+                self.kill(role);
+            }
+            Some(self.pids[index(role)])
+        }
+        fn signal_pid(&mut self, role: Role, pid: i32, sig: Sig) -> bool {
+            self.pids[index(role)] == pid && self.signal(role, sig).is_some()
+        }
+        fn exited(&mut self, role: Role) -> Option<String> {
+            self.exits[index(role)].take()
+        }
+        fn respawn(&mut self, role: Role, resume: &Path) -> Result<()> {
+            if self.fail_respawn {
+                bail!("starting the {} process: no such file", role.name());
+            }
+            self.respawns.push((role, resume.to_owned()));
+            self.pids[index(role)] += 10;
+            Ok(())
+        }
+    }
+
+    /// A realtime flight as the supervisor sees it: the ladder, the processes, the cycle.
+    struct Flight {
+        r: Recovery<ManualClock>,
+        procs: Table,
+        cfg: RecoveryConfig,
+        period: Duration,
+        k: u64,
+        meas: msg::Measurement,
+        /// [ns] from a measurement's publish to the plant's receipt of its command.
+        e2e_ns: u64,
+        dir: PathBuf,
+    }
+
+    impl Drop for Flight {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_dir_all(&self.dir);
+        }
+    }
+
+    fn flight(name: &str, rate_hz: f64, faults: Vec<Fault>) -> Flight {
+        let mut cfg = SimConfig::new(Scenario::Hover, ControllerKind::Mpc, Disturbance::None, 1);
+        cfg.fault = faults;
+        let v = Vehicle::new(cfg.vehicle.clone()).expect("vehicle");
+        let dir = std::env::temp_dir().join(format!("dfuav-recovery-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut r = Recovery::with_clock(&cfg, &v, rate_hz, &dir, ManualClock::new(1_000_000_000)).expect("recovery");
+        r.start();
+        let hover = trim_mode(&v, FlightMode::Hover).expect("hover");
+        let mut meas = msg::Measurement::from_state(&hover.state);
+        meas.pos_ned_m = [0.0, 0.0, -20.0];
+        Flight {
+            r,
+            procs: Table::new(),
+            cfg: cfg.recovery.clone(),
+            period: Duration::from_secs_f64(1.0 / rate_hz),
+            k: 0,
+            meas,
+            e2e_ns: 1_000,
+            dir,
+        }
+    }
+
+    impl Flight {
+        fn ns(&self) -> u64 {
+            self.r.clock().monotonic_ns()
+        }
+
+        fn advance(&self, d: Duration) {
+            self.r.clock().advance(d);
+        }
+
+        /// One period on, then cycle k: the measurement, the first `answering` stages of the
+        /// chain (estimator, mpc-outer, mpc-inner) answering at once, the plant's truth (the
+        /// fallback's command over the loop's, HELD when neither came), the supervisor's poll.
+        fn cycle(&mut self, answering: usize) -> Result<()> {
+            self.cycle_with(answering, answering >= 3)
+        }
+
+        /// [`Flight::cycle`], the loop's command reaching the plant in time when `cmd_in_time`.
+        fn cycle_with(&mut self, answering: usize, cmd_in_time: bool) -> Result<()> {
+            self.advance(self.period);
+            let now = self.ns();
+            let k = self.k;
+            let mut m = self.meas;
+            m.header = msg::Header {
+                cycle: k,
+                origin_ns: now,
+                publish_ns: now,
+                source: Source::Plant as u32,
+                ..Default::default()
+            };
+            let fallback = self.r.on_measurement(&m, None, &mut self.procs);
+            let answer = |source: Source| msg::Header { publish_ns: now, ..m.header.answer(source) };
+            let status = |source: Source| msg::Status { header: answer(source), state: 1, ..Default::default() };
+            if answering >= 1 {
+                self.r.on_estimate(&msg::StateEstimate { header: answer(Source::Estimator), ..Default::default() });
+                self.r.on_status(&status(Source::Estimator));
+            }
+            if answering >= 2 {
+                self.r.on_setpoint(&msg::AttitudeSetpoint { header: answer(Source::MpcOuter), ..Default::default() });
+                self.r.on_status(&status(Source::MpcOuter));
+            }
+            if answering >= 3 {
+                self.r.on_status(&status(Source::MpcInner));
+            }
+            let mut t = msg::GroundTruth::from_state(&m.state());
+            t.header = msg::Header { cycle: k, source: Source::Plant as u32, publish_ns: now, ..Default::default() };
+            let stage_cmd = cmd_in_time;
+            if fallback.is_some() {
+                t.header.flags |= msg::flags::FALLBACK;
+            }
+            if stage_cmd {
+                t.header.flags |= msg::flags::STAGE_CMD;
+            }
+            if fallback.is_none() && !stage_cmd {
+                t.header.flags |= msg::flags::HELD;
+            } else {
+                t.cmd_received_ns = now + self.e2e_ns;
+            }
+            self.r.on_truth(&t, &mut self.procs);
+            self.k += 1;
+            self.r.poll(&mut self.procs)
+        }
+
+        /// `n` cycles of the whole loop in time.
+        fn good(&mut self, n: u32) {
+            for _ in 0..n {
+                self.cycle(3).expect("cycle");
+            }
+        }
+
+        /// `n` cycles whose command misses (mpc-inner does not answer).
+        fn misses(&mut self, n: u32) {
+            for _ in 0..n {
+                self.cycle(2).expect("cycle");
+            }
+        }
+
+        fn poll(&mut self) -> Result<()> {
+            self.r.poll(&mut self.procs)
+        }
+
+        /// `role`'s restarted process announces itself.
+        fn up(&mut self, role: Role) -> Option<u64> {
+            let header = msg::Header { cycle: self.k, source: role.source() as u32, ..Default::default() };
+            self.r.on_status(&msg::Status { header, state: 0, ..Default::default() })
+        }
+
+        fn events(&self, event: &str) -> Vec<&Event> {
+            self.r.events.iter().filter(|e| e.event == event).collect()
+        }
+    }
+
+    fn fault(kind: FaultKind, target: &str, at: f64, duration: f64) -> Fault {
+        Fault { kind, target: target.into(), at, duration, probability: 1.0 }
+    }
+
+    #[test]
+    fn a_single_miss_is_held_and_changes_nothing_else() {
+        let mut f = flight("single-miss", 100.0, vec![]);
+        f.good(5);
+        f.misses(1);
+        f.good(5);
+        assert!(!f.r.in_fallback());
+        assert_eq!(f.r.fallback_engagements, 0);
+        assert!(f.r.events.is_empty(), "{:?}", f.r.events);
+        assert!(f.procs.respawns.is_empty() && f.procs.signals.is_empty());
+    }
+
+    #[test]
+    fn fallback_after_misses_in_a_row_engage_the_fallback_one_fewer_do_not() {
+        let mut f = flight("misses", 100.0, vec![]);
+        let n = f.cfg.fallback_after_misses;
+        // At 100 Hz the outage floor is below n periods: the count decides.
+        assert!(f.period * n >= Duration::from_secs_f64(f.cfg.fallback_min_outage_ms / 1e3));
+        f.good(3);
+        f.misses(n - 1);
+        assert!(!f.r.in_fallback(), "{} misses engaged the fallback", n - 1);
+        // A command in time ends the streak: the next n - 1 do not add up with these.
+        f.good(1);
+        f.misses(n - 1);
+        assert!(!f.r.in_fallback());
+        f.good(1);
+        f.misses(n);
+        assert!(f.r.in_fallback(), "{n} misses did not engage the fallback");
+        assert_eq!(f.r.fallback_engagements, 1);
+        let e = f.events("fallback");
+        assert_eq!(e.len(), 1);
+        assert!(e[0].detail.contains(&format!("{n} consecutive deadline misses, mpc-inner behind")), "{}", e[0].detail);
+        // The fallback answers each measurement from now on.
+        let mut m = f.meas;
+        m.header.cycle = f.k;
+        assert!(f.r.on_measurement(&m, None, &mut f.procs).is_some_and(|c| c.header.flags & msg::flags::FALLBACK != 0));
+    }
+
+    #[test]
+    fn misses_with_every_stage_answering_engage_the_fallback_and_restart_nothing() {
+        let mut f = flight("lost-commands", 100.0, vec![]);
+        let n = f.cfg.fallback_after_misses;
+        f.good(3);
+        // Every stage answers its input; the commands miss the plant's deadline (lost, late).
+        for _ in 0..n {
+            f.cycle_with(3, false).unwrap();
+        }
+        assert!(f.r.in_fallback());
+        assert!(f.events("fallback")[0].detail.contains("every stage answering"));
+        // Well past the heartbeat: no stage sat on an input, so nothing is restarted.
+        let cycles = 3 * (f.cfg.heartbeat_ms as u128 * 1_000_000 / f.period.as_nanos()) as u32;
+        for _ in 0..cycles {
+            f.cycle_with(3, false).unwrap();
+        }
+        assert!(f.procs.respawns.is_empty() && f.events("restart").is_empty(), "{:?}", f.r.events);
+        assert!(f.r.in_fallback(), "no command of the loop in time, no release");
+    }
+
+    #[test]
+    fn a_streak_of_misses_engages_only_once_it_has_lasted_the_outage_floor() {
+        // At 2 kHz a period is 0.5 ms: fallback_after_misses misses are far below the floor.
+        let mut f = flight("outage", 2000.0, vec![]);
+        let floor = Duration::from_secs_f64(f.cfg.fallback_min_outage_ms / 1e3);
+        // The streak counts from the boundary before its first miss: after m misses it has lasted
+        // m periods.
+        let m = (floor.as_nanos()).div_ceil(f.period.as_nanos()) as u32;
+        assert!(m > f.cfg.fallback_after_misses, "the floor must be what decides here");
+        f.good(3);
+        f.misses(m - 1);
+        assert!(!f.r.in_fallback(), "{} ms of misses engaged", f.period.as_secs_f64() * 1e3 * (m - 1) as f64);
+        f.misses(1);
+        assert!(f.r.in_fallback(), "{m} misses ({:?}) did not engage", f.period * m);
+    }
+
+    #[test]
+    fn a_dead_process_engages_the_fallback_and_is_restarted_after_backoff_ms() {
+        let mut f = flight("dead", 100.0, vec![]);
+        f.good(5);
+        f.procs.kill(Role::Estimator);
+        f.poll().unwrap();
+        assert!(f.r.in_fallback(), "a dead process engages the fallback");
+        let scheduled = f.events("restart");
+        assert_eq!(scheduled.len(), 1);
+        assert!(
+            scheduled[0].detail.starts_with(&format!("scheduled in {} ms", f.cfg.backoff_ms)),
+            "{}",
+            scheduled[0].detail
+        );
+        let backoff = Duration::from_millis(f.cfg.backoff_ms);
+        f.advance(backoff - NS);
+        f.poll().unwrap();
+        assert_eq!(f.procs.respawned(Role::Estimator), 0, "restarted before backoff_ms");
+        f.advance(NS);
+        f.poll().unwrap();
+        assert_eq!(f.procs.respawned(Role::Estimator), 1, "not restarted at backoff_ms");
+        assert_eq!(f.r.restarts, 1);
+        // It resumes from the cycle after the last truth, with the last disturbance estimate.
+        let resume = Resume::read(&f.procs.respawns[0].1).expect("resume file");
+        assert_eq!(resume.cycle, f.k);
+        assert_eq!(resume.disturbance, Some([0.0; 6]));
+        assert_eq!(resume.state, None);
+        assert!(f.r.events.last().is_some_and(|e| e.detail.starts_with("restart 1 started")));
+        assert_eq!(f.up(Role::Estimator), None, "only the plant asks for a reference again");
+        assert_eq!(f.events("up").len(), 1);
+        // A second announcement is not a second restart.
+        f.up(Role::Estimator);
+        assert_eq!(f.events("up").len(), 1);
+    }
+
+    #[test]
+    fn the_backoff_doubles_per_restart_and_max_restarts_is_the_cap() {
+        let mut f = flight("backoff", 100.0, vec![]);
+        f.good(5);
+        let max = f.cfg.max_restarts;
+        assert!(max >= 2, "the doubling needs two restarts to show");
+        for n in 0..max {
+            f.procs.kill(Role::MpcOuter);
+            f.poll().unwrap();
+            let backoff = Duration::from_millis(f.cfg.backoff_ms << n);
+            assert!(f.r.events.last().unwrap().detail.starts_with(&format!("scheduled in {} ms", backoff.as_millis())));
+            f.advance(backoff - NS);
+            f.poll().unwrap();
+            assert_eq!(f.procs.respawned(Role::MpcOuter), n as usize, "restart {} before {backoff:?}", n + 1);
+            f.advance(NS);
+            f.poll().unwrap();
+            assert_eq!(f.procs.respawned(Role::MpcOuter), n as usize + 1, "restart {} not at {backoff:?}", n + 1);
+            f.up(Role::MpcOuter);
+        }
+        // One death more: it gives up, and the fallback flies on.
+        f.procs.kill(Role::MpcOuter);
+        f.poll().unwrap();
+        let gave_up = f.events("gave-up");
+        assert_eq!(gave_up.len(), 1);
+        assert!(gave_up[0].detail.starts_with(&format!("{max} restarts used")), "{}", gave_up[0].detail);
+        f.advance(Duration::from_secs(10));
+        f.poll().unwrap();
+        assert_eq!(f.procs.respawned(Role::MpcOuter), max as usize);
+        // (The plant, silent all along in this test, is restarted too: that is its heartbeat.)
+        assert!(f.r.in_fallback());
+        f.cycle(1).unwrap();
+        assert!(f.r.in_fallback(), "nothing releases the fallback with mpc-outer gone");
+    }
+
+    #[test]
+    fn a_stage_sitting_on_its_input_for_heartbeat_ms_is_restarted() {
+        let mut f = flight("stall", 100.0, vec![]);
+        f.good(5);
+        // mpc-outer gets the estimate of cycle c and never answers; the plant and the estimator go on.
+        let c = f.k;
+        f.cycle(1).unwrap();
+        let heartbeat = Duration::from_millis(f.cfg.heartbeat_ms);
+        let periods = (heartbeat.as_nanos() / f.period.as_nanos()) as u32;
+        assert_eq!(f.period * periods, heartbeat, "the test lands on the bound at a cycle");
+        for _ in 0..periods {
+            f.cycle(1).unwrap();
+        }
+        // Its input is exactly heartbeat_ms old: not yet.
+        assert!(f.events("restart").is_empty(), "{:?}", f.r.events);
+        // (The misses engaged the fallback meanwhile.)
+        assert!(f.r.in_fallback());
+        f.advance(NS);
+        f.poll().unwrap();
+        let r = f.events("restart");
+        assert_eq!(r.len(), 1);
+        assert_eq!(r[0].target, "mpc-outer");
+        assert!(
+            r[0].detail.contains(&format!("has not answered its input of cycle {c} for {} ms", f.cfg.heartbeat_ms)),
+            "{}",
+            r[0].detail
+        );
+        f.advance(Duration::from_millis(f.cfg.backoff_ms));
+        f.poll().unwrap();
+        assert_eq!(f.procs.respawned(Role::MpcOuter), 1);
+        assert!(f.procs.respawns.iter().all(|(r, _)| *r == Role::MpcOuter), "only the stage behind is restarted");
+    }
+
+    #[test]
+    fn a_plant_silent_for_heartbeat_ms_is_restarted_and_resumes_from_the_last_truth() {
+        let mut f = flight("silent", 100.0, vec![]);
+        f.good(5);
+        let heartbeat = Duration::from_millis(f.cfg.heartbeat_ms);
+        f.advance(heartbeat);
+        f.poll().unwrap();
+        assert!(f.events("restart").is_empty(), "silent for exactly heartbeat_ms is not yet silent");
+        f.advance(NS);
+        f.poll().unwrap();
+        let r = f.events("restart");
+        assert_eq!((r.len(), r[0].target.as_str()), (1, "plant"));
+        // (The fallback is not engaged for a silent plant: docs/faults.md lists it, the code
+        // does not; there is no measurement to fly on until the plant is back.)
+        assert!(!f.r.in_fallback());
+        f.advance(Duration::from_millis(f.cfg.backoff_ms));
+        f.poll().unwrap();
+        assert_eq!(f.procs.respawned(Role::Plant), 1);
+        let resume = Resume::read(&f.procs.respawns[0].1).expect("resume file");
+        assert_eq!(resume.cycle, f.k);
+        assert!(resume.state.is_some() && resume.actuators.is_some() && resume.disturbance.is_none());
+        // Still silent while it starts: not restarted again.
+        f.advance(heartbeat * 3);
+        f.poll().unwrap();
+        assert_eq!(f.procs.respawned(Role::Plant), 1);
+        // Up: it asks for the reference of the cycle it resumes at, and its heartbeat starts again.
+        assert_eq!(f.up(Role::Plant), Some(f.k));
+        f.advance(heartbeat);
+        f.poll().unwrap();
+        assert_eq!(f.procs.respawned(Role::Plant), 1);
+        assert_eq!(f.events("restart").len(), 2, "scheduled and started, nothing more");
+    }
+
+    #[test]
+    fn the_fallback_lets_go_after_release_after_cycles_in_time() {
+        let mut f = flight("release", 100.0, vec![]);
+        f.good(3);
+        f.misses(f.cfg.fallback_after_misses);
+        assert!(f.r.in_fallback());
+        let n = f.cfg.release_after_cycles;
+        f.good(n - 1);
+        assert!(f.r.in_fallback(), "released after {} cycles", n - 1);
+        // A miss starts the count again.
+        f.misses(1);
+        f.good(n - 1);
+        assert!(f.r.in_fallback());
+        f.good(1);
+        assert!(!f.r.in_fallback(), "not released after {n} cycles");
+        let e = f.events("release");
+        assert_eq!(e.len(), 1);
+        assert!(e[0].detail.contains(&format!("in time for {n} cycles")));
+        assert!(f.r.fallback_cycles > 0);
+    }
+
+    #[test]
+    fn the_fallback_holds_while_a_restarted_process_has_not_come_up() {
+        let mut f = flight("busy", 100.0, vec![]);
+        f.good(3);
+        f.procs.kill(Role::MpcInner);
+        f.poll().unwrap();
+        assert!(f.r.in_fallback());
+        let n = f.cfg.release_after_cycles;
+        // (The harness lets the loop's commands come meanwhile, to isolate the rule.)
+        f.good(n + 5);
+        assert_eq!(f.procs.respawned(Role::MpcInner), 1);
+        assert!(f.r.in_fallback(), "released while mpc-inner was starting");
+        f.up(Role::MpcInner);
+        f.good(1);
+        assert!(!f.r.in_fallback());
+    }
+
+    #[test]
+    fn a_failed_restart_fails_the_poll_and_is_not_retried() {
+        let mut f = flight("failed", 100.0, vec![]);
+        f.good(3);
+        f.procs.fail_respawn = true;
+        f.procs.kill(Role::Estimator);
+        f.poll().unwrap();
+        f.advance(Duration::from_millis(f.cfg.backoff_ms));
+        let e = f.poll().expect_err("the restart failed");
+        assert!(format!("{e:#}").contains("starting the estimator process"), "{e:#}");
+        // Counted as a restart; the resume file was written; no `up` is awaited, no retry due.
+        assert_eq!(f.r.restarts, 1);
+        assert_eq!(std::fs::read_dir(f.dir.join("restarts")).unwrap().count(), 1);
+        assert!(!f.r.events.last().unwrap().detail.starts_with("restart 1 started"));
+        f.procs.fail_respawn = false;
+        f.advance(Duration::from_secs(1));
+        f.poll().unwrap();
+        assert_eq!(f.procs.respawned(Role::Estimator), 0);
+    }
+
+    #[test]
+    fn a_command_later_than_late_fraction_of_the_period_is_late() {
+        let mut f = flight("late", 100.0, vec![]);
+        let bound = (f.cfg.late_fraction * f.period.as_nanos() as f64) as u64;
+        f.e2e_ns = bound;
+        f.good(5);
+        assert_eq!(f.r.late_cycles, 0, "a command at exactly the bound is in time");
+        f.e2e_ns = bound + 1;
+        f.good(2);
+        assert_eq!(f.r.late_cycles, 2);
+        assert!(!f.r.in_fallback(), "late commands alone do not engage the fallback");
+    }
+
+    #[test]
+    fn a_kill_fault_is_signalled_detected_restarted_and_recovered_in_simulated_time() {
+        let at = 0.1;
+        let mut f = flight("kill-fault", 100.0, vec![fault(FaultKind::Kill, "mpc-outer", at, 0.0)]);
+        let ts = 0.01;
+        let due = (at / ts).round() as u64;
+        // The fault starts when the plant measures its cycle: on the truth of the cycle before.
+        while f.k + 1 < due {
+            f.cycle(3).unwrap();
+        }
+        assert!(f.procs.signals.is_empty());
+        f.cycle(3).unwrap();
+        assert_eq!(f.procs.signals, vec![(Role::MpcOuter, Sig::SIGKILL)]);
+        // The exit is seen by the poll of the same cycle.
+        assert!(f.r.in_fallback());
+        let backoff_cycles = (f.cfg.backoff_ms as u128 * 1_000_000).div_ceil(f.period.as_nanos()) as u32;
+        for _ in 0..backoff_cycles {
+            f.cycle(1).unwrap();
+        }
+        assert_eq!(f.procs.respawned(Role::MpcOuter), 1);
+        f.up(Role::MpcOuter);
+        f.good(f.cfg.release_after_cycles);
+        assert!(!f.r.in_fallback());
+        let rec = f.r.records();
+        assert_eq!(rec.len(), 1);
+        assert_eq!(rec[0].detected_by.as_deref(), Some("process exit"));
+        assert_eq!(rec[0].detected_after_ms, Some(0.0));
+        // Recovered at the first of the good cycles that let the fallback go: the cycle after
+        // the restart's.
+        let ms = (backoff_cycles + 1) as f64 * f.period.as_secs_f64() * 1e3;
+        assert_eq!(rec[0].recovered_after_ms, Some((ms * 10.0).round() / 10.0));
+        let order: Vec<&str> = f.r.events.iter().map(|e| e.event).collect();
+        assert_eq!(order, ["fault", "detected", "fallback", "restart", "restart", "up", "release", "recovered"]);
+    }
+
+    #[test]
+    fn a_stop_fault_is_continued_after_its_window_unless_the_process_was_restarted() {
+        // Stopped for 50 ms: below the heartbeat, the same process gets SIGCONT.
+        let mut f = flight("stop-short", 100.0, vec![fault(FaultKind::Stop, "estimator", 0.05, 0.05)]);
+        // (SIGSTOP on the truth of cycle 4, when the plant measures cycle 5; SIGCONT on that of 9.)
+        while f.k < 14 {
+            let answering = if (5..10).contains(&f.k) { 0 } else { 3 };
+            f.cycle(answering).unwrap();
+        }
+        assert_eq!(f.procs.signals, vec![(Role::Estimator, Sig::SIGSTOP), (Role::Estimator, Sig::SIGCONT)]);
+        assert!(f.events("fault").last().unwrap().detail == "SIGCONT sent");
+        // Stopped for 300 ms: restarted at the heartbeat, the new process gets no SIGCONT.
+        let mut f = flight("stop-long", 100.0, vec![fault(FaultKind::Stop, "estimator", 0.05, 0.3)]);
+        let mut restarted = false;
+        while f.k < 40 {
+            restarted |= f.procs.respawned(Role::Estimator) > 0;
+            if restarted && f.events("up").is_empty() {
+                f.up(Role::Estimator);
+            }
+            let answering = if f.k >= 5 && !restarted { 0 } else { 3 };
+            f.cycle(answering).unwrap();
+        }
+        assert_eq!(f.procs.respawned(Role::Estimator), 1);
+        assert_eq!(f.procs.signals, vec![(Role::Estimator, Sig::SIGSTOP)]);
+        assert!(f.events("fault").last().unwrap().detail.starts_with("SIGCONT not sent"));
+    }
+}
