@@ -180,10 +180,15 @@ impl PinPlan {
         Self { supervisor: Some(core), roles: [Some(core); 4] }
     }
 
-    /// `none`, `CORE`, `split`, or `PROCESS=CORE,...` (processes plant, estimator, mpc-outer,
+    /// `none`, `CORE`, `chain`, `split`, or `PROCESS=CORE,...` (processes plant, estimator, mpc-outer,
     /// mpc-inner, supervisor; the others unpinned); every core must exist on this machine.
     pub fn parse(s: &str) -> Result<Self> {
         let ids: Vec<usize> = core_affinity::get_core_ids().unwrap_or_default().iter().map(|c| c.id).collect();
+        Self::parse_on(s, &ids)
+    }
+
+    /// [`PinPlan::parse`] on a machine with cores `ids`.
+    pub fn parse_on(s: &str, ids: &[usize]) -> Result<Self> {
         let core = |c: &str| -> Result<usize> {
             let n: usize = c.trim().parse().map_err(|_| {
                 anyhow!("--pin `{s}` is invalid: give `none`, a core (e.g. 1), `chain`, `split`, or PROCESS=CORE,... (e.g. plant=0,mpc-inner=1)")
@@ -1038,3 +1043,67 @@ fn placeholder(c: &Collect) -> CycleMsgs {
     }
 }
 
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 4-core machine (cores 0 to 3).
+    const CORES: [usize; 4] = [0, 1, 2, 3];
+
+    fn plan(s: &str) -> PinPlan {
+        PinPlan::parse_on(s, &CORES).unwrap_or_else(|e| panic!("`{s}`: {e:#}"))
+    }
+
+    fn refused(s: &str) -> String {
+        format!("{:#}", PinPlan::parse_on(s, &CORES).expect_err(s))
+    }
+
+    #[test]
+    fn the_pin_plan_parser_takes_every_form() {
+        assert_eq!(plan("none"), PinPlan::default());
+        assert!(plan("none").is_none());
+        assert_eq!(plan("2"), PinPlan::all(2));
+        assert_eq!(plan(" 3 "), PinPlan::all(3));
+        // chain: the supervisor on the first core, the plant and the stages on the last.
+        assert_eq!(plan("chain"), PinPlan { supervisor: Some(0), roles: [Some(3); 4] });
+        // split: the supervisor and the plant on the first, the stages on the last.
+        assert_eq!(plan("split"), PinPlan { supervisor: Some(0), roles: [Some(0), Some(3), Some(3), Some(3)] });
+        let p = plan("plant=0,mpc-inner=1");
+        assert_eq!(p, PinPlan { supervisor: None, roles: [Some(0), None, None, Some(1)] });
+        assert_eq!(p.core_of(Role::Plant), Some(0));
+        assert_eq!(p.core_of(Role::Estimator), None);
+        assert_eq!(p.core_of(Role::MpcInner), Some(1));
+        assert_eq!(
+            plan("supervisor=3, estimator = 2,mpc-outer=1"),
+            PinPlan { supervisor: Some(3), roles: [None, Some(2), Some(1), None] }
+        );
+        // The first and last core are the machine's, not 0 and N - 1.
+        let odd = PinPlan::parse_on("split", &[2, 5]).unwrap();
+        assert_eq!(odd, PinPlan { supervisor: Some(2), roles: [Some(2), Some(5), Some(5), Some(5)] });
+        assert_eq!(PinPlan::parse_on("chain", &[4]).unwrap(), PinPlan::all(4));
+    }
+
+    #[test]
+    fn a_bad_pin_plan_is_refused_naming_the_problem() {
+        let e = refused("4");
+        assert!(e.contains("--pin 4 is invalid") && e.contains("cores [0, 1, 2, 3]"), "{e}");
+        let e = refused("fast");
+        assert!(e.contains("`fast` is invalid") && e.contains("chain") && e.contains("split"), "{e}");
+        let e = refused("");
+        assert!(e.contains("is invalid: give `none`"), "{e}");
+        let e = refused("-1");
+        assert!(e.contains("`-1` is invalid"), "{e}");
+        let e = refused("plant=0,gpu=1");
+        assert!(e.contains("`gpu` is not a process") && e.contains("mpc-outer"), "{e}");
+        let e = refused("plant=0,mpc-inner");
+        assert!(e.contains("`mpc-inner` is not PROCESS=CORE"), "{e}");
+        let e = refused("plant=0,");
+        assert!(e.contains("`` is not PROCESS=CORE"), "{e}");
+        let e = refused("plant=9");
+        assert!(e.contains("--pin 9 is invalid"), "{e}");
+        let e = refused("plant=x");
+        assert!(e.contains("--pin `plant=x` is invalid"), "{e}");
+        let e = refused("pong=1");
+        assert!(e.contains("`pong` is not a process"), "{e}");
+    }
+}
