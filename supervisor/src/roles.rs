@@ -777,3 +777,62 @@ fn mpc_inner(
         Ok(stop)
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn reference(cycle: u64) -> msg::Reference {
+        let mut r = msg::Reference::default();
+        r.header.cycle = cycle;
+        r
+    }
+
+    fn cmd(cycle: u64, fallback: bool) -> msg::ActuatorCmd {
+        let mut c = msg::ActuatorCmd::default();
+        c.header.cycle = cycle;
+        if fallback {
+            c.header.source = Source::Supervisor as u32;
+            c.header.flags |= msg::flags::FALLBACK;
+        } else {
+            c.header.source = Source::MpcInner as u32;
+        }
+        c
+    }
+
+    #[test]
+    fn a_stage_loop_keeps_the_references_of_the_current_and_the_next_cycle() {
+        let mut refs = References::default();
+        assert!(refs.get(0).is_none());
+        refs.insert(&reference(4));
+        refs.insert(&reference(5));
+        assert_eq!(refs.get(4).map(|r| r.header.cycle), Some(4));
+        assert_eq!(refs.get(5).map(|r| r.header.cycle), Some(5));
+        // Cycle 6 takes 4's slot: 4 is gone, and a slot never answers for another cycle.
+        refs.insert(&reference(6));
+        assert!(refs.get(4).is_none());
+        assert_eq!(refs.get(6).map(|r| r.header.cycle), Some(6));
+        assert!(refs.get(8).is_none() && refs.get(7).is_none());
+    }
+
+    #[test]
+    fn a_drain_applies_the_newest_command_and_the_fallbacks_over_the_loops() {
+        let offer = |cmds: &[msg::ActuatorCmd]| {
+            let mut a = Applied::default();
+            cmds.iter().for_each(|c| a.offer(c));
+            a.0.map(|c| (c.header.cycle, is_fallback(&c)))
+        };
+        assert_eq!(offer(&[]), None);
+        assert_eq!(offer(&[cmd(3, false)]), Some((3, false)));
+        // Same cycle: the fallback's wins, in either order.
+        assert_eq!(offer(&[cmd(3, false), cmd(3, true)]), Some((3, true)));
+        assert_eq!(offer(&[cmd(3, true), cmd(3, false)]), Some((3, true)));
+        // A newer cycle wins over an older one, whoever sent it; an older never replaces a newer.
+        assert_eq!(offer(&[cmd(3, true), cmd(4, false)]), Some((4, false)));
+        assert_eq!(offer(&[cmd(4, false), cmd(3, true)]), Some((4, false)));
+        // A loop's command is not a fallback's because of the flag alone: the source counts too.
+        let mut forged = cmd(5, false);
+        forged.header.flags |= msg::flags::FALLBACK;
+        assert!(!is_fallback(&forged));
+    }
+}
