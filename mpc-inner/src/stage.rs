@@ -110,3 +110,79 @@ impl InnerStage {
         Ok((cmd, status))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dfuav::loops::Reference;
+
+    /// [s] the position loop's period in the default tuning (mpc-outer's `OuterConfig`).
+    const OUTER_TS_S: f64 = 0.02;
+
+    fn stage(kind: ControllerKind) -> (InnerStage, Vehicle) {
+        let v = Vehicle::nominal();
+        let s =
+            InnerStage::new(kind, &v, FlightMode::Hover, &InnerConfig::default(), OUTER_TS_S, &MpcSettings::default())
+                .expect("stage");
+        (s, v)
+    }
+
+    fn hover(cycle: u64) -> msg::Reference {
+        let now = msg::PreviewPoint::from_reference(&Reference {
+            pos_ned_m: Vector3::new(0.0, 0.0, -20.0),
+            vel_ned_m_s: Vector3::zeros(),
+            heading_rad: 0.0,
+            speed_m_s: 0.0,
+        });
+        let mut r = msg::Reference { now, ..Default::default() };
+        r.header.cycle = cycle;
+        r
+    }
+
+    fn header(cycle: u64) -> msg::Header {
+        msg::Header { cycle, ..Default::default() }
+    }
+
+    #[test]
+    fn on_the_hover_reference_the_stage_commands_the_trim_and_corrects_within_the_limits() {
+        for kind in [ControllerKind::Mpc, ControllerKind::Lqti] {
+            let (mut s, v) = stage(kind);
+            let trim = s.trim.inputs;
+            let est = msg::StateEstimate { header: header(0), ..Default::default() };
+            let sp = msg::AttitudeSetpoint { header: header(0), ..Default::default() };
+            let (cmd, st) = s.step(&est, &sp, &hover(0)).unwrap();
+            assert_eq!((st.solved, st.header.source, cmd.header.cycle), (1, Source::MpcInner as u32, 0));
+            let u = [cmd.throttle, cmd.aileron_rad, cmd.elevator_rad, cmd.rudder_rad];
+            let t = [trim.throttle, trim.aileron_rad, trim.elevator_rad, trim.rudder_rad];
+            assert!(u.iter().zip(t).all(|(u, t)| (u - t).abs() < 1e-6), "{kind:?}: {u:?} vs the trim {t:?}");
+            // Rolled 0.1 rad and asked for more thrust: a finite command within the vane limits
+            // that acts on the roll, and the throttle passed through.
+            for k in 1..5 {
+                let mut est = msg::StateEstimate { header: header(k), ..Default::default() };
+                est.x[6] = 0.1;
+                let sp = msg::AttitudeSetpoint { header: header(k), throttle_dev: 0.05, ..Default::default() };
+                let (cmd, st) = s.step(&est, &sp, &hover(k)).unwrap();
+                assert_eq!(st.solved, 1);
+                let u = [cmd.throttle, cmd.aileron_rad, cmd.elevator_rad, cmd.rudder_rad];
+                assert!(u.iter().chain(&cmd.dev).chain(&cmd.vanes_target_dev_rad).all(|x| x.is_finite()), "{cmd:?}");
+                assert!((cmd.throttle - (trim.throttle + 0.05)).abs() < 1e-12);
+                let lim = v.vane_limit_rad + 1e-9;
+                assert!(u[1..].iter().all(|d| d.abs() <= lim), "{kind:?}: vanes {u:?} beyond {lim}");
+                assert!(cmd.dev[1..].iter().any(|d| d.abs() > 1e-4), "{kind:?}: no correction {:?}", cmd.dev);
+            }
+        }
+    }
+
+    #[test]
+    fn a_disarmed_reference_idles_the_actuators_without_a_step() {
+        let (mut s, _) = stage(ControllerKind::Mpc);
+        let mut r = hover(0);
+        r.header.flags |= msg::flags::DISARMED;
+        let est = msg::StateEstimate { header: header(0), ..Default::default() };
+        let sp = msg::AttitudeSetpoint { header: header(0), throttle_dev: 0.2, ..Default::default() };
+        let (cmd, st) = s.step(&est, &sp, &r).unwrap();
+        assert_eq!(st.solved, 0);
+        assert_eq!([cmd.throttle, cmd.aileron_rad, cmd.elevator_rad, cmd.rudder_rad], [0.0; 4]);
+        assert!(!s.stepped);
+    }
+}

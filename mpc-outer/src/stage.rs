@@ -209,3 +209,125 @@ impl OuterStage {
         Ok((sp, status))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dfuav::loops::Reference;
+    use mpc_inner::InnerConfig;
+
+    /// The stage of the default tuning (both loops' defaults) on the nominal vehicle's hover branch.
+    fn stage(kind: ControllerKind, cfg: &OuterConfig) -> OuterStage {
+        let v = Vehicle::nominal();
+        let inner = InnerConfig::default();
+        let design = AttitudeLoopDesign { ts_s: inner.ts_s, q: &inner.q, r: &inner.r };
+        OuterStage::new(kind, &v, FlightMode::Hover, cfg, &design, &MpcSettings::default()).expect("stage")
+    }
+
+    /// Hover at 20 m, the same point previewed over the horizon.
+    fn hover(cycle: u64, horizon: usize) -> msg::Reference {
+        let now = msg::PreviewPoint::from_reference(&Reference {
+            pos_ned_m: Vector3::new(0.0, 0.0, -20.0),
+            vel_ned_m_s: Vector3::zeros(),
+            heading_rad: 0.0,
+            speed_m_s: 0.0,
+        });
+        let mut r = msg::Reference { now, preview_len: (horizon + 1) as u32, ..Default::default() };
+        r.header.cycle = cycle;
+        r.preview[..=horizon].fill(now);
+        r
+    }
+
+    fn estimate(cycle: u64, x: [f64; 12]) -> msg::StateEstimate {
+        msg::StateEstimate { header: msg::Header { cycle, ..Default::default() }, x, ..Default::default() }
+    }
+
+    #[test]
+    fn on_the_hover_reference_the_stage_solves_every_mth_cycle_within_its_bounds() {
+        let cfg = OuterConfig::default();
+        let every = (cfg.ts_s / InnerConfig::default().ts_s).round() as u64;
+        for kind in [ControllerKind::Mpc, ControllerKind::Lqti] {
+            let mut s = stage(kind, &cfg);
+            // On the reference: nothing to correct.
+            let (sp, st) = s.step(&estimate(0, [0.0; 12]), &hover(0, cfg.horizon)).unwrap();
+            assert_eq!((st.solved, st.state, st.header.source), (1, 1, Source::MpcOuter as u32));
+            assert!(
+                sp.throttle_dev.abs() < 1e-6 && sp.att_err_cmd_rad.iter().all(|a| a.abs() < 1e-6),
+                "{kind:?}: {sp:?}"
+            );
+            // 2 m east and 1 m low: a finite command within the tilt and throttle limits, towards the point.
+            let mut x = [0.0; 12];
+            x[1] = 2.0;
+            x[2] = 1.0;
+            let trim = s.trim.inputs.throttle;
+            for k in 1..=2 * every {
+                let (sp, st) = s.step(&estimate(k, x), &hover(k, cfg.horizon)).unwrap();
+                assert_eq!(st.solved == 1, k % every == 0, "{kind:?}: cycle {k} solved {}", st.solved);
+                assert_eq!(sp.header.cycle, k);
+                let all = [sp.throttle_dev, sp.throttle_floor].into_iter().chain(sp.att_err_cmd_rad);
+                assert!(all.into_iter().all(f64::is_finite), "{kind:?}: {sp:?}");
+                let throttle = trim + sp.throttle_dev;
+                assert!(
+                    (cfg.throttle_min - 1e-9..=cfg.throttle_max + 1e-9).contains(&throttle),
+                    "{kind:?}: {throttle}"
+                );
+                let tilt = sp.att_err_cmd_rad[0].hypot(sp.att_err_cmd_rad[1]);
+                assert!(tilt <= cfg.tilt_max_deg.to_radians() + 1e-9, "{kind:?}: tilt {tilt}");
+                if k == every {
+                    // Low: more thrust; east of the point: a tilt.
+                    assert!(sp.throttle_dev > 0.0 && tilt > 1e-4, "{kind:?}: {sp:?}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_disarmed_reference_passes_through_without_a_solve() {
+        let cfg = OuterConfig::default();
+        let mut s = stage(ControllerKind::Mpc, &cfg);
+        let mut r = hover(0, cfg.horizon);
+        r.header.flags |= msg::flags::DISARMED;
+        let (sp, st) = s.step(&estimate(0, [0.0; 12]), &r).unwrap();
+        assert_eq!(st.solved, 0);
+        assert_eq!((sp.throttle_dev, sp.att_err_cmd_rad), (0.0, [0.0; 3]));
+    }
+
+    #[test]
+    fn a_non_finite_estimate_is_not_refused_by_the_stage_the_bus_refuses_its_setpoint() {
+        // The stage does not validate its input (the bus's subscriber does, before it): a NaN
+        // estimate gives a NaN setpoint, which the bus refuses in turn, and the loop is not
+        // poisoned: the next solve on a valid estimate is finite.
+        use bus::msg::Validate;
+        let cfg = OuterConfig::default();
+        let every = (cfg.ts_s / InnerConfig::default().ts_s).round() as u64;
+        for kind in [ControllerKind::Mpc, ControllerKind::Lqti] {
+            let mut s = stage(kind, &cfg);
+            let mut x = [0.0; 12];
+            x[0] = f64::NAN;
+            assert!(estimate(0, x).check().is_err(), "the bus refuses the estimate itself");
+            let (sp, _) = s.step(&estimate(0, x), &hover(0, cfg.horizon)).unwrap();
+            assert!(sp.check().is_err(), "{kind:?}: {sp:?} would pass the bus");
+            for k in 1..=every {
+                let (sp, st) = s.step(&estimate(k, [0.0; 12]), &hover(k, cfg.horizon)).unwrap();
+                if st.solved == 1 {
+                    assert!(sp.check().is_ok(), "{kind:?}: cycle {k}: {sp:?}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_period_or_horizon_that_does_not_fit_is_refused_naming_the_key() {
+        let v = Vehicle::nominal();
+        let inner = InnerConfig::default();
+        let design = AttitudeLoopDesign { ts_s: inner.ts_s, q: &inner.q, r: &inner.r };
+        let build = |cfg: &OuterConfig| {
+            OuterStage::new(ControllerKind::Mpc, &v, FlightMode::Hover, cfg, &design, &MpcSettings::default())
+        };
+        let e = build(&OuterConfig { ts_s: 0.015, ..Default::default() }).err().expect("refused").to_string();
+        assert!(e.contains("cascade.outer.ts_s") && e.contains("whole multiple"), "{e}");
+        let e =
+            build(&OuterConfig { horizon: MAX_PREVIEW + 1, ..Default::default() }).err().expect("refused").to_string();
+        assert!(e.contains("cascade.outer.horizon"), "{e}");
+    }
+}
