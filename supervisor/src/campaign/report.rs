@@ -518,7 +518,8 @@ pub fn markdown(rep: &CampaignReport) -> String {
         let _ = writeln!(s, "|---|{}", "---|".repeat(2 * c.controllers.len()));
         for sc in &c.scenarios {
             let cells: Vec<&CellReport> = rep.cells.iter().filter(|x| x.scenario == *sc).collect();
-            let succ: Vec<String> = cells.iter().map(|x| format!("{} ({}/{})", pct(x.success_rate), x.passed, x.samples)).collect();
+            let succ: Vec<String> =
+                cells.iter().map(|x| format!("{} ({}/{})", pct(x.success_rate), x.passed, x.samples)).collect();
             let err: Vec<String> =
                 cells.iter().map(|x| format!("{:.3} / {:.3}", x.position_mse_m2.p50, x.position_mse_m2.p90)).collect();
             let _ = writeln!(s, "| {} | {} | {} |", sc.name(), succ.join(" | "), err.join(" | "));
