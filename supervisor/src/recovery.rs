@@ -2,9 +2,10 @@
 //! plan's process faults.
 //!
 //! - Hold: the plant holds the last valid command over a missed deadline (the plant does it).
-//! - Fallback: after `fallback_after_misses` consecutive misses, a dead process, a stage sitting
-//!   on a valid input for `heartbeat_ms`, or a plant silent for `heartbeat_ms`, the supervisor
-//!   flies the [`LqrHold`] on the plant's measurement; the plant takes its commands over the loop's.
+//! - Fallback: after `fallback_after_misses` consecutive misses, a dead process, or a stage sitting
+//!   on a valid input for `heartbeat_ms`, the supervisor flies the [`LqrHold`] on the plant's
+//!   measurement; the plant takes its commands over the loop's. A plant silent for `heartbeat_ms`
+//!   is restarted without it (the fallback acts through the plant).
 //! - Restart: a dead process, or a stage sitting on its input for `heartbeat_ms` (stopped,
 //!   stalled), is killed (when alive) and started again after a backoff (`backoff_ms` doubled per
 //!   restart of that process, at most `max_restarts`). Misses alone restart nothing: a live stage
