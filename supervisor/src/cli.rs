@@ -749,6 +749,12 @@ struct StackFailed;
 /// Runs the command line; the exit code says what went wrong (2 bad input, 1 a failed flight or stack).
 pub fn main() -> ExitCode {
     bus::init_logging();
+    // Diagnostics of the supervisor and of every process (a process's stderr is its
+    // logs/<role>.log): `tracing`, filtered by RUST_LOG (default `info`), never on the per-cycle path.
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ =
+        tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).try_init();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -65,9 +65,12 @@ fn follow<T: Message>(
     }
     let r = sub.rejects();
     if r.not_finite + r.out_of_range + r.sequence > 0 {
-        eprintln!(
+        tracing::warn!(
             "rejected: {} not finite, {} out of range, {} out of sequence; {} lost in gaps",
-            r.not_finite, r.out_of_range, r.sequence, r.gaps
+            r.not_finite,
+            r.out_of_range,
+            r.sequence,
+            r.gaps
         );
     }
     Ok((n, start.elapsed()))

@@ -374,7 +374,7 @@ impl<C: Clock> Recovery<C> {
 
     fn event(&mut self, event: &'static str, target: &str, detail: String) {
         let wall_ms = self.clock.now().duration_since(self.t0).as_secs_f64() * 1e3;
-        eprintln!("[{wall_ms:9.1} ms] cycle {}: {event} {target}: {detail}", self.cycle);
+        tracing::info!("[{wall_ms:9.1} ms] cycle {}: {event} {target}: {detail}", self.cycle);
         self.events.push(Event { wall_ms, cycle: self.cycle, event, target: target.to_owned(), detail });
     }
 

@@ -467,7 +467,7 @@ fn plant_realtime(
         if faults.mismatch(k as f64 * ts_s) {
             let u = dfuav::uncertainty::Uncertainty { max_relative: 0.3, seed: cfg.seed.wrapping_add(1) };
             plant.switch_truth(&u, &cfg.vehicle).context("the mismatch fault's vehicle")?;
-            eprintln!("cycle {k}: mismatch fault: the true vehicle is now a 30 % perturbation");
+            tracing::info!("cycle {k}: mismatch fault: the true vehicle is now a 30 % perturbation");
         }
         let mut t = plant.apply(&cmd);
         t.header = header(k);
@@ -541,7 +541,7 @@ pub fn request_fifo(what: &str, priority: u8) -> bool {
     let value = match thread_priority::ThreadPriorityValue::try_from(priority) {
         Ok(v) => v,
         Err(e) => {
-            eprintln!("warning: {what}: SCHED_FIFO priority {priority} is invalid ({e}); running SCHED_OTHER");
+            tracing::warn!("{what}: SCHED_FIFO priority {priority} is invalid ({e}); running SCHED_OTHER");
             return false;
         }
     };
@@ -552,8 +552,8 @@ pub fn request_fifo(what: &str, priority: u8) -> bool {
     ) {
         Ok(()) => true,
         Err(e) => {
-            eprintln!(
-                "warning: {what}: SCHED_FIFO not permitted ({e:?}); running SCHED_OTHER. Grant CAP_SYS_NICE or an rtprio limit to get it."
+            tracing::warn!(
+                "{what}: SCHED_FIFO not permitted ({e:?}); running SCHED_OTHER. Grant CAP_SYS_NICE or an rtprio limit to get it."
             );
             false
         }
@@ -569,8 +569,8 @@ pub fn lock_memory(what: &str) -> bool {
     match mlockall(MlockAllFlags::MCL_CURRENT) {
         Ok(()) => true,
         Err(e) => {
-            eprintln!(
-                "warning: {what}: could not lock its memory ({e}); page faults may stall it. Raise RLIMIT_MEMLOCK (ulimit -l) or grant CAP_IPC_LOCK."
+            tracing::warn!(
+                "{what}: could not lock its memory ({e}); page faults may stall it. Raise RLIMIT_MEMLOCK (ulimit -l) or grant CAP_IPC_LOCK."
             );
             false
         }

@@ -389,7 +389,7 @@ impl ProcessTable for Children {
         }
         let (_, failed) = bus::port::cleanup_dead_nodes()?;
         if !failed.is_empty() {
-            eprintln!("warning: could not clean {} dead node(s): {}", failed.len(), failed.join("; "));
+            tracing::warn!("could not clean {} dead node(s): {}", failed.len(), failed.join("; "));
         }
         let mut extra = self.args_of(role);
         extra.push("--resume".into());
@@ -608,10 +608,10 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     rec.reserve(mission.cycles());
     let (cleaned, failed) = bus::port::cleanup_dead_nodes()?;
     if cleaned > 0 {
-        eprintln!("removed the resources of {cleaned} dead dfuav-stack node(s)");
+        tracing::info!("removed the resources of {cleaned} dead dfuav-stack node(s)");
     }
     if !failed.is_empty() {
-        eprintln!("warning: could not clean {} dead node(s): {}", failed.len(), failed.join("; "));
+        tracing::warn!("could not clean {} dead node(s): {}", failed.len(), failed.join("; "));
     }
     let logs = opts.out.join("logs");
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
@@ -635,7 +635,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
         None => None,
     };
     if let Err(e) = pin_current(opts.pin.supervisor) {
-        eprintln!("warning: {e:#}; the supervisor runs unpinned");
+        tracing::warn!("{e:#}; the supervisor runs unpinned");
     }
     let started = Instant::now();
     let mut children = Children::spawn(opts, &config, &logs)?;
