@@ -902,6 +902,8 @@ pub fn run(c: &CampaignFile, opts: &RunOptions) -> Result<String> {
     let (tx, rx) = std::sync::mpsc::channel::<SampleRecord>();
     let t0 = std::time::Instant::now();
     let n_new = jobs.len();
+    // [s] flight time simulated by this invocation.
+    let mut simulated = 0.0f64;
     let written = std::thread::scope(|s| -> Result<usize> {
         let (c, draws, tunings, jobs) = (&c, &draws, &tunings, &jobs);
         s.spawn(move || {
@@ -924,6 +926,9 @@ pub fn run(c: &CampaignFile, opts: &RunOptions) -> Result<String> {
                 if r.passed { "passed" } else { "FAILED" }
             ));
             bar.inc(1);
+            if r.duration_s.is_finite() {
+                simulated += r.duration_s;
+            }
             done.push(r);
             n += 1;
         }
@@ -942,7 +947,7 @@ pub fn run(c: &CampaignFile, opts: &RunOptions) -> Result<String> {
                 "workers": opts.workers.max(1),
                 "wall_s": wall,
                 "flights_per_s": rate,
-                "simulated_s_per_wall_s": 0.0f64.max(rate * c.scenarios.iter().map(|s| c.duration_s.unwrap_or(s.duration_s())).sum::<f64>() / c.scenarios.len() as f64),
+                "simulated_s_per_wall_s": simulated / wall.max(1e-9),
             }))? + "\n",
         )?;
     }
