@@ -248,11 +248,13 @@ impl Recorder {
             row.throttle_floor = c.setpoint.throttle_floor;
             row.trim_speed_m_s = trim.speed_m_s;
             if c.outer.solved == 1 {
-                self.h_outer.record(c.outer.compute_ns.max(1)).expect("in range");
-                self.it_outer.record(c.outer.solver_iterations.clamp(1, 10_000)).expect("in range");
+                // Saturating: a compute time from another process is bounded before use (a
+                // value above the histogram's range must not take the supervisor down).
+                self.h_outer.saturating_record(c.outer.compute_ns.max(1));
+                self.it_outer.saturating_record(c.outer.solver_iterations.clamp(1, 10_000));
             }
-            self.h_inner.record(c.inner.compute_ns.max(1)).expect("in range");
-            self.it_inner.record(c.inner.solver_iterations.clamp(1, 10_000)).expect("in range");
+            self.h_inner.saturating_record(c.inner.compute_ns.max(1));
+            self.it_inner.saturating_record(c.inner.solver_iterations.clamp(1, 10_000));
             self.failures = (c.inner.solver_failures, c.outer.solver_failures);
         }
         let pos_err = (b.pos_ned_m - Vector3::from(r.now.pos_ned_m)).norm();
@@ -335,5 +337,35 @@ impl Recorder {
             "switches": self.schedule.switches,
         });
         Ok(SimResult { config: self.cfg, rows: self.rows, summary, loop_wall_s: 0.0 })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::Disturbance;
+    use control::tracker::ControllerKind;
+
+    #[test]
+    fn a_compute_time_beyond_the_histograms_range_is_saturated_not_a_panic() {
+        let cfg = SimConfig::new(Scenario::Hover, ControllerKind::Mpc, Disturbance::None, 1);
+        let v = Vehicle::new(cfg.vehicle.clone()).unwrap();
+        let mut cascade = crate::cascade::Cascade::new(cfg.controller, &v, cfg.schedule_mode(), &cfg.tuning()).unwrap();
+        let mut plant = cfg.plant(&v).unwrap();
+        let mission = Mission::new(&cfg, &v).unwrap();
+        let mut rec = Recorder::new(&cfg, &v).unwrap();
+        let r = mission.reference(0).unwrap();
+        let m = plant.measure_msg(&r.header);
+        let mut c = cascade.step(&m, &r).unwrap();
+        // What a rogue or broken process could put in its Status.
+        c.inner.compute_ns = u64::MAX;
+        c.outer.compute_ns = u64::MAX;
+        c.outer.solved = 1;
+        c.inner.solver_iterations = u32::MAX.into();
+        let truth = plant.apply(&c.cmd);
+        assert!(rec.record(&r, &c, Some(&truth)));
+        let res = rec.finish().unwrap();
+        let max_us = res.summary["solver"]["inner"]["max_us"].as_f64().unwrap();
+        assert!(max_us > 1e3, "the saturated value is recorded at the top of the range: {max_us} µs");
     }
 }
