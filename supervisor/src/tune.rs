@@ -15,6 +15,8 @@
 //!    scores is kept for both: the laws share Q and R.
 //! 2. **Each law's own knobs**, by the same grid search at the shared weights: the MPC's horizon
 //!    and input-increment weight `r_delta`; the LQTI's integral weights `q_int` (both loops).
+//!    Candidates within 0.005 of the best score are ties, won by the first in grid order (the
+//!    cheapest: the shortest horizon).
 //!
 //! A score is the mean over every compared scenario × training seed (wind set) of ln(position MSE
 //! [m²]), a diverged flight counting as ln(1000): a geometric mean, so that no one scenario
@@ -130,8 +132,16 @@ fn evaluate_robust(law: Law, what: String, cascade: &CascadeConfig, seed: u64, j
     score_runs(what, cascade, &runs, jobs, |s| s["outcome"]["passed"].as_bool() != Some(true))
 }
 
+/// Scores closer than this to the best are ties (0.5 % in geometric-mean position MSE).
+const TIE: f64 = 0.005;
+
+/// Step 2's choice: the first candidate in grid order within [`TIE`] of the best score. The grids
+/// run from the cheapest candidate up (shorter MPC horizons first), so a tie goes to the one that
+/// costs the least compute: the horizon moves the score by less than 1e-3 and the mission's
+/// real-time factor from 55× (15) to 40× (40).
 fn best(scores: &[Score]) -> &Score {
-    scores.iter().min_by(|a, b| a.score.total_cmp(&b.score)).expect("a non-empty grid")
+    let min = scores.iter().map(|s| s.score).fold(f64::INFINITY, f64::min);
+    scores.iter().find(|s| s.score <= min + TIE).expect("a non-empty grid")
 }
 
 /// The outcome of the procedure.
