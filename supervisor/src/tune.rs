@@ -139,6 +139,28 @@ const TIE: f64 = 0.005;
 /// run from the cheapest candidate up (shorter MPC horizons first), so a tie goes to the one that
 /// costs the least compute: the horizon moves the score by less than 1e-3 and the mission's
 /// real-time factor from 55× (15) to 40× (40).
+/// A sweep of a weight both laws share: each candidate flown by the MPC and the LQTI; the tuning of
+/// the candidate with the smallest sum of the two scores.
+fn shared_sweep(
+    candidates: &[f64],
+    make: impl Fn(f64) -> (String, CascadeConfig),
+    eval: impl Fn(Law, String, &CascadeConfig) -> Result<Score>,
+) -> Result<(Vec<(f64, Score, Score)>, CascadeConfig)> {
+    let mut rows = Vec::new();
+    for &k in candidates {
+        let (what, c) = make(k);
+        let m = eval(Law::Mpc, what.clone(), &c)?;
+        let l = eval(Law::Lqti, what, &c)?;
+        rows.push((k, m, l));
+    }
+    let (_, m, _) = rows
+        .iter()
+        .min_by(|a, b| (a.1.score + a.2.score).total_cmp(&(b.1.score + b.2.score)))
+        .expect("a non-empty grid");
+    let chosen = m.cascade.clone();
+    Ok((rows, chosen))
+}
+
 fn best(scores: &[Score]) -> &Score {
     let min = scores.iter().map(|s| s.score).fold(f64::INFINITY, f64::min);
     scores.iter().find(|s| s.score <= min + TIE).expect("a non-empty grid")
@@ -159,36 +181,26 @@ pub struct Tuned {
 
 /// Runs the procedure on `seeds` with `jobs` workers, from the default tuning.
 pub fn tune(seeds: &[u64], jobs: usize) -> Result<Tuned> {
-    let mut rudder = Vec::new();
-    for k in RUDDER_WEIGHT {
-        let mut c = CascadeConfig::default();
-        c.inner.r[2] *= k;
-        let what = format!("rudder weight x{k}");
-        let m = evaluate_robust(Law::Mpc, what.clone(), &c, seeds[0], jobs)?;
-        let l = evaluate_robust(Law::Lqti, what, &c, seeds[0], jobs)?;
-        rudder.push((k, m, l));
-    }
-    let (_, r0, _) = rudder
-        .iter()
-        .min_by(|a, b| (a.1.score + a.2.score).total_cmp(&(b.1.score + b.2.score)))
-        .expect("a non-empty grid");
-    let base = r0.cascade.clone();
-    let mut shared = Vec::new();
-    for k in POSITION_WEIGHT {
-        let mut c = base.clone();
-        for q in &mut c.outer.q[0..3] {
-            *q *= k;
-        }
-        let what = format!("position weight x{k}");
-        let m = evaluate(Law::Mpc, what.clone(), &c, seeds, jobs)?;
-        let l = evaluate(Law::Lqti, what, &c, seeds, jobs)?;
-        shared.push((k, m, l));
-    }
-    let (_, m0, _) = shared
-        .iter()
-        .min_by(|a, b| (a.1.score + a.2.score).total_cmp(&(b.1.score + b.2.score)))
-        .expect("a non-empty grid");
-    let chosen = m0.cascade.clone();
+    let (rudder, base) = shared_sweep(
+        &RUDDER_WEIGHT,
+        |k| {
+            let mut c = CascadeConfig::default();
+            c.inner.r[2] *= k;
+            (format!("rudder weight x{k}"), c)
+        },
+        |law, what, c| evaluate_robust(law, what, c, seeds[0], jobs),
+    )?;
+    let (shared, chosen) = shared_sweep(
+        &POSITION_WEIGHT,
+        |k| {
+            let mut c = base.clone();
+            for q in &mut c.outer.q[0..3] {
+                *q *= k;
+            }
+            (format!("position weight x{k}"), c)
+        },
+        |law, what, c| evaluate(law, what, c, seeds, jobs),
+    )?;
     let mut mpc = Vec::new();
     for h in MPC_HORIZON {
         for k in MPC_R_DELTA {
