@@ -139,13 +139,16 @@ const TIE: f64 = 0.005;
 /// run from the cheapest candidate up (shorter MPC horizons first), so a tie goes to the one that
 /// costs the least compute: the horizon moves the score by less than 1e-3 and the mission's
 /// real-time factor from 55× (15) to 40× (40).
+/// One candidate of a shared sweep: the multiplier, the MPC's score, the LQTI's score.
+pub type SharedRow = (f64, Score, Score);
+
 /// A sweep of a weight both laws share: each candidate flown by the MPC and the LQTI; the tuning of
 /// the candidate with the smallest sum of the two scores.
 fn shared_sweep(
     candidates: &[f64],
     make: impl Fn(f64) -> (String, CascadeConfig),
     eval: impl Fn(Law, String, &CascadeConfig) -> Result<Score>,
-) -> Result<(Vec<(f64, Score, Score)>, CascadeConfig)> {
+) -> Result<(Vec<SharedRow>, CascadeConfig)> {
     let mut rows = Vec::new();
     for &k in candidates {
         let (what, c) = make(k);
@@ -170,9 +173,9 @@ fn best(scores: &[Score]) -> &Score {
 pub struct Tuned {
     /// Step 0: the shared rudder weight, per candidate: (MPC score, LQTI score) on the training
     /// campaign (failures: flights that failed their outcome criteria).
-    pub rudder: Vec<(f64, Score, Score)>,
+    pub rudder: Vec<SharedRow>,
     /// Step 1: the shared position weight, per candidate: (MPC score, LQTI score).
-    pub shared: Vec<(f64, Score, Score)>,
+    pub shared: Vec<SharedRow>,
     /// Step 2: the MPC's candidates.
     pub mpc: Vec<Score>,
     /// Step 2: the LQTI's candidates.
