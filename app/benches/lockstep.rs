@@ -45,6 +45,7 @@ fn main() {
                 max_cycles: None,
                 fifo: false,
                 record: false,
+                witness: true,
             };
             let (res, rep_) = supervisor::stack::run(&opts).expect("the stack flies");
             assert!(res.rows == r.rows, "the stack's flight differs from sim's");

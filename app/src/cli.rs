@@ -335,7 +335,9 @@ enum Command {
         /// hop latency of `none` and `split`, docs/stack.md].
         #[arg(long)]
         pin: Option<String>,
-        /// Find the highest rate (from 100 Hz, doubling) with zero deadline misses in --cycles cycles.
+        /// Find the highest rate (250 Hz doubling up to 16 kHz) with zero stack-attributed deadline
+        /// misses (compute + transport: latency.json `misses`) in --cycles cycles; the raw miss count
+        /// and the machine's share are printed beside each.
         #[arg(long)]
         sweep: bool,
         /// Do not ask for SCHED_FIFO.
@@ -564,12 +566,13 @@ fn run(cli: Cli) -> Result<()> {
                 max_cycles: cycles,
                 fifo: !no_fifo,
                 record: !no_record,
+                witness: true,
             };
             let started = std::time::Instant::now();
             let (result, report) = supervisor::stack::run(&opts).map_err(|e| e.context(StackFailed))?;
             let wall = started.elapsed().as_secs_f64();
             println!(
-                "stack {} ({}): {} processes, started in {:.2} s, {} cycles at {:.0} cycles/s, {} deadline misses; measurement → actuator_cmd p50 {:.1} µs, p99 {:.1} µs",
+                "stack {} ({}): {} processes, started in {:.2} s, {} cycles at {:.0} cycles/s, {} deadline misses{}; measurement → actuator_cmd p50 {:.1} µs, p99 {:.1} µs",
                 report.run_id,
                 report.schedule,
                 report.processes,
@@ -577,6 +580,13 @@ fn run(cli: Cli) -> Result<()> {
                 report.cycles,
                 report.cycles_per_s,
                 report.deadline_misses,
+                match report.deadline_misses {
+                    0 => String::new(),
+                    _ => format!(
+                        " ({}; latency.json lists each)",
+                        report.miss_causes.iter().map(|(c, n)| format!("{c} {n}")).collect::<Vec<_>>().join(", ")
+                    ),
+                },
                 report.e2e.p50_us,
                 report.e2e.p99_us
             );
@@ -650,7 +660,7 @@ results in {}",
             flight::mission::Mission::new(&cfg, &v)?.set_cycles(cycles)?;
             let exe = std::env::current_exe().context("locating the dfuav-stack executable")?;
             let rates: Vec<f64> = if sweep {
-                std::iter::successors(Some(100.0), |r| Some(r * 2.0)).take_while(|r| *r <= 20_000.0).collect()
+                std::iter::successors(Some(250.0), |r| Some(r * 2.0)).take_while(|r| *r <= 16_000.0).collect()
             } else {
                 vec![rate]
             };
@@ -658,7 +668,7 @@ results in {}",
             bar.set_style(
                 indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} rates {msg}").expect("valid template"),
             );
-            let mut best = None;
+            let (mut best, mut rows) = (None, Vec::new());
             for r in rates {
                 bar.set_message(format!("{r} Hz"));
                 let o = supervisor::bench::BenchOptions {
@@ -676,16 +686,23 @@ results in {}",
                 let (text, report) = supervisor::bench::run(&o).map_err(|e| e.context(StackFailed))?;
                 bar.suspend(|| println!("{text}"));
                 bar.inc(1);
-                if report.deadline_misses > 0 && sweep {
+                rows.push(format!(
+                    "{r:>7} Hz: {} misses, {} stack-attributed ({})",
+                    report.deadline_misses,
+                    report.stack_attributed_misses,
+                    report.miss_causes.iter().map(|(c, n)| format!("{c} {n}")).collect::<Vec<_>>().join(", ")
+                ));
+                if report.stack_attributed_misses > 0 && sweep {
                     break;
                 }
                 best = Some(r);
             }
             bar.finish_and_clear();
             if sweep {
+                println!("sweep, {cycles} cycles per rate ({:?}):\n{}", cfg.controller, rows.join("\n"));
                 match best {
-                    Some(r) => println!("highest rate with zero deadline misses in {cycles} cycles: {r} Hz"),
-                    None => println!("no rate from 100 Hz up held {cycles} cycles without a deadline miss"),
+                    Some(r) => println!("highest rate with zero stack-attributed misses in {cycles} cycles: {r} Hz"),
+                    None => println!("no rate from 250 Hz up held {cycles} cycles without a stack-attributed miss"),
                 }
             }
             println!("results in {}", out.display());

@@ -87,7 +87,6 @@ macro_rules! dispatch {
             "attitude_setpoint" => $f(&topic::ATTITUDE_SETPOINT, $($args),*),
             "actuator_cmd" => $f(&topic::ACTUATOR_CMD, $($args),*),
             "status" => $f(&topic::STATUS, $($args),*),
-            "fault" => $f(&topic::FAULT, $($args),*),
             other => unreachable!("{other} passed check_name"),
         }
     };

@@ -17,7 +17,16 @@ use node::role::Role;
 use runfile::SimConfig;
 
 /// Fields of a Status that are measurements of the run, not results of the stage.
-const STATUS_TIMING: [&str; 3] = ["compute_ns", "input_latency_ns", "rejects"];
+const STATUS_TIMING: [&str; 6] = ["compute_ns", "input_latency_ns", "rejects", "window_ns", "cpu_ns", "held_back_ns"];
+
+/// A recorded Status against the replayed one: the times and the injection flag are the run's
+/// (what the machine and the fault plan did), the rest the stage's.
+fn check_status(r: &mut StageReplay, e: &Entry, replayed: &mut msg::Status) -> Result<()> {
+    let recorded = decode::<msg::Status>(e)?;
+    replayed.header.flags |= recorded.header.flags & msg::flags::INJECTED;
+    check(r, e, &recorded, replayed, &STATUS_TIMING);
+    Ok(())
+}
 
 /// Where a replayed stage first answered differently.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
@@ -232,8 +241,8 @@ fn replay_outer(cfg: &SimConfig, v: &dfuav::Vehicle, entries: &[&Entry], r: &mut
                 check(r, e, &decode::<msg::AttitudeSetpoint>(e)?, &sp, &[]);
             }
             "out/status" => {
-                if let Some(st) = status.take() {
-                    check(r, e, &decode::<msg::Status>(e)?, &st, &STATUS_TIMING);
+                if let Some(mut st) = status.take() {
+                    check_status(r, e, &mut st)?;
                 }
             }
             _ => {}
@@ -265,8 +274,8 @@ fn replay_inner(cfg: &SimConfig, v: &dfuav::Vehicle, entries: &[&Entry], r: &mut
                 check(r, e, &decode::<msg::ActuatorCmd>(e)?, &cmd, &[]);
             }
             "out/status" => {
-                if let Some(st) = status.take() {
-                    check(r, e, &decode::<msg::Status>(e)?, &st, &STATUS_TIMING);
+                if let Some(mut st) = status.take() {
+                    check_status(r, e, &mut st)?;
                 }
             }
             _ => {}

@@ -7,7 +7,7 @@ use iceoryx2::prelude::*;
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 /// Layout version of every message; part of every topic name and type name.
-pub const LAYOUT_VERSION: u32 = 3;
+pub const LAYOUT_VERSION: u32 = 4;
 
 /// Preview points a [`Reference`] carries (the position loop's horizon must not exceed it).
 pub const MAX_PREVIEW: usize = 64;
@@ -82,6 +82,9 @@ pub mod flags {
     /// diverged): the message carries a placeholder state that validates, and the supervisor ends
     /// the flight on it (a refused message could be anybody's, and must not end a flight).
     pub const DIVERGED: u32 = 1 << 7;
+    /// (Status) the process slept an injected delay or stall in this cycle (`[inject]` or a fault
+    /// of the plan): a deadline miss of the cycle is the injection's.
+    pub const INJECTED: u32 = 1 << 8;
 }
 
 /// Who published a message.
@@ -102,15 +105,15 @@ pub enum Source {
 
 /// Schedule and shutdown (supervisor → all). Not sent per cycle: the Reference starts a lockstep cycle.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Tick.v3")]
+#[type_name("dfuav.Tick.v4")]
 #[repr(C)]
 pub struct Tick {
     /// Common header.
     pub header: Header,
-    /// 0 lockstep, 1 realtime.
-    pub schedule: u32,
     /// 1 = every process shuts down cleanly.
     pub shutdown: u32,
+    /// Padding (zero).
+    pub _pad: u32,
 }
 const _: () = assert!(core::mem::size_of::<Tick>() == 56);
 
@@ -148,7 +151,7 @@ const _: () = assert!(core::mem::size_of::<PreviewPoint>() == 208);
 /// lockstep cycle (the plant measures on it). The header's
 /// [`flags::DISARMED`] tells the controllers the vehicle has landed (idle actuators, no steps).
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("dfuav.Reference.v3")]
+#[type_name("dfuav.Reference.v4")]
 #[repr(C)]
 pub struct Reference {
     /// Common header.
@@ -178,7 +181,7 @@ impl Default for Reference {
 
 /// Sensor data (plant → estimator, supervisor).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Measurement.v3")]
+#[type_name("dfuav.Measurement.v4")]
 #[repr(C)]
 pub struct Measurement {
     /// Common header.
@@ -199,7 +202,7 @@ const _: () = assert!(core::mem::size_of::<Measurement>() == 152);
 /// command and flags, the actuator feedback they start from after a fallback or a hold, never the
 /// state).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.GroundTruth.v3")]
+#[type_name("dfuav.GroundTruth.v4")]
 #[repr(C)]
 pub struct GroundTruth {
     /// Common header.
@@ -224,12 +227,15 @@ pub struct GroundTruth {
     /// [-, rad] the command the actuators were given over the cycle: `applied` of h_s cycles before
     /// (the plant's input delay).
     pub effective: [f64; 4],
+    /// [ns] CLOCK_MONOTONIC boundary the cycle's command was due at (realtime schedule; 0 in
+    /// lockstep, where nothing is due).
+    pub deadline_ns: u64,
 }
-const _: () = assert!(core::mem::size_of::<GroundTruth>() == 240);
+const _: () = assert!(core::mem::size_of::<GroundTruth>() == 248);
 
 /// The estimate (estimator → mpc-outer, mpc-inner).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.StateEstimate.v3")]
+#[type_name("dfuav.StateEstimate.v4")]
 #[repr(C)]
 pub struct StateEstimate {
     /// Common header.
@@ -245,7 +251,7 @@ const _: () = assert!(core::mem::size_of::<StateEstimate>() == 200);
 
 /// What the position loop asks of the attitude loop (mpc-outer → mpc-inner).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.AttitudeSetpoint.v3")]
+#[type_name("dfuav.AttitudeSetpoint.v4")]
 #[repr(C)]
 pub struct AttitudeSetpoint {
     /// Common header.
@@ -261,7 +267,7 @@ const _: () = assert!(core::mem::size_of::<AttitudeSetpoint>() == 88);
 
 /// Actuator command (mpc-inner → plant).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.ActuatorCmd.v3")]
+#[type_name("dfuav.ActuatorCmd.v4")]
 #[repr(C)]
 pub struct ActuatorCmd {
     /// Common header.
@@ -285,16 +291,17 @@ const _: () = assert!(core::mem::size_of::<ActuatorCmd>() == 136);
 
 /// Health and cost of one process's last cycle (every process → supervisor).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Status.v3")]
+#[type_name("dfuav.Status.v4")]
 #[repr(C)]
 pub struct Status {
     /// Common header (`source` names the process).
     pub header: Header,
-    /// 0 starting, 1 running, 2 running its fallback law, 3 stopping.
+    /// [`StageState`] as u32: 0 starting, 1 running, 2 running its fallback law, 3 stopping.
     pub state: u32,
-    /// Solver status of the last solve (0 solved, 1 almost solved, 2 failed; 0 without a solver).
+    /// [`SolverStatus`] as u32 of the last solve (0 solved, 1 almost solved, 2 failed; 0 without a solver).
     pub solver_status: u32,
-    /// Where the stage's move came from: 0 the QP (or the law), 1 the shifted plan, 2 the LQR.
+    /// [`PlanSource`] as u32: where the stage's move came from (0 the QP or the law, 1 the
+    /// shifted plan, 2 the LQR).
     pub plan_source: u32,
     /// 1 when the stage solved this cycle (the position loop solves every M-th cycle).
     pub solved: u32,
@@ -308,28 +315,76 @@ pub struct Status {
     pub rejects: u64,
     /// [ns] latency of the input that completed this cycle: its receipt here − its publish time.
     pub input_latency_ns: u64,
+    /// [ns] wall-clock time from the receipt of that input to this Status (the stage's whole
+    /// cycle here: injected stalls, the step, the recording).
+    pub window_ns: u64,
+    /// [ns] the thread CPU time (`CLOCK_THREAD_CPUTIME_ID`) over the same window: far below
+    /// `window_ns`, the stage was not running for most of it.
+    pub cpu_ns: u64,
+    /// [ns] how long an injected delay holds the cycle's output back after this Status
+    /// (`[inject]` or the fault plan; 0 without).
+    pub held_back_ns: u64,
 }
-const _: () = assert!(core::mem::size_of::<Status>() == 104);
+const _: () = assert!(core::mem::size_of::<Status>() == 128);
 
-/// A fault the supervisor injects (supervisor → one process).
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Fault.v3")]
-#[repr(C)]
-pub struct Fault {
-    /// Common header.
-    pub header: Header,
-    /// 0 clear, 1 transport delay, 2 compute stall, 3 drop messages, 4 corrupt payloads, 5 model mismatch.
-    pub kind: u32,
-    /// The process it targets ([`Source`] as u32).
-    pub target: u32,
-    /// [µs] delay or stall duration (kinds 1, 2).
-    pub duration_us: u64,
-    /// Messages affected (kinds 3, 4).
-    pub count: u64,
-    /// Kind-specific value (kind 5: relative parameter error).
-    pub value: f64,
+/// What a process says it is doing ([`Status::state`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum StageState {
+    /// Ready, before its first cycle (the announcement).
+    Starting = 0,
+    /// Running its law.
+    Running = 1,
+    /// Running its fallback law.
+    Fallback = 2,
+    /// Shutting down.
+    Stopping = 3,
 }
-const _: () = assert!(core::mem::size_of::<Fault>() == 80);
+
+/// How the last solve ended ([`Status::solver_status`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum SolverStatus {
+    /// Solved (or no solver).
+    Solved = 0,
+    /// Almost solved (accepted).
+    AlmostSolved = 1,
+    /// Failed (a fallback move was used).
+    Failed = 2,
+}
+
+/// Where a stage's move came from ([`Status::plan_source`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum PlanSource {
+    /// The QP's solution, or the law's move.
+    Solved = 0,
+    /// The previous plan, shifted by a step.
+    ShiftedPlan = 1,
+    /// The unconstrained LQR.
+    Lqr = 2,
+}
+
+impl Status {
+    /// The announcement of a process that is ready: state [`StageState::Starting`].
+    pub fn announcement(header: Header) -> Self {
+        Self { header, state: StageState::Starting as u32, ..Default::default() }
+    }
+    /// A cycle's status of a process running its law.
+    pub fn running(header: Header) -> Self {
+        Self { header, state: StageState::Running as u32, ..Default::default() }
+    }
+    /// Its state (`None`: out of range; [`Validate`] refuses such a message).
+    pub fn stage_state(&self) -> Option<StageState> {
+        [StageState::Starting, StageState::Running, StageState::Fallback, StageState::Stopping]
+            .into_iter()
+            .find(|s| *s as u32 == self.state)
+    }
+    /// True for the announcement of a process that is ready (no cycle yet).
+    pub fn is_announcement(&self) -> bool {
+        self.stage_state() == Some(StageState::Starting)
+    }
+}
 
 /// [ns] `CLOCK_MONOTONIC` now: the one clock of every timestamp, comparable across processes.
 pub fn monotonic_ns() -> u64 {
@@ -383,6 +438,7 @@ impl GroundTruth {
             lateness_ns: 0,
             deadline_misses: 0,
             effective: [0.0; 4],
+            deadline_ns: 0,
         }
     }
     /// The true state, bit for bit what was written.
@@ -517,9 +573,6 @@ impl Validate for Tick {
         &self.header
     }
     fn check(&self) -> Result<(), Reject> {
-        if self.schedule > 1 {
-            return Err(Reject::OutOfRange("schedule"));
-        }
         if self.shutdown > 1 {
             return Err(Reject::OutOfRange("shutdown"));
         }
@@ -695,24 +748,17 @@ impl Validate for Status {
         if self.input_latency_ns > MAX_STATUS_NS {
             return Err(Reject::OutOfRange("input_latency_ns"));
         }
+        if self.window_ns > MAX_STATUS_NS {
+            return Err(Reject::OutOfRange("window_ns"));
+        }
+        if self.cpu_ns > MAX_STATUS_NS {
+            return Err(Reject::OutOfRange("cpu_ns"));
+        }
+        if self.held_back_ns > MAX_STATUS_NS {
+            return Err(Reject::OutOfRange("held_back_ns"));
+        }
         if self.solver_iterations > MAX_SOLVER_ITERATIONS {
             return Err(Reject::OutOfRange("solver_iterations"));
-        }
-        Ok(())
-    }
-}
-
-impl Validate for Fault {
-    fn header(&self) -> &Header {
-        &self.header
-    }
-    fn check(&self) -> Result<(), Reject> {
-        finite("value", &[self.value])?;
-        if self.kind > 5 {
-            return Err(Reject::OutOfRange("kind"));
-        }
-        if !(1..=5).contains(&self.target) {
-            return Err(Reject::OutOfRange("target"));
         }
         Ok(())
     }
@@ -735,6 +781,8 @@ mod tests {
             (Status { compute_ns: MAX_STATUS_NS + 1, ..ok }, "compute_ns"),
             (Status { compute_ns: u64::MAX, ..ok }, "compute_ns"),
             (Status { input_latency_ns: u64::MAX, ..ok }, "input_latency_ns"),
+            (Status { window_ns: MAX_STATUS_NS + 1, ..ok }, "window_ns"),
+            (Status { cpu_ns: u64::MAX, ..ok }, "cpu_ns"),
             (Status { solver_iterations: MAX_SOLVER_ITERATIONS + 1, ..ok }, "solver_iterations"),
         ] {
             assert_eq!(s.check(), Err(Reject::OutOfRange(field)));

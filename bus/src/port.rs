@@ -11,8 +11,8 @@ use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
 use iceoryx2::prelude::*;
 
 use crate::msg::{
-    ActuatorCmd, AttitudeSetpoint, Fault, GroundTruth, Header, Measurement, Reference, Reject, StateEstimate, Status,
-    Tick, Validate,
+    ActuatorCmd, AttitudeSetpoint, GroundTruth, Header, Measurement, Reference, Reject, StateEstimate, Status, Tick,
+    Validate,
 };
 use crate::qos;
 use crate::topic::{Topic, check_run_id};
@@ -35,7 +35,7 @@ macro_rules! message {
         }
     )*};
 }
-message!(Tick, Reference, Measurement, GroundTruth, StateEstimate, AttitudeSetpoint, ActuatorCmd, Status, Fault);
+message!(Tick, Reference, Measurement, GroundTruth, StateEstimate, AttitudeSetpoint, ActuatorCmd, Status);
 
 /// A bus operation that failed: what was attempted, on which topic, and iceoryx2's reason.
 #[derive(Debug, thiserror::Error)]

@@ -18,8 +18,8 @@
 #![allow(unsafe_code)]
 
 use crate::msg::{
-    ActuatorCmd, AttitudeSetpoint, Fault, GroundTruth, MAX_PREVIEW, Measurement, PreviewPoint, Reference,
-    StateEstimate, Status, Tick,
+    ActuatorCmd, AttitudeSetpoint, GroundTruth, MAX_PREVIEW, Measurement, PreviewPoint, Reference, StateEstimate,
+    Status, Tick,
 };
 use crate::port::Message;
 
@@ -188,8 +188,8 @@ recordable!(
     Tick,
     "Tick",
     "dfuav/Header header
-uint32 schedule   # 0 lockstep, 1 realtime
 uint32 shutdown   # 1 = shut down
+uint32 _pad       # padding
 "
 );
 recordable!(
@@ -215,6 +215,7 @@ float64[4] applied                 # command applied over the cycle (throttle, a
 uint64 lateness_ns                 # [ns] plant wake-up lateness (realtime)
 uint64 deadline_misses             # commands missed so far
 float64[4] effective               # command the actuators were given (after the input delay)
+uint64 deadline_ns                 # [ns] when the cycle's command was due (realtime)
 "
 );
 recordable!(
@@ -260,17 +261,9 @@ uint64 solver_iterations  # interior-point iterations of the last solve
 uint64 solver_failures    # failed solves so far
 uint64 rejects            # messages rejected so far
 uint64 input_latency_ns   # [ns] latency of the input that completed the cycle
-"
-);
-recordable!(
-    Fault,
-    "Fault",
-    "dfuav/Header header
-uint32 kind          # 0 clear, 1 delay, 2 stall, 3 drop, 4 corrupt, 5 mismatch
-uint32 target        # the process (source code)
-uint64 duration_us   # [us]
-uint64 count         # messages affected
-float64 value        # kind-specific value
+uint64 window_ns          # [ns] wall time from that input's receipt to this status
+uint64 cpu_ns             # [ns] thread CPU time over the same window
+uint64 held_back_ns       # [ns] injected hold-back of the output after this status
 "
 );
 
@@ -522,14 +515,14 @@ mod tests {
                 v
             }};
         }
-        check::<Tick>(&fields!(Tick: schedule, shutdown), true);
+        check::<Tick>(&fields!(Tick: shutdown, _pad), true);
         check::<Measurement>(
             &fields!(Measurement: pos_ned_m, vel_body_m_s, att_ned_from_body_wxyz, omega_body_rad_s),
             true,
         );
         check::<GroundTruth>(
             &fields!(GroundTruth: pos_ned_m, vel_body_m_s, att_ned_from_body_wxyz, omega_body_rad_s, cmd_received_ns,
-                applied, lateness_ns, deadline_misses, effective),
+                applied, lateness_ns, deadline_misses, effective, deadline_ns),
             true,
         );
         check::<StateEstimate>(&fields!(StateEstimate: x, d, cov_trace), true);
@@ -540,10 +533,9 @@ mod tests {
         );
         check::<Status>(
             &fields!(Status: state, solver_status, plan_source, solved, compute_ns, solver_iterations,
-                solver_failures, rejects, input_latency_ns),
+                solver_failures, rejects, input_latency_ns, window_ns, cpu_ns, held_back_ns),
             true,
         );
-        check::<Fault>(&fields!(Fault: kind, target, duration_us, count, value), true);
         // The Reference up to its preview; then the preview point's own fields.
         let mut r = fields!(Reference: flight_mode, preview_len, now);
         let now = offset_of!(Reference, now);
@@ -599,7 +591,6 @@ mod tests {
         roundtrip::<AttitudeSetpoint>();
         roundtrip::<ActuatorCmd>();
         roundtrip::<Status>();
-        roundtrip::<Fault>();
         let mut e = StateEstimate::default();
         e.x[3] = f64::NAN;
         e.d[0] = -0.0;

@@ -3,8 +3,7 @@
 use std::marker::PhantomData;
 
 use crate::msg::{
-    ActuatorCmd, AttitudeSetpoint, Fault, GroundTruth, LAYOUT_VERSION, Measurement, Reference, StateEstimate, Status,
-    Tick,
+    ActuatorCmd, AttitudeSetpoint, GroundTruth, LAYOUT_VERSION, Measurement, Reference, StateEstimate, Status, Tick,
 };
 
 /// A topic carrying messages of type `T`.
@@ -44,8 +43,6 @@ pub const ACTUATOR_CMD: Topic<ActuatorCmd> = Topic::new("actuator_cmd");
 
 /// Health and cost of every process (all → supervisor).
 pub const STATUS: Topic<Status> = Topic::new("status");
-/// Injected faults (supervisor → a process).
-pub const FAULT: Topic<Fault> = Topic::new("fault");
 
 /// Raw ping of `dfuav-stack bench`'s baseline (supervisor → pong process; an ActuatorCmd-sized payload).
 pub const BENCH_PING: Topic<ActuatorCmd> = Topic::new("bench_ping");
@@ -53,7 +50,7 @@ pub const BENCH_PING: Topic<ActuatorCmd> = Topic::new("bench_ping");
 pub const BENCH_PONG: Topic<ActuatorCmd> = Topic::new("bench_pong");
 
 /// Every topic name, for listing and validation of user input.
-pub const ALL: [&str; 9] = [
+pub const ALL: [&str; 8] = [
     TICK.name,
     REFERENCE.name,
     MEASUREMENT.name,
@@ -62,7 +59,6 @@ pub const ALL: [&str; 9] = [
     ATTITUDE_SETPOINT.name,
     ACTUATOR_CMD.name,
     STATUS.name,
-    FAULT.name,
 ];
 
 /// Checks a user-given topic name, naming the valid ones.

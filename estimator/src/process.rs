@@ -23,6 +23,7 @@ impl Stage for Estimator {
     type Output = msg::StateEstimate;
     const INPUT: Topic<msg::Measurement> = topic::MEASUREMENT;
     const OUTPUT: Topic<msg::StateEstimate> = topic::STATE_ESTIMATE;
+    const WAKES_ON_REFERENCE: bool = true;
 
     fn declare(&mut self, rec: &mut Rec) -> Result<()> {
         self.cmds.declare(rec)
@@ -43,7 +44,7 @@ impl Stage for Estimator {
         let e = self.stage.step(m, r);
         let compute_ns = msg::monotonic_ns().saturating_sub(t0);
         let solved = u32::from(!r.header.disarmed());
-        Ok((e, msg::Status { header: e.header, state: 1, solved, compute_ns, ..Default::default() }))
+        Ok((e, msg::Status { solved, compute_ns, ..msg::Status::running(e.header) }))
     }
 }
 

@@ -104,7 +104,7 @@ impl Mission {
 
     /// The tick that ends every process of the stack, after cycle `k`.
     pub fn shutdown_tick(&self, k: u64) -> msg::Tick {
-        msg::Tick { header: self.header(k), schedule: 0, shutdown: 1 }
+        msg::Tick { header: self.header(k), shutdown: 1, _pad: 0 }
     }
 
     /// The reference of cycle `k` with its preview (disarmed once landed). A reference the bus would

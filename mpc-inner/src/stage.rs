@@ -113,7 +113,7 @@ impl InnerStage {
         r: &msg::Reference,
     ) -> Result<(msg::ActuatorCmd, msg::Status), StageError> {
         let header = sp.header.answer(Source::MpcInner);
-        let mut status = msg::Status { header, state: 1, ..Default::default() };
+        let mut status = msg::Status::running(header);
         if r.header.disarmed() {
             return Ok((msg::ActuatorCmd { header, ..Default::default() }, status));
         }

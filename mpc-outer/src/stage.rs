@@ -188,7 +188,7 @@ impl OuterStage {
         r: &msg::Reference,
     ) -> Result<(msg::AttitudeSetpoint, msg::Status), StageError> {
         let header = est.header.answer(Source::MpcOuter);
-        let mut status = msg::Status { header, state: 1, ..Default::default() };
+        let mut status = msg::Status::running(header);
         if r.header.disarmed() {
             return Ok((msg::AttitudeSetpoint { header, ..Default::default() }, status));
         }

@@ -280,6 +280,17 @@ impl Injector {
         self.faults.is_empty()
     }
 
+    /// Whether a fault of this process acts on the cycle at flight time `t_s`: one in its window,
+    /// or a one-shot delay or stall that has not fired yet and is due. A deadline miss of such a
+    /// cycle is the fault's (flag [`msg::flags::INJECTED`]).
+    pub fn acts_at(&self, t_s: f64) -> bool {
+        self.faults.iter().any(|(f, fired)| match f.kind {
+            FaultKind::Delay | FaultKind::Stall => t_s >= f.at && (!*fired || t_s < f.end()),
+            FaultKind::Drop | FaultKind::Corrupt => t_s >= f.at && t_s < f.end(),
+            _ => false,
+        })
+    }
+
     /// The fate of the output of the cycle at flight time `t_s`.
     pub fn output(&mut self, t_s: f64) -> Output {
         let mut out = Output::default();
@@ -334,7 +345,7 @@ impl Injector {
     pub fn send<T: Corrupt + bus::port::Message>(
         &mut self,
         t_s: f64,
-        mut m: T,
+        m: T,
         p: &mut bus::port::Publisher<T>,
     ) -> Result<Output, bus::port::BusError> {
         if self.faults.is_empty() {
@@ -342,6 +353,15 @@ impl Injector {
             return Ok(Output::default());
         }
         let out = self.output(t_s);
+        Self::deliver(out, m, p)
+    }
+
+    /// Publishes `m` on `p` as `out` (decided by [`Injector::output`] beforehand) says.
+    pub fn deliver<T: Corrupt + bus::port::Message>(
+        out: Output,
+        mut m: T,
+        p: &mut bus::port::Publisher<T>,
+    ) -> Result<Output, bus::port::BusError> {
         if out.drop {
             p.skip();
             return Ok(out);

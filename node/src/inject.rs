@@ -25,6 +25,10 @@ pub struct Stall {
     /// Stalled cycles.
     #[serde(default = "one")]
     pub cycles: u64,
+    /// The stage burns the stall on its CPU (a solver overrun: the deadline-miss attribution
+    /// calls it *compute*) instead of sleeping it (an injected stall: *fault*).
+    #[serde(default)]
+    pub busy: bool,
 }
 
 fn one() -> u64 {
@@ -80,11 +84,22 @@ impl Inject {
         self.transport_delay_us.get(topic).filter(|us| **us > 0).map(|us| Duration::from_micros(*us))
     }
 
-    /// The stall of `stage` in cycle `k`, if any.
+    /// The stall of `stage` in cycle `k`, if any (the sleeping ones; [`Inject::busy_stall`] the others).
     pub fn stall(&self, stage: &str, k: u64) -> Option<Duration> {
+        self.stalls(stage, k, false)
+    }
+
+    /// The busy stall of `stage` in cycle `k`, if any: CPU time the stage burns.
+    pub fn busy_stall(&self, stage: &str, k: u64) -> Option<Duration> {
+        self.stalls(stage, k, true)
+    }
+
+    fn stalls(&self, stage: &str, k: u64, busy: bool) -> Option<Duration> {
         self.stall
             .iter()
-            .filter(|s| s.stage == stage && (s.from_cycle..s.from_cycle.saturating_add(s.cycles)).contains(&k))
+            .filter(|s| {
+                s.busy == busy && s.stage == stage && (s.from_cycle..s.from_cycle.saturating_add(s.cycles)).contains(&k)
+            })
             .map(|s| Duration::from_micros(s.us))
             .max()
     }
@@ -98,14 +113,18 @@ impl Inject {
         Ok((t.to_owned(), us))
     }
 
-    /// Parses `STAGE=US@CYCLE[+N]` (`--inject-stall`).
+    /// Parses `STAGE=US@CYCLE[+N][:busy]` (`--inject-stall`).
     pub fn parse_stall(s: &str) -> Result<Stall> {
         let bad = || {
             anyhow::anyhow!(
-                "--inject-stall `{s}` is invalid: write STAGE=MICROSECONDS@CYCLE[+CYCLES], e.g. mpc-inner=30000@200"
+                "--inject-stall `{s}` is invalid: write STAGE=MICROSECONDS@CYCLE[+CYCLES][:busy], e.g. mpc-inner=30000@200"
             )
         };
-        let (stage, rest) = s.split_once('=').ok_or_else(bad)?;
+        let (spec, busy) = match s.strip_suffix(":busy") {
+            Some(spec) => (spec, true),
+            None => (s, false),
+        };
+        let (stage, rest) = spec.split_once('=').ok_or_else(bad)?;
         let (us, when) = rest.split_once('@').ok_or_else(bad)?;
         let (from, n) = when.split_once('+').unwrap_or((when, "1"));
         Ok(Stall {
@@ -113,6 +132,7 @@ impl Inject {
             us: us.parse().map_err(|_| bad())?,
             from_cycle: from.parse().map_err(|_| bad())?,
             cycles: n.parse().map_err(|_| bad())?,
+            busy,
         })
     }
 }
@@ -121,6 +141,16 @@ impl Inject {
 pub fn pause(d: Option<Duration>) {
     if let Some(d) = d {
         std::thread::sleep(d);
+    }
+}
+
+/// Burns `d` on the CPU (a busy stall: a solver overrun), if any.
+pub fn burn(d: Option<Duration>) {
+    if let Some(d) = d {
+        let end = std::time::Instant::now() + d;
+        while std::time::Instant::now() < end {
+            std::hint::spin_loop();
+        }
     }
 }
 
@@ -135,12 +165,17 @@ mod tests {
         let i = Inject { stall: vec![s], ..Default::default() };
         assert_eq!(i.stall("mpc-inner", 202), Some(Duration::from_millis(30)));
         assert_eq!(i.stall("mpc-inner", 203), None);
+        assert_eq!(i.busy_stall("mpc-inner", 202), None, "a sleeping stall is not a busy one");
+        let b = Inject::parse_stall("mpc-outer=500@10:busy").unwrap();
+        assert!(b.busy && b.us == 500 && b.cycles == 1);
+        let i = Inject { stall: vec![b], ..Default::default() };
+        assert_eq!((i.busy_stall("mpc-outer", 10), i.stall("mpc-outer", 10)), (Some(Duration::from_micros(500)), None));
         assert!(Inject::parse_stall("mpc-inner=30000").unwrap_err().to_string().contains("STAGE=MICROSECONDS@CYCLE"));
         assert_eq!(Inject::parse_delay("actuator_cmd=500").unwrap(), ("actuator_cmd".into(), 500));
         let bad = Inject { transport_delay_us: [("thrust".to_owned(), 5)].into(), ..Default::default() };
         assert!(bad.validate().unwrap_err().to_string().contains("thrust"));
         let bad = Inject {
-            stall: vec![Stall { stage: "gps".into(), us: 1, from_cycle: 0, cycles: 1 }],
+            stall: vec![Stall { stage: "gps".into(), us: 1, from_cycle: 0, cycles: 1, busy: false }],
             ..Default::default()
         };
         assert!(bad.validate().unwrap_err().to_string().contains("`gps`"));

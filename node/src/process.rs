@@ -163,7 +163,7 @@ impl<'a> Process<'a> {
         // Realtime: every page mapped by now (code, heap, the ports' shared memory) stays in RAM.
         let locked = if self.fifo && lock_memory(self.role.name()) { msg::flags::MLOCKED } else { 0 };
         let header = msg::Header { source: self.role.source() as u32, flags: fifo | locked, ..Default::default() };
-        self.status.send(msg::Status { header, state: 0, ..Default::default() })?;
+        self.status.send(msg::Status::announcement(header))?;
         Ok(())
     }
 

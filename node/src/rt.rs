@@ -29,6 +29,13 @@ pub fn request_fifo(what: &str, priority: u8) -> bool {
     }
 }
 
+/// [ns] CPU time of the calling thread (`CLOCK_THREAD_CPUTIME_ID`): beside the wall clock, whether
+/// the thread ran (CPU ≈ wall) or waited for its core (CPU ≪ wall) over an interval.
+pub fn thread_cpu_ns() -> u64 {
+    nix::time::clock_gettime(nix::time::ClockId::CLOCK_THREAD_CPUTIME_ID)
+        .map_or(0, |t| t.tv_sec() as u64 * 1_000_000_000 + t.tv_nsec() as u64)
+}
+
 /// Locks every page the process has mapped now into RAM (`mlockall(MCL_CURRENT)`, which also
 /// faults them in), so that the loop takes no page fault on them. Not `MCL_FUTURE`: under a small
 /// RLIMIT_MEMLOCK it would make later mappings fail. Not permitted is a warning, not a failure:

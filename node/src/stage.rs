@@ -38,6 +38,10 @@ pub trait Stage {
     fn step(&mut self, input: &Self::Input, r: &msg::Reference) -> Result<(Self::Output, msg::Status)>;
     /// After a step: forget what the cycle consumed besides its input.
     fn consumed(&mut self) {}
+    /// Whether the stage also wakes on its references (the estimator: under the realtime schedule a
+    /// reference can come after the measurement it goes with, and a stage that woke only on its
+    /// input would wait a whole period for the next one). The others get theirs a cycle ahead.
+    const WAKES_ON_REFERENCE: bool = false;
     /// Whether the stage starts its next step from the command the plant applied when that was
     /// not the cascade's (the fallback's, or one held over a miss): it then takes the plant's
     /// GroundTruth (bumpless hand-back).
@@ -141,7 +145,10 @@ fn offer(applied: &mut Option<msg::ActuatorCmd>, c: &msg::ActuatorCmd) {
 /// Runs the stage `make` builds (after the loop's ports exist) until the shutdown tick, a
 /// termination signal, or the supervisor's death.
 pub fn run<S: Stage>(p: &mut Process, make: impl FnOnce(&Node) -> Result<S>) -> Result<()> {
-    let refs = p.node.quiet_subscriber(&topic::REFERENCE)?;
+    let refs = match S::WAKES_ON_REFERENCE {
+        true => p.node.subscriber(&topic::REFERENCE)?,
+        false => p.node.quiet_subscriber(&topic::REFERENCE)?,
+    };
     let inputs = p.node.subscriber(&S::INPUT)?;
     let mut out = p.node.publisher(&S::OUTPUT)?;
     let mut stage = make(p.node)?;
@@ -159,8 +166,12 @@ pub fn run<S: Stage>(p: &mut Process, make: impl FnOnce(&Node) -> Result<S>) -> 
     connect(p.node, &out, &S::OUTPUT)?;
     p.announce()?;
     let waiter = Waiter::new()?;
-    let _attached = (waiter.attach(&p.ticks)?, waiter.attach(&inputs)?);
-    let (mut refs_k, mut pending) = (References::default(), None::<(S::Input, u64)>);
+    let _attached = (
+        waiter.attach(&p.ticks)?,
+        waiter.attach(&inputs)?,
+        if S::WAKES_ON_REFERENCE { Some(waiter.attach(&refs)?) } else { None },
+    );
+    let (mut refs_k, mut pending) = (References::default(), None::<(S::Input, u64, u64)>);
     let name = p.role.name();
     let (realtime, ts_s, inject) = (p.realtime, p.ts_s, p.inject);
     let (ticks, status, faults, rec) = (&p.ticks, &mut p.status, &mut p.faults, &mut p.rec);
@@ -171,17 +182,21 @@ pub fn run<S: Stage>(p: &mut Process, make: impl FnOnce(&Node) -> Result<S>) -> 
         if let Some(truths) = &truths {
             truths.drain(|t| others.offer(t))?;
         }
-        inputs.drain(|i| pending = Some((*i, msg::monotonic_ns())))?;
-        if let Some((input, received)) = pending {
+        inputs.drain(|i| pending = Some((*i, msg::monotonic_ns(), crate::rt::thread_cpu_ns())))?;
+        if let Some((input, received, cpu0)) = pending {
             let k = input.header().cycle;
             if let Some(r) = refs_k.get(k).filter(|_| stage.ready(&input, realtime)) {
                 if let Some(t) = others.take(k) {
                     rec.put(rec_truth, &t);
                     stage.on_applied(&t.applied);
                 }
-                pause(inject.stall(name, k));
                 let t_s = k as f64 * ts_s;
+                let injected = inject.stall(name, k).is_some()
+                    || inject.transport_delay(S::OUTPUT.name).is_some()
+                    || faults.acts_at(t_s);
+                pause(inject.stall(name, k));
                 pause(faults.stall(t_s));
+                crate::inject::burn(inject.busy_stall(name, k));
                 stage.record_side(rec);
                 rec.put(rec_in, &input);
                 rec.put(rec_ref, &r);
@@ -197,12 +212,23 @@ pub fn run<S: Stage>(p: &mut Process, make: impl FnOnce(&Node) -> Result<S>) -> 
                     Err(err) => return Err(err.context(format!("cycle {k}"))),
                 };
                 st.input_latency_ns = received.saturating_sub(input.header().publish_ns);
+                if injected {
+                    st.header.flags |= msg::flags::INJECTED;
+                }
                 rec.put(rec_out, &output);
+                // The output's fate is decided before the status, which says how long the
+                // output is held back after it.
+                let fate = if faults.is_empty() { Default::default() } else { faults.output(t_s) };
+                let hold = inject.transport_delay(S::OUTPUT.name);
+                st.held_back_ns = (hold.unwrap_or_default() + fate.delay.unwrap_or_default()).as_nanos() as u64;
+                // The window closes before the recording of the status itself.
+                st.window_ns = msg::monotonic_ns().saturating_sub(received);
+                st.cpu_ns = crate::rt::thread_cpu_ns().saturating_sub(cpu0);
                 rec.put(rec_status, &st);
                 // Status first: the supervisor wakes on the cycle's last message only.
                 status.send(st)?;
-                pause(inject.transport_delay(S::OUTPUT.name));
-                faults.send(t_s, output, &mut out)?;
+                pause(hold);
+                crate::faults::Injector::deliver(fate, output, &mut out)?;
                 pending = None;
                 stage.consumed();
             }

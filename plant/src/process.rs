@@ -182,10 +182,14 @@ pub fn realtime(
                    meas: &mut bus::port::Publisher<msg::Measurement>,
                    rec: &mut Rec| {
         let t_s = k as f64 * ts_s;
+        let injected = faults.acts_at(t_s) || inject.transport_delay("measurement").is_some();
         if let Some(d) = faults.stall(t_s) {
             std::thread::sleep(d);
         }
-        let m = plant.measure_msg(&header(k));
+        let mut m = plant.measure_msg(&header(k));
+        if injected {
+            m.header.flags |= msg::flags::INJECTED;
+        }
         rec.put(rec_meas, &m);
         pause(inject.transport_delay("measurement"));
         faults.send(t_s, m, meas)
@@ -248,6 +252,7 @@ pub fn realtime(
         t.cmd_received_ns = received;
         t.lateness_ns = lateness_ns;
         t.deadline_misses = misses;
+        t.deadline_ns = deadline;
         rec.put(rec_truth, &t);
         pause(inject.transport_delay("ground_truth"));
         truth.send(flag_divergence(t))?;

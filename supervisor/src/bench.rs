@@ -286,6 +286,50 @@ fn row(name: &str, p: &Percentiles) -> String {
     format!("{name:<24} {:>7} {:>9.1} {:>9.1} {:>9.1} {:>9.1}\n", p.count, p.p50_us, p.p99_us, p.p999_us, p.max_us)
 }
 
+/// The misses' attribution and the witness, from latency.json, in a few lines of the report.
+fn miss_lines(lat: &serde_json::Value) -> String {
+    let m = &lat["misses"];
+    let mut s = String::new();
+    if let Some(by) = m["by_cause"].as_object() {
+        let causes: Vec<String> = by.iter().map(|(c, n)| format!("{c} {n}")).collect();
+        s.push_str(&format!(
+            "misses by cause: {} → {} stack-attributed (compute + transport) of {}\n",
+            causes.join(", "),
+            m["stack_attributed"],
+            m["count"]
+        ));
+    }
+    for a in m["list"].as_array().into_iter().flatten().take(8) {
+        s.push_str(&format!(
+            "  cycle {}: {} at {}: {}\n",
+            a["cycle"],
+            a["cause"].as_str().unwrap_or_default(),
+            a["at"].as_str().unwrap_or_default(),
+            a["evidence"].as_str().unwrap_or_default()
+        ));
+    }
+    if let Some(cores) = lat["witness"]["cores"].as_array() {
+        let per: Vec<String> = cores
+            .iter()
+            .map(|c| {
+                format!(
+                    "core {} {} gaps, {:.1} ms in all, longest {:.2} ms",
+                    c["core"],
+                    c["gaps"],
+                    c["gap_total_ms"].as_f64().unwrap_or(f64::NAN),
+                    c["gap_max_ms"].as_f64().unwrap_or(f64::NAN)
+                )
+            })
+            .collect();
+        s.push_str(&format!(
+            "witness (lowest-priority sleeper on every core, during the run, period {} µs): {}\n\n",
+            lat["witness"]["period_us"],
+            per.join("; ")
+        ));
+    }
+    s
+}
+
 /// Runs the stack in realtime, the raw ping-pong and the in-process flight; writes latency.json
 /// (with `baseline.raw_hop` and `overhead_ratio`) and the stack's files into `out`; returns the
 /// printed report and the stack's report.
@@ -300,6 +344,7 @@ pub fn run(opts: &BenchOptions) -> Result<(String, StackReport)> {
         max_cycles: Some(opts.cycles),
         fifo: opts.fifo,
         record: opts.record,
+        witness: true,
     };
     let period_ns = (1e9 / opts.rate_hz).round() as u64;
     let probe_time = Duration::from_secs_f64(opts.probe_s.max(0.0));
@@ -327,6 +372,7 @@ pub fn run(opts: &BenchOptions) -> Result<(String, StackReport)> {
             let o = StackOptions {
                 out: out.clone(),
                 record: false,
+                witness: true,
                 run_id: format!("bench{}n", std::process::id()),
                 ..stack_opts.clone()
             };
@@ -392,6 +438,7 @@ pub fn run(opts: &BenchOptions) -> Result<(String, StackReport)> {
         report.first_miss_cycle,
         report.stale_cycles
     );
+    s.push_str(&miss_lines(&lat));
     s.push_str(&format!("{:<24} {:>7} {:>9} {:>9} {:>9} {:>9}\n", "[µs]", "count", "p50", "p99", "p99.9", "max"));
     let get = |v: &serde_json::Value| serde_json::from_value::<Percentiles>(v.clone()).ok();
     for (name, key) in [("e2e", "e2e"), ("e2e less compute", "e2e_transport"), ("plant lateness", "plant_lateness")] {

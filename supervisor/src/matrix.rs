@@ -111,6 +111,7 @@ pub fn run_case(o: &MatrixOptions, f: &Fault, n: usize) -> Result<Case> {
         max_cycles: Some(o.cycles),
         fifo: o.fifo,
         record: true,
+        witness: true,
     };
     let (result, report) = crate::stack::run(&opts).with_context(|| format!("the case {}", spec(f)))?;
     let record: FaultRecord =

@@ -269,6 +269,25 @@ impl<C: Clock> Recovery<C> {
         self.events.push(Event { wall_ms, cycle: self.cycle, event, target: target.to_owned(), detail });
     }
 
+    /// A fault the supervisor injected (kill, stop) acting on [from_ns, to_ns] (CLOCK_MONOTONIC):
+    /// started by `to_ns` and not yet recovered from at `from_ns` (the loop flying again in time).
+    pub fn fault_acting(&self, from_ns: u64, to_ns: u64) -> Option<String> {
+        let (now, now_ns) = (self.clock.now(), self.clock.monotonic_ns());
+        let ns = |t: Instant| now_ns.saturating_sub(now.saturating_duration_since(t).as_nanos() as u64);
+        self.plan.iter().filter(|p| p.fault.kind.by_supervisor()).find_map(|p| {
+            let start = ns(p.started?);
+            let end = p.recovered.map_or(u64::MAX, ns);
+            (start <= to_ns && end >= from_ns).then(|| {
+                format!(
+                    "the plan's {} of {} at {} s, until the loop flew again",
+                    p.fault.kind.name(),
+                    p.fault.target,
+                    p.fault.at
+                )
+            })
+        })
+    }
+
     /// True while the fallback flies.
     pub fn in_fallback(&self) -> bool {
         self.hold.engaged()
@@ -497,7 +516,7 @@ impl<C: Clock> Recovery<C> {
     pub fn on_status(&mut self, s: &msg::Status) -> Option<u64> {
         let role = role_of_source(s.header.source)?;
         let i = index(role);
-        if s.state != 0 {
+        if !s.is_announcement() {
             self.last_out[i] = Some(self.last_out[i].map_or(s.header.cycle, |c| c.max(s.header.cycle)));
             if self.waiting[i].is_some_and(|(w, _)| s.header.cycle >= w) {
                 self.waiting[i] = None;
@@ -829,7 +848,7 @@ mod tests {
             };
             let fallback = self.r.on_measurement(&m, None, &mut self.procs);
             let answer = |source: Source| msg::Header { publish_ns: now, ..m.header.answer(source) };
-            let status = |source: Source| msg::Status { header: answer(source), state: 1, ..Default::default() };
+            let status = |source: Source| msg::Status::running(answer(source));
             if answering >= 1 {
                 self.r.on_estimate(&msg::StateEstimate { header: answer(Source::Estimator), ..Default::default() });
                 self.r.on_status(&status(Source::Estimator));
@@ -881,7 +900,7 @@ mod tests {
         /// `role`'s restarted process announces itself.
         fn up(&mut self, role: Role) -> Option<u64> {
             let header = msg::Header { cycle: self.k, source: role.source() as u32, ..Default::default() };
-            self.r.on_status(&msg::Status { header, state: 0, ..Default::default() })
+            self.r.on_status(&msg::Status::announcement(header))
         }
 
         fn events(&self, event: &str) -> Vec<&Event> {

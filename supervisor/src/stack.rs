@@ -74,6 +74,11 @@ pub struct StackReport {
     /// The first cycle whose command missed its deadline (realtime): the flight equals lockstep's
     /// before it.
     pub first_miss_cycle: Option<u64>,
+    /// The misses per cause (machine, compute, transport, fault; realtime; latency.json `misses`
+    /// lists each with its evidence). They add up to `deadline_misses`.
+    pub miss_causes: BTreeMap<String, u64>,
+    /// Misses the stack caused (compute + transport).
+    pub stack_attributed_misses: u64,
     /// Processes of the stack that got SCHED_FIFO (realtime schedule; 0 when not permitted or lockstep).
     pub sched_fifo_processes: usize,
     /// Processes of the stack that locked their memory (realtime with SCHED_FIFO asked; mlockall).
@@ -164,6 +169,8 @@ pub struct StackOptions {
     pub fifo: bool,
     /// Every process records what it consumes and publishes; the run directory gets `flight.mcap`.
     pub record: bool,
+    /// Realtime: run the machine's witness on every core (the evidence of the misses' attribution).
+    pub witness: bool,
 }
 
 /// Nodes of stack `run_id` alive now.
@@ -191,6 +198,8 @@ pub fn check(cfg: &SimConfig) -> Result<()> {
 /// [`Flight::collect`] until [`Flight::completion`] settles the cycle, [`Flight::complete`] and
 /// [`Flight::record`]; [`Flight::finish`] (shutdown, reports, files).
 pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
+    // Every core of the machine (the witness's), read before the supervisor pins itself.
+    let cores: Vec<usize> = core_affinity::get_core_ids().unwrap_or_default().iter().map(|c| c.id).collect();
     let mut stack = Stack::start(opts)?;
     let ready = stack.await_ready()?;
     let Stack { opts, cfg, mission, rec, recovery, children, logs, node, mut pubs, subs, started } = stack;
@@ -204,7 +213,7 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     let startup_s = started.elapsed().as_secs_f64();
     let processes = live_nodes(&opts.run_id)?;
     let mut f = Flight::new(opts, cfg, mission, rec, recovery, children, logs, ready);
-    f.begin(&mut pubs)?;
+    f.begin(&mut pubs, &cores)?;
     'cycles: for k in 0..f.cycles {
         let mut last_progress = Instant::now();
         loop {
@@ -381,7 +390,7 @@ impl<'a> Stack<'a> {
                 Wake::Timeout | Wake::Notified => {}
             }
             self.subs.status.drain(0, |s| {
-                if s.state == 0 && !ready.contains(&s.header.source) {
+                if s.is_announcement() && !ready.contains(&s.header.source) {
                     ready.push(s.header.source);
                     if s.header.flags & msg::flags::FIFO != 0 {
                         fifo += 1;
@@ -445,6 +454,14 @@ struct Flight<'a> {
     stale_cycles: u64,
     lost_cycles: u64,
     first_miss_cycle: Option<u64>,
+    /// Realtime: every miss attributed, from the cycle's messages and the witness.
+    misses: crate::attribution::Misses,
+    witness: Option<crate::attribution::Witness>,
+    /// Each stage's latest window, and each process's latest injected span [ns] (from, to).
+    last_windows: [Option<crate::attribution::LastWindow>; 3],
+    injected: [Option<(u64, u64, u64)>; 4],
+    /// [ns] the plant's wake lateness at the last recorded cycle's end (the next one's start).
+    last_lateness_ns: u64,
 }
 
 impl<'a> Flight<'a> {
@@ -501,12 +518,18 @@ impl<'a> Flight<'a> {
             stale_cycles: 0,
             lost_cycles: 0,
             first_miss_cycle: None,
+            misses: crate::attribution::Misses::default(),
+            witness: None,
+            last_windows: [None; 3],
+            injected: [None; 4],
+            last_lateness_ns: 0,
         }
     }
 
-    /// Starts the flight: the recovery ladder's clock, the supervisor's memory lock (realtime),
-    /// and the first reference, which starts the plant's clock.
-    fn begin(&mut self, pubs: &mut Pubs) -> Result<()> {
+    /// Starts the flight: the recovery ladder's clock, the supervisor's memory lock and the
+    /// witness on every one of `cores` (realtime), and the first reference, which starts the
+    /// plant's clock.
+    fn begin(&mut self, pubs: &mut Pubs, cores: &[usize]) -> Result<()> {
         if let Some(r) = &mut self.recovery {
             r.start();
         }
@@ -515,6 +538,10 @@ impl<'a> Flight<'a> {
         // first reference starts the plant's clock.
         self.ready.normal.1 = self.realtime && self.opts.fifo && node::rt::lock_memory("supervisor");
         self.kernel_start = kernel_snapshot(&self.children);
+        if let (Some(hz), true) = (self.opts.realtime_hz, self.opts.witness) {
+            // The witness on every core, before the first reference starts the plant's clock.
+            self.witness = Some(crate::attribution::Witness::start(cores, (1e9 / hz).round() as u64, self.opts.fifo));
+        }
         self.t0 = Instant::now();
         let first = self.mission.reference(0)?;
         pubs.reference.send(first)?;
@@ -550,6 +577,8 @@ impl<'a> Flight<'a> {
             node::inject::pause(self.cfg.inject.transport_delay("reference"));
             pubs.reference.send(n)?;
             self.last_sent += 1;
+            // (The copy kept remembers when it went out: the evidence of a late reference.)
+            let n = msg::Reference { header: msg::Header { publish_ns: msg::monotonic_ns(), ..n.header }, ..n };
             self.sent.insert(self.last_sent, n);
         }
         Ok(())
@@ -634,7 +663,7 @@ impl<'a> Flight<'a> {
             if let Some(r) = recovery.as_mut() {
                 resend = resend.or(r.on_status(s));
             }
-            let Some(c) = slot(&s.header).filter(|_| s.state != 0) else { return };
+            let Some(c) = slot(&s.header).filter(|_| !s.is_announcement()) else { return };
             let c = pending.entry(c);
             match s.header.source {
                 x if x == Source::MpcOuter as u32 => c.outer = Some(*s),
@@ -643,6 +672,7 @@ impl<'a> Flight<'a> {
                     c.estimator_status = true;
                     c.estimator_latency_ns = s.input_latency_ns;
                     c.estimator_compute_ns = s.compute_ns;
+                    c.est_status = Some(*s);
                 }
                 _ => {}
             }
@@ -751,9 +781,80 @@ impl<'a> Flight<'a> {
         if t.header.flags & msg::flags::HELD != 0 {
             self.deadline_misses += 1;
             self.first_miss_cycle = self.first_miss_cycle.or(Some(k));
+            let a = self.attribute(k, c, t);
+            self.misses.push(a);
+        }
+        if self.realtime {
+            self.after_cycle(k, c, t);
         }
         let r = self.sent.remove(k).expect("sent");
         self.rec.record(&r, msgs, Some(t))
+    }
+
+    /// Why cycle k missed its deadline ([`crate::attribution`]).
+    fn attribute(&self, k: u64, c: &Collect, t: &msg::GroundTruth) -> crate::attribution::Attribution {
+        use crate::attribution::{CycleTiming, NoGaps, StageTiming, attribute};
+        let period_ns = self.opts.realtime_hz.map_or(0, |hz| (1e9 / hz).round() as u64);
+        let timing = CycleTiming {
+            cycle: k,
+            period_ns,
+            deadline_ns: t.deadline_ns,
+            plant_lateness_ns: self.last_lateness_ns,
+            measurement: c.meas.map(|m| (m.header.publish_ns, m.header.flags & msg::flags::INJECTED != 0)),
+            stages: [c.est_status, c.outer, c.inner].map(|s| s.as_ref().map(StageTiming::of)),
+            cmd_publish_ns: c.cmd.filter(|m| !node::process::is_fallback(m)).map(|m| m.header.publish_ns),
+            reference_ns: self.sent.get(k).map(|r| r.header.publish_ns).filter(|t| *t > 0),
+            // (Read from /proc only for a stage that published nothing: the evidence it needs.)
+            stopped: [(Role::Estimator, c.est_status), (Role::MpcOuter, c.outer), (Role::MpcInner, c.inner)]
+                .map(|(r, s)| s.is_none() && self.children.stopped(r)),
+        };
+        let (from, to) = (t.deadline_ns.saturating_sub(period_ns), t.deadline_ns);
+        let names = ["plant", "estimator", "mpc-outer", "mpc-inner"];
+        let fault = self
+            .injected
+            .iter()
+            .zip(names)
+            .find_map(|(span, name)| {
+                span.filter(|(a, b, _)| *b > from && *a < to).map(|(_, b, j)| {
+                    format!(
+                        "{name}'s injected delay or stall of cycle {j} ran until {:.1} µs into this cycle",
+                        b.saturating_sub(from) as f64 / 1e3
+                    )
+                })
+            })
+            .or_else(|| self.recovery.as_ref().and_then(|r| r.fault_acting(from, to)));
+        let p = self.opts.pin;
+        let cores = [
+            p.core_of(Role::Plant),
+            p.core_of(Role::Estimator),
+            p.core_of(Role::MpcOuter),
+            p.core_of(Role::MpcInner),
+            p.supervisor,
+        ];
+        match &self.witness {
+            Some(w) => attribute(&timing, cores, w, fault, &self.last_windows),
+            None => attribute(&timing, cores, &NoGaps, fault, &self.last_windows),
+        }
+    }
+
+    /// After cycle k is recorded (realtime): each stage's latest window, each process's latest
+    /// injected span, and the plant's lateness at the cycle's end.
+    fn after_cycle(&mut self, k: u64, c: &Collect, t: &msg::GroundTruth) {
+        use crate::attribution::{LastWindow, StageTiming};
+        for (i, s) in [c.est_status, c.outer, c.inner].into_iter().enumerate() {
+            if let Some(s) = s {
+                let timing = StageTiming::of(&s);
+                self.last_windows[i] = Some(LastWindow { cycle: k, timing });
+                if timing.injected {
+                    self.injected[1 + i] = Some((timing.received_ns, s.header.publish_ns + s.held_back_ns, k));
+                }
+            }
+        }
+        if let Some(m) = c.meas.filter(|m| m.header.flags & msg::flags::INJECTED != 0) {
+            let period_ns = self.opts.realtime_hz.map_or(0, |hz| (1e9 / hz).round() as u64);
+            self.injected[0] = Some((t.deadline_ns.saturating_sub(period_ns), m.header.publish_ns, k));
+        }
+        self.last_lateness_ns = t.lateness_ns;
     }
 
     /// Finish: the shutdown tick, the processes' exits, stack.json, latency.json, events.csv and
@@ -816,6 +917,8 @@ impl<'a> Flight<'a> {
             deadline_misses: self.deadline_misses,
             stale_cycles: self.stale_cycles,
             first_miss_cycle: self.first_miss_cycle,
+            miss_causes: if self.realtime { self.misses.report().by_cause } else { BTreeMap::new() },
+            stack_attributed_misses: self.misses.report().stack_attributed,
             sched_fifo_processes: self.ready.fifo + usize::from(self.ready.supervisor_fifo),
             memory_locked_processes: self.ready.locked + usize::from(self.ready.normal.1),
             topics,
@@ -851,10 +954,15 @@ impl<'a> Flight<'a> {
         let text = serde_json::to_string_pretty(&report)? + "\n";
         std::fs::write(opts.out.join("stack.json"), text).context("writing stack.json")?;
         let rate_hz = opts.realtime_hz.unwrap_or(report.cycles_per_s);
-        let extra = json!({
+        let witness = self.witness.as_mut().map(|w| w.finish());
+        let mut extra = json!({
             "schedule": report.schedule, "rate_hz": rate_hz, "cycles": flown,
             "deadline_misses": self.deadline_misses, "stale_cycles": self.stale_cycles,
         });
+        if self.realtime {
+            extra["misses"] = serde_json::to_value(self.misses.report())?;
+            extra["witness"] = serde_json::to_value(&witness)?;
+        }
         self.lat.write(&opts.out, extra)?;
         Ok((result, report))
     }

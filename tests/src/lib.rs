@@ -46,6 +46,7 @@ pub fn fly_stack_at(
         max_cycles: None,
         fifo: true,
         record: true,
+        witness: true,
     };
     supervisor::stack::run(&opts).unwrap_or_else(|e| panic!("stack {run_id}: {e:#}"))
 }

@@ -34,6 +34,7 @@ fn fly(kind: ControllerKind, name: &str) {
         max_cycles: Some(cycles),
         fifo: true,
         record: true,
+        witness: true,
     };
     let (result, _) = supervisor::stack::run(&opts).unwrap_or_else(|e| panic!("{name}: {e:#}"));
     let events = std::fs::read_to_string(dir.join("events.csv")).unwrap();

@@ -85,6 +85,7 @@ fn a_stall_and_a_model_mismatch_mid_flight_are_flown_through() {
         max_cycles: Some(400),
         fifo: true,
         record: true,
+        witness: true,
     };
     let (result, _) = supervisor::stack::run(&opts).unwrap_or_else(|e| panic!("{e:#}"));
     let faults = result.summary["faults"].as_array().unwrap();

@@ -133,7 +133,13 @@ fn a_compute_stall_of_three_periods_is_held_then_flown_by_the_fallback_and_the_s
     let mut cfg = config(Scenario::Arbitrary, ControllerKind::Lqti, Disturbance::Wind, 8);
     // 100 Hz: a 10 ms period; the attitude loop stalls 30 ms in cycle 300; the fallback after 2
     // misses at the latest; a stage that sits 20 ms on its input is restarted.
-    cfg.inject.stall.push(node::inject::Stall { stage: "mpc-inner".into(), us: 30_000, from_cycle: 300, cycles: 1 });
+    cfg.inject.stall.push(node::inject::Stall {
+        stage: "mpc-inner".into(),
+        us: 30_000,
+        from_cycle: 300,
+        cycles: 1,
+        busy: false,
+    });
     cfg.recovery.fallback_after_misses = 2;
     cfg.recovery.heartbeat_ms = 20;
     let (result, report) = fly_stack_at(&cfg, Path::new(EXE), "stall", &dir, Some(100.0));

@@ -161,6 +161,7 @@ impl Forge for msg::GroundTruth {
             lateness_ns: r.next(),
             deadline_misses: r.next(),
             effective: r.fill(),
+            deadline_ns: r.next(),
         }
     }
     fn nan(_: &mut Rng) -> Self {
@@ -174,7 +175,7 @@ impl Forge for msg::GroundTruth {
         t.header.cycle = u64::MAX / 2;
         t.header.source = Source::Plant as u32;
         t.header.flags = msg::flags::HELD;
-        (t.lateness_ns, t.deadline_misses, t.cmd_received_ns) = (u64::MAX, u64::MAX, u64::MAX);
+        (t.lateness_ns, t.deadline_misses, t.cmd_received_ns, t.deadline_ns) = (u64::MAX, u64::MAX, u64::MAX, u64::MAX);
         t
     }
     fn valid(_: &mut Rng) -> Self {
@@ -195,6 +196,9 @@ impl Forge for msg::Status {
             solver_failures: r.next(),
             rejects: r.next(),
             input_latency_ns: r.next(),
+            window_ns: r.next(),
+            cpu_ns: r.next(),
+            held_back_ns: r.next(),
         }
     }
     fn nan(r: &mut Rng) -> Self {
@@ -270,6 +274,7 @@ fn a_rogue_publisher_on_every_topic_the_supervisor_reads_is_refused_and_counted_
         max_cycles: Some(cycles),
         fifo: true,
         record: true,
+        witness: true,
     };
     let done = Arc::new(AtomicBool::new(false));
     let stop = done.clone();

@@ -126,6 +126,15 @@ impl Children {
         extra
     }
 
+    /// Whether `role`'s process is stopped now (SIGSTOP: state T in /proc), the evidence of an
+    /// outage from outside the stack.
+    pub(super) fn stopped(&self, role: Role) -> bool {
+        self.procs.iter().find(|(r, _, _)| *r == role).is_some_and(|(_, c, _)| {
+            let stat = std::fs::read_to_string(format!("/proc/{}/stat", c.id())).unwrap_or_default();
+            matches!(stat.rsplit(')').next().and_then(|r| r.split_whitespace().next()), Some("T" | "t"))
+        })
+    }
+
     fn find(&mut self, role: Role) -> Option<&mut (Role, Child, bool)> {
         self.procs.iter_mut().find(|(r, _, _)| *r == role)
     }

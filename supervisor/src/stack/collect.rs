@@ -46,7 +46,7 @@ impl OfACycle for msg::ActuatorCmd {}
 impl OfACycle for msg::GroundTruth {}
 impl OfACycle for msg::Status {
     fn of_a_cycle(&self) -> bool {
-        self.state != 0
+        !self.is_announcement()
     }
 }
 
@@ -160,6 +160,8 @@ pub(super) struct Collect {
     pub(super) outer: Option<msg::Status>,
     pub(super) inner: Option<msg::Status>,
     pub(super) estimator_status: bool,
+    /// The estimator's Status of the cycle (its timing, for the attribution of a miss).
+    pub(super) est_status: Option<msg::Status>,
     pub(super) estimator_latency_ns: u64,
     pub(super) estimator_compute_ns: u64,
 }

@@ -1,0 +1,841 @@
+//! Why each deadline was missed (realtime schedule; docs/stack.md "Deadline misses").
+//!
+//! A cycle's chain runs from the plant's boundary b = deadline − period to the deadline: the
+//! plant wakes and measures, then each stage receives its input (a hop) and works on it (its
+//! window: the Status's wall-clock `window_ns` beside its thread CPU time `cpu_ns`), down to the
+//! command's hop to the plant. Every message of the cycle places one segment of that chain in
+//! time; a stage that published nothing for the cycle leaves a segment "did not run" from the
+//! last known point to the deadline. A miss is attributed, in this order, to
+//! - **fault**: an injection acted on the cycle: a message of the cycle flagged
+//!   [`msg::flags::INJECTED`] (an `[inject]` delay or stall, a fault of the plan the process
+//!   injects itself), an earlier injected cycle whose late message reaches into this one, or a
+//!   fault the supervisor injects (kill, stop) between its start and the loop's recovery;
+//! - else the chain's **longest segment** says:
+//!   - the plant's (boundary → its measurement): *machine* when the plant woke late (its
+//!     lateness is most of it) or the core was taken (the witness), else *compute*;
+//!   - a stage's window: *compute* when its CPU time alone exceeds its share of the period
+//!     (period / 3), else *machine* (wall ≫ CPU: it was not running);
+//!   - a hop: *machine* when the receiver's core was taken for at least half of it (the
+//!     witness, below), else *transport*;
+//!   - "did not run": what the stage was doing — still busy with an earlier cycle's window (that
+//!     window's verdict), or nothing of it at all: *machine* (stopped, killed or starved from
+//!     outside the stack; the stage is named).
+//!
+//! The **witness** is the machine's evidence beside the stack's own: on every core, a thread of
+//! the supervisor at the lowest SCHED_FIFO priority (when permitted) sleeps to absolute
+//! deadlines half a period apart and records each wake later than a quarter period as a gap:
+//! the core ran something else (the stack's stages, whose CPU times are known, or another
+//! process) or nothing at all (a vCPU stall). A hop is a wait, with nothing of the chain
+//! running, so a gap that covers it is the machine's.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+
+use bus::msg;
+use serde::Serialize;
+
+/// Who missed: the four causes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Cause {
+    /// The core did not run us (the plant woke late, a stage was not running, a hop's receiver's core was taken).
+    Machine,
+    /// A stage's own CPU time exceeded its share of the period.
+    Compute,
+    /// A hop was slow while both ends were running.
+    Transport,
+    /// An injected fault or delay.
+    Fault,
+}
+
+impl Cause {
+    /// Every cause, in report order.
+    pub const ALL: [Cause; 4] = [Cause::Machine, Cause::Compute, Cause::Transport, Cause::Fault];
+
+    /// The stack caused it (compute, transport), as opposed to the machine or an injection.
+    pub fn stack_attributed(self) -> bool {
+        matches!(self, Cause::Compute | Cause::Transport)
+    }
+}
+
+/// The chain's segments, in order.
+pub const SEGMENTS: [&str; 9] = [
+    "plant",
+    "hop measurement",
+    "estimator",
+    "hop state_estimate",
+    "mpc-outer",
+    "hop attitude_setpoint",
+    "mpc-inner",
+    "hop actuator_cmd",
+    "reference",
+];
+
+/// A stage's part of a cycle, from its Status.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StageTiming {
+    /// [ns] receipt of its input (CLOCK_MONOTONIC).
+    pub received_ns: u64,
+    /// [ns] the input's hop: receipt − publish.
+    pub hop_ns: u64,
+    /// [ns] wall clock from the receipt to its Status.
+    pub window_ns: u64,
+    /// [ns] thread CPU time over the window.
+    pub cpu_ns: u64,
+    /// It slept an injection in the cycle.
+    pub injected: bool,
+}
+
+impl StageTiming {
+    /// From a stage's Status of the cycle.
+    pub fn of(s: &msg::Status) -> Self {
+        Self {
+            received_ns: s.header.publish_ns.saturating_sub(s.window_ns),
+            hop_ns: s.input_latency_ns,
+            window_ns: s.window_ns,
+            cpu_ns: s.cpu_ns,
+            injected: s.header.flags & msg::flags::INJECTED != 0,
+        }
+    }
+    fn end_ns(&self) -> u64 {
+        self.received_ns + self.window_ns
+    }
+}
+
+/// What the messages of a missed cycle say about its chain.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct CycleTiming {
+    /// The cycle.
+    pub cycle: u64,
+    /// [ns] the period.
+    pub period_ns: u64,
+    /// [ns] when its command was due (the plant's GroundTruth).
+    pub deadline_ns: u64,
+    /// [ns] how late the plant woke at the cycle's boundary (its GroundTruth of the cycle before).
+    pub plant_lateness_ns: u64,
+    /// [ns] the measurement's publish time, and whether the plant injected on it.
+    pub measurement: Option<(u64, bool)>,
+    /// The estimator, mpc-outer, mpc-inner.
+    pub stages: [Option<StageTiming>; 3],
+    /// [ns] publish time of the cycle's command, if it came at all.
+    pub cmd_publish_ns: Option<u64>,
+    /// [ns] when the supervisor sent the cycle's reference (the estimator steps on it and its
+    /// measurement), if it did.
+    pub reference_ns: Option<u64>,
+    /// The estimator, mpc-outer, mpc-inner were stopped (SIGSTOP: state T) when the miss was attributed.
+    pub stopped: [bool; 3],
+}
+
+/// A stage's latest window before the cycle being attributed (what it was busy with).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LastWindow {
+    /// Its cycle.
+    pub cycle: u64,
+    /// The window.
+    pub timing: StageTiming,
+}
+
+/// One miss, attributed.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Attribution {
+    /// The missed cycle.
+    pub cycle: u64,
+    /// [ns] CLOCK_MONOTONIC when its command was due.
+    pub deadline_ns: u64,
+    /// Why.
+    pub cause: Cause,
+    /// Where in the chain: a segment of [`SEGMENTS`] or the injection's process.
+    pub at: String,
+    /// The evidence, in words with its numbers.
+    pub evidence: String,
+    /// [µs] the chain's segments as the messages place them (`None`: not known), in [`SEGMENTS`] order.
+    pub segments_us: [Option<f64>; 9],
+}
+
+/// The machine's evidence: [ns] how much of [from, to] `core`'s witness was kept from running
+/// (any core when `None`).
+pub trait Gaps {
+    /// Covered time of the interval.
+    fn covered(&self, core: Option<usize>, from_ns: u64, to_ns: u64) -> u64;
+}
+
+/// No witness: no machine evidence beyond the messages' own.
+pub struct NoGaps;
+impl Gaps for NoGaps {
+    fn covered(&self, _: Option<usize>, _: u64, _: u64) -> u64 {
+        0
+    }
+}
+
+fn us(ns: u64) -> f64 {
+    (ns as f64 / 100.0).round() / 10.0
+}
+
+/// Attributes the miss of cycle `t.cycle`. `cores`: the core of the plant, estimator, mpc-outer,
+/// mpc-inner and the supervisor (`None`: unpinned); `fault`: an injection known to act on the cycle (the caller's
+/// spans and the supervisor's plan), in words; `last`: each stage's latest window before the cycle.
+pub fn attribute(
+    t: &CycleTiming,
+    cores: [Option<usize>; 5],
+    gaps: &dyn Gaps,
+    fault: Option<String>,
+    last: &[Option<LastWindow>; 3],
+) -> Attribution {
+    let boundary = t.deadline_ns.saturating_sub(t.period_ns);
+    let share = t.period_ns / 3;
+    // The segments in time: [start, end] each; the first missing element ends the chain.
+    let mut seg: [Option<(u64, u64)>; 9] = [None; 9];
+    let mut missing: Option<(usize, u64)> = None;
+    let mut at = boundary;
+    match t.measurement {
+        Some((p, _)) => {
+            seg[0] = Some((boundary, p.max(boundary)));
+            at = p.max(boundary);
+        }
+        None => missing = Some((0, at)),
+    }
+    if missing.is_none() {
+        for (i, s) in t.stages.iter().enumerate() {
+            match s {
+                Some(s) => {
+                    let recv = s.received_ns.max(at);
+                    seg[1 + 2 * i] = Some((recv.saturating_sub(s.hop_ns).max(at.min(recv)), recv));
+                    // The estimator steps once its reference is there too: it waits for a late one.
+                    let start = match t.reference_ns {
+                        Some(r) if i == 0 && r > recv => {
+                            seg[8] = Some((recv, r.min(s.end_ns())));
+                            r.min(s.end_ns())
+                        }
+                        _ => recv,
+                    };
+                    seg[2 + 2 * i] = Some((start, s.end_ns().max(start)));
+                    at = s.end_ns().max(recv);
+                }
+                None => {
+                    if i == 0 {
+                        // No estimate: its reference may be what it waited for.
+                        let r = t.reference_ns.unwrap_or(u64::MAX).min(t.deadline_ns);
+                        if r > at {
+                            seg[8] = Some((at, r));
+                        }
+                    }
+                    missing = Some((1 + 2 * i, at));
+                    break;
+                }
+            }
+        }
+    }
+    if missing.is_none() {
+        match t.cmd_publish_ns {
+            Some(p) if p < t.deadline_ns => seg[7] = Some((p, t.deadline_ns)),
+            Some(p) => seg[7] = Some((p, p)),
+            None => missing = Some((7, at)),
+        }
+    }
+    let segments_us = seg.map(|s| s.map(|(a, b)| us(b.saturating_sub(a))));
+    let done = |cause, at: &str, evidence: String| Attribution {
+        cycle: t.cycle,
+        deadline_ns: t.deadline_ns,
+        cause,
+        at: at.to_owned(),
+        evidence,
+        segments_us,
+    };
+    let injected_here = t.measurement.is_some_and(|m| m.1)
+        || t.stages.iter().zip(["estimator", "mpc-outer", "mpc-inner"]).any(|(s, _)| s.is_some_and(|s| s.injected));
+    if let Some(f) = fault {
+        return done(Cause::Fault, "injection", f);
+    }
+    if injected_here {
+        let who: Vec<&str> = std::iter::once(("plant", t.measurement.is_some_and(|m| m.1)))
+            .chain(
+                t.stages
+                    .iter()
+                    .zip(["estimator", "mpc-outer", "mpc-inner"])
+                    .map(|(s, n)| (n, s.is_some_and(|s| s.injected))),
+            )
+            .filter(|(_, i)| *i)
+            .map(|(n, _)| n)
+            .collect();
+        return done(
+            Cause::Fault,
+            who[0],
+            format!("{} slept an injected delay or stall in this cycle", who.join(", ")),
+        );
+    }
+    // The longest segment, the missing one included (it runs to the deadline).
+    let missing_len = missing.map(|(_, from)| t.deadline_ns.saturating_sub(from));
+    let longest =
+        seg.iter().enumerate().filter_map(|(i, s)| s.map(|(a, b)| (i, b.saturating_sub(a)))).max_by_key(|(_, d)| *d);
+    let stage_name = |i: usize| SEGMENTS[i];
+    let receiver_core = |i: usize| match i {
+        1 | 2 => cores[1],
+        3 | 4 => cores[2],
+        5 | 6 => cores[3],
+        8 => cores[4],
+        _ => cores[0],
+    };
+    // An estimator that could not step for want of its reference: the reference decides.
+    let reference_blocked = seg[8].is_some_and(|(a, b)| b > a);
+    if let Some((i, from)) = missing
+        && !(i == 1 && reference_blocked)
+        && missing_len >= longest.map(|l| l.1)
+    {
+        let d = missing_len.unwrap_or(0);
+        let name = match i {
+            0 => "plant",
+            7 => "mpc-inner",
+            _ => stage_name(i + 1),
+        };
+        // What the stage was doing: still busy with an earlier window?
+        let stage = match i {
+            1 => Some(0),
+            3 => Some(1),
+            5 => Some(2),
+            _ => None,
+        };
+        if let Some(w) = stage.and_then(|s| last[s]).filter(|w| w.timing.end_ns() > from) {
+            let cause = if w.timing.cpu_ns > share { Cause::Compute } else { Cause::Machine };
+            return done(
+                cause,
+                name,
+                format!(
+                    "{name} was still busy with cycle {} until {:.1} µs after this cycle's input: window {:.1} µs, CPU {:.1} µs (share {:.1} µs)",
+                    w.cycle,
+                    us(w.timing.end_ns() - from),
+                    us(w.timing.window_ns),
+                    us(w.timing.cpu_ns),
+                    us(share)
+                ),
+            );
+        }
+        let silent = gaps.covered(receiver_core(i.max(1)), from, t.deadline_ns);
+        if stage.is_some_and(|s| t.stopped[s]) {
+            return done(
+                Cause::Machine,
+                name,
+                format!(
+                    "{name} published nothing for the cycle in the {:.1} µs to its deadline: it was stopped (SIGSTOP from outside the stack)",
+                    us(d)
+                ),
+            );
+        }
+        if silent * 2 >= d || stage.is_none() {
+            return done(
+                Cause::Machine,
+                name,
+                format!(
+                    "{name} published nothing for the cycle in the {:.1} µs to its deadline: it was not running; the witness on its core was kept off {:.1} µs of them",
+                    us(d),
+                    us(silent)
+                ),
+            );
+        }
+        return done(
+            Cause::Transport,
+            name,
+            format!(
+                "{name} published nothing for the cycle in the {:.1} µs to its deadline although its input was out, it was not stopped and its core was free (the witness ran but {:.1} µs): its wake-up came late or not at all",
+                us(d),
+                us(silent)
+            ),
+        );
+    }
+    let longest = match missing {
+        Some((1, _)) if reference_blocked => seg[8].map(|(a, b)| (8, b.saturating_sub(a))),
+        _ => longest,
+    };
+    let Some((i, d)) = longest else {
+        return done(Cause::Machine, "plant", "no message of the cycle came".into());
+    };
+    let (a, b) = seg[i].expect("the longest exists");
+    match i {
+        0 => {
+            let silent = gaps.covered(cores[0], a, b);
+            if t.plant_lateness_ns * 2 >= d || silent * 2 >= d {
+                done(
+                    Cause::Machine,
+                    "plant",
+                    format!(
+                        "the plant woke {:.1} µs late at the boundary and measured {:.1} µs after it; witness on its core kept off {:.1} µs",
+                        us(t.plant_lateness_ns),
+                        us(d),
+                        us(silent)
+                    ),
+                )
+            } else {
+                done(
+                    Cause::Compute,
+                    "plant",
+                    format!(
+                        "the plant's step took {:.1} µs after a wake {:.1} µs late",
+                        us(d),
+                        us(t.plant_lateness_ns)
+                    ),
+                )
+            }
+        }
+        2 | 4 | 6 => {
+            let s = t.stages[(i - 2) / 2].expect("a window of a stage that reported");
+            let name = stage_name(i);
+            if s.cpu_ns > share {
+                done(
+                    Cause::Compute,
+                    name,
+                    format!(
+                        "{name}: CPU {:.1} µs of a window of {:.1} µs, over its share {:.1} µs",
+                        us(s.cpu_ns),
+                        us(s.window_ns),
+                        us(share)
+                    ),
+                )
+            } else {
+                let silent = gaps.covered(receiver_core(i), a, b);
+                done(
+                    Cause::Machine,
+                    name,
+                    format!(
+                        "{name}: window {:.1} µs but CPU {:.1} µs (share {:.1} µs): it was not running; witness on its core kept off {:.1} µs",
+                        us(s.window_ns),
+                        us(s.cpu_ns),
+                        us(share),
+                        us(silent)
+                    ),
+                )
+            }
+        }
+        8 => {
+            let silent = gaps.covered(cores[4], a, b);
+            if silent * 2 >= d {
+                done(
+                    Cause::Machine,
+                    "supervisor",
+                    format!(
+                        "the cycle's reference came {:.1} µs after the estimator's input; the supervisor's core was taken {:.1} µs of it (witness)",
+                        us(d),
+                        us(silent)
+                    ),
+                )
+            } else {
+                done(
+                    Cause::Compute,
+                    "supervisor",
+                    format!(
+                        "the cycle's reference came {:.1} µs after the estimator's input although the supervisor's core was free (witness kept off {:.1} µs): the supervisor was behind",
+                        us(d),
+                        us(silent)
+                    ),
+                )
+            }
+        }
+        _ => {
+            let name = stage_name(i);
+            let silent = gaps.covered(receiver_core(i), a, b);
+            if silent * 2 >= d {
+                done(
+                    Cause::Machine,
+                    name,
+                    format!("{name}: {:.1} µs, the receiver's core taken {:.1} µs of it (witness)", us(d), us(silent)),
+                )
+            } else {
+                done(
+                    Cause::Transport,
+                    name,
+                    format!(
+                        "{name}: {:.1} µs while the witness on the receiver's core ran (kept off {:.1} µs)",
+                        us(d),
+                        us(silent)
+                    ),
+                )
+            }
+        }
+    }
+}
+
+/// [ns] a gap the witness saw: from the deadline it should have woken at to when it woke.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Gap {
+    from_ns: u64,
+    to_ns: u64,
+}
+
+/// Most gaps a witness keeps per core (preallocated; later ones are counted only).
+const MAX_GAPS: usize = 1 << 16;
+
+struct CoreWitness {
+    core: usize,
+    gaps: Arc<Mutex<Vec<Gap>>>,
+    overflow: Arc<AtomicU64>,
+    wakes: Arc<AtomicU64>,
+    fifo: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+/// The witness threads, one per core (module doc).
+pub struct Witness {
+    cores: Vec<CoreWitness>,
+    stop: Arc<AtomicBool>,
+    period_ns: u64,
+    threshold_ns: u64,
+}
+
+/// What the witness saw over a run (latency.json `machine.witness`).
+#[derive(Debug, Clone, Serialize)]
+pub struct WitnessReport {
+    /// [µs] its period.
+    pub period_us: f64,
+    /// [µs] a wake later than this is a gap.
+    pub threshold_us: f64,
+    /// Per core.
+    pub cores: Vec<WitnessCore>,
+}
+
+/// What the witness saw on one core.
+#[derive(Debug, Clone, Serialize)]
+pub struct WitnessCore {
+    /// The core.
+    pub core: usize,
+    /// It ran SCHED_FIFO (lowest priority).
+    pub fifo: bool,
+    /// Wakes.
+    pub wakes: u64,
+    /// Gaps seen.
+    pub gaps: u64,
+    /// [ms] their total.
+    pub gap_total_ms: f64,
+    /// [ms] the longest.
+    pub gap_max_ms: f64,
+    /// Gaps not kept (beyond the preallocated store).
+    pub dropped: u64,
+}
+
+impl Witness {
+    /// Starts one witness per core of `cores`, for a stack at `period_ns`; SCHED_FIFO priority 1
+    /// when `fifo` (a warning in the log when not permitted).
+    pub fn start(cores: &[usize], period_ns: u64, fifo: bool) -> Self {
+        let period = (period_ns / 2).clamp(100_000, 1_000_000);
+        let threshold = (period_ns / 4).max(50_000);
+        let stop = Arc::new(AtomicBool::new(false));
+        let cores = cores
+            .iter()
+            .map(|&core| {
+                let gaps = Arc::new(Mutex::new(Vec::with_capacity(MAX_GAPS)));
+                let (overflow, wakes, got_fifo) =
+                    (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)), Arc::new(AtomicBool::new(false)));
+                let (g, o, w, f, s) = (gaps.clone(), overflow.clone(), wakes.clone(), got_fifo.clone(), stop.clone());
+                let thread = std::thread::Builder::new()
+                    .name(format!("witness-{core}"))
+                    .spawn(move || {
+                        if node::pin::pin_current(Some(core)).is_err() {
+                            return;
+                        }
+                        f.store(fifo && node::rt::request_fifo("witness", 1), Ordering::Relaxed);
+                        let _ = nix::sys::prctl::set_timerslack(1);
+                        let mut next = msg::monotonic_ns() + period;
+                        while !s.load(Ordering::Relaxed) {
+                            node::rt::sleep_until(next);
+                            let now = msg::monotonic_ns();
+                            w.fetch_add(1, Ordering::Relaxed);
+                            if now.saturating_sub(next) > threshold {
+                                let mut v = g.lock().unwrap_or_else(|e| e.into_inner());
+                                if v.len() < MAX_GAPS {
+                                    v.push(Gap { from_ns: next, to_ns: now });
+                                } else {
+                                    o.fetch_add(1, Ordering::Relaxed);
+                                }
+                                next = now;
+                            }
+                            next += period;
+                        }
+                    })
+                    .ok();
+                CoreWitness { core, gaps, overflow, wakes, fifo: got_fifo, thread }
+            })
+            .collect();
+        Self { cores, stop, period_ns: period, threshold_ns: threshold }
+    }
+
+    /// Stops the threads and reports what they saw.
+    pub fn finish(&mut self) -> WitnessReport {
+        self.stop.store(true, Ordering::Relaxed);
+        for c in &mut self.cores {
+            if let Some(t) = c.thread.take() {
+                let _ = t.join();
+            }
+        }
+        WitnessReport {
+            period_us: us(self.period_ns),
+            threshold_us: us(self.threshold_ns),
+            cores: self
+                .cores
+                .iter()
+                .map(|c| {
+                    let g = c.gaps.lock().unwrap_or_else(|e| e.into_inner());
+                    let len = |g: &Gap| g.to_ns - g.from_ns;
+                    WitnessCore {
+                        core: c.core,
+                        fifo: c.fifo.load(Ordering::Relaxed),
+                        wakes: c.wakes.load(Ordering::Relaxed),
+                        gaps: g.len() as u64,
+                        gap_total_ms: g.iter().map(len).sum::<u64>() as f64 / 1e6,
+                        gap_max_ms: g.iter().map(len).max().unwrap_or(0) as f64 / 1e6,
+                        dropped: c.overflow.load(Ordering::Relaxed),
+                    }
+                })
+                .collect(),
+        }
+    }
+}
+
+impl Drop for Witness {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+    }
+}
+
+impl Gaps for Witness {
+    fn covered(&self, core: Option<usize>, from_ns: u64, to_ns: u64) -> u64 {
+        let mut best = 0;
+        for c in self.cores.iter().filter(|c| core.is_none_or(|k| k == c.core)) {
+            // (Read on a miss only; the witness holds the lock to push a gap, rarely.)
+            let g = c.gaps.lock().unwrap_or_else(|e| e.into_inner());
+            let covered: u64 = g
+                .iter()
+                .rev()
+                .take_while(|g| g.to_ns + 1_000_000_000 > from_ns)
+                .map(|g| g.to_ns.min(to_ns).saturating_sub(g.from_ns.max(from_ns)))
+                .sum();
+            best = best.max(covered);
+        }
+        best
+    }
+}
+
+/// The misses of a run, attributed (latency.json `misses`).
+#[derive(Debug, Clone, Serialize)]
+pub struct MissReport {
+    /// Deadline misses (every one attributed).
+    pub count: u64,
+    /// Per cause.
+    pub by_cause: std::collections::BTreeMap<String, u64>,
+    /// Compute + transport: the misses the stack caused.
+    pub stack_attributed: u64,
+    /// Each miss with its evidence (the first [`MAX_LISTED`]).
+    pub list: Vec<Attribution>,
+    /// How the causes are decided.
+    pub rule: &'static str,
+}
+
+/// Misses listed one by one in the report (all are counted).
+pub const MAX_LISTED: usize = 512;
+
+/// The rule, in one line for latency.json.
+pub const RULE: &str = "fault: an injection acted on the cycle; else the chain's longest segment (boundary → measurement, each hop, each stage's window, or a stage that published nothing): machine when the plant woke late, a stage's CPU time is under its share (period/3) of a long window, a hop's receiver core was taken (witness), or a stage did not run; compute when a stage's CPU time exceeds its share; transport when a hop was slow while its receiver's core ran";
+
+/// Counts and lists the attributions of a run (preallocated: recording one allocates nothing).
+pub struct Misses {
+    counts: [u64; 4],
+    list: Vec<Attribution>,
+}
+
+impl Default for Misses {
+    fn default() -> Self {
+        Self { counts: [0; 4], list: Vec::with_capacity(MAX_LISTED) }
+    }
+}
+
+impl Misses {
+    /// Adds one.
+    pub fn push(&mut self, a: Attribution) {
+        self.counts[Cause::ALL.iter().position(|c| *c == a.cause).expect("a cause")] += 1;
+        if self.list.len() < MAX_LISTED {
+            self.list.push(a);
+        }
+    }
+    /// Misses attributed so far.
+    pub fn count(&self) -> u64 {
+        self.counts.iter().sum()
+    }
+    /// Of `cause`.
+    pub fn of(&self, cause: Cause) -> u64 {
+        self.counts[Cause::ALL.iter().position(|c| *c == cause).expect("a cause")]
+    }
+    /// The report.
+    pub fn report(&self) -> MissReport {
+        MissReport {
+            count: self.count(),
+            by_cause: Cause::ALL
+                .iter()
+                .map(|c| {
+                    (
+                        serde_json::to_value(c).ok().and_then(|v| v.as_str().map(str::to_owned)).unwrap_or_default(),
+                        self.of(*c),
+                    )
+                })
+                .collect(),
+            stack_attributed: Cause::ALL.iter().filter(|c| c.stack_attributed()).map(|c| self.of(*c)).sum(),
+            list: self.list.clone(),
+            rule: RULE,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const P: u64 = 2_000_000;
+    const B: u64 = 1_000_000_000;
+
+    /// A cycle whose chain ran in time but for what the test changes: measurement 20 µs after
+    /// the boundary, hops of 10 µs, windows of 100 µs at full CPU, command 200 µs before the deadline.
+    fn cycle() -> CycleTiming {
+        let mut t = CycleTiming {
+            cycle: 7,
+            period_ns: P,
+            deadline_ns: B + P,
+            plant_lateness_ns: 5_000,
+            measurement: Some((B + 20_000, false)),
+            ..Default::default()
+        };
+        let mut at = B + 20_000;
+        for s in &mut t.stages {
+            at += 10_000;
+            *s = Some(StageTiming {
+                received_ns: at,
+                hop_ns: 10_000,
+                window_ns: 100_000,
+                cpu_ns: 95_000,
+                injected: false,
+            });
+            at += 100_000;
+        }
+        t.cmd_publish_ns = Some(at);
+        t
+    }
+
+    struct Covered(u64);
+    impl Gaps for Covered {
+        fn covered(&self, _: Option<usize>, from: u64, to: u64) -> u64 {
+            self.0.min(to - from)
+        }
+    }
+
+    fn of(t: &CycleTiming, gaps: &dyn Gaps, last: &[Option<LastWindow>; 3]) -> Attribution {
+        attribute(t, [Some(1); 5], gaps, None, last)
+    }
+
+    #[test]
+    fn a_stage_whose_cpu_time_exceeds_its_share_is_compute_and_one_that_was_not_running_is_machine() {
+        let mut t = cycle();
+        t.stages[2] = Some(StageTiming { window_ns: 2_500_000, cpu_ns: 2_400_000, ..t.stages[2].unwrap() });
+        let a = of(&t, &NoGaps, &[None; 3]);
+        assert_eq!((a.cause, a.at.as_str()), (Cause::Compute, "mpc-inner"), "{a:?}");
+        // Same window, a tenth of it on the CPU: the stage waited for its core.
+        t.stages[2] = Some(StageTiming { window_ns: 2_500_000, cpu_ns: 240_000, ..t.stages[2].unwrap() });
+        let a = of(&t, &NoGaps, &[None; 3]);
+        assert_eq!((a.cause, a.at.as_str()), (Cause::Machine, "mpc-inner"), "{a:?}");
+        assert!(a.evidence.contains("window 2500.0 µs but CPU 240.0 µs"), "{}", a.evidence);
+        assert_eq!(a.segments_us[6], Some(2500.0));
+    }
+
+    #[test]
+    fn a_slow_hop_is_transport_unless_the_receivers_core_was_taken() {
+        let mut t = cycle();
+        let s = t.stages[1].unwrap();
+        t.stages[1] = Some(StageTiming { received_ns: s.received_ns + 3_000_000, hop_ns: 3_010_000, ..s });
+        let a = of(&t, &NoGaps, &[None; 3]);
+        assert_eq!((a.cause, a.at.as_str()), (Cause::Transport, "hop state_estimate"), "{a:?}");
+        let a = of(&t, &Covered(2_900_000), &[None; 3]);
+        assert_eq!((a.cause, a.at.as_str()), (Cause::Machine, "hop state_estimate"), "{a:?}");
+    }
+
+    #[test]
+    fn a_late_plant_is_machine_and_an_injection_is_a_fault_whatever_else() {
+        let mut t = cycle();
+        t.plant_lateness_ns = 3_000_000;
+        t.measurement = Some((B + 3_050_000, false));
+        let a = of(&t, &NoGaps, &[None; 3]);
+        assert_eq!((a.cause, a.at.as_str()), (Cause::Machine, "plant"), "{a:?}");
+        t.stages[0] = Some(StageTiming { injected: true, ..t.stages[0].unwrap() });
+        let a = of(&t, &NoGaps, &[None; 3]);
+        assert_eq!((a.cause, a.at.as_str()), (Cause::Fault, "estimator"), "{a:?}");
+        let a = attribute(&cycle(), [None; 5], &NoGaps, Some("stop of mpc-outer at 1.0 s".into()), &[None; 3]);
+        assert_eq!(a.cause, Cause::Fault);
+    }
+
+    #[test]
+    fn a_stage_that_published_nothing_is_named_with_what_kept_it() {
+        let mut t = cycle();
+        t.stages[1] = None;
+        t.stages[2] = None;
+        t.cmd_publish_ns = None;
+        let a = of(&t, &Covered(u64::MAX), &[None; 3]);
+        assert_eq!((a.cause, a.at.as_str()), (Cause::Machine, "mpc-outer"), "{a:?}");
+        assert_eq!(a.segments_us[4], None);
+        // Still busy with the cycle before, on the CPU: compute; off it: machine.
+        let busy = |cpu| {
+            let s = cycle().stages[1].unwrap();
+            [
+                None,
+                Some(LastWindow {
+                    cycle: 6,
+                    timing: StageTiming { received_ns: B - 500_000, window_ns: 3_000_000, cpu_ns: cpu, ..s },
+                }),
+                None,
+            ]
+        };
+        let a = of(&t, &NoGaps, &busy(2_900_000));
+        assert_eq!((a.cause, a.at.as_str()), (Cause::Compute, "mpc-outer"), "{a:?}");
+        assert!(a.evidence.contains("cycle 6"), "{}", a.evidence);
+        let a = of(&t, &NoGaps, &busy(100_000));
+        assert_eq!(a.cause, Cause::Machine, "{a:?}");
+        // Not busy: stopped from outside is the machine's; its core taken too; neither: its
+        // wake-up was lost (the stack's).
+        t.stopped[1] = true;
+        let a = of(&t, &NoGaps, &[None; 3]);
+        assert_eq!((a.cause, a.at.as_str()), (Cause::Machine, "mpc-outer"), "{a:?}");
+        assert!(a.evidence.contains("SIGSTOP"), "{}", a.evidence);
+        t.stopped[1] = false;
+        assert_eq!(of(&t, &Covered(u64::MAX), &[None; 3]).cause, Cause::Machine);
+        assert_eq!(of(&t, &NoGaps, &[None; 3]).cause, Cause::Transport);
+        // No measurement at all: the plant.
+        let mut t = cycle();
+        t.measurement = None;
+        assert_eq!(of(&t, &NoGaps, &[None; 3]).at, "plant");
+    }
+
+    #[test]
+    fn an_estimator_waiting_for_a_late_reference_is_the_supervisors() {
+        let mut t = cycle();
+        t.stages = [None; 3];
+        t.cmd_publish_ns = None;
+        t.reference_ns = Some(B + 1_900_000);
+        let a = of(&t, &NoGaps, &[None; 3]);
+        assert_eq!((a.cause, a.at.as_str()), (Cause::Compute, "supervisor"), "{a:?}");
+        let a = of(&t, &Covered(u64::MAX), &[None; 3]);
+        assert_eq!((a.cause, a.at.as_str()), (Cause::Machine, "supervisor"), "{a:?}");
+        // Present, it waited inside its window: the wait is the reference's, not the window's.
+        let mut t = cycle();
+        let e = t.stages[0].unwrap();
+        t.stages[0] = Some(StageTiming { window_ns: 2_000_000, cpu_ns: 50_000, ..e });
+        t.reference_ns = Some(e.received_ns + 1_950_000);
+        let a = of(&t, &NoGaps, &[None; 3]);
+        assert_eq!(a.at, "supervisor", "{a:?}");
+    }
+
+    #[test]
+    fn the_report_counts_every_miss_once_and_names_the_stacks_share() {
+        let mut m = Misses::default();
+        let mut t = cycle();
+        t.stages[2] = Some(StageTiming { window_ns: 2_500_000, cpu_ns: 2_400_000, ..t.stages[2].unwrap() });
+        m.push(of(&t, &NoGaps, &[None; 3]));
+        m.push(attribute(&cycle(), [None; 5], &NoGaps, Some("x".into()), &[None; 3]));
+        let r = m.report();
+        assert_eq!((r.count, r.stack_attributed, r.list.len()), (2, 1, 2));
+        assert_eq!(r.by_cause.values().sum::<u64>(), r.count);
+        assert_eq!(r.by_cause["compute"], 1);
+        assert_eq!(r.by_cause["fault"], 1);
+    }
+}

@@ -1,0 +1,111 @@
+//! Every deadline miss attributed (issue 15, item 1): a busy stall in a stage is *compute*, a
+//! sleeping injected stall *fault*, a SIGSTOP of a stage from outside the stack *machine* with the
+//! stage named, never *transport*; latency.json's counts add up to the miss count.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use control::tracker::ControllerKind;
+use dfuav::trajectory::Scenario;
+use node::inject::Stall;
+use runfile::Disturbance;
+use stack_tests::{config, scratch_in};
+
+const EXE: &str = env!("CARGO_BIN_EXE_dfuav-stack-it");
+
+/// The pid of this process's child running `role`, once it is there.
+fn child_pid(role: &str, run_id: &str, within: Duration) -> Option<i32> {
+    let me = std::process::id().to_string();
+    let t0 = Instant::now();
+    while t0.elapsed() < within {
+        for e in std::fs::read_dir("/proc").ok()?.flatten() {
+            let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else { continue };
+            let stat = std::fs::read_to_string(e.path().join("stat")).unwrap_or_default();
+            let ppid = stat.rsplit(')').next().and_then(|r| r.split_whitespace().nth(1)).unwrap_or_default();
+            let cmd = std::fs::read(e.path().join("cmdline")).unwrap_or_default();
+            let args: Vec<&[u8]> = cmd.split(|b| *b == 0).collect();
+            let has = |s: &str| args.contains(&s.as_bytes());
+            if ppid == me && has(role) && has(run_id) {
+                return Some(pid);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    None
+}
+
+#[test]
+fn each_miss_has_its_cause_compute_fault_or_machine_and_the_counts_add_up() {
+    let dir = scratch_in(Path::new(env!("CARGO_TARGET_TMPDIR")), "attribution");
+    let run_id = "attribution";
+    let mut cfg = config(Scenario::Hover, ControllerKind::Lqti, Disturbance::Wind, 5);
+    // 100 Hz (a 10 ms period, a stage's share 3.3 ms). Cycle 100: mpc-outer burns 25 ms of CPU;
+    // cycle 200: mpc-inner sleeps an injected 25 ms. The fallback after 3 misses; no restart
+    // for a stage late by less than 1 s.
+    cfg.inject.stall.push(Stall { stage: "mpc-outer".into(), us: 25_000, from_cycle: 100, cycles: 1, busy: true });
+    cfg.inject.stall.push(Stall { stage: "mpc-inner".into(), us: 25_000, from_cycle: 200, cycles: 1, busy: false });
+    cfg.recovery.heartbeat_ms = 1000;
+    let opts = supervisor::stack::StackOptions {
+        cfg,
+        out: dir.clone(),
+        run_id: run_id.into(),
+        exe: EXE.into(),
+        pin: node::pin::PinPlan::default(),
+        realtime_hz: Some(100.0),
+        max_cycles: Some(900),
+        fifo: true,
+        record: false,
+        witness: true,
+    };
+    // From outside the stack: SIGSTOP mpc-outer for 150 ms, 6 s after it started (flight time
+    // 4-6 s: start-up takes 0-2 s), once the earlier stalls are over.
+    let stopper = std::thread::spawn(move || {
+        let pid = child_pid("mpc-outer", run_id, Duration::from_secs(30)).expect("mpc-outer started");
+        std::thread::sleep(Duration::from_secs(6));
+        let p = nix::unistd::Pid::from_raw(pid);
+        let from = bus::msg::monotonic_ns();
+        nix::sys::signal::kill(p, nix::sys::signal::Signal::SIGSTOP).unwrap();
+        std::thread::sleep(Duration::from_millis(150));
+        nix::sys::signal::kill(p, nix::sys::signal::Signal::SIGCONT).unwrap();
+        (from, bus::msg::monotonic_ns())
+    });
+    let (_, report) = supervisor::stack::run(&opts).unwrap_or_else(|e| panic!("{e:#}"));
+    let (stop_ns, cont_ns) = stopper.join().unwrap();
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("latency.json")).unwrap()).unwrap();
+    let m = &j["misses"];
+    // Every miss attributed once: the counts add up, in latency.json and stack.json.
+    assert_eq!(m["count"], report.deadline_misses, "{m}");
+    let by: u64 = m["by_cause"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
+    assert_eq!(by, report.deadline_misses, "{m}");
+    assert_eq!(report.miss_causes.values().sum::<u64>(), report.deadline_misses);
+    assert_eq!(
+        report.stack_attributed_misses,
+        report.miss_causes["compute"] + report.miss_causes["transport"],
+        "{:?}",
+        report.miss_causes
+    );
+    let list = m["list"].as_array().unwrap();
+    let in_cycles = |a: u64, b: u64| list.iter().filter(move |x| (a..=b).contains(&x["cycle"].as_u64().unwrap()));
+    let show = |it: Vec<&serde_json::Value>| serde_json::to_string_pretty(&it).unwrap();
+    // The busy stall: its misses are mpc-outer's compute (the machine may add its own anywhere,
+    // but not turn a 25 ms burn into anything else).
+    let burn: Vec<_> = in_cycles(100, 102).collect();
+    assert!(!burn.is_empty(), "a 25 ms burn at 100 Hz misses: {}", show(list.iter().collect()));
+    assert!(burn.iter().all(|a| a["cause"] == "compute" && a["at"] == "mpc-outer"), "{}", show(burn));
+    // The sleeping stall: the injection's.
+    let slept: Vec<_> = in_cycles(200, 202).collect();
+    assert!(!slept.is_empty(), "a 25 ms stall at 100 Hz misses: {}", show(list.iter().collect()));
+    assert!(slept.iter().all(|a| a["cause"] == "fault"), "{}", show(slept));
+    // The outside SIGSTOP: mpc-outer did not run, machine (nothing of the stack's did it), never transport.
+    let stopped: Vec<_> = list
+        .iter()
+        .filter(|a| (stop_ns..=cont_ns + 20_000_000).contains(&a["deadline_ns"].as_u64().unwrap()))
+        .collect();
+    assert!(!stopped.is_empty(), "a 150 ms SIGSTOP at 100 Hz misses: {}", show(list.iter().collect()));
+    assert!(stopped.iter().all(|a| a["cause"] != "transport"), "{}", show(stopped.clone()));
+    assert!(stopped.iter().any(|a| a["cause"] == "machine" && a["at"] == "mpc-outer"), "{}", show(stopped));
+    // The witness ran on every core.
+    let w = j["witness"]["cores"].as_array().unwrap();
+    assert!(!w.is_empty() && w.iter().all(|c| c["wakes"].as_u64().unwrap() > 100), "{}", j["witness"]);
+}
