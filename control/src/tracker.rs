@@ -197,15 +197,35 @@ impl TrackerOutput {
     }
 }
 
+/// The law of a loop with its own state: the MPC's solver (its QP, settings and plan) or the
+/// LQTI's gains and integrator.
+// The MPC variant is the larger by far; a tracker holds one law for its lifetime and never moves it
+// on the per-tick path, so it stays inline (a box would add an allocation to every design).
+#[allow(clippy::large_enum_variant)]
+pub enum Law {
+    /// Offset-free MPC on clarabel.
+    Mpc(MpcSolver),
+    /// LQTI baseline.
+    Lqti(Lqti),
+}
+
+impl Law {
+    /// Which law this is.
+    pub fn kind(&self) -> ControllerKind {
+        match self {
+            Law::Mpc(_) => ControllerKind::Mpc,
+            Law::Lqti(_) => ControllerKind::Lqti,
+        }
+    }
+}
+
 /// A designed loop, built once.
 pub struct Tracker {
-    kind: ControllerKind,
     n: usize,
     m: usize,
     horizon: usize,
     target: TargetCalculator,
-    mpc: Option<MpcSolver>,
-    lqti: Option<Lqti>,
+    law: Law,
     params: MpcParams,
     u: DVector<f64>,
     u_target: DVector<f64>,
@@ -223,7 +243,7 @@ impl Tracker {
         let n = d.A.nrows();
         let m = d.B.ncols();
         let target = TargetCalculator::new(&d.A, &d.B, &d.H)?;
-        let (mpc, lqti) = match kind {
+        let law = match kind {
             ControllerKind::Mpc => {
                 let qp = MpcQp::condense(&MpcProblem {
                     A: d.A.clone(),
@@ -236,7 +256,7 @@ impl Tracker {
                     state_bounds: None,
                     move_block: d.move_block,
                 })?;
-                (Some(MpcSolver::new(qp, &d.settings)?), None)
+                Law::Mpc(MpcSolver::new(qp, &d.settings)?)
             }
             ControllerKind::Lqti => {
                 let l = Lqti::design(&LqtiProblem {
@@ -249,23 +269,20 @@ impl Tracker {
                     ts: d.ts_s,
                     du_max: d.du_max.clone(),
                 })?;
-                (None, Some(l))
+                Law::Lqti(l)
             }
         };
-        let closed_loop_spectral_radius = match (&mpc, &lqti) {
-            (Some(s), _) => s.qp().lqr_spectral_radius,
-            (_, Some(l)) => l.closed_loop_spectral_radius,
-            (None, None) => unreachable!("one law is built"),
+        let closed_loop_spectral_radius = match &law {
+            Law::Mpc(s) => s.qp().lqr_spectral_radius,
+            Law::Lqti(l) => l.closed_loop_spectral_radius,
         };
         Ok(Self {
             closed_loop_spectral_radius,
-            kind,
             n,
             m,
             horizon: d.horizon,
             target,
-            mpc,
-            lqti,
+            law,
             params: MpcParams::zeros(n, m, d.horizon, DVector::from_element(m, -1.0), DVector::from_element(m, 1.0)),
             u: DVector::zeros(m),
             u_target: DVector::zeros(m),
@@ -286,37 +303,53 @@ impl Tracker {
 
     /// The law in this loop.
     pub fn kind(&self) -> ControllerKind {
-        self.kind
+        self.law.kind()
+    }
+
+    /// The law with its state.
+    pub fn law(&self) -> &Law {
+        &self.law
     }
 
     /// The MPC's counters, when the loop runs the MPC.
     pub fn mpc_counters(&self) -> Option<crate::mpc::MpcCounters> {
-        self.mpc.as_ref().map(|m| m.counters())
+        match &self.law {
+            Law::Mpc(m) => Some(m.counters()),
+            Law::Lqti(_) => None,
+        }
     }
 
     /// LQTI anti-windup holds so far, when the loop runs the LQTI.
     pub fn lqti_windup_holds(&self) -> Option<u64> {
-        self.lqti.as_ref().map(|l| l.windup_holds)
+        match &self.law {
+            Law::Mpc(_) => None,
+            Law::Lqti(l) => Some(l.windup_holds),
+        }
     }
 
-    /// Forgets the MPC plan (after a switch of operating point).
+    /// Forgets the MPC plan (after a switch of operating point); nothing for the LQTI.
     pub fn reset(&mut self) {
-        if let Some(m) = &mut self.mpc {
-            m.reset();
+        match &mut self.law {
+            Law::Mpc(m) => m.reset(),
+            Law::Lqti(_) => {}
         }
     }
 
     /// The LQTI's integral term K_q q and its integrator state q (for the hand-over at a switch
     /// of operating point), when the loop runs the LQTI. Allocates nothing.
     pub fn lqti_integral(&mut self) -> Option<(&DVector<f64>, &DVector<f64>)> {
-        self.lqti.as_mut().map(|l| l.integral_term())
+        match &mut self.law {
+            Law::Mpc(_) => None,
+            Law::Lqti(l) => Some(l.integral_term()),
+        }
     }
 
     /// Takes over the LQTI integral of the loop this one replaces (bumpless: the integral term
     /// K_q q is kept, see [`Lqti::take_over_integral`]); nothing for the MPC.
     pub fn take_over_integral(&mut self, term: &DVector<f64>, q_prev: &DVector<f64>) {
-        if let Some(l) = &mut self.lqti {
-            l.take_over_integral(term, q_prev);
+        match &mut self.law {
+            Law::Mpc(_) => {}
+            Law::Lqti(l) => l.take_over_integral(term, q_prev),
         }
     }
 
@@ -340,7 +373,10 @@ impl Tracker {
     ) -> Result<TrackerOutput, TrackerError> {
         let (n, m) = (self.n, self.m);
         let given = (w.len() / n).max(1);
-        let steps = if self.mpc.is_some() { self.horizon } else { 1 };
+        let steps = match self.law {
+            Law::Mpc(_) => self.horizon,
+            Law::Lqti(_) => 1,
+        };
         let mut clipped = false;
         for k in 0..steps {
             let from = k.min(given - 1) * n;
@@ -363,8 +399,8 @@ impl Tracker {
         if clipped {
             self.target_clips += 1;
         }
-        match (&mut self.mpc, &mut self.lqti) {
-            (Some(mpc), _) => {
+        match &mut self.law {
+            Law::Mpc(mpc) => {
                 let p = &mut self.params;
                 p.x0.copy_from(x0);
                 p.u_prev.copy_from(u_prev);
@@ -374,12 +410,11 @@ impl Tracker {
                 self.u.copy_from(mpc.u0());
                 Ok(TrackerOutput { source: out.source, status: Some(out.status), iterations: out.iterations })
             }
-            (None, Some(lqti)) => {
+            Law::Lqti(lqti) => {
                 let u = lqti.step(x0, &self.x_target, &self.u_target, r, u_prev, u_min, u_max);
                 self.u.copy_from(u);
                 Ok(TrackerOutput { source: PlanSource::Qp, status: None, iterations: 0 })
             }
-            (None, None) => unreachable!("a tracker is built with one law"),
         }
     }
 }
