@@ -105,14 +105,15 @@ impl FlightArgs {
         }
         for d in &self.inject_delay {
             let (t, us) = node::inject::Inject::parse_delay(d)?;
+            let t = t.parse::<runfile::inject::Topic>().map_err(|e| anyhow::anyhow!("--inject-delay `{d}`: {e}"))?;
             cfg.inject.transport_delay_us.insert(t, us);
         }
         for s in &self.inject_stall {
-            cfg.inject.stall.push(node::inject::Inject::parse_stall(s)?);
+            cfg.inject.stall.push(runfile::inject::Stall::from_runtime(&node::inject::Inject::parse_stall(s)?)?);
         }
         cfg.inject.validate()?;
         for f in &self.fault {
-            cfg.fault.push(node::faults::Fault::parse(f)?);
+            cfg.fault.push(runfile::faults::Fault::from_runtime(&node::faults::Fault::parse(f)?)?);
         }
         let dir = self.out.unwrap_or_else(|| {
             let c = match cfg.controller {
@@ -134,28 +135,22 @@ impl FlightArgs {
 /// error (exit 1).
 fn report_flight(result: &sim::SimResult, dir: &std::path::Path, wall: f64) -> Result<()> {
     print!("{}", result.summary_md());
-    let simulated = result.summary["duration_s"].as_f64().unwrap_or(0.0);
+    let simulated = result.summary.duration_s;
     println!("\n{simulated:.1} s simulated in {wall:.2} s wall ({:.1}x real time)", simulated / wall.max(1e-9));
     println!("results in {}", dir.display());
-    if result.summary["diverged"].as_bool() == Some(true) {
+    if result.summary.diverged {
         return Err(anyhow::Error::new(FlightFailed).context(format!(
             "the vehicle left its reference by more than 200 m: the run diverged (see {})",
             dir.display()
         )));
     }
-    if result.summary["outcome"]["passed"].as_bool() != Some(true) {
-        let reasons: Vec<String> = result.summary["outcome"]["failures"]
-            .as_array()
-            .into_iter()
-            .flatten()
-            .map(|f| {
-                format!(
-                    "{} at {:.2} s ({})",
-                    f["reason"].as_str().unwrap_or("?"),
-                    f["at_s"].as_f64().unwrap_or(f64::NAN),
-                    f["detail"].as_str().unwrap_or("")
-                )
-            })
+    if !result.summary.outcome.passed {
+        let reasons: Vec<String> = result
+            .summary
+            .outcome
+            .failures
+            .iter()
+            .map(|f| format!("{} at {:.2} s ({})", f.reason.name(), flight::summary::shown(f.at_s), f.detail))
             .collect();
         return Err(anyhow::Error::new(FlightFailed).context(format!(
             "the flight failed its outcome criteria (`[outcome]` in the run file): {} (see {})",

@@ -14,13 +14,13 @@ use anyhow::{Context, Result};
 use control::tracker::ControllerKind;
 use dfuav::trajectory::Scenario;
 use dfuav::trim::FlightMode;
+use flight::summary::Summary;
 use indicatif::{ProgressBar, ProgressStyle};
-use serde_json::Value;
 
 use flight::sim::{SimResult, run};
 use runfile::{Disturbance, SimConfig};
 
-const AXES: [&str; 6] = ["n", "e", "d", "phi", "theta", "psi"];
+const AXES: [&str; 6] = flight::summary::Axes::NAMES;
 const SETS: [Disturbance; 2] = [Disturbance::Wind, Disturbance::WindUncertainty];
 
 /// [default held-out seeds] the seeds `compare` flies unless told: none of them was used to choose
@@ -72,7 +72,7 @@ pub struct Cell {
     /// Seed.
     pub seed: u64,
     /// Its summary.
-    pub summary: Value,
+    pub summary: Summary,
     /// Its flight log (kept for the first seed only, for the figures).
     pub rows: Vec<flight::sim::FlightRow>,
 }
@@ -180,9 +180,8 @@ fn cells_of<'a>(cells: &'a [Cell], sc: Scenario, law: Law, d: Disturbance) -> im
     cells.iter().filter(move |x| x.scenario == sc && x.law == law && x.disturbance == d)
 }
 
-/// Mean over the seeds of `f` of each run's summary (a missing key is an error of the summary:
-/// NaN, shown as such, never a silent zero).
-fn mean(cells: &[Cell], sc: Scenario, law: Law, d: Disturbance, f: impl Fn(&Value) -> f64) -> f64 {
+/// Mean over the seeds of `f` of each run's summary (NaN when no run has the cell).
+fn mean(cells: &[Cell], sc: Scenario, law: Law, d: Disturbance, f: impl Fn(&Summary) -> f64) -> f64 {
     let v: Vec<f64> = cells_of(cells, sc, law, d).map(|c| f(&c.summary)).collect();
     if v.is_empty() { f64::NAN } else { v.iter().sum::<f64>() / v.len() as f64 }
 }
@@ -197,8 +196,10 @@ fn shown(metric: &str, axis: &str, v: f64) -> f64 {
     }
 }
 
-fn metric_of(s: &Value, metric: &str, axis: &str) -> f64 {
-    s[metric][axis].as_f64().unwrap_or(f64::NAN)
+/// The mean error `metric` (`mse` or `mae`) of a run on `axis` (an index into [`AXES`]).
+fn metric_of(s: &Summary, metric: &str, axis: usize) -> f64 {
+    let m = if metric == "mse" { &s.mse } else { &s.mae };
+    m.to_array()[axis]
 }
 
 /// A table: rows scenario × axis, columns every law for each listed set (means over the seeds).
@@ -215,7 +216,7 @@ fn table(cells: &[Cell], metric: &str, sets: &[Disturbance]) -> (String, String)
     csv.push('\n');
     let _ = writeln!(md, "\n|---|---|{}", "---|".repeat(sets.len() * LAWS.len()));
     for sc in Scenario::COMPARED {
-        for ax in AXES {
+        for (i, ax) in AXES.into_iter().enumerate() {
             let unit = match (metric, ax) {
                 ("mse", "n" | "e" | "d") => "m²",
                 ("mae", "n" | "e" | "d") => "m",
@@ -226,7 +227,7 @@ fn table(cells: &[Cell], metric: &str, sets: &[Disturbance]) -> (String, String)
             let _ = write!(csv, "{},{ax}", sc.name());
             for d in sets {
                 for law in LAWS {
-                    let v = mean(cells, sc, law, *d, |s| metric_of(s, metric, ax));
+                    let v = mean(cells, sc, law, *d, |s| metric_of(s, metric, i));
                     let _ = write!(md, " {:.4e} |", shown(metric, ax, v));
                     let _ = write!(csv, ",{v}");
                 }
@@ -238,18 +239,18 @@ fn table(cells: &[Cell], metric: &str, sets: &[Disturbance]) -> (String, String)
     (md, csv)
 }
 
-/// Position MSE [m²] of a run (NaN when the summary lacks it).
-pub fn pos_mse(s: &Value) -> f64 {
-    ["n", "e", "d"].iter().map(|k| metric_of(s, "mse", k)).sum()
+/// Position MSE [m²] of a run.
+pub fn pos_mse(s: &Summary) -> f64 {
+    s.position_mse()
 }
 
-fn total_variation(s: &Value) -> f64 {
+fn total_variation(s: &Summary) -> f64 {
     // Throttle and vanes in their own units; the sum is a smoothness score per run.
-    s["input_total_variation"].as_array().map_or(f64::NAN, |a| a.iter().filter_map(Value::as_f64).sum())
+    s.total_variation()
 }
 
 /// Seeds on which `a` has a smaller `f` than `b` (paired by seed), and the number of pairs.
-fn wins(cells: &[Cell], sc: Scenario, d: Disturbance, a: Law, b: Law, f: impl Fn(&Value) -> f64) -> (usize, usize) {
+fn wins(cells: &[Cell], sc: Scenario, d: Disturbance, a: Law, b: Law, f: impl Fn(&Summary) -> f64) -> (usize, usize) {
     let mut n = 0;
     let mut won = 0;
     for ca in cells_of(cells, sc, a, d) {
@@ -331,8 +332,8 @@ fn claims(cells: &[Cell]) -> String {
         let mut all = true;
         for sc in [Scenario::Adh, Scenario::Slf] {
             for d in SETS {
-                let m = mean(cells, sc, Law::Mpc, d, |s| metric_of(s, "mae", "d"));
-                let l = mean(cells, sc, baseline, d, |s| metric_of(s, "mae", "d"));
+                let m = mean(cells, sc, Law::Mpc, d, |s| s.mae.d);
+                let l = mean(cells, sc, baseline, d, |s| s.mae.d);
                 all &= l > m;
                 ev.push(format!("{} {}: {m:.3} vs {l:.3} m", sc.name(), d.name()));
             }
@@ -377,7 +378,7 @@ pub fn write(out: &Path, cells: &[Cell]) -> Result<String> {
     let _ = writeln!(md, "## The paper's claims\n\n{cl}");
     let mut diverged = Vec::new();
     for c in cells {
-        if c.summary["diverged"].as_bool() == Some(true) {
+        if c.summary.diverged {
             diverged.push(format!("{} {} {} s{}", c.scenario.name(), c.law.name(), c.disturbance.name(), c.seed));
         }
     }
@@ -385,7 +386,7 @@ pub fn write(out: &Path, cells: &[Cell]) -> Result<String> {
         writeln!(md, "Diverged runs: {}\n", if diverged.is_empty() { "none".to_owned() } else { diverged.join(", ") });
     let failed: Vec<String> = cells
         .iter()
-        .filter(|c| c.summary["outcome"]["passed"].as_bool() != Some(true))
+        .filter(|c| !c.summary.outcome.passed)
         .map(|c| {
             format!(
                 "- {} {} {} s{}: {}",
@@ -393,7 +394,7 @@ pub fn write(out: &Path, cells: &[Cell]) -> Result<String> {
                 c.law.name(),
                 c.disturbance.name(),
                 c.seed,
-                flight::outcome::verdict(&c.summary)
+                c.summary.verdict()
             )
         })
         .collect();

@@ -37,6 +37,7 @@ use control::tracker::ControllerKind;
 use dfuav::trajectory::Scenario;
 
 use crate::compare::{Law, fly_all, pos_mse};
+use flight::summary::Summary;
 use runfile::cascade::CascadeConfig;
 use runfile::{Disturbance, SimConfig};
 
@@ -104,7 +105,7 @@ fn score_runs(
     cascade: &CascadeConfig,
     runs: &[(SimConfig, Option<std::path::PathBuf>)],
     jobs: usize,
-    failed: impl Fn(&serde_json::Value) -> bool,
+    failed: impl Fn(&Summary) -> bool,
 ) -> Result<Score> {
     let (mut sum, mut tv, mut failures) = (0.0, 0.0, 0);
     for (r, (cfg, _)) in fly_all(runs, jobs).into_iter().zip(runs) {
@@ -113,7 +114,7 @@ fn score_runs(
         let mse = if fail { FAILED_MSE } else { pos_mse(&r.summary).clamp(1e-6, FAILED_MSE) };
         failures += usize::from(fail);
         sum += mse.ln();
-        tv += r.summary["input_total_variation"].as_array().map_or(0.0, |a| a.iter().filter_map(|v| v.as_f64()).sum());
+        tv += r.summary.total_variation();
     }
     let n = runs.len() as f64;
     Ok(Score { what, score: sum / n, total_variation: tv / n, failures, cascade: cascade.clone() })
@@ -121,8 +122,8 @@ fn score_runs(
 
 /// A flight failed: its outcome criteria (`[outcome]`: diverged, crash, tip-over, position or
 /// attitude error, saturation, limit cycle, solver failures) did not all pass.
-fn failed_outcome(summary: &serde_json::Value) -> bool {
-    summary["outcome"]["passed"].as_bool() != Some(true)
+fn failed_outcome(summary: &Summary) -> bool {
+    !summary.outcome.passed
 }
 
 /// Step 0's score: both laws' flights of a training campaign of uncertain vehicles, a flight that
@@ -333,11 +334,13 @@ mod tests {
 
     #[test]
     fn a_flight_that_fails_its_outcome_counts_as_failed_even_when_it_did_not_diverge() {
-        let crashed = serde_json::json!({ "diverged": false, "outcome": { "passed": false } });
-        let flown = serde_json::json!({ "diverged": false, "outcome": { "passed": true } });
-        assert!(failed_outcome(&crashed));
-        assert!(!failed_outcome(&flown));
-        assert!(failed_outcome(&serde_json::json!({ "diverged": true })), "no outcome: failed");
+        let mut c = SimConfig::new(Scenario::Hover, ControllerKind::Lqti, Disturbance::None, 1);
+        c.duration_s = Some(0.2);
+        let flown = flight::sim::run(&c).unwrap().summary;
+        assert!(!flown.diverged && !failed_outcome(&flown));
+        let mut crashed = flown.clone();
+        crashed.outcome.passed = false;
+        assert!(failed_outcome(&crashed), "not diverged, but failed its outcome");
     }
 
     /// Issue 12's LQTI climb loss: with the integral weight step 2 chose while only a diverged
@@ -354,8 +357,8 @@ mod tests {
             let mut c = law.config(&base);
             c.duration_s = Some(20.0);
             let r = flight::sim::run(&c).unwrap();
-            let o = &r.summary["outcome"];
-            assert_eq!(o["passed"].as_bool(), Some(true), "{}: {}", law.name(), o["failures"]);
+            let o = &r.summary.outcome;
+            assert!(o.passed, "{}: {:?}", law.name(), o.failures);
         }
     }
 }

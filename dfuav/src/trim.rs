@@ -4,7 +4,7 @@
 //! hold at δ_a = δ_r = 0, and three longitudinal equations V̇_x = V̇_z = ω̇_y = 0 remain.
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::params::Vehicle;
 use crate::state::{Inputs, State, Wind};
@@ -16,7 +16,7 @@ pub const TRIM_ALTITUDE_M: f64 = 100.0;
 pub const TRIM_TOL: f64 = 1e-12;
 
 /// The three flight modes and the operating point that defines each.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum FlightMode {
     /// Hover: zero airspeed.

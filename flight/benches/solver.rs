@@ -67,40 +67,40 @@ fn main() {
         let r = run(&cfg).expect("the run flies");
         let wall = t0.elapsed().as_secs_f64();
         let s = &r.summary;
-        let f = |lp: &str, k: &str| s["solver"][lp][k].as_f64().unwrap_or(f64::NAN);
-        let mse: f64 = ["n", "e", "d"].iter().map(|k| s["mse"][*k].as_f64().unwrap()).sum();
+        let (si, so) = (&s.solver.inner, &s.solver.outer);
+        let mse = s.position_mse();
         println!(
             "{:<36} {:>6} | {:>8.1} {:>8.1} {:>8.1} {:>8.1} {:>4} | {:>8.1} {:>8.1} {:>8.1} {:>8.1} {:>4} | {:>9.4} {:>7.2}",
             name,
             "in/out",
-            f("inner", "p50_us"),
-            f("inner", "p99_us"),
-            f("inner", "p999_us"),
-            f("inner", "max_us"),
-            f("inner", "iterations_p50"),
-            f("outer", "p50_us"),
-            f("outer", "p99_us"),
-            f("outer", "p999_us"),
-            f("outer", "max_us"),
-            f("outer", "iterations_p50"),
+            si.p50_us,
+            si.p99_us,
+            si.p999_us,
+            si.max_us,
+            si.iterations_p50,
+            so.p50_us,
+            so.p99_us,
+            so.p999_us,
+            so.max_us,
+            so.iterations_p50,
             mse,
             wall
         );
-        let p99 = (f("inner", "p99_us"), f("outer", "p99_us"));
+        let p99 = (si.p99_us, so.p99_us);
         match baseline {
             None => baseline = Some(p99),
             Some((bi, bo)) => {
                 println!("{:<36}   p99 against the baseline: inner {:.2}x, outer {:.2}x", "", p99.0 / bi, p99.1 / bo)
             }
         }
-        let sim = s["duration_s"].as_f64().unwrap();
+        let sim = s.duration_s;
         println!(
             "{:<36}   {:.1} s simulated: {:.1}x real time; failures inner {} outer {}",
             "",
             sim,
             sim / wall,
-            s["solver"]["inner"]["failures"],
-            s["solver"]["outer"]["failures"]
+            si.failures,
+            so.failures
         );
     }
 }

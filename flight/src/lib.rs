@@ -5,6 +5,7 @@
 //! - `cascade`: the three controller stages in one process (`Cascade`, `CycleMsgs`);
 //! - `sim`: `sim::run`, the in-process loop, the flight log rows (`FlightRow`), the summary and
 //!   the files of a run (`SimResult::write`);
+//! - `summary`: `summary.json` as typed structs (`Summary`), written and read back by the same types;
 //! - `outcome`: the pass/fail accumulators of a flight;
 //! - `latency`: histograms and their percentiles (`latency.json`, `.hgrm` files);
 //! - `figures`: the hook through which the binary draws a run's figures.
@@ -19,3 +20,4 @@ pub mod latency;
 pub mod mission;
 pub mod outcome;
 pub mod sim;
+pub mod summary;

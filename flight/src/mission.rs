@@ -11,12 +11,12 @@ use dfuav::trajectory::Scenario;
 use dfuav::{Inputs, Vehicle};
 use hdrhistogram::Histogram;
 use nalgebra::Vector3;
-use serde_json::json;
 
 use node::clock::sim_time_ns;
 
 use crate::cascade::CycleMsgs;
-use crate::sim::{FlightRow, SimResult, SolverStats, summarise};
+use crate::sim::{Control, FlightEnd, FlightRow, SimResult, summarise};
+use crate::summary::{ScheduleSummary, SolverStats};
 use runfile::SimConfig;
 
 /// [m] touchdown: the lowest foot this close to the ground.
@@ -220,11 +220,7 @@ impl Recorder {
             att_err_paper_rad: Vector3::zeros(),
             cmd: truth.applied_inputs(),
             effective: Inputs::from_vector(&nalgebra::Vector4::from(truth.effective)),
-            control: match truth.header.flags {
-                f if f & msg::flags::FALLBACK != 0 => 2,
-                f if f & msg::flags::HELD != 0 => 1,
-                _ => 0,
-            },
+            control: Control::of_flags(truth.header.flags),
             d_hat: [0.0; 6],
             inner_source: 0,
             inner_iterations: 0,
@@ -327,13 +323,18 @@ impl Recorder {
             stats(&self.h_outer, &self.it_outer, self.failures.1),
         );
         let perturbation = self.cfg.plant_config().true_vehicle().context("the perturbed vehicle")?.1;
-        let mut summary = summarise(&self.cfg, &self.v, &self.rows, self.diverged_at, solver, perturbation.as_ref());
-        summary["outcome"] = self.outcome.to_json(self.diverged_at);
-        crate::outcome::check_constraints(&mut summary, &self.cfg.outcome);
-        summary["schedule"] = json!({
-            "operating_points_m_s": self.schedule.points().iter().map(|t| t.speed_m_s).collect::<Vec<_>>(),
-            "switches": self.schedule.switches,
-        });
+        let end = FlightEnd {
+            diverged_at: self.diverged_at,
+            solver,
+            perturbation: perturbation.as_ref(),
+            outcome: self.outcome.summary(self.diverged_at),
+            schedule: ScheduleSummary {
+                operating_points_m_s: self.schedule.points().iter().map(|t| t.speed_m_s).collect(),
+                switches: self.schedule.switches,
+            },
+        };
+        let mut summary = summarise(&self.cfg, &self.v, &self.rows, end);
+        summary.check_constraints(&self.cfg.outcome);
         Ok(SimResult { config: self.cfg, rows: self.rows, summary, loop_wall_s: 0.0 })
     }
 }
@@ -363,7 +364,7 @@ mod tests {
         let truth = plant.apply(&c.cmd);
         assert!(rec.record(&r, &c, Some(&truth)));
         let res = rec.finish().unwrap();
-        let max_us = res.summary["solver"]["inner"]["max_us"].as_f64().unwrap();
+        let max_us = res.summary.solver.inner.max_us;
         assert!(max_us > 1e3, "the saturated value is recorded at the top of the range: {max_us} µs");
     }
 }

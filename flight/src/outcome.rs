@@ -20,8 +20,8 @@
 //! The accumulators are fixed-size (the sliding window is a ring allocated once, before the
 //! flight), so recording a cycle allocates nothing.
 
+use crate::summary::{Failure, FailureReason, OutcomeSummary, PerActuator, TouchdownSummary};
 use runfile::outcome::OutcomeConfig;
-use serde_json::json;
 
 /// The actuators in the order of the command vector.
 pub const ACTUATORS: [&str; 4] = ["throttle", "aileron", "elevator", "rudder"];
@@ -245,15 +245,19 @@ impl Outcome {
     }
 
     /// The failures, in order of time: `(reason, at_s, detail)`.
-    pub fn failures(&self, diverged_at_s: Option<f64>) -> Vec<(&'static str, f64, String)> {
+    pub fn failures(&self, diverged_at_s: Option<f64>) -> Vec<(FailureReason, f64, String)> {
         let c = &self.cfg;
         let mut f = Vec::new();
         if let Some(t) = diverged_at_s {
-            f.push(("diverged", t, "the state is no longer valid or the position error exceeds 200 m".to_owned()));
+            f.push((
+                FailureReason::Diverged,
+                t,
+                "the state is no longer valid or the position error exceeds 200 m".to_owned(),
+            ));
         }
         if let Some(t) = self.position.at_s {
             f.push((
-                "position_error",
+                FailureReason::PositionError,
                 t,
                 format!(
                     "position error {:.2} m > {} m (`outcome.max_position_error_m`); largest {:.2} m at {:.2} s",
@@ -263,7 +267,7 @@ impl Outcome {
         }
         if let Some(t) = self.attitude.at_s {
             f.push((
-                "attitude_error",
+                FailureReason::AttitudeError,
                 t,
                 format!(
                     "attitude error {:.1} deg > {} deg against the commanded attitude (`outcome.max_attitude_error_deg`); largest {:.1} deg at {:.2} s",
@@ -273,7 +277,7 @@ impl Outcome {
         }
         if let Some(t) = self.crash.at_s {
             f.push((
-                "crash",
+                FailureReason::Crash,
                 t,
                 format!(
                     "ground contact at {:.2} m/s down while the reference is above {} m (`outcome.crash_reference_altitude_m`)",
@@ -283,7 +287,7 @@ impl Outcome {
         }
         if let Some(td) = self.touchdown.filter(|td| exceeds(td.vel_down_m_s.abs(), c.max_touchdown_speed_m_s)) {
             f.push((
-                "hard_touchdown",
+                FailureReason::HardTouchdown,
                 td.at_s,
                 format!(
                     "touchdown at {:.2} m/s vertical > {} m/s (`outcome.max_touchdown_speed_m_s`)",
@@ -300,7 +304,7 @@ impl Outcome {
             .or(self.rest.filter(|&(_, worst)| exceeds(worst, c.max_ground_tilt_deg)));
         if let Some((t, tilt)) = tip_over {
             f.push((
-                "tip_over",
+                FailureReason::TipOver,
                 t,
                 format!(
                     "at rest on the ground with the duct axis {tilt:.1} deg from vertical > {} deg (`outcome.max_ground_tilt_deg`); largest {:.1} deg",
@@ -311,7 +315,7 @@ impl Outcome {
         for (i, name) in ACTUATORS.iter().enumerate() {
             if let Some(t) = self.saturated[i].at_s {
                 f.push((
-                    "actuator_saturated",
+                    FailureReason::ActuatorSaturated,
                     t,
                     format!(
                         "{} on a bound {:.1} % of {} s > {:.1} % (`outcome.max_saturated_fraction`)",
@@ -324,7 +328,7 @@ impl Outcome {
             }
             if let Some(t) = self.cycling[i].at_s {
                 f.push((
-                    "actuator_limit_cycle",
+                    FailureReason::ActuatorLimitCycle,
                     t,
                     format!(
                         "{} reversed between its bounds {} times in {} s > {} (`outcome.max_bound_reversals`)",
@@ -335,7 +339,7 @@ impl Outcome {
         }
         if let Some(t) = self.solver.at_s {
             f.push((
-                "solver_failures",
+                FailureReason::SolverFailures,
                 t,
                 format!(
                     "{} failed QP solves > {} (`outcome.max_solver_failures`); {} in all",
@@ -348,78 +352,33 @@ impl Outcome {
     }
 
     /// summary.json's `outcome`: the verdict, the failures and the quantities the criteria use.
-    pub fn to_json(&self, diverged_at_s: Option<f64>) -> serde_json::Value {
-        let failures = self.failures(diverged_at_s);
+    pub fn summary(&self, diverged_at_s: Option<f64>) -> OutcomeSummary {
+        let failures: Vec<Failure> = self
+            .failures(diverged_at_s)
+            .into_iter()
+            .map(|(reason, at_s, detail)| Failure { reason, at_s, detail })
+            .collect();
         let n = self.window.len() as f64;
-        let per = |a: &[u32; 4], scale: Option<f64>| -> serde_json::Map<String, serde_json::Value> {
-            let value = |v: u32| match scale {
-                Some(s) => json!(f64::from(v) * s),
-                None => json!(v),
-            };
-            ACTUATORS.iter().zip(a).map(|(k, v)| ((*k).to_owned(), value(*v))).collect()
-        };
-        json!({
-            "passed": failures.is_empty(),
-            "failures": failures.iter().map(|(r, t, d)| json!({ "reason": r, "at_s": t, "detail": d })).collect::<Vec<_>>(),
-            "max_position_error_m": self.max_pos.0,
-            "max_position_error_at_s": self.max_pos.1,
-            "max_attitude_error_deg": self.max_att.0,
-            "max_attitude_error_at_s": self.max_att.1,
-            "touchdown": self.touchdown.map(|td| json!({
-                "at_s": td.at_s,
-                "vertical_speed_m_s": td.vel_down_m_s,
-                "tilt_deg": td.tilt_rad.to_degrees(),
-            })),
-            "max_ground_tilt_deg": self.max_ground_tilt,
-            "time_on_bounds_s": ACTUATORS.iter().zip(self.on_total).map(|(k, v)| ((*k).to_owned(), json!(v as f64 * self.ts_s))).collect::<serde_json::Map<_, _>>(),
-            "worst_window_fraction_on_bounds": per(&self.worst_on, Some(1.0 / n)),
-            "worst_window_bound_reversals": per(&self.worst_reversals, None),
-            "solver_failures": self.solver_failures,
-            "criteria": self.cfg,
-        })
+        OutcomeSummary {
+            passed: failures.is_empty(),
+            failures,
+            max_position_error_m: self.max_pos.0,
+            max_position_error_at_s: self.max_pos.1,
+            max_attitude_error_deg: self.max_att.0,
+            max_attitude_error_at_s: self.max_att.1,
+            touchdown: self.touchdown.map(|td| TouchdownSummary {
+                at_s: td.at_s,
+                vertical_speed_m_s: td.vel_down_m_s,
+                tilt_deg: td.tilt_rad.to_degrees(),
+            }),
+            max_ground_tilt_deg: self.max_ground_tilt,
+            time_on_bounds_s: PerActuator::from_array(self.on_total.map(|v| v as f64 * self.ts_s)),
+            worst_window_fraction_on_bounds: PerActuator::from_array(self.worst_on.map(|v| f64::from(v) * (1.0 / n))),
+            worst_window_bound_reversals: PerActuator::from_array(self.worst_reversals),
+            solver_failures: self.solver_failures,
+            criteria: self.cfg.clone(),
+        }
     }
-}
-
-/// Adds the `constraint_violated` failure to a summary whose commands broke their bounds by more
-/// than the criteria allow (the violation is measured over the whole log, after the flight).
-pub fn check_constraints(summary: &mut serde_json::Value, cfg: &OutcomeConfig) {
-    let v = summary["max_constraint_violation"].as_f64().unwrap_or(f64::INFINITY);
-    if v <= cfg.max_constraint_violation {
-        return;
-    }
-    let at = summary["max_constraint_violation_at_s"].clone();
-    let o = &mut summary["outcome"];
-    o["passed"] = json!(false);
-    let detail = format!(
-        "the commands broke their box or rate bounds by {v:.3e} > {:.1e} (`outcome.max_constraint_violation`)",
-        cfg.max_constraint_violation
-    );
-    if let Some(f) = o["failures"].as_array_mut() {
-        f.push(json!({ "reason": "constraint_violated", "at_s": at, "detail": detail }));
-    }
-}
-
-/// The verdict of a summary as one line: `passed`, or the reasons with their times.
-pub fn verdict(summary: &serde_json::Value) -> String {
-    let o = &summary["outcome"];
-    if o["passed"].as_bool() == Some(true) {
-        return "passed".to_owned();
-    }
-    let reasons: Vec<String> = o["failures"]
-        .as_array()
-        .map(|a| {
-            a.iter()
-                .map(|f| {
-                    format!(
-                        "{} at {:.2} s",
-                        f["reason"].as_str().unwrap_or("?"),
-                        f["at_s"].as_f64().unwrap_or(f64::NAN)
-                    )
-                })
-                .collect()
-        })
-        .unwrap_or_default();
-    format!("FAILED: {}", reasons.join(", "))
 }
 
 #[cfg(test)]
@@ -454,23 +413,23 @@ mod tests {
     }
 
     fn reasons(o: &Outcome) -> Vec<&'static str> {
-        o.failures(None).iter().map(|f| f.0).collect()
+        o.failures(None).iter().map(|f| f.0.name()).collect()
     }
 
     #[test]
     fn an_upright_soft_landing_passes() {
         let o = landing(0.2, 1.0);
         assert!(reasons(&o).is_empty(), "{:?}", o.failures(None));
-        let j = o.to_json(None);
-        assert_eq!(j["passed"], true);
-        assert!((j["touchdown"]["vertical_speed_m_s"].as_f64().unwrap() - 0.2).abs() < 1e-12);
+        let j = o.summary(None);
+        assert!(j.passed);
+        assert!((j.touchdown.unwrap().vertical_speed_m_s - 0.2).abs() < 1e-12);
     }
 
     #[test]
     fn a_tipped_over_landing_fails() {
         let o = landing(0.2, 80.0);
         assert_eq!(reasons(&o), ["tip_over"]);
-        assert_eq!(o.to_json(None)["passed"], false);
+        assert!(!o.summary(None).passed);
     }
 
     #[test]
@@ -566,7 +525,7 @@ mod tests {
         }
         let r = reasons(&o);
         assert!(r.contains(&"actuator_limit_cycle") && r.contains(&"actuator_saturated"), "{r:?}");
-        assert_eq!(o.to_json(None)["worst_window_fraction_on_bounds"]["aileron"], 1.0);
+        assert_eq!(o.summary(None).worst_window_fraction_on_bounds.aileron, 1.0);
     }
 
     #[test]

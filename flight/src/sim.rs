@@ -10,14 +10,12 @@ use bus::msg::Validate;
 use control::tracker::ControllerKind;
 use dfuav::uncertainty::Perturbation;
 use dfuav::{Inputs, Vehicle};
-use hdrhistogram::Histogram;
 use nalgebra::Vector3;
 use runfile::{SimConfig, write_run_file};
-use serde::Serialize;
-use serde_json::json;
 
 use crate::cascade::Cascade;
 use crate::mission::{Mission, Recorder};
+use crate::summary::{Axes, Factor, OutcomeSummary, ScheduleSummary, SolverStats, Solvers, Summary};
 
 /// One logged control cycle.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -38,8 +36,8 @@ pub struct FlightRow {
     pub cmd: Inputs,
     /// The command the actuators were given this cycle: `cmd` of h_s cycles before (input delay).
     pub effective: Inputs,
-    /// Who commanded the cycle: 0 the attitude loop, 1 held (missed deadline), 2 the supervisor's fallback.
-    pub control: u8,
+    /// Who commanded the cycle (the flight log's `control` column).
+    pub control: Control,
     /// d̂ (N, N·m, body).
     pub d_hat: [f64; 6],
     /// Source of the attitude loop's move (0 QP/law, 1 shifted plan, 2 LQR).
@@ -54,16 +52,39 @@ pub struct FlightRow {
     pub armed: bool,
 }
 
-/// Percentiles of one loop's compute time, with its iterations and failures.
-#[derive(Debug, Clone, Serialize)]
-pub struct SolverStats {
-    /// Compute time (count, p50/p99/p99.9/max in µs).
-    #[serde(flatten)]
-    pub time: crate::latency::Percentiles,
-    /// Median interior-point iterations (0 for LQTI).
-    pub iterations_p50: u64,
-    /// QP solves that failed (fallback used).
-    pub failures: u64,
+/// Who commanded a cycle: the flight log's `control` column (`0` the loop, `1` held, `2` the
+/// fallback).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Control {
+    /// The attitude loop's command, in time.
+    Loop,
+    /// The last valid command held over the cycle (a missed deadline).
+    Held,
+    /// The supervisor's fallback (the LQR hold).
+    Fallback,
+}
+
+impl Control {
+    /// Who commanded the cycle whose ground truth carries header flags `flags` (the fallback's
+    /// flag wins over the held one).
+    pub fn of_flags(flags: u32) -> Self {
+        if flags & bus::msg::flags::FALLBACK != 0 {
+            Control::Fallback
+        } else if flags & bus::msg::flags::HELD != 0 {
+            Control::Held
+        } else {
+            Control::Loop
+        }
+    }
+
+    /// The code in the flight log.
+    pub fn code(self) -> u8 {
+        match self {
+            Control::Loop => 0,
+            Control::Held => 1,
+            Control::Fallback => 2,
+        }
+    }
 }
 
 /// What a run produced.
@@ -73,24 +94,15 @@ pub struct SimResult {
     /// Every cycle.
     pub rows: Vec<FlightRow>,
     /// The summary document (summary.json).
-    pub summary: serde_json::Value,
+    pub summary: Summary,
     /// [s] wall time of the cycles alone (design, start-up and writing excluded).
     pub loop_wall_s: f64,
-}
-
-impl SolverStats {
-    /// The statistics of compute times `h` [ns] and iterations `iters`.
-    pub fn of(h: &Histogram<u64>, iters: &Histogram<u64>, failures: u64) -> Self {
-        Self { time: crate::latency::Percentiles::of(h), iterations_p50: iters.value_at_quantile(0.5), failures }
-    }
 }
 
 /// Flies the scenario in-process: the same stages, mission and recorder as the multi-process
 /// stack, called in the order the stack's lockstep schedule runs them.
 pub fn run(cfg: &SimConfig) -> Result<SimResult> {
-    cfg.cascade.validate()?;
-    cfg.outcome.validate()?;
-    cfg.validate_run()?;
+    cfg.validate()?;
     let v = Vehicle::new(cfg.vehicle.clone()).context("nominal vehicle")?;
     let mut cascade = Cascade::new(cfg.controller, &v, cfg.schedule_mode(), &cfg.tuning())
         .with_context(|| format!("designing the controllers of the {} scenario", cfg.scenario.name()))?;
@@ -114,14 +126,17 @@ pub fn run(cfg: &SimConfig) -> Result<SimResult> {
     Ok(SimResult { loop_wall_s, ..rec.finish()? })
 }
 
-pub(crate) fn summarise(
-    cfg: &SimConfig,
-    v: &Vehicle,
-    rows: &[FlightRow],
-    diverged_at: Option<f64>,
-    solver: (SolverStats, SolverStats),
-    perturbation: Option<&Perturbation>,
-) -> serde_json::Value {
+/// What the recorder knows of a flight besides its rows.
+pub(crate) struct FlightEnd<'a> {
+    pub(crate) diverged_at: Option<f64>,
+    pub(crate) solver: (SolverStats, SolverStats),
+    pub(crate) perturbation: Option<&'a Perturbation>,
+    pub(crate) outcome: OutcomeSummary,
+    pub(crate) schedule: ScheduleSummary,
+}
+
+pub(crate) fn summarise(cfg: &SimConfig, v: &Vehicle, rows: &[FlightRow], end: FlightEnd) -> Summary {
+    let FlightEnd { diverged_at, solver, perturbation, outcome, schedule } = end;
     let n = rows.len().max(1) as f64;
     let mut se = [0.0f64; 6];
     let mut ae = [0.0f64; 6];
@@ -133,10 +148,7 @@ pub(crate) fn summarise(
             ae[i] += errs[i].abs();
         }
     }
-    let keys = ["n", "e", "d", "phi", "theta", "psi"];
-    let obj = |a: &[f64; 6]| -> serde_json::Map<String, serde_json::Value> {
-        keys.iter().zip(a).map(|(k, v)| ((*k).to_owned(), json!(v / n))).collect()
-    };
+    let obj = |a: &[f64; 6]| Axes::from_array(a.map(|v| v / n));
     // Constraint violation of the commands: box and rate bounds the loops enforce.
     let lim = v.vane_limit_rad;
     let vane_step = v.vane_rate_limit_rad_s * cfg.cascade.inner.ts_s;
@@ -167,27 +179,32 @@ pub(crate) fn summarise(
         }
         prev = Some(u);
     }
-    json!({
-        "format": "dfuav.sim-summary.v1",
-        "scenario": cfg.scenario.name(),
-        "controller": match cfg.controller { ControllerKind::Mpc => "mpc", ControllerKind::Lqti => "lqti" },
-        "disturbance": cfg.disturbance.name(),
-        "seed": cfg.seed,
-        "mode": cfg.scenario.mode().name(),
-        "duration_s": rows.last().map_or(0.0, |r| r.t_s),
-        "cycles": rows.len(),
-        "diverged": diverged_at.is_some(),
-        "diverged_at_s": diverged_at,
-        "landed_at_s": rows.iter().find(|r| !r.armed).map(|r| r.t_s),
-        "mse": obj(&se),
-        "mae": obj(&ae),
-        "units": "mse/mae: m², m and rad², rad; attitude errors against the commanded attitude, paper axes",
-        "max_constraint_violation": viol.max(0.0),
-        "max_constraint_violation_at_s": viol_at,
-        "input_total_variation": tv,
-        "solver": { "inner": solver.0, "outer": solver.1 },
-        "perturbation": perturbation.map(|p| p.factors.iter().map(|(k, f)| json!({ "parameter": k, "factor": f })).collect::<Vec<_>>()),
-    })
+    Summary {
+        format: crate::summary::FORMAT.to_owned(),
+        scenario: cfg.scenario,
+        controller: cfg.controller,
+        disturbance: cfg.disturbance,
+        seed: cfg.seed,
+        mode: cfg.scenario.mode(),
+        duration_s: rows.last().map_or(0.0, |r| r.t_s),
+        cycles: rows.len(),
+        diverged: diverged_at.is_some(),
+        diverged_at_s: diverged_at,
+        landed_at_s: rows.iter().find(|r| !r.armed).map(|r| r.t_s),
+        mse: obj(&se),
+        mae: obj(&ae),
+        units: "mse/mae: m², m and rad², rad; attitude errors against the commanded attitude, paper axes".to_owned(),
+        max_constraint_violation: viol.max(0.0),
+        max_constraint_violation_at_s: viol_at,
+        input_total_variation: tv,
+        solver: Solvers { inner: solver.0, outer: solver.1 },
+        perturbation: perturbation
+            .map(|p| p.factors.iter().map(|(k, f)| Factor { parameter: (*k).to_owned(), factor: *f }).collect()),
+        outcome,
+        schedule,
+        faults: None,
+        recovery: None,
+    }
 }
 
 impl SimResult {
@@ -219,7 +236,7 @@ impl SimResult {
             for v in r.effective.to_vector().iter() {
                 let _ = write!(s, ",{v}");
             }
-            let _ = write!(s, ",{}", r.control);
+            let _ = write!(s, ",{}", r.control.code());
             s.push('\n');
         }
         s
@@ -227,100 +244,87 @@ impl SimResult {
 
     /// summary.md: the run's tables for a reader.
     pub fn summary_md(&self) -> String {
+        use crate::summary::{json_number, shown};
         let j = &self.summary;
         let mut s = String::new();
         let _ = writeln!(
             s,
             "# {} / {} / {} (seed {})\n",
-            j["scenario"].as_str().unwrap_or(""),
-            j["controller"].as_str().unwrap_or(""),
-            j["disturbance"].as_str().unwrap_or(""),
-            j["seed"]
+            j.scenario.name(),
+            law_name(j.controller),
+            j.disturbance.name(),
+            j.seed
         );
-        let _ = writeln!(
-            s,
-            "{} cycles, {:.2} s simulated, diverged: {}\n",
-            j["cycles"],
-            j["duration_s"].as_f64().unwrap_or(0.0),
-            j["diverged"]
-        );
-        let o = &j["outcome"];
-        let _ = writeln!(s, "outcome: {}\n", crate::outcome::verdict(j));
-        for f in o["failures"].as_array().into_iter().flatten() {
-            let _ = writeln!(
-                s,
-                "- {} at {:.2} s: {}",
-                f["reason"].as_str().unwrap_or(""),
-                f["at_s"].as_f64().unwrap_or(f64::NAN),
-                f["detail"].as_str().unwrap_or("")
-            );
+        let _ = writeln!(s, "{} cycles, {:.2} s simulated, diverged: {}\n", j.cycles, shown(j.duration_s), j.diverged);
+        let o = &j.outcome;
+        let _ = writeln!(s, "outcome: {}\n", j.verdict());
+        for f in &o.failures {
+            let _ = writeln!(s, "- {} at {:.2} s: {}", f.reason.name(), shown(f.at_s), f.detail);
         }
-        let bounds = |k: &str| {
+        let bounds = |a: &crate::summary::PerActuator<f64>| {
             crate::outcome::ACTUATORS
                 .iter()
-                .map(|a| format!("{a} {:.2}", o[k][*a].as_f64().unwrap_or(f64::NAN)))
+                .zip(a.to_array())
+                .map(|(name, v)| format!("{name} {:.2}", shown(v)))
                 .collect::<Vec<_>>()
                 .join(", ")
         };
-        let touchdown = match o["touchdown"].as_object() {
+        let touchdown = match &o.touchdown {
             Some(t) => format!(
                 "at {:.2} s, {:.2} m/s down, tilt {:.1} deg",
-                t["at_s"].as_f64().unwrap_or(f64::NAN),
-                t["vertical_speed_m_s"].as_f64().unwrap_or(f64::NAN),
-                t["tilt_deg"].as_f64().unwrap_or(f64::NAN)
+                shown(t.at_s),
+                shown(t.vertical_speed_m_s),
+                shown(t.tilt_deg)
             ),
             None => "none".to_owned(),
         };
         let _ = writeln!(
             s,
             "{}max position error {:.3} m at {:.2} s, max attitude error {:.2} deg at {:.2} s; touchdown {touchdown}; max tilt on the ground {:.1} deg",
-            if o["failures"].as_array().is_some_and(|a| !a.is_empty()) { "\n" } else { "" },
-            o["max_position_error_m"].as_f64().unwrap_or(f64::NAN),
-            o["max_position_error_at_s"].as_f64().unwrap_or(f64::NAN),
-            o["max_attitude_error_deg"].as_f64().unwrap_or(f64::NAN),
-            o["max_attitude_error_at_s"].as_f64().unwrap_or(f64::NAN),
-            o["max_ground_tilt_deg"].as_f64().unwrap_or(f64::NAN),
+            if o.failures.is_empty() { "" } else { "\n" },
+            shown(o.max_position_error_m),
+            shown(o.max_position_error_at_s),
+            shown(o.max_attitude_error_deg),
+            shown(o.max_attitude_error_at_s),
+            shown(o.max_ground_tilt_deg),
         );
-        let _ = writeln!(s, "time on actuator bounds [s]: {}", bounds("time_on_bounds_s"));
+        let _ = writeln!(s, "time on actuator bounds [s]: {}", bounds(&o.time_on_bounds_s));
         let _ = writeln!(
             s,
             "worst {} s window on bounds [-]: {}\n",
-            o["criteria"]["actuator_window_s"],
-            bounds("worst_window_fraction_on_bounds")
+            json_number(o.criteria.actuator_window_s),
+            bounds(&o.worst_window_fraction_on_bounds)
         );
         let _ = writeln!(
             s,
             "| metric | N [m] | E [m] | D [m] | φ [deg] | θ [deg] | ψ [deg] |\n|---|---|---|---|---|---|---|"
         );
-        for m in ["mse", "mae"] {
-            let o = &j[m];
+        for (m, o) in [("mse", &j.mse), ("mae", &j.mae)] {
             let deg =
                 if m == "mse" { 180.0f64.powi(2) / std::f64::consts::PI.powi(2) } else { 180.0 / std::f64::consts::PI };
             let _ = writeln!(
                 s,
                 "| {} | {:.4e} | {:.4e} | {:.4e} | {:.4e} | {:.4e} | {:.4e} |",
                 m.to_uppercase(),
-                o["n"].as_f64().unwrap_or(f64::NAN),
-                o["e"].as_f64().unwrap_or(f64::NAN),
-                o["d"].as_f64().unwrap_or(f64::NAN),
-                o["phi"].as_f64().unwrap_or(f64::NAN) * deg,
-                o["theta"].as_f64().unwrap_or(f64::NAN) * deg,
-                o["psi"].as_f64().unwrap_or(f64::NAN) * deg
+                shown(o.n),
+                shown(o.e),
+                shown(o.d),
+                shown(o.phi) * deg,
+                shown(o.theta) * deg,
+                shown(o.psi) * deg
             );
         }
         let _ = writeln!(s, "\n(MSE of angles in deg², MAE in deg.)\n");
-        let _ =
-            writeln!(s, "max constraint violation: {:.3e}", j["max_constraint_violation"].as_f64().unwrap_or(f64::NAN));
-        for lp in ["inner", "outer"] {
-            let o = &j["solver"][lp];
+        let _ = writeln!(s, "max constraint violation: {:.3e}", shown(j.max_constraint_violation));
+        for (lp, o) in [("inner", &j.solver.inner), ("outer", &j.solver.outer)] {
             let _ = writeln!(
                 s,
                 "{lp} loop: p50 {:.1} µs, p99 {:.1} µs, max {:.1} µs, iterations p50 {}, failures {}",
-                o["p50_us"].as_f64().unwrap_or(f64::NAN),
-                o["p99_us"].as_f64().unwrap_or(f64::NAN),
-                o["max_us"].as_f64().unwrap_or(f64::NAN),
-                o["iterations_p50"],
-                o["failures"]
+                shown(o.p50_us),
+                shown(o.p99_us),
+                shown(o.max_us),
+                o.iterations_p50,
+                o.failures
             );
         }
         s
@@ -333,23 +337,23 @@ impl SimResult {
         write_run_file(c, &dir.join("config.toml"))?;
         let files = [
             ("flight.csv", self.flight_csv()),
-            ("summary.json", serde_json::to_string_pretty(&self.summary)? + "\n"),
+            ("summary.json", self.summary.to_json()?),
             ("summary.md", self.summary_md()),
         ];
         for (name, text) in files {
             let p = dir.join(name);
             std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))?;
         }
-        let title = format!(
-            "{} {} {}",
-            c.scenario.name(),
-            match c.controller {
-                ControllerKind::Mpc => "MPC",
-                ControllerKind::Lqti => "LQTI",
-            },
-            c.disturbance.name()
-        );
+        let title = format!("{} {} {}", c.scenario.name(), law_name(c.controller).to_uppercase(), c.disturbance.name());
         crate::figures::flight(&dir.join("figures"), &title, &self.rows).context("drawing the figures")?;
         Ok(())
+    }
+}
+
+/// A law's name in files and reports (`mpc`, `lqti`).
+pub fn law_name(c: ControllerKind) -> &'static str {
+    match c {
+        ControllerKind::Mpc => "mpc",
+        ControllerKind::Lqti => "lqti",
     }
 }

@@ -3,6 +3,7 @@
 use control::tracker::ControllerKind;
 use dfuav::trajectory::Scenario;
 use flight::sim::run;
+use flight::summary::{FailureReason, Summary};
 use runfile::{Disturbance, SimConfig};
 
 fn cfg(scenario: Scenario, controller: ControllerKind, disturbance: Disturbance, seed: u64) -> SimConfig {
@@ -18,10 +19,9 @@ fn assert_stable_cfg(cfg: &SimConfig) {
     let (sc, c, seed) = (cfg.scenario, cfg.controller, cfg.seed);
     let r = run(cfg).unwrap();
     let s = &r.summary;
-    assert_eq!(s["diverged"], false, "{} {c:?} seed {seed} diverged at {}", sc.name(), s["diverged_at_s"]);
-    assert_eq!(s["cycles"].as_u64().unwrap(), (sc.duration_s() / 0.01).round() as u64);
-    for k in ["n", "e", "d"] {
-        let mae = s["mae"][k].as_f64().unwrap();
+    assert!(!s.diverged, "{} {c:?} seed {seed} diverged at {:?}", sc.name(), s.diverged_at_s);
+    assert_eq!(s.cycles as u64, (sc.duration_s() / 0.01).round() as u64);
+    for (k, mae) in ["n", "e", "d"].into_iter().zip([s.mae.n, s.mae.e, s.mae.d]) {
         assert!(mae < 5.0, "{} {c:?} seed {seed}: MAE {k} = {mae} m", sc.name());
     }
     assert!(r.rows.iter().all(|r| r.cmd.is_finite() && r.pos_ned_m.iter().all(|v| v.is_finite())));
@@ -55,15 +55,10 @@ fn every_scenario_but_ltoh_stays_stable_under_wind_with_the_lqti() {
 fn the_mpc_never_violates_its_input_and_rate_bounds() {
     for sc in [Scenario::Fb, Scenario::Adh, Scenario::FbPaper, Scenario::Htol, Scenario::Ltoh] {
         let r = run(&cfg(sc, ControllerKind::Mpc, Disturbance::Wind, 3)).unwrap();
-        let v = r.summary["max_constraint_violation"].as_f64().unwrap();
+        let v = r.summary.max_constraint_violation;
         assert!(v <= 1e-9, "{}: violation {v}", sc.name());
-        let s = &r.summary["solver"];
-        assert_eq!(
-            (s["inner"]["failures"].as_u64(), s["outer"]["failures"].as_u64()),
-            (Some(0), Some(0)),
-            "{}",
-            sc.name()
-        );
+        let s = &r.summary.solver;
+        assert_eq!((s.inner.failures, s.outer.failures), (0, 0), "{}", sc.name());
         // fb-paper is a stress case: it need not track, but it must not crash or emit NaN.
         assert!(r.rows.iter().all(|r| r.cmd.is_finite()));
     }
@@ -74,7 +69,7 @@ fn the_transition_scenarios_switch_operating_points_and_reach_level_flight() {
     for c in [ControllerKind::Mpc, ControllerKind::Lqti] {
         let r = run(&cfg(Scenario::Htol, c, Disturbance::Wind, 2)).unwrap();
         let s = &r.summary;
-        assert!(s["schedule"]["switches"].as_u64().unwrap() >= 5, "{c:?}: {}", s["schedule"]);
+        assert!(s.schedule.switches >= 5, "{c:?}: {:?}", s.schedule);
         let last = r.rows.last().unwrap();
         assert!(last.trim_speed_m_s > 14.9, "{c:?}: ends at {} m/s", last.trim_speed_m_s);
         // At 15 m/s, still on the reference: within 3 m in the last second.
@@ -96,20 +91,15 @@ fn the_autonomous_mission_takes_off_reaches_the_landing_site_and_touches_down() 
     let first = r.rows.first().unwrap();
     let last = r.rows.last().unwrap();
     assert!(first.pos_ned_m.norm() < 0.05, "starts at {:?}", first.pos_ned_m);
-    assert!(r.summary["landed_at_s"].as_f64().is_some(), "never touched down");
+    assert!(r.summary.landed_at_s.is_some(), "never touched down");
     assert!(r.rows.iter().any(|row| row.pos_ned_m.z < -25.0), "did not climb");
     let site = nalgebra::Vector3::new(0.0, -50.0, last.pos_ned_m.z);
     assert!((last.pos_ned_m - site).norm() < 3.0, "ends at {:?}", last.pos_ned_m);
     assert!(last.pos_ned_m.z.abs() < 0.02, "is not standing on the ground: z = {}", last.pos_ned_m.z);
-    assert_eq!(r.summary["outcome"]["passed"], true, "{}", r.summary["outcome"]["failures"]);
+    assert!(r.summary.outcome.passed, "{:?}", r.summary.outcome.failures);
 
     let r = run(&cfg(Scenario::Autonomous, ControllerKind::Lqti, Disturbance::Wind, 1)).unwrap();
-    let crash = r.summary["outcome"]["failures"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|f| f["reason"] == "crash")
-        .and_then(|f| f["at_s"].as_f64());
+    let crash = r.summary.outcome.failures.iter().find(|f| f.reason == FailureReason::Crash).map(|f| f.at_s);
     assert!(crash.is_some_and(|t| t < 20.0), "the LQTI's known climb loss on seed 1 changed: crash at {crash:?}");
 }
 
@@ -123,10 +113,11 @@ fn in_still_air_the_autonomous_mission_lands_upright_on_its_site_with_both_laws(
             assert!((last.pos_ned_m - site).norm() < 0.1, "{c:?} seed {seed} ends at {:?}", last.pos_ned_m);
             assert!(!last.armed, "{c:?} seed {seed} did not disarm");
             // A nominal flight passes its outcome criteria, with the touchdown measured.
-            let o = &r.summary["outcome"];
-            assert_eq!(o["passed"], true, "{c:?} seed {seed}: {}", o["failures"]);
-            assert!(o["touchdown"]["vertical_speed_m_s"].as_f64().unwrap().abs() < 0.5, "{c:?} seed {seed}: {o}");
-            assert!(o["touchdown"]["tilt_deg"].as_f64().unwrap() < 5.0, "{c:?} seed {seed}: {o}");
+            let o = &r.summary.outcome;
+            assert!(o.passed, "{c:?} seed {seed}: {:?}", o.failures);
+            let td = o.touchdown.expect("a touchdown");
+            assert!(td.vertical_speed_m_s.abs() < 0.5, "{c:?} seed {seed}: {o:?}");
+            assert!(td.tilt_deg < 5.0, "{c:?} seed {seed}: {o:?}");
         }
     }
 }
@@ -146,7 +137,7 @@ fn the_same_seed_gives_an_identical_flight_log_and_another_seed_does_not() {
     let a = run(&cfg(Scenario::Pirouette, ControllerKind::Mpc, Disturbance::WindUncertainty, 42)).unwrap();
     let b = run(&cfg(Scenario::Pirouette, ControllerKind::Mpc, Disturbance::WindUncertainty, 42)).unwrap();
     assert_eq!(a.flight_csv(), b.flight_csv());
-    assert_eq!(a.summary["mse"], b.summary["mse"]);
+    assert_eq!(a.summary.mse, b.summary.mse);
     let c = run(&cfg(Scenario::Pirouette, ControllerKind::Mpc, Disturbance::WindUncertainty, 43)).unwrap();
     assert_ne!(a.flight_csv(), c.flight_csv());
 }
@@ -188,6 +179,52 @@ fn the_run_directory_holds_the_documented_files_and_summary_keys() {
     assert_eq!(c["scenario"].as_str(), Some("slf"));
     let csv = std::fs::read_to_string(dir.join("flight.csv")).unwrap();
     assert_eq!(csv.lines().count(), 1 + s["cycles"].as_u64().unwrap() as usize);
+    // The file reads back into the type that wrote it, value for value.
+    assert_eq!(Summary::read(&dir.join("summary.json")).unwrap(), r.summary);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_summary_with_a_key_missing_or_renamed_is_an_error_naming_the_file_and_the_key() {
+    let dir = std::env::temp_dir().join(format!("dfuav-summary-keys-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut c = cfg(Scenario::Hover, ControllerKind::Lqti, Disturbance::None, 1);
+    c.duration_s = Some(0.5);
+    let r = run(&c).unwrap();
+    let full: serde_json::Value = serde_json::from_str(&r.summary.to_json().unwrap()).unwrap();
+    // Every key of the document, nested ones too (an `Option` key included: absent is not null).
+    let mut paths: Vec<Vec<String>> = Vec::new();
+    fn walk(v: &serde_json::Value, at: &mut Vec<String>, out: &mut Vec<Vec<String>>) {
+        if let Some(o) = v.as_object() {
+            for (k, v) in o {
+                at.push(k.clone());
+                out.push(at.clone());
+                walk(v, at, out);
+                at.pop();
+            }
+        }
+    }
+    walk(&full, &mut Vec::new(), &mut paths);
+    assert!(paths.len() > 60, "{} keys", paths.len());
+    for path in &paths {
+        for rename in [false, true] {
+            let mut doc = full.clone();
+            let (last, parents) = path.split_last().unwrap();
+            let mut o = &mut doc;
+            for p in parents {
+                o = &mut o[p.as_str()];
+            }
+            let v = o.as_object_mut().unwrap().remove(last).unwrap();
+            if rename {
+                o.as_object_mut().unwrap().insert(format!("{last}_renamed"), v);
+            }
+            let file = dir.join("summary.json");
+            std::fs::write(&file, serde_json::to_string_pretty(&doc).unwrap()).unwrap();
+            let e = format!("{:#}", Summary::read(&file).unwrap_err());
+            assert!(e.contains(&file.display().to_string()), "{path:?}: {e}");
+            assert!(e.contains(&format!("`{last}`")), "{path:?} (renamed: {rename}): the error names the key: {e}");
+        }
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -242,7 +279,7 @@ fn an_input_delay_of_h_cycles_separates_command_and_effect_by_exactly_h_rows() {
         let mut c = cfg(Scenario::Arbitrary, ControllerKind::Mpc, Disturbance::None, 2);
         c.inject.input_delay_cycles = Some(h);
         let r = run(&c).unwrap();
-        assert_eq!(r.summary["diverged"], false, "h = {h}");
+        assert!(!r.summary.diverged, "h = {h}");
         for k in h..r.rows.len() {
             assert_eq!(r.rows[k].effective, r.rows[k - h].cmd, "h = {h}: row {k}");
         }

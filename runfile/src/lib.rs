@@ -3,16 +3,21 @@
 //! - [`RunConfig`] (alias [`SimConfig`]): scenario, law, disturbance set, seed, vehicle, and its
 //!   sections: [`cascade::CascadeConfig`] (`[cascade]`, the tuning, and the stage designers),
 //!   [`recovery::RecoveryConfig`] (`[recovery]`), [`outcome::OutcomeConfig`] (`[outcome]`),
-//!   `node::inject::Inject` (`[inject]`), `node::faults::Fault` (`[[fault]]`) and
-//!   [`PlantOverrides`] (`[plant]`); what a run derives from them (its plant, schedule, tuning,
-//!   feedforward table); [`write_run_file`].
+//!   [`inject::Inject`] (`[inject]`: delays keyed by [`inject::Topic`], stalls naming their stage
+//!   as a `Role`), [`faults::Fault`] (`[[fault]]`, its target a `Role`) and [`PlantOverrides`]
+//!   (`[plant]`); [`RunConfig::validate`], which reports every problem of the file at once; what
+//!   a run derives from them (its plant, schedule, tuning, feedforward table, and the runtime's
+//!   `node::inject::Inject` and `node::faults::Fault`); [`write_run_file`].
 //! - Used by `flight` (the in-process loop), the processes of the stack, `supervisor` and the
 //!   binary, which all read the same file (`config.toml` of a run, `sim --config`).
 #![warn(missing_docs)]
 
 pub mod cascade;
+pub mod faults;
+pub mod inject;
 pub mod outcome;
 pub mod recovery;
+mod role;
 
 use std::path::Path;
 
@@ -109,7 +114,7 @@ pub struct RunConfig {
     pub cascade: CascadeConfig,
     /// Injected delays and stalls.
     #[serde(default)]
-    pub inject: node::inject::Inject,
+    pub inject: crate::inject::Inject,
     /// Detection and recovery policy (realtime schedule).
     #[serde(default)]
     pub recovery: crate::recovery::RecoveryConfig,
@@ -117,8 +122,8 @@ pub struct RunConfig {
     #[serde(default)]
     pub outcome: crate::outcome::OutcomeConfig,
     /// The fault plan (`[[fault]]`; realtime schedule only).
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub fault: Vec<node::faults::Fault>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty", deserialize_with = "crate::faults::plan")]
+    pub fault: Vec<crate::faults::Fault>,
     /// [s] fly only the first `duration_s` of the scenario (absent: all of it).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub duration_s: Option<f64>,
@@ -185,7 +190,7 @@ impl RunConfig {
             delay_compensation: true,
             vehicle: VehicleParams::default(),
             cascade: CascadeConfig::default(),
-            inject: node::inject::Inject::default(),
+            inject: crate::inject::Inject::default(),
             recovery: crate::recovery::RecoveryConfig::default(),
             outcome: crate::outcome::OutcomeConfig::default(),
             fault: Vec::new(),
@@ -194,9 +199,48 @@ impl RunConfig {
         }
     }
 
+    /// Every problem of the run file, each naming its key, the value and the fix: the vehicle,
+    /// `[inject]`, `[[fault]]`, `[recovery]`, `[cascade]`, `[outcome]`, and the keys no section
+    /// checks alone ([`RunConfig::validate_run`]).
+    pub fn problems(&self) -> Vec<String> {
+        let mut errs = Vec::new();
+        if let Err(e) = self.vehicle.validate() {
+            errs.push(e.to_string());
+        }
+        errs.extend(self.inject.problems());
+        errs.extend(crate::faults::problems(&self.fault));
+        errs.extend(self.recovery.problems());
+        if let Err(e) = self.cascade.validate() {
+            errs.push(format!("{e:#}"));
+        }
+        errs.extend(self.outcome.problems());
+        errs.extend(self.run_problems());
+        errs
+    }
+
+    /// Checks the whole run file, reporting every problem at once (one a line).
+    pub fn validate(&self) -> Result<()> {
+        crate::role::all_or_none(self.problems())
+    }
+
+    /// The injection as the processes' runtime takes it.
+    pub fn inject_runtime(&self) -> node::inject::Inject {
+        self.inject.runtime()
+    }
+
+    /// The fault plan as the supervisor and the processes take it.
+    pub fn faults_runtime(&self) -> Vec<node::faults::Fault> {
+        crate::faults::runtime(&self.fault)
+    }
+
     /// Checks the keys no section checks alone: `duration_s` and `[plant]`, against the scenario
     /// and the disturbance set; every problem named with its key and the fix.
     pub fn validate_run(&self) -> Result<()> {
+        crate::role::all_or_none(self.run_problems())
+    }
+
+    /// The problems [`RunConfig::validate_run`] reports.
+    fn run_problems(&self) -> Vec<String> {
         let mut errs = Vec::new();
         if let Some(t) = self.duration_s {
             let full = self.scenario.duration_s();
@@ -244,7 +288,7 @@ impl RunConfig {
                 ));
             }
         }
-        if errs.is_empty() { Ok(()) } else { anyhow::bail!("{}", errs.join("\n")) }
+        errs
     }
 
     /// The reference starts on the ground (the vehicle stands on its feet at t = 0).
@@ -257,17 +301,20 @@ impl RunConfig {
         self.duration_s.unwrap_or(self.scenario.duration_s())
     }
 
-    /// Reads a run file; the vehicle parameters are validated.
+    /// Reads a run file and [validates](RunConfig::validate) it: every problem at once.
     pub fn from_toml_file(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading the run file {}", path.display()))?;
         let cfg: Self = toml::from_str(&text).with_context(|| format!("{} is not a valid run file", path.display()))?;
-        cfg.vehicle.validate().with_context(|| format!("in {}", path.display()))?;
-        cfg.inject.validate().with_context(|| format!("in {}", path.display()))?;
-        node::faults::validate(&cfg.fault).with_context(|| format!("in {}", path.display()))?;
-        cfg.recovery.validate().with_context(|| format!("in {}", path.display()))?;
-        cfg.cascade.validate().with_context(|| format!("in {}", path.display()))?;
-        cfg.outcome.validate().with_context(|| format!("in {}", path.display()))?;
-        cfg.validate_run().with_context(|| format!("in {}", path.display()))?;
+        let problems = cfg.problems();
+        if !problems.is_empty() {
+            anyhow::bail!(
+                "{} is not a valid run file ({} problem{}):\n{}",
+                path.display(),
+                problems.len(),
+                if problems.len() == 1 { "" } else { "s" },
+                problems.join("\n")
+            );
+        }
         Ok(cfg)
     }
 

@@ -1,6 +1,6 @@
 //! What counts as a failed flight (`[outcome]`): the bounds `flight::outcome` judges a flight by.
 
-use anyhow::{Result, bail};
+use anyhow::Result;
 use serde::{Deserialize, Serialize};
 
 /// The outcome criteria of a run (`[outcome]`): every bound a flight must keep to pass.
@@ -50,8 +50,14 @@ impl Default for OutcomeConfig {
 }
 
 impl OutcomeConfig {
-    /// Checks every key, naming the first one out of range.
+    /// Checks every key, naming each one out of range.
     pub fn validate(&self) -> Result<()> {
+        crate::role::all_or_none(self.problems())
+    }
+
+    /// Every key out of range, each named with its value and the fix.
+    pub fn problems(&self) -> Vec<String> {
+        let mut errs = Vec::new();
         for (k, v, lo, hi) in [
             ("max_position_error_m", self.max_position_error_m, 0.0, 1e4),
             ("max_attitude_error_deg", self.max_attitude_error_deg, 0.0, 180.0),
@@ -64,12 +70,15 @@ impl OutcomeConfig {
         ] {
             // `lo < v && v <= hi` is false for NaN.
             if !(v > lo && v <= hi) {
-                bail!("`outcome.{k}` = {v} is invalid: use a finite value in ({lo}, {hi}]");
+                errs.push(format!("`outcome.{k}` = {v} is invalid: use a finite value in ({lo}, {hi}]"));
             }
         }
         if self.max_bound_reversals > 100_000 {
-            bail!("`outcome.max_bound_reversals` = {} is invalid: use 0 to 100000", self.max_bound_reversals);
+            errs.push(format!(
+                "`outcome.max_bound_reversals` = {} is invalid: use 0 to 100000",
+                self.max_bound_reversals
+            ));
         }
-        Ok(())
+        errs
     }
 }

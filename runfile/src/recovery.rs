@@ -1,6 +1,6 @@
 //! The detection and recovery policy of the realtime stack (`[recovery]`).
 
-use anyhow::{Result, bail};
+use anyhow::Result;
 use serde::{Deserialize, Serialize};
 
 /// The recovery policy (`[recovery]` in a run file).
@@ -48,6 +48,12 @@ impl Default for RecoveryConfig {
 impl RecoveryConfig {
     /// Refuses a policy that cannot work, naming `recovery.<key>`, its value and the fix.
     pub fn validate(&self) -> Result<()> {
+        crate::role::all_or_none(self.problems())
+    }
+
+    /// Every key out of range, each named with its value and the fix.
+    pub fn problems(&self) -> Vec<String> {
+        let mut errs = Vec::new();
         for (k, v, lo, hi) in [
             ("fallback_after_misses", u64::from(self.fallback_after_misses), 1, 1000),
             ("release_after_cycles", u64::from(self.release_after_cycles), 1, 100_000),
@@ -57,18 +63,21 @@ impl RecoveryConfig {
             ("start_timeout_ms", self.start_timeout_ms, 100, 600_000),
         ] {
             if !(lo..=hi).contains(&v) {
-                bail!("`recovery.{k}` = {v} is invalid: use {lo} to {hi}");
+                errs.push(format!("`recovery.{k}` = {v} is invalid: use {lo} to {hi}"));
             }
         }
         if !(self.fallback_min_outage_ms.is_finite() && (0.0..=60_000.0).contains(&self.fallback_min_outage_ms)) {
-            bail!("`recovery.fallback_min_outage_ms` = {} is invalid: use 0 to 60000 ms", self.fallback_min_outage_ms);
+            errs.push(format!(
+                "`recovery.fallback_min_outage_ms` = {} is invalid: use 0 to 60000 ms",
+                self.fallback_min_outage_ms
+            ));
         }
         if !(self.late_fraction.is_finite() && self.late_fraction > 0.0 && self.late_fraction <= 1.0) {
-            bail!(
+            errs.push(format!(
                 "`recovery.late_fraction` = {} is invalid: use a fraction of the period in (0, 1]",
                 self.late_fraction
-            );
+            ));
         }
-        Ok(())
+        errs
     }
 }

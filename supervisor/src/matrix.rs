@@ -8,7 +8,7 @@ use anyhow::{Context, Result};
 use serde::Serialize;
 
 use crate::recovery::FaultRecord;
-use crate::stack::StackOptions;
+use crate::stack::{StackOptions, TopicReport};
 use node::faults::{Fault, FaultKind, TARGETS};
 use runfile::SimConfig;
 
@@ -99,7 +99,7 @@ pub fn spec(f: &Fault) -> String {
 /// Flies one case.
 pub fn run_case(o: &MatrixOptions, f: &Fault, n: usize) -> Result<Case> {
     let mut cfg = o.cfg.clone();
-    cfg.fault = vec![f.clone()];
+    cfg.fault = vec![runfile::faults::Fault::from_runtime(f)?];
     let dir = o.out.join(format!("{}-{}", f.kind.name(), f.target));
     let opts = StackOptions {
         cfg,
@@ -114,8 +114,13 @@ pub fn run_case(o: &MatrixOptions, f: &Fault, n: usize) -> Result<Case> {
         witness: true,
     };
     let (result, report) = crate::stack::run(&opts).with_context(|| format!("the case {}", spec(f)))?;
-    let record: FaultRecord =
-        serde_json::from_value(result.summary["faults"][0].clone()).context("the fault record")?;
+    let record: FaultRecord = result
+        .summary
+        .faults
+        .as_ref()
+        .and_then(|f| f.first())
+        .cloned()
+        .context("the summary of a realtime run holds no fault record")?;
     let v = dfuav::Vehicle::new(o.cfg.vehicle.clone())?;
     let lim = v.params().actuators.vane_limit_deg.to_radians() + 1e-9;
     let bad = result
@@ -127,18 +132,18 @@ pub fn run_case(o: &MatrixOptions, f: &Fault, n: usize) -> Result<Case> {
         })
         .count() as u64;
     let max_err = result.rows.iter().map(|r| (r.pos_ned_m - r.ref_ned_m).norm()).fold(0.0, f64::max);
-    let sum = |key: &str| -> u64 { report.topics.values().map(|t| t[key].as_u64().unwrap_or(0)).sum() };
-    let recovery = &result.summary["recovery"];
-    let get = |k: &str| recovery[k].as_u64().unwrap_or(0);
+    let sum = |key: fn(&TopicReport) -> u64| -> u64 { report.topics.values().map(key).sum() };
+    let recovery = result.summary.recovery.context("the summary of a realtime run holds no recovery counters")?;
     let mut why = Vec::new();
     if bad > 0 {
         why.push(format!("{bad} bad commands applied"));
     }
-    let violation = result.summary["max_constraint_violation"].as_f64().unwrap_or(f64::INFINITY);
+    let violation = result.summary.max_constraint_violation;
     if violation.is_nan() || violation > o.cfg.outcome.max_constraint_violation {
         why.push(format!(
             "box or rate bound broken by {violation:.3e} (> {:.1e}) at {} s",
-            o.cfg.outcome.max_constraint_violation, result.summary["max_constraint_violation_at_s"]
+            o.cfg.outcome.max_constraint_violation,
+            flight::summary::json_number(result.summary.max_constraint_violation_at_s.unwrap_or(f64::NAN))
         ));
     }
     if max_err >= MAX_POSITION_ERROR_M {
@@ -160,11 +165,11 @@ pub fn run_case(o: &MatrixOptions, f: &Fault, n: usize) -> Result<Case> {
         max_position_error_m: max_err,
         bad_commands_applied: bad,
         max_constraint_violation: violation,
-        rejects: sum("not_finite") + sum("out_of_range"),
-        gaps: sum("gaps"),
-        deadline_misses: get("deadline_misses"),
-        fallback_cycles: get("fallback_cycles"),
-        restarts: get("restarts"),
+        rejects: sum(|t| t.not_finite) + sum(|t| t.out_of_range),
+        gaps: sum(|t| t.gaps),
+        deadline_misses: recovery.deadline_misses,
+        fallback_cycles: recovery.fallback_cycles,
+        restarts: recovery.restarts,
         pass: why.is_empty(),
         why,
         dir,

@@ -29,7 +29,7 @@ use anyhow::Result;
 use bus::msg;
 use dfuav::Vehicle;
 use runfile::recovery::RecoveryConfig;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
 use crate::fallback::LqrHold;
 use node::clock::{Clock, SystemClock};
@@ -65,23 +65,8 @@ pub struct Event {
     pub detail: String,
 }
 
-/// A fault of the plan and how the stack took it (summary.json `faults`).
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct FaultRecord {
-    /// kill, stop, drop, corrupt, delay, stall, mismatch.
-    pub kind: String,
-    /// The process it hit.
-    pub target: String,
-    /// [s] flight time it started.
-    pub at_s: f64,
-    /// [ms] wall clock from its start to its detection (`None`: not detected).
-    pub detected_after_ms: Option<f64>,
-    /// [ms] wall clock from its start until the stack flew its own loops again, in time (`None`:
-    /// never within the flight).
-    pub recovered_after_ms: Option<f64>,
-    /// What detected it.
-    pub detected_by: Option<String>,
-}
+/// A fault of the plan and how the stack took it (summary.json `faults`; the type is the summary's).
+pub use flight::summary::FaultRecord;
 
 /// What detected a fault.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -223,9 +208,9 @@ impl<C: Clock> Recovery<C> {
             t0: now,
             hold,
             plan: cfg
-                .fault
-                .iter()
-                .map(|f| Planned { fault: f.clone(), started: None, stopped: None, detected: None, recovered: None })
+                .faults_runtime()
+                .into_iter()
+                .map(|fault| Planned { fault, started: None, stopped: None, detected: None, recovered: None })
                 .collect(),
             events: Vec::new(),
             procs: [Proc::default(); 4],
@@ -796,7 +781,8 @@ mod tests {
 
     fn flight(name: &str, rate_hz: f64, faults: Vec<Fault>) -> Flight {
         let mut cfg = SimConfig::new(Scenario::Hover, ControllerKind::Mpc, Disturbance::None, 1);
-        cfg.fault = faults;
+        cfg.fault =
+            faults.iter().map(|f| runfile::faults::Fault::from_runtime(f).expect("a fault of the test")).collect();
         let v = Vehicle::new(cfg.vehicle.clone()).expect("vehicle");
         let dir = std::env::temp_dir().join(format!("dfuav-recovery-{}-{name}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);

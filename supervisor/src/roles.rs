@@ -86,14 +86,15 @@ pub fn run_role(role: Role, args: &RoleArgs) -> Result<()> {
     let v = Vehicle::new(cfg.vehicle.clone()).context("nominal vehicle")?;
     let node = Node::new(role.name(), &args.run_id)?;
     let rt = args.realtime_hz.is_some();
-    let faults = Injector::new(&cfg.fault, role.name(), cfg.seed);
+    let faults = Injector::new(&cfg.faults_runtime(), role.name(), cfg.seed);
+    let inject = cfg.inject_runtime();
     let resume = args.resume.as_deref().map(Resume::read).transpose()?;
     let mut rec = Rec::open(args.record.as_deref(), role)?;
     if let Some(r) = &resume {
         rec.resumed(r)?;
     }
     let (ts_s, fifo) = (cfg.cascade.inner.ts_s, rt && args.fifo);
-    let mut p = Process::new(&node, role, args.parent, rt, fifo, ts_s, &cfg.inject, faults, rec)?;
+    let mut p = Process::new(&node, role, args.parent, rt, fifo, ts_s, &inject, faults, rec)?;
     let (tuning, mode) = (cfg.tuning(), cfg.schedule_mode());
     let r = match (role, args.realtime_hz) {
         (Role::Plant, None) => plant::process::lockstep(&mut p, cfg.plant(&v)?),

@@ -15,13 +15,14 @@ use bus::port::{Node, Publisher, Waiter, Wake};
 use bus::topic;
 use dfuav::Vehicle;
 use hdrhistogram::Histogram;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use flight::cascade::CycleMsgs;
 use flight::latency::{Latencies, Percentiles};
 use flight::mission::{Mission, Recorder};
 use flight::sim::SimResult;
+use flight::summary::RecoverySummary;
 use node::pin::PinPlan;
 use node::process::connect;
 use node::role::Role;
@@ -37,12 +38,15 @@ use collect::{Collect, CycleWindow, Follow, Seen, placeholder};
 /// [s] longest a cycle may take before the stack is declared stalled.
 pub const STALL_TIMEOUT: Duration = Duration::from_secs(20);
 
-/// What a stack run measured about itself (stack.json).
-#[derive(Debug, Clone, Serialize)]
+/// What a stack run measured about itself (stack.json), written and read back by this type
+/// ([`StackReport::read`]: every key required).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct StackReport {
     /// Run id of the stack.
     pub run_id: String,
     /// Where each process ran (`--pin`).
+    #[serde(deserialize_with = "pin_plan")]
     pub pin: PinPlan,
     /// Cycles flown.
     pub cycles: u64,
@@ -59,7 +63,7 @@ pub struct StackReport {
     /// End to end: Measurement publish (its origin) → receipt of the ActuatorCmd answering it by the plant.
     pub e2e: Percentiles,
     /// Per topic the supervisor subscribes: messages received, sequence gaps and rejects.
-    pub topics: BTreeMap<String, serde_json::Value>,
+    pub topics: BTreeMap<String, TopicReport>,
     /// Processes of the stack during the run, the supervisor included.
     pub processes: usize,
     /// Exit status of each role process.
@@ -73,6 +77,7 @@ pub struct StackReport {
     pub stale_cycles: u64,
     /// The first cycle whose command missed its deadline (realtime): the flight equals lockstep's
     /// before it.
+    #[serde(deserialize_with = "required")]
     pub first_miss_cycle: Option<u64>,
     /// The misses per cause (machine, compute, transport, fault; realtime; latency.json `misses`
     /// lists each with its evidence). They add up to `deadline_misses`.
@@ -87,11 +92,67 @@ pub struct StackReport {
     /// and context switches. A process restarted during the run is left out.
     pub kernel: BTreeMap<String, ProcCounters>,
     /// The flight recording (`flight.mcap`), when the processes recorded.
+    #[serde(deserialize_with = "required")]
     pub recording: Option<RecordingReport>,
 }
 
+impl StackReport {
+    /// Reads `path` (a run's stack.json); a key that is missing, renamed or of the wrong type is
+    /// an error naming the file and the key.
+    pub fn read(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("{} is not a stack.json of this build", path.display()))
+    }
+
+    /// The text of stack.json.
+    pub fn to_json(&self) -> Result<String> {
+        Ok(serde_json::to_string_pretty(self)? + "\n")
+    }
+}
+
+/// An `Option` key that must be present (`null` is `None`; a missing key is an error).
+fn required<'de, D: serde::Deserializer<'de>, T: Deserialize<'de>>(d: D) -> Result<T, D::Error> {
+    T::deserialize(d)
+}
+
+/// A [`PinPlan`] as stack.json holds it: `{supervisor, roles}`, every key required.
+fn pin_plan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<PinPlan, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct Keys {
+        #[serde(deserialize_with = "required")]
+        supervisor: Option<usize>,
+        roles: [Option<usize>; 4],
+    }
+    let k = Keys::deserialize(d)?;
+    Ok(PinPlan { supervisor: k.supervisor, roles: k.roles })
+}
+
+/// What the supervisor's subscriber of one topic counted (stack.json `topics`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TopicReport {
+    /// Messages taken (plausible ones).
+    pub received: u64,
+    /// Sequence gaps seen (messages lost or overwritten).
+    pub gaps: u64,
+    /// Refused: NaN or infinite fields.
+    pub not_finite: u64,
+    /// Refused: out-of-range fields.
+    pub out_of_range: u64,
+    /// Refused: sequence numbers that did not increase.
+    pub out_of_sequence: u64,
+    /// New publisher ports of a source already seen (a restarted process).
+    pub publisher_restarts: u64,
+    /// Refused: a header implausible for the cycle recorded.
+    pub implausible_header: u64,
+    /// Refused, every reason.
+    pub rejected: u64,
+}
+
 /// What the flight recording of a run holds (stack.json).
-#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct RecordingReport {
     /// The MCAP file, in the run directory.
     pub file: String,
@@ -574,7 +635,7 @@ impl<'a> Flight<'a> {
                 self.mission.observe(&m, r);
             }
             let n = self.mission.reference(last + 1)?;
-            node::inject::pause(self.cfg.inject.transport_delay("reference"));
+            node::inject::pause(self.cfg.inject.transport_delay(runfile::inject::Topic::Reference));
             pubs.reference.send(n)?;
             self.last_sent += 1;
             // (The copy kept remembers when it went out: the evidence of a late reference.)
@@ -942,17 +1003,19 @@ impl<'a> Flight<'a> {
         }
         let mut result = SimResult { loop_wall_s: wall_s, ..self.rec.finish()? };
         if let Some(r) = &self.recovery {
-            result.summary["faults"] = serde_json::to_value(r.records())?;
-            result.summary["recovery"] = json!({
-                "fallback_engagements": r.fallback_engagements, "fallback_cycles": r.fallback_cycles,
-                "restarts": r.restarts, "late_cycles": r.late_cycles, "lost_cycles": self.lost_cycles,
-                "deadline_misses": self.deadline_misses,
+            result.summary.faults = Some(r.records());
+            result.summary.recovery = Some(RecoverySummary {
+                fallback_engagements: r.fallback_engagements,
+                fallback_cycles: r.fallback_cycles,
+                restarts: r.restarts,
+                late_cycles: r.late_cycles,
+                lost_cycles: self.lost_cycles,
+                deadline_misses: self.deadline_misses,
             });
             r.write_events(&opts.out)?;
         }
         result.write(&opts.out)?;
-        let text = serde_json::to_string_pretty(&report)? + "\n";
-        std::fs::write(opts.out.join("stack.json"), text).context("writing stack.json")?;
+        std::fs::write(opts.out.join("stack.json"), report.to_json()?).context("writing stack.json")?;
         let rate_hz = opts.realtime_hz.unwrap_or(report.cycles_per_s);
         let witness = self.witness.as_mut().map(|w| w.finish());
         let mut extra = json!({

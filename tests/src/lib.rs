@@ -52,14 +52,10 @@ pub fn fly_stack_at(
 }
 
 /// The summary without its wall-clock figures (compute-time percentiles), which no two runs share.
-pub fn deterministic_summary(s: &serde_json::Value) -> serde_json::Value {
+pub fn deterministic_summary(s: &flight::summary::Summary) -> flight::summary::Summary {
     let mut s = s.clone();
-    for lp in ["inner", "outer"] {
-        if let Some(o) = s["solver"][lp].as_object_mut() {
-            for k in ["p50_us", "p99_us", "p999_us", "max_us"] {
-                o.remove(k);
-            }
-        }
+    for o in [&mut s.solver.inner, &mut s.solver.outer] {
+        (o.p50_us, o.p99_us, o.p999_us, o.max_us) = (0.0, 0.0, 0.0, 0.0);
     }
     s
 }

@@ -7,8 +7,9 @@ use std::time::{Duration, Instant};
 
 use control::tracker::ControllerKind;
 use dfuav::trajectory::Scenario;
-use node::inject::Stall;
+use node::role::Role;
 use runfile::Disturbance;
+use runfile::inject::Stall;
 use stack_tests::{config, scratch_in};
 
 const EXE: &str = env!("CARGO_BIN_EXE_dfuav-stack-it");
@@ -42,8 +43,8 @@ fn each_miss_has_its_cause_compute_fault_or_machine_and_the_counts_add_up() {
     // 100 Hz (a 10 ms period, a stage's share 3.3 ms). Cycle 100: mpc-outer burns 25 ms of CPU;
     // cycle 200: mpc-inner sleeps an injected 25 ms. The fallback after 3 misses; no restart
     // for a stage late by less than 1 s.
-    cfg.inject.stall.push(Stall { stage: "mpc-outer".into(), us: 25_000, from_cycle: 100, cycles: 1, busy: true });
-    cfg.inject.stall.push(Stall { stage: "mpc-inner".into(), us: 25_000, from_cycle: 200, cycles: 1, busy: false });
+    cfg.inject.stall.push(Stall { stage: Role::MpcOuter, us: 25_000, from_cycle: 100, cycles: 1, busy: true });
+    cfg.inject.stall.push(Stall { stage: Role::MpcInner, us: 25_000, from_cycle: 200, cycles: 1, busy: false });
     cfg.recovery.heartbeat_ms = 1000;
     let opts = supervisor::stack::StackOptions {
         cfg,

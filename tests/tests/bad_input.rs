@@ -45,7 +45,7 @@ fn malformed_run_files_and_fault_plans_exit_2_naming_the_key_the_value_and_the_f
     std::fs::create_dir_all(&dir).unwrap();
     let out = dir.join("out");
     let out = out.to_str().unwrap();
-    let cases: [(&str, &str, &[&str]); 12] = [
+    let cases: [(&str, &str, &[&str]); 15] = [
         ("unknown-key.toml", "scenario = \"hover\"\nthrust = 3\n", &["thrust"]),
         ("bad-type.toml", "scenario = \"hover\"\nseed = \"abc\"\n", &["seed"]),
         ("mass.toml", "scenario = \"hover\"\n[vehicle]\nmass_kg = -4.8\n", &["mass_kg", "-4.8"]),
@@ -89,6 +89,21 @@ fn malformed_run_files_and_fault_plans_exit_2_naming_the_key_the_value_and_the_f
             "inject.toml",
             "scenario = \"hover\"\n[inject]\ninput_delay_cycles = 500\n",
             &["inject.input_delay_cycles", "500"],
+        ),
+        (
+            "stall.toml",
+            "scenario = \"hover\"\n[[inject.stall]]\nstage = \"plant\"\nus = 5\nfrom_cycle = 1\n",
+            &["inject.stall[0].stage", "plant", "estimator, mpc-outer, mpc-inner"],
+        ),
+        (
+            "topic.toml",
+            "scenario = \"hover\"\n[inject.transport_delay_us]\nthrust = 5\n",
+            &["inject.transport_delay_us.thrust", "actuator_cmd"],
+        ),
+        (
+            "several.toml",
+            "scenario = \"hover\"\n[[fault]]\nkind = \"drop\"\ntarget = \"plant\"\nat = 1.0\nprobability = 1.5\n[recovery]\nlate_fraction = 2.0\n[outcome]\nmax_ground_tilt_deg = -1.0\n",
+            &["3 problems", "fault[0].probability", "recovery.late_fraction", "outcome.max_ground_tilt_deg"],
         ),
     ];
     for (name, body, expect) in cases {

@@ -6,8 +6,10 @@ use std::path::Path;
 
 use control::tracker::ControllerKind;
 use dfuav::trajectory::Scenario;
-use node::faults::{Fault, FaultKind};
+use node::faults::FaultKind;
+use node::role::Role;
 use runfile::Disturbance;
+use runfile::faults::Fault;
 use stack_tests::{config, scratch_in};
 
 const EXE: &str = env!("CARGO_BIN_EXE_dfuav-stack-it");
@@ -17,9 +19,9 @@ fn fly(kind: ControllerKind, name: &str) {
     let dir = scratch_in(Path::new(env!("CARGO_TARGET_TMPDIR")), name);
     let mut cfg = config(Scenario::Hover, kind, Disturbance::Wind, 5);
     let mut at = 1.0;
-    for target in ["estimator", "mpc-outer", "mpc-inner"] {
+    for target in [Role::Estimator, Role::MpcOuter, Role::MpcInner] {
         for (k, duration) in [(FaultKind::Stop, 0.2), (FaultKind::Kill, 0.0)] {
-            cfg.fault.push(Fault { kind: k, target: target.into(), at, duration, probability: 1.0 });
+            cfg.fault.push(Fault { kind: k, target, at, duration, probability: 1.0 });
             at += 1.5;
         }
     }
@@ -41,7 +43,7 @@ fn fly(kind: ControllerKind, name: &str) {
     // The flight completes (a cycle whose truth the supervisor did not get is a gap in the log,
     // counted as lost, not a failure of the recovery).
     assert_eq!(result.rows.last().unwrap().cycle + 1, cycles, "{name}: the flight completes");
-    let lost = result.summary["recovery"]["lost_cycles"].as_u64().unwrap();
+    let lost = result.summary.recovery.expect("a realtime run's recovery counters").lost_cycles;
     assert_eq!(result.rows.len() as u64 + lost, cycles, "{name}");
     // Every outage was flown by the fallback and handed back.
     let engaged = events.lines().filter(|l| l.contains("LQR hold engaged")).count();
@@ -70,14 +72,17 @@ fn fly(kind: ControllerKind, name: &str) {
     for (i, s) in largest.iter().enumerate().skip(1) {
         assert!(*s <= vane_step + 1e-9, "{name}: vane {i} step {s} rad > {vane_step} rad");
     }
-    let violation = result.summary["max_constraint_violation"].as_f64().unwrap();
+    let violation = result.summary.max_constraint_violation;
     assert!(
         violation <= 1e-9,
-        "{name}: max_constraint_violation {violation} at {}",
-        result.summary["max_constraint_violation_at_s"]
+        "{name}: max_constraint_violation {violation} at {:?}",
+        result.summary.max_constraint_violation_at_s
     );
-    let failures = result.summary["outcome"]["failures"].as_array().unwrap();
-    assert!(failures.iter().all(|f| f["reason"] != "constraint_violated"), "{name}: {failures:?}");
+    let failures = &result.summary.outcome.failures;
+    assert!(
+        failures.iter().all(|f| f.reason != flight::summary::FailureReason::ConstraintViolated),
+        "{name}: {failures:?}"
+    );
 }
 
 #[test]

@@ -6,8 +6,10 @@ use std::path::Path;
 
 use control::tracker::ControllerKind;
 use dfuav::trajectory::Scenario;
-use node::faults::{Fault, FaultKind};
+use node::faults::FaultKind;
+use node::role::Role;
 use runfile::Disturbance;
+use runfile::faults::Fault;
 use stack_tests::{config, scratch_in};
 
 const EXE: &str = env!("CARGO_BIN_EXE_dfuav-stack-it");
@@ -72,8 +74,8 @@ fn a_stall_and_a_model_mismatch_mid_flight_are_flown_through() {
     let dir = scratch("fault-stall-mismatch");
     let mut cfg = config(Scenario::Hover, ControllerKind::Mpc, Disturbance::Wind, 3);
     cfg.fault = vec![
-        Fault { kind: FaultKind::Stall, target: "mpc-outer".into(), at: 1.0, duration: 0.3, probability: 1.0 },
-        Fault { kind: FaultKind::Mismatch, target: "plant".into(), at: 2.0, duration: 0.0, probability: 1.0 },
+        Fault { kind: FaultKind::Stall, target: Role::MpcOuter, at: 1.0, duration: 0.3, probability: 1.0 },
+        Fault { kind: FaultKind::Mismatch, target: Role::Plant, at: 2.0, duration: 0.0, probability: 1.0 },
     ];
     let opts = supervisor::stack::StackOptions {
         cfg,
@@ -88,10 +90,10 @@ fn a_stall_and_a_model_mismatch_mid_flight_are_flown_through() {
         witness: true,
     };
     let (result, _) = supervisor::stack::run(&opts).unwrap_or_else(|e| panic!("{e:#}"));
-    let faults = result.summary["faults"].as_array().unwrap();
+    let faults = result.summary.faults.as_ref().expect("a realtime run's fault records");
     let stall = &faults[0];
-    assert!(stall["detected_after_ms"].as_f64().is_some(), "{stall}");
-    assert!(stall["recovered_after_ms"].as_f64().is_some(), "{stall}");
+    assert!(stall.detected_after_ms.is_some(), "{stall:?}");
+    assert!(stall.recovered_after_ms.is_some(), "{stall:?}");
     let events = std::fs::read_to_string(dir.join("events.csv")).unwrap();
     assert!(events.contains("mpc-outer behind"), "a 30-period stall engages the fallback, naming the stage: {events}");
     assert!(events.contains("mpc-outer has not answered"), "past the 100 ms heartbeat it is restarted: {events}");

@@ -67,12 +67,17 @@ fn a_whole_mission_has_no_sequence_gap_on_any_topic_and_five_live_processes() {
     assert_eq!(cycles as usize, result.rows.len());
     assert!(result.rows.iter().any(|r| !r.armed), "the mission ends landed and disarmed");
     for (topic, t) in &report.topics {
-        for k in ["gaps", "not_finite", "out_of_range", "out_of_sequence"] {
-            assert_eq!(t[k], 0, "{topic}: {k} = {}", t[k]);
+        for (k, v) in [
+            ("gaps", t.gaps),
+            ("not_finite", t.not_finite),
+            ("out_of_range", t.out_of_range),
+            ("out_of_sequence", t.out_of_sequence),
+        ] {
+            assert_eq!(v, 0, "{topic}: {k} = {v}");
         }
         // Three statuses per cycle (estimator, both loops) plus the four start-up announcements.
         let want = if topic == "status" { 3 * cycles + 4 } else { cycles };
-        assert_eq!(t["received"], want, "{topic}: received");
+        assert_eq!(t.received, want, "{topic}: received");
     }
     for (role, exit) in &report.exits {
         assert_eq!(exit, "exit status: 0", "{role}");
@@ -94,8 +99,8 @@ fn two_stacks_at_once_do_not_see_each_other() {
         // A message of the other stack would break the sequence, the cycle order or the flight.
         assert!(result.rows == sim::run(cfg).unwrap().rows, "{}: differs from its sim", report.run_id);
         for (topic, t) in &report.topics {
-            assert_eq!(t["out_of_sequence"], 0, "{}: {topic}", report.run_id);
-            assert_eq!(t["gaps"], 0, "{}: {topic}", report.run_id);
+            assert_eq!(t.out_of_sequence, 0, "{}: {topic}", report.run_id);
+            assert_eq!(t.gaps, 0, "{}: {topic}", report.run_id);
         }
     }
 }

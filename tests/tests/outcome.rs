@@ -60,12 +60,10 @@ fn a_flight_into_the_ground_fails_with_its_reason_and_exit_1() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(1), "{err}");
     assert!(err.contains("outcome criteria") && err.contains("crash at"), "{err}");
-    let s: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
-    assert_eq!(s["diverged"], false, "the old test alone would have passed it");
-    assert_eq!(s["outcome"]["passed"], false);
-    let reasons: Vec<&str> =
-        s["outcome"]["failures"].as_array().unwrap().iter().map(|f| f["reason"].as_str().unwrap()).collect();
+    let s = flight::summary::Summary::read(&out.join("summary.json")).unwrap();
+    assert!(!s.diverged, "the old test alone would have passed it");
+    assert!(!s.outcome.passed);
+    let reasons: Vec<&str> = s.outcome.failures.iter().map(|f| f.reason.name()).collect();
     assert!(reasons.contains(&"crash") && reasons.contains(&"position_error"), "{reasons:?}");
     let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
     assert!(md.contains("outcome: FAILED") && md.contains("crash at"), "{md}");

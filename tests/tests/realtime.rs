@@ -52,7 +52,7 @@ fn realtime_equals_lockstep_up_to_the_first_deadline_miss_and_completes_the_flig
     let (result, report) = fly_stack_at(&cfg, Path::new(EXE), "realtime", &dir, Some(400.0));
     let inproc = sim::run(&cfg).unwrap();
     assert_eq!(result.rows.len(), inproc.rows.len(), "every cycle flown");
-    assert_eq!(result.summary["diverged"], false);
+    assert!(!result.summary.diverged);
     let same = report.first_miss_cycle.map_or(result.rows.len(), |k| k as usize);
     assert!(result.rows[..same] == inproc.rows[..same], "realtime differs from lockstep before its first miss");
     // Paced: the plant sleeps to each cycle's boundary, so the flight never runs faster than the
@@ -116,14 +116,13 @@ fn bench_reports_the_stack_against_a_raw_ping_pong_of_the_same_run() {
     assert!(j["deadline_misses"].is_u64());
     // The machine's part: hypervisor steal sampled over the run, and each process's kernel counters.
     assert!(j["machine"]["steal"]["windows"].as_u64().is_some_and(|n| n > 0), "{}", j["machine"]);
-    let stack: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("stack.json")).unwrap()).unwrap();
+    let stack = supervisor::stack::StackReport::read(&dir.join("stack.json")).unwrap();
     for p in ["supervisor", "plant", "estimator", "mpc-outer", "mpc-inner"] {
-        assert!(stack["kernel"][p]["voluntary_switches"].as_u64().is_some_and(|n| n > 0), "{p}: {}", stack["kernel"]);
+        assert!(stack.kernel.get(p).is_some_and(|k| k.voluntary_switches > 0), "{p}: {:?}", stack.kernel);
     }
     // bench pins the chain on the last core and the supervisor on the first by default.
     let chain = node::pin::PinPlan::parse("chain").unwrap();
-    assert_eq!(stack["pin"], serde_json::to_value(chain).unwrap());
+    assert_eq!(stack.pin, chain);
     assert!(chain.supervisor.is_some() && chain.roles.iter().all(|c| c.is_some() && *c == chain.roles[0]));
 }
 
@@ -133,8 +132,8 @@ fn a_compute_stall_of_three_periods_is_held_then_flown_by_the_fallback_and_the_s
     let mut cfg = config(Scenario::Arbitrary, ControllerKind::Lqti, Disturbance::Wind, 8);
     // 100 Hz: a 10 ms period; the attitude loop stalls 30 ms in cycle 300; the fallback after 2
     // misses at the latest; a stage that sits 20 ms on its input is restarted.
-    cfg.inject.stall.push(node::inject::Stall {
-        stage: "mpc-inner".into(),
+    cfg.inject.stall.push(runfile::inject::Stall {
+        stage: node::role::Role::MpcInner,
         us: 30_000,
         from_cycle: 300,
         cycles: 1,
@@ -149,7 +148,7 @@ fn a_compute_stall_of_three_periods_is_held_then_flown_by_the_fallback_and_the_s
     // The held cycles apply the last valid command: cycle 300 holds cycle 299's.
     if report.first_miss_cycle == Some(300) {
         assert_eq!(result.rows[300].cmd, result.rows[299].cmd, "the hold repeats the last valid command");
-        assert_eq!(result.rows[300].control, 1, "held");
+        assert_eq!(result.rows[300].control, flight::sim::Control::Held, "held");
     }
     // After 2 misses the supervisor's fallback flies, the stalled stage is restarted, and the
     // loop takes over again.
@@ -167,11 +166,14 @@ fn a_compute_stall_of_three_periods_is_held_then_flown_by_the_fallback_and_the_s
     let up = restart.and_then(|r| next(r, ",up,mpc-inner"));
     let release = up.and_then(|u| next(u, ",release,"));
     assert!(release.is_some(), "held, fallback, restart, up, release: {events}");
-    assert!(result.rows.iter().any(|r| r.control == 2), "cycles flown by the fallback are in the flight log");
-    assert!(result.rows.last().unwrap().control == 0, "the loop flies again at the end");
+    assert!(
+        result.rows.iter().any(|r| r.control == flight::sim::Control::Fallback),
+        "cycles flown by the fallback are in the flight log"
+    );
+    assert!(result.rows.last().unwrap().control == flight::sim::Control::Loop, "the loop flies again at the end");
     assert_eq!(result.rows.len(), 1257, "the mission completes");
-    assert_eq!(result.summary["diverged"], false);
+    assert!(!result.summary.diverged);
     // (A machine that starves another stage while the new process builds its models may get that
     // one restarted too: at least mpc-inner's restart.)
-    assert!(result.summary["recovery"]["restarts"].as_u64().unwrap() >= 1);
+    assert!(result.summary.recovery.expect("a realtime run's recovery counters").restarts >= 1);
 }

@@ -50,11 +50,11 @@ fn a_lockstep_run_is_recorded_per_topic_and_process_and_replays_bit_for_bit_for_
             d,
         ]);
         assert_eq!(code, 0, "{err}");
-        let stack = json(&dir.join("stack.json"));
+        let stack = supervisor::stack::StackReport::read(&dir.join("stack.json")).unwrap();
         let rec = Recording::read(&dir.join("flight.mcap")).unwrap();
         let counts = rec.counts();
         // One channel per topic and process, each with the count the supervisor saw on that topic.
-        let received = |t: &str| stack["topics"][t]["received"].as_u64().unwrap();
+        let received = |t: &str| stack.topics[t].received;
         for (channel, topic) in [
             ("/plant/out/measurement", "measurement"),
             ("/plant/out/ground_truth", "ground_truth"),
@@ -67,8 +67,8 @@ fn a_lockstep_run_is_recorded_per_topic_and_process_and_replays_bit_for_bit_for_
         let statuses: u64 = counts.iter().filter(|((c, _), _)| c.ends_with("/out/status")).map(|(_, n)| n).sum();
         assert_eq!(statuses + 4, received("status"), "{law}: every status but the 4 start-up announcements");
         assert_eq!(counts.len(), 18, "{law}: {counts:?}");
-        assert_eq!(stack["recording"]["messages"].as_u64().unwrap(), rec.entries.len() as u64);
-        assert_eq!(stack["recording"]["lost"], 0);
+        assert_eq!(stack.recording.as_ref().unwrap().messages, rec.entries.len() as u64);
+        assert_eq!(stack.recording.as_ref().unwrap().lost, 0);
 
         let (code, out, err) = run(&["replay", d, "--json", dir.join("replay.json").to_str().unwrap()]);
         assert_eq!(code, 0, "{out}{err}");

@@ -328,7 +328,7 @@ fn a_rogue_publisher_on_every_topic_the_supervisor_reads_is_refused_and_counted_
     let (result, report) = run.unwrap_or_else(|e| panic!("the stack under the rogue: {e:#}"));
     // The flight completes, with nothing non-finite or out of the limits applied.
     assert_eq!(result.rows.len() as u64, cycles, "every cycle flown");
-    assert_eq!(result.summary["diverged"], false);
+    assert!(!result.summary.diverged);
     let v = dfuav::Vehicle::new(opts.cfg.vehicle.clone()).unwrap();
     for row in &result.rows {
         let u = row.cmd.to_vector();
@@ -338,9 +338,9 @@ fn a_rogue_publisher_on_every_topic_the_supervisor_reads_is_refused_and_counted_
     assert!(report.exits.values().all(|s| s == "exit status: 0"), "{:?}", report.exits);
     // Nothing of the stack was poisoned: the loop flies again once the rogue is quiet, and the
     // stack's own messages all came through.
-    assert_eq!(result.rows.last().unwrap().control, 0, "the loop flies at the end");
+    assert_eq!(result.rows.last().unwrap().control, flight::sim::Control::Loop, "the loop flies at the end");
     for name in ["measurement", "state_estimate", "ground_truth"] {
-        let received = report.topics[name]["received"].as_u64().unwrap();
+        let received = report.topics[name].received;
         assert!(received >= cycles * 9 / 10, "{name}: {received} of the stack's {cycles} messages received");
     }
     // Every bad message that reached the supervisor is refused and counted: the refusals are the
@@ -348,14 +348,14 @@ fn a_rogue_publisher_on_every_topic_the_supervisor_reads_is_refused_and_counted_
     // which its subscriber counts as a gap of the rogue's sequence.
     for (name, n) in sent {
         let t = &report.topics[name];
-        let (rejected, gaps) = (t["rejected"].as_u64().unwrap(), t["gaps"].as_u64().unwrap());
-        println!("{name}: rogue delivered {n}, rejected {rejected}, gaps {gaps}: {t}");
+        let (rejected, gaps) = (t.rejected, t.gaps);
+        println!("{name}: rogue delivered {n}, rejected {rejected}, gaps {gaps}: {t:?}");
         assert!(n >= 1000, "{name}: the rogue delivered {n} messages");
         assert!(rejected <= n, "{name}: {rejected} refused, more than the rogue's {n}: a message of the stack refused");
         assert!(rejected + gaps >= n, "{name}: {n} rogue messages, {rejected} refused + {gaps} lost");
-        assert!(t["out_of_sequence"].as_u64().unwrap() > 0, "{name}: the repeated sequence numbers are refused");
+        assert!(t.out_of_sequence > 0, "{name}: the repeated sequence numbers are refused");
     }
     for name in ["status", "ground_truth"] {
-        assert!(report.topics[name]["implausible_header"].as_u64().unwrap() > 0, "{name}: forged cycles refused");
+        assert!(report.topics[name].implausible_header > 0, "{name}: forged cycles refused");
     }
 }

@@ -29,10 +29,10 @@ use dfuav::VehicleParams;
 use dfuav::trajectory::Scenario;
 use dfuav::trim::{FlightMode, trim_mode};
 use dfuav::uncertainty::VehicleFactors;
+use flight::summary::Summary;
 use rand::{Rng, SeedableRng, seq::SliceRandom};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use serde_json::Value;
 
 use crate::compare::{Law, Tunings};
 use flight::sim;
@@ -638,10 +638,6 @@ pub struct SampleRecord {
     pub wall_s: f64,
 }
 
-fn num(v: &Value) -> f64 {
-    v.as_f64().unwrap_or(f64::NAN)
-}
-
 impl SampleRecord {
     /// [m²] position MSE, N + E + D.
     pub fn pos_mse(&self) -> f64 {
@@ -649,41 +645,41 @@ impl SampleRecord {
     }
 
     /// The record of a flight's summary.
-    pub fn of_summary(scenario: Scenario, law: Law, draw: Draw, s: &Value, wall_s: f64) -> Self {
-        let o = &s["outcome"];
-        let failures = o["failures"].as_array().cloned().unwrap_or_default();
-        let axes = ["n", "e", "d", "phi", "theta", "psi"];
+    pub fn of_summary(scenario: Scenario, law: Law, draw: Draw, s: &Summary, wall_s: f64) -> Self {
+        let o = &s.outcome;
+        // Numbers as they read back from summary.json: one JSON cannot hold (±∞) is NaN.
+        let num = flight::summary::shown;
         Self {
             scenario,
             law,
             draw,
-            passed: o["passed"].as_bool() == Some(true),
+            passed: o.passed,
             reasons: {
                 // Each reason once, in the order it first happened.
                 let mut v: Vec<String> = Vec::new();
-                for f in &failures {
-                    let r = f["reason"].as_str().unwrap_or("?");
+                for f in &o.failures {
+                    let r = f.reason.name();
                     if !v.iter().any(|x| x == r) {
                         v.push(r.to_owned());
                     }
                 }
                 v
             },
-            first_failure_s: failures.first().and_then(|f| f["at_s"].as_f64()),
-            mse: axes.map(|a| num(&s["mse"][a])),
-            mae: axes.map(|a| num(&s["mae"][a])),
-            max_position_error_m: num(&o["max_position_error_m"]),
-            max_attitude_error_deg: num(&o["max_attitude_error_deg"]),
-            touchdown_speed_m_s: o["touchdown"]["vertical_speed_m_s"].as_f64(),
-            touchdown_tilt_deg: o["touchdown"]["tilt_deg"].as_f64(),
-            max_ground_tilt_deg: num(&o["max_ground_tilt_deg"]),
-            max_constraint_violation: num(&s["max_constraint_violation"]),
-            input_total_variation: std::array::from_fn(|i| num(&s["input_total_variation"][i])),
-            iterations_p50: ["inner", "outer"].map(|l| s["solver"][l]["iterations_p50"].as_u64().unwrap_or(0)),
-            solver_failures: ["inner", "outer"].map(|l| s["solver"][l]["failures"].as_u64().unwrap_or(0)).iter().sum(),
-            duration_s: num(&s["duration_s"]),
+            first_failure_s: o.failures.first().map(|f| f.at_s).filter(|t| t.is_finite()),
+            mse: s.mse.to_array().map(num),
+            mae: s.mae.to_array().map(num),
+            max_position_error_m: num(o.max_position_error_m),
+            max_attitude_error_deg: num(o.max_attitude_error_deg),
+            touchdown_speed_m_s: o.touchdown.map(|t| t.vertical_speed_m_s).filter(|v| v.is_finite()),
+            touchdown_tilt_deg: o.touchdown.map(|t| t.tilt_deg).filter(|v| v.is_finite()),
+            max_ground_tilt_deg: num(o.max_ground_tilt_deg),
+            max_constraint_violation: num(s.max_constraint_violation),
+            input_total_variation: s.input_total_variation.map(num),
+            iterations_p50: [s.solver.inner.iterations_p50, s.solver.outer.iterations_p50],
+            solver_failures: s.solver.inner.failures + s.solver.outer.failures,
+            duration_s: num(s.duration_s),
             trim_authority: f64::NAN,
-            solver_p99_us: ["inner", "outer"].map(|l| num(&s["solver"][l]["p99_us"])),
+            solver_p99_us: [num(s.solver.inner.p99_us), num(s.solver.outer.p99_us)],
             wall_s,
         }
     }

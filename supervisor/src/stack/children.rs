@@ -9,14 +9,15 @@ use std::time::{Duration, Instant};
 use anyhow::{Result, anyhow};
 use node::pin::PinPlan;
 use node::role::Role;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::StackOptions;
 use crate::recovery::ProcessTable;
 
 /// A process's kernel counters (/proc/PID/stat and /proc/PID/status): a page fault stalls a
 /// realtime loop, an involuntary context switch is a preemption.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ProcCounters {
     /// Minor page faults (no I/O), the whole process.
     pub minor_faults: u64,

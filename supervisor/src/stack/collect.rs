@@ -8,7 +8,6 @@ use bus::msg;
 use bus::port::{Message, Node, Subscriber};
 use bus::topic;
 use flight::cascade::CycleMsgs;
-use serde_json::json;
 
 /// A topic the supervisor follows: the subscriber and what it received.
 pub(super) struct Follow<T: Message> {
@@ -83,13 +82,18 @@ impl<T: Message + OfACycle> Follow<T> {
         r.not_finite + r.out_of_range + r.sequence + self.implausible.get()
     }
 
-    pub(super) fn report(&self) -> serde_json::Value {
+    pub(super) fn report(&self) -> super::TopicReport {
         let r = self.sub.rejects();
-        json!({
-            "received": self.received.get(), "gaps": r.gaps, "not_finite": r.not_finite,
-            "out_of_range": r.out_of_range, "out_of_sequence": r.sequence, "publisher_restarts": r.restarts,
-            "implausible_header": self.implausible.get(), "rejected": self.refused(),
-        })
+        super::TopicReport {
+            received: self.received.get(),
+            gaps: r.gaps,
+            not_finite: r.not_finite,
+            out_of_range: r.out_of_range,
+            out_of_sequence: r.sequence,
+            publisher_restarts: r.restarts,
+            implausible_header: self.implausible.get(),
+            rejected: self.refused(),
+        }
     }
 }
 
