@@ -69,39 +69,100 @@ pub fn hgrm_total_count(text: &str) -> Option<u64> {
     line.rsplit('=').next()?.trim().trim_end_matches(']').trim().parse().ok()
 }
 
-/// Every latency histogram of a run, by name (`hop.<topic>`, `stage.<process>`, `e2e`, `plant.lateness`).
-#[derive(Default)]
+/// What a latency histogram of a stack run measures: an index on the realtime path (no string
+/// compared per record), its name in the files (`hop.<topic>`, `stage.<process>`, `e2e`, ...).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Metric {
+    /// Measurement publish (its origin) → receipt of the ActuatorCmd answering it by the plant.
+    E2e,
+    /// [`Metric::E2e`] less the three stages' compute.
+    E2eTransport,
+    /// ActuatorCmd: mpc-inner → the plant.
+    HopActuatorCmd,
+    /// AttitudeSetpoint: mpc-outer → mpc-inner.
+    HopAttitudeSetpoint,
+    /// GroundTruth: the plant → the supervisor.
+    HopGroundTruth,
+    /// Measurement: the plant → the estimator.
+    HopMeasurement,
+    /// StateEstimate: the estimator → mpc-outer.
+    HopStateEstimate,
+    /// The plant's wake-up lateness against its boundary.
+    PlantLateness,
+    /// The estimator's compute.
+    StageEstimator,
+    /// mpc-inner's compute.
+    StageMpcInner,
+    /// mpc-outer's compute (its solves).
+    StageMpcOuter,
+}
+
+impl Metric {
+    /// Every metric, in name order.
+    pub const ALL: [Metric; 11] = [
+        Metric::E2e,
+        Metric::E2eTransport,
+        Metric::HopActuatorCmd,
+        Metric::HopAttitudeSetpoint,
+        Metric::HopGroundTruth,
+        Metric::HopMeasurement,
+        Metric::HopStateEstimate,
+        Metric::PlantLateness,
+        Metric::StageEstimator,
+        Metric::StageMpcInner,
+        Metric::StageMpcOuter,
+    ];
+
+    /// Its name in the files (`latency/<name>.hgrm`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Metric::E2e => "e2e",
+            Metric::E2eTransport => "e2e.transport",
+            Metric::HopActuatorCmd => "hop.actuator_cmd",
+            Metric::HopAttitudeSetpoint => "hop.attitude_setpoint",
+            Metric::HopGroundTruth => "hop.ground_truth",
+            Metric::HopMeasurement => "hop.measurement",
+            Metric::HopStateEstimate => "hop.state_estimate",
+            Metric::PlantLateness => "plant.lateness",
+            Metric::StageEstimator => "stage.estimator",
+            Metric::StageMpcInner => "stage.mpc-inner",
+            Metric::StageMpcOuter => "stage.mpc-outer",
+        }
+    }
+}
+
+/// Every latency histogram of a run, one per [`Metric`], all built up front, so that recording
+/// allocates nothing (a histogram is ~250 kB: built mid-flight, its pages fault in on the
+/// realtime path). The empty ones are left out of the files.
 pub struct Latencies {
-    /// The histograms [ns].
-    pub hist: BTreeMap<String, Histogram<u64>>,
+    hist: Vec<Histogram<u64>>,
+}
+
+impl Default for Latencies {
+    fn default() -> Self {
+        Self { hist: Metric::ALL.iter().map(|_| histogram_ns()).collect() }
+    }
 }
 
 impl Latencies {
-    /// The histograms of `names` built now, so that recording them allocates nothing (a histogram
-    /// is ~250 kB: built mid-flight, its pages fault in on the realtime path). Drop the ones left
-    /// empty before writing.
-    pub fn with(names: &[&str]) -> Self {
-        Self { hist: names.iter().map(|n| ((*n).to_owned(), histogram_ns())).collect() }
+    /// Records `ns` under `m` (clamped to [1 ns, 60 s]).
+    pub fn record(&mut self, m: Metric, ns: u64) {
+        let _ = self.hist[m as usize].record(ns.clamp(1, 60_000_000_000));
     }
 
-    /// Records `ns` under `name`.
-    pub fn record(&mut self, name: &str, ns: u64) {
-        let v = ns.clamp(1, 60_000_000_000);
-        match self.hist.get_mut(name) {
-            Some(h) => {
-                let _ = h.record(v);
-            }
-            None => {
-                let mut h = histogram_ns();
-                let _ = h.record(v);
-                self.hist.insert(name.to_owned(), h);
-            }
-        }
+    /// Replaces `m`'s histogram (one recorded elsewhere).
+    pub fn set(&mut self, m: Metric, h: Histogram<u64>) {
+        self.hist[m as usize] = h;
     }
 
-    /// Percentiles of `name` (empty histogram when nothing was recorded).
-    pub fn percentiles(&self, name: &str) -> Percentiles {
-        self.hist.get(name).map_or_else(|| Percentiles::of(&histogram_ns()), Percentiles::of)
+    /// Percentiles of `m` (of an empty histogram when nothing was recorded).
+    pub fn percentiles(&self, m: Metric) -> Percentiles {
+        Percentiles::of(&self.hist[m as usize])
+    }
+
+    /// The histograms that recorded something, by name.
+    pub fn named(&self) -> BTreeMap<&'static str, &Histogram<u64>> {
+        Metric::ALL.iter().map(|m| (m.name(), &self.hist[*m as usize])).filter(|(_, h)| !h.is_empty()).collect()
     }
 
     /// Writes `latency/<name>.hgrm` for every histogram and `latency.json` (`extra` merged in).
@@ -110,7 +171,8 @@ impl Latencies {
         std::fs::create_dir_all(&ldir).with_context(|| format!("creating {}", ldir.display()))?;
         let mut hops = serde_json::Map::new();
         let mut stages = serde_json::Map::new();
-        for (name, h) in &self.hist {
+        let named = self.named();
+        for (name, h) in &named {
             let p = ldir.join(format!("{name}.hgrm"));
             std::fs::write(&p, hgrm(h)).with_context(|| format!("writing {}", p.display()))?;
             let v = serde_json::to_value(Percentiles::of(h))?;
@@ -123,9 +185,9 @@ impl Latencies {
         let mut j = serde_json::json!({
             "format": "dfuav.latency.v1",
             "units": "µs; hops: publish → receipt by the process whose cycle it completes; e2e: Measurement publish → ActuatorCmd receipt by the plant",
-            "e2e": self.percentiles("e2e"),
-            "e2e_transport": self.percentiles("e2e.transport"),
-            "plant_lateness": self.percentiles("plant.lateness"),
+            "e2e": self.percentiles(Metric::E2e),
+            "e2e_transport": self.percentiles(Metric::E2eTransport),
+            "plant_lateness": self.percentiles(Metric::PlantLateness),
             "hops": hops,
             "stages": stages,
         });
@@ -137,7 +199,7 @@ impl Latencies {
             .with_context(|| format!("writing {}", p.display()))?;
         // Figures: the hops, and end to end with the stages.
         let pick = |f: &dyn Fn(&str) -> bool| -> Vec<(String, &Histogram<u64>)> {
-            self.hist.iter().filter(|(n, _)| f(n)).map(|(n, h)| (n.clone(), h)).collect()
+            named.iter().filter(|(n, _)| f(n)).map(|(n, h)| ((*n).to_owned(), *h)).collect()
         };
         crate::figures::latency(&ldir.join("hops.png"), "hops", &pick(&|n| n.starts_with("hop.")))?;
         crate::figures::latency(

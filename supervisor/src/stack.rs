@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use flight::cascade::CycleMsgs;
-use flight::latency::{Latencies, Percentiles};
+use flight::latency::{Latencies, Metric, Percentiles};
 use flight::mission::{Mission, Recorder};
 use flight::sim::SimResult;
 use flight::summary::RecoverySummary;
@@ -537,18 +537,7 @@ impl<'a> Flight<'a> {
         logs: PathBuf,
         ready: Ready,
     ) -> Self {
-        let lat = Latencies::with(&[
-            "e2e",
-            "e2e.transport",
-            "hop.actuator_cmd",
-            "hop.attitude_setpoint",
-            "hop.measurement",
-            "hop.state_estimate",
-            "plant.lateness",
-            "stage.estimator",
-            "stage.mpc-inner",
-            "stage.mpc-outer",
-        ]);
+        let lat = Latencies::default();
         let idle = opts
             .realtime_hz
             .map_or(Duration::from_millis(50), |hz| Duration::from_secs_f64(2.0 / hz).min(Duration::from_millis(50)));
@@ -813,31 +802,31 @@ impl<'a> Flight<'a> {
         let lat = &mut self.lat;
         let (a, so, si) = (msgs.cmd, msgs.outer, msgs.inner);
         if t.header.flags & (msg::flags::HELD | msg::flags::FALLBACK) == 0 && c.cmd.is_some() {
-            lat.record("hop.actuator_cmd", t.cmd_received_ns.saturating_sub(a.header.publish_ns));
+            lat.record(Metric::HopActuatorCmd, t.cmd_received_ns.saturating_sub(a.header.publish_ns));
             let e2e = t.cmd_received_ns.saturating_sub(a.header.origin_ns);
-            lat.record("e2e", e2e);
+            lat.record(Metric::E2e, e2e);
             if c.complete() {
                 // What the bus and the scheduler add: e2e less the three stages' compute.
                 let compute = c.estimator_compute_ns + if so.solved == 1 { so.compute_ns } else { 0 } + si.compute_ns;
-                lat.record("e2e.transport", e2e.saturating_sub(compute));
+                lat.record(Metric::E2eTransport, e2e.saturating_sub(compute));
             }
         }
         if c.outer.is_some() {
-            lat.record("hop.state_estimate", so.input_latency_ns);
+            lat.record(Metric::HopStateEstimate, so.input_latency_ns);
             if so.solved == 1 {
-                lat.record("stage.mpc-outer", so.compute_ns);
+                lat.record(Metric::StageMpcOuter, so.compute_ns);
             }
         }
         if c.inner.is_some() {
-            lat.record("hop.attitude_setpoint", si.input_latency_ns);
-            lat.record("stage.mpc-inner", si.compute_ns);
+            lat.record(Metric::HopAttitudeSetpoint, si.input_latency_ns);
+            lat.record(Metric::StageMpcInner, si.compute_ns);
         }
         if c.estimator_status {
-            lat.record("hop.measurement", c.estimator_latency_ns);
-            lat.record("stage.estimator", c.estimator_compute_ns);
+            lat.record(Metric::HopMeasurement, c.estimator_latency_ns);
+            lat.record(Metric::StageEstimator, c.estimator_compute_ns);
         }
         if self.realtime {
-            lat.record("plant.lateness", t.lateness_ns);
+            lat.record(Metric::PlantLateness, t.lateness_ns);
         }
         if t.header.flags & msg::flags::HELD != 0 {
             self.deadline_misses += 1;
@@ -947,11 +936,10 @@ impl<'a> Flight<'a> {
             false => None,
         };
         let lat = &mut self.lat;
-        lat.hist.retain(|_, h| !h.is_empty());
-        lat.hist.insert("hop.ground_truth".to_owned(), self.truth_hop.clone());
+        lat.set(Metric::HopGroundTruth, self.truth_hop.clone());
         let hops: BTreeMap<String, Percentiles> = lat
-            .hist
-            .iter()
+            .named()
+            .into_iter()
             .filter_map(|(n, h)| n.strip_prefix("hop.").map(|t| (t.to_owned(), Percentiles::of(h))))
             .collect();
         let mut topics = BTreeMap::new();
@@ -970,7 +958,7 @@ impl<'a> Flight<'a> {
             cycles_per_s: flown as f64 / wall_s.max(1e-9),
             startup_s,
             hops,
-            e2e: lat.percentiles("e2e"),
+            e2e: lat.percentiles(Metric::E2e),
             schedule: match opts.realtime_hz {
                 Some(hz) => format!("realtime at {hz} Hz"),
                 None => "lockstep".into(),
