@@ -120,6 +120,9 @@ pub struct CycleTiming {
     pub stages: [Option<StageTiming>; 3],
     /// [ns] publish time of the cycle's command, if it came at all.
     pub cmd_publish_ns: Option<u64>,
+    /// [ns] publish time of each stage's output of the cycle (StateEstimate, AttitudeSetpoint,
+    /// ActuatorCmd), if it came: a stage publishes its Status first, then its output.
+    pub outputs: [Option<u64>; 3],
     /// [ns] when the supervisor sent the cycle's reference (the estimator steps on it and its
     /// measurement), if it did.
     pub reference_ns: Option<u64>,
@@ -311,6 +314,21 @@ pub fn attribute(
             );
         }
         let silent = gaps.covered(receiver_core(i.max(1)), from, t.deadline_ns);
+        // Its input never came: the stage before published its Status but not its output.
+        if let Some(s) = stage.filter(|s| *s > 0 && t.outputs[s - 1].is_none()) {
+            let (before, topic) = (stage_name(2 * s), SEGMENTS[2 * s + 1]);
+            let silent = gaps.covered(cores[s], from, t.deadline_ns);
+            let cause = if silent * 2 >= d { Cause::Machine } else { Cause::Transport };
+            return done(
+                cause,
+                topic,
+                format!(
+                    "{before} published its status but not its output in the {:.1} µs to the deadline; the witness on its core was kept off {:.1} µs of them",
+                    us(d),
+                    us(silent)
+                ),
+            );
+        }
         if stage.is_some_and(|s| t.stopped[s]) {
             return done(
                 Cause::Machine,
@@ -712,6 +730,7 @@ mod tests {
             at += 100_000;
         }
         t.cmd_publish_ns = Some(at);
+        t.outputs = [Some(B + 130_000), Some(B + 240_000), Some(at)];
         t
     }
 
@@ -800,6 +819,11 @@ mod tests {
         t.stopped[1] = false;
         assert_eq!(of(&t, &Covered(u64::MAX), &[None; 3]).cause, Cause::Machine);
         assert_eq!(of(&t, &NoGaps, &[None; 3]).cause, Cause::Transport);
+        // The estimator's status came but not its estimate: the estimate's hop, not mpc-outer.
+        t.outputs[0] = None;
+        let a = of(&t, &NoGaps, &[None; 3]);
+        assert_eq!((a.cause, a.at.as_str()), (Cause::Transport, "hop state_estimate"), "{a:?}");
+        assert!(a.evidence.starts_with("estimator published its status"), "{}", a.evidence);
         // No measurement at all: the plant.
         let mut t = cycle();
         t.measurement = None;

@@ -853,6 +853,11 @@ impl<'a> Flight<'a> {
             measurement: c.meas.map(|m| (m.header.publish_ns, m.header.flags & msg::flags::INJECTED != 0)),
             stages: [c.est_status, c.outer, c.inner].map(|s| s.as_ref().map(StageTiming::of)),
             cmd_publish_ns: c.cmd.filter(|m| !node::process::is_fallback(m)).map(|m| m.header.publish_ns),
+            outputs: [
+                c.est.map(|m| m.header.publish_ns),
+                c.sp.map(|m| m.header.publish_ns),
+                c.cmd.filter(|m| !node::process::is_fallback(m)).map(|m| m.header.publish_ns),
+            ],
             reference_ns: self.sent.get(k).map(|r| r.header.publish_ns).filter(|t| *t > 0),
             // (Read from /proc only for a stage that published nothing: the evidence it needs.)
             stopped: [(Role::Estimator, c.est_status), (Role::MpcOuter, c.outer), (Role::MpcInner, c.inner)]
