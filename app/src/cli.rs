@@ -397,6 +397,13 @@ enum Command {
         /// Tuned run files of the laws (`DIR/mpc.toml`, `DIR/lqti.toml`, from `tune`); default tuning otherwise.
         #[arg(long)]
         tuning: Option<PathBuf>,
+        /// Instead of the tables: the equal-effort view, every law flown (wind set) with both loops'
+        /// input weights multiplied by each of `--input-weights`; writes pareto.md, pareto.csv, pareto.png.
+        #[arg(long)]
+        pareto: bool,
+        /// Input-weight multipliers of `--pareto` (comma-separated, each in (0, 1000]).
+        #[arg(long, value_delimiter = ',', default_values_t = crate::pareto::INPUT_WEIGHTS, requires = "pareto")]
+        input_weights: Vec<f64>,
     },
     /// Tune both laws by one automatic procedure on training seeds: the shared position weight,
     /// then each law's own knobs (MPC horizon and r_delta, LQTI integral weights); writes run files.
@@ -702,7 +709,7 @@ results in {}",
             }
             println!("results in {}", out.display());
         }
-        Command::Compare { out, seed, seeds, jobs, tuning } => {
+        Command::Compare { out, seed, seeds, jobs, tuning, pareto, input_weights } => {
             anyhow::ensure!((1..=64).contains(&jobs), "--jobs = {jobs} is invalid: must be in [1, 64]");
             let seeds = seed.map_or(seeds, |s| vec![s]);
             anyhow::ensure!(!seeds.is_empty(), "--seeds is empty: give at least one seed, e.g. --seeds 11,12");
@@ -713,6 +720,25 @@ results in {}",
                 None => crate::compare::Tunings::default(),
             };
             let started = std::time::Instant::now();
+            if pareto {
+                for &k in &input_weights {
+                    anyhow::ensure!(
+                        k > 0.0 && k <= 1000.0,
+                        "--input-weights has {k}: every multiplier must be in (0, 1000], e.g. 0.5,1,2"
+                    );
+                }
+                anyhow::ensure!(!input_weights.is_empty(), "--input-weights is empty: give e.g. 0.5,1,2");
+                let s = crate::pareto::sweep(&seeds, &input_weights, jobs, &tunings)?;
+                let md = crate::pareto::write(&out, &s)?;
+                println!("{md}");
+                println!(
+                    "{} runs in {:.1} s; pareto.md, pareto.csv, pareto.png in {}",
+                    s.curves.len() * input_weights.len() * seeds.len(),
+                    started.elapsed().as_secs_f64(),
+                    out.display()
+                );
+                return Ok(());
+            }
             let cells = crate::compare::run_matrix(&out, &seeds, jobs, &tunings)?;
             let md = crate::compare::write(&out, &cells)?;
             println!("{md}");

@@ -200,6 +200,51 @@ pub fn pareto_figure(path: &Path, caption: &str, laws: &[(&str, Vec<(f64, f64)>)
     draw_panels_x(path, caption, std::slice::from_ref(&panel), "mean input total variation")
 }
 
+/// The equal-effort view: one panel per scenario (`panels`: title and its laws' curves), each law a
+/// line with a marker per candidate (x: mean input total variation, y: log10 of the mean position
+/// MSE [m²]), in a grid of three columns.
+pub fn pareto_grid(path: &Path, caption: &str, panels: &[(String, Vec<(&str, Vec<(f64, f64)>)>)]) -> Result<()> {
+    let colours = [BLUE, RED, GREEN, MAGENTA];
+    let root = BitMapBackend::new(path, (W + 300, H + 300)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    let root = root.titled(caption, ("sans-serif", 22)).map_err(|e| anyhow!("{e}"))?;
+    let cols = 3;
+    let areas = root.split_evenly((panels.len().div_ceil(cols).max(1), cols));
+    for (area, (title, laws)) in areas.iter().zip(panels) {
+        let (x0, x1) = range(laws.iter().flat_map(|s| s.1.iter().map(|v| v.0)));
+        let (y0, y1) = range(laws.iter().flat_map(|s| s.1.iter().map(|v| v.1)));
+        let mut chart = ChartBuilder::on(area)
+            .caption(title, ("sans-serif", 16))
+            .margin(8)
+            .x_label_area_size(28)
+            .y_label_area_size(50)
+            .build_cartesian_2d(x0..x1, y0..y1)
+            .map_err(|e| anyhow!("{e}"))?;
+        chart
+            .configure_mesh()
+            .x_desc("input total variation")
+            .y_desc("log10 position MSE [m²]")
+            .draw()
+            .map_err(|e| anyhow!("{e}"))?;
+        for ((name, pts), c) in laws.iter().zip(colours) {
+            chart
+                .draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))
+                .map_err(|e| anyhow!("{e}"))?
+                .label(*name)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
+            chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled()))).map_err(|e| anyhow!("{e}"))?;
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|e| anyhow!("{e}"))?;
+    }
+    root.present().map_err(|e| anyhow!("{e}"))?;
+    Ok(())
+}
+
 /// Latency percentile distributions (HdrHistogram style: x = log10 of 1/(1 − percentile), so 1 = p90,
 /// 2 = p99, 3 = p99.9), one line per histogram, values in µs, into `path`.
 pub fn latency_figure(path: &Path, caption: &str, hists: &[(String, &hdrhistogram::Histogram<u64>)]) -> Result<()> {

@@ -1,7 +1,8 @@
 //! # dfuav-stack: the binary's crate
 //!
 //! - `cli`: the command line (clap); `main.rs` only calls `cli::main`;
-//! - `compare`, `tune`: the paper's comparisons and the tuning sweeps (over `flight::sim::run`);
+//! - `compare`, `tune`, `pareto`: the paper's comparisons, the tuning sweeps and the equal-effort
+//!   sweep of the shared input weight (over `flight::sim::run`);
 //! - `campaign/`: Monte-Carlo campaigns (`mod.rs`: files, draws, journal, shards; `report.rs`);
 //! - `figures`: every figure (plotters), installed into `flight::figures` for the runs' own;
 //! - `models` (`models`, `trims`), `inspect` (`topics`, `echo`, `hz`).
@@ -15,5 +16,6 @@ pub mod compare;
 pub mod figures;
 pub mod inspect;
 pub mod models;
+pub mod pareto;
 pub mod replay;
 pub mod tune;

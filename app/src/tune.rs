@@ -18,6 +18,14 @@
 //!    Candidates within 0.005 of the best score are ties, won by the first in grid order (the
 //!    cheapest: the shortest horizon).
 //!
+//! 3. **Per operating point**, the shared weights' multipliers (`[cascade.points]`: position
+//!    weight, input weight of both loops), class by class, on the scenarios that live there: the
+//!    hover point on the hover scenarios (arbitrary, adh, fb, lr, pirouette), then the transition
+//!    points on htol and ltoh (with the hover point's choice in force: both start and end in
+//!    hover), then the cruise point on slf. Each candidate of [`POINT_GRID`] is flown by both laws
+//!    at their step-2 knobs and the one with the smallest sum of both laws' scores is kept for both
+//!    (ties within [`TIE`] per law-sum go to the first in grid order, the unchanged weights).
+//!
 //! A score is the mean over every compared scenario × training seed (wind set) of ln(position MSE
 //! [m²]), a flight that fails its outcome criteria (diverged, crashed, tipped over, left its
 //! reference, or in an actuator limit cycle: `[outcome]`) counting as ln(1000): a geometric mean,
@@ -38,6 +46,7 @@ use dfuav::trajectory::Scenario;
 
 use crate::compare::{Law, fly_all, pos_mse};
 use flight::summary::Summary;
+use dfuav::schedule::{PointClass, ScheduleWeights, WeightScale};
 use runfile::cascade::CascadeConfig;
 use runfile::{Disturbance, SimConfig};
 
@@ -59,6 +68,18 @@ const MPC_HORIZON: [usize; 3] = [15, 25, 40];
 const MPC_R_DELTA: [f64; 4] = [0.0625, 0.25, 1.0, 4.0];
 /// LQTI `q_int` multipliers of step 2.
 const LQTI_Q_INT: [f64; 6] = [0.0625, 0.125, 0.25, 1.0, 4.0, 16.0];
+/// Step 3's candidates per class of operating point: (position-weight, input-weight) multipliers,
+/// the unchanged weights first.
+pub const POINT_GRID: [(f64, f64); 9] =
+    [(1.0, 1.0), (0.5, 1.0), (2.0, 1.0), (1.0, 0.5), (1.0, 2.0), (0.5, 0.5), (2.0, 2.0), (2.0, 0.5), (0.5, 2.0)];
+/// The scenarios that live at each class of operating point (step 3).
+fn point_scenarios(class: PointClass) -> &'static [Scenario] {
+    match class {
+        PointClass::Hover => &[Scenario::Arbitrary, Scenario::Adh, Scenario::Fb, Scenario::Lr, Scenario::Pirouette],
+        PointClass::Transition => &[Scenario::Htol, Scenario::Ltoh],
+        PointClass::Cruise => &[Scenario::Slf],
+    }
+}
 /// [m²] the position MSE a failed flight counts as.
 const FAILED_MSE: f64 = 1000.0;
 
@@ -85,7 +106,19 @@ impl Score {
 }
 
 fn evaluate(law: Law, what: String, cascade: &CascadeConfig, seeds: &[u64], jobs: usize) -> Result<Score> {
-    let runs: Vec<(SimConfig, Option<std::path::PathBuf>)> = Scenario::COMPARED
+    evaluate_on(&Scenario::COMPARED, law, what, cascade, seeds, jobs)
+}
+
+/// [`evaluate`] on `scenarios` only.
+fn evaluate_on(
+    scenarios: &[Scenario],
+    law: Law,
+    what: String,
+    cascade: &CascadeConfig,
+    seeds: &[u64],
+    jobs: usize,
+) -> Result<Score> {
+    let runs: Vec<(SimConfig, Option<std::path::PathBuf>)> = scenarios
         .iter()
         .flat_map(|&sc| seeds.iter().map(move |&seed| (sc, seed)))
         .map(|(sc, seed)| {
@@ -191,7 +224,16 @@ pub struct Tuned {
     pub mpc: Vec<Score>,
     /// Step 2: the LQTI's candidates.
     pub lqti: Vec<Score>,
+    /// Step 3: per class of operating point, its candidates: ((position, input) multipliers,
+    /// MPC score, LQTI score).
+    pub points: Vec<(PointClass, Vec<PointRow>)>,
+    /// Step 3's choice, in both laws' run files.
+    pub chosen_points: ScheduleWeights,
 }
+
+/// One candidate of step 3: its (position-weight, input-weight) multipliers, the MPC's score, the
+/// LQTI's score.
+pub type PointRow = ((f64, f64), Score, Score);
 
 /// Runs the procedure on `seeds` with `jobs` workers, from the default tuning.
 pub fn tune(seeds: &[u64], jobs: usize) -> Result<Tuned> {
@@ -234,7 +276,29 @@ pub fn tune(seeds: &[u64], jobs: usize) -> Result<Tuned> {
         }
         lqti.push(evaluate(Law::Lqti, format!("q_int x{k}"), &c, seeds, jobs)?);
     }
-    Ok(Tuned { rudder, shared, mpc, lqti })
+    let (mpc_tuned, lqti_tuned) = (best(&mpc).cascade.clone(), best(&lqti).cascade.clone());
+    let mut chosen_points = ScheduleWeights::default();
+    let mut points = Vec::new();
+    for class in PointClass::ALL {
+        let mut rows = Vec::new();
+        for (p, i) in POINT_GRID {
+            let what = format!("{}: position weight x{p}, input weight x{i}", class.key());
+            let mut w = chosen_points;
+            *w.of_mut(class) = WeightScale { position_weight: p, input_weight: i };
+            let (mut cm, mut cl) = (mpc_tuned.clone(), lqti_tuned.clone());
+            cm.points = w;
+            cl.points = w;
+            let sc = point_scenarios(class);
+            let m = evaluate_on(sc, Law::Mpc, what.clone(), &cm, seeds, jobs)?;
+            let l = evaluate_on(sc, Law::Lqti, what, &cl, seeds, jobs)?;
+            rows.push(((p, i), m, l));
+        }
+        let min = rows.iter().map(|r| r.1.score + r.2.score).fold(f64::INFINITY, f64::min);
+        let ((p, i), _, _) = rows.iter().find(|r| r.1.score + r.2.score <= min + TIE).expect("a non-empty grid");
+        *chosen_points.of_mut(class) = WeightScale { position_weight: *p, input_weight: *i };
+        points.push((class, rows));
+    }
+    Ok(Tuned { rudder, shared, mpc, lqti, points, chosen_points })
 }
 
 fn score_row(md: &mut String, s: &Score) {
@@ -299,11 +363,34 @@ pub fn write(out: &Path, t: &Tuned, seeds: &[u64]) -> Result<String> {
         }
         let _ = writeln!(md, "\nChosen: **{}**.", best(list).what);
     }
+    for (class, rows) in &t.points {
+        let _ = writeln!(
+            md,
+            "\n## Step 3: the {} point(s), on {}\n\n| candidate | MPC score | MPC failed | LQTI score | LQTI failed | sum |\n|---|---|---|---|---|---|",
+            class.key(),
+            point_scenarios(*class).iter().map(|s| s.name()).collect::<Vec<_>>().join(", ")
+        );
+        for (_, m, l) in rows {
+            let _ = writeln!(
+                md,
+                "| {} | {:.3} | {} | {:.3} | {} | {:.3} |",
+                m.what,
+                m.score,
+                m.failures,
+                l.score,
+                l.failures,
+                m.score + l.score
+            );
+        }
+        let w = t.chosen_points.of(*class);
+        let _ = writeln!(md, "\nChosen: **position weight x{}, input weight x{}**.", w.position_weight, w.input_weight);
+    }
     for (file, law, s) in [("mpc.toml", Law::Mpc, best(&t.mpc)), ("lqti.toml", Law::Lqti, best(&t.lqti))] {
         let mut c = law.config(&SimConfig::new(Scenario::Autonomous, ControllerKind::Mpc, Disturbance::Wind, seeds[0]));
         c.cascade = s.cascade.clone();
+        c.cascade.points = t.chosen_points;
         let text = format!(
-            "# Written by `dfuav-stack tune` (training seeds {}): {}.\n# Fly any scenario with it: sim --config {} --scenario fb\n{}",
+            "# Written by `dfuav-stack tune` (training seeds {}): {}, per-point multipliers of step 3.\n# Fly any scenario with it: sim --config {} --scenario fb\n{}",
             seed_list.join(", "),
             s.what,
             out.join(file).display(),

@@ -15,6 +15,110 @@ pub const HOVER_BRANCH_SPEEDS_M_S: [f64; 8] = [0.0, 2.5, 5.0, 7.5, 10.0, 12.5, 1
 /// [m/s] hysteresis of a switch: the active point is left only for one nearer by this much.
 pub const SWITCH_HYSTERESIS_M_S: f64 = 0.25;
 
+/// Multipliers of the shared weights at one class of operating points (issue 12, item 4): the
+/// position loop's position weight (`cascade.outer.q`'s position entries) and the input weights of
+/// both loops (`cascade.outer.r`, `cascade.inner.r`). 1 is the shared weight as it stands.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WeightScale {
+    /// [-] multiplier of the position weight.
+    pub position_weight: f64,
+    /// [-] multiplier of both loops' input weights.
+    pub input_weight: f64,
+}
+
+impl Default for WeightScale {
+    fn default() -> Self {
+        Self { position_weight: 1.0, input_weight: 1.0 }
+    }
+}
+
+impl WeightScale {
+    /// True when both multipliers are 1 (the shared weights unchanged).
+    pub fn is_unit(&self) -> bool {
+        self.position_weight == 1.0 && self.input_weight == 1.0
+    }
+}
+
+/// The shared weights' multipliers per class of operating point: `hover` is the hover branch's
+/// first point (0 m/s), `transition` every other point of the hover branch (2.5-17.5 m/s), `cruise`
+/// the cruise point (slf). Each stage applies them when it designs a point's loop, so the points of
+/// a run differ only by these factors; the switch between them hands over as with one tuning.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ScheduleWeights {
+    /// The hover point.
+    pub hover: WeightScale,
+    /// The transition points of the hover branch.
+    pub transition: WeightScale,
+    /// The cruise point.
+    pub cruise: WeightScale,
+}
+
+/// A class of operating points, as [`ScheduleWeights`] tunes them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PointClass {
+    /// The hover branch's first point.
+    Hover,
+    /// The other points of the hover branch.
+    Transition,
+    /// The cruise point.
+    Cruise,
+}
+
+impl PointClass {
+    /// Every class, in the order of the run file.
+    pub const ALL: [PointClass; 3] = [PointClass::Hover, PointClass::Transition, PointClass::Cruise];
+
+    /// The class of point `index` of a `mode` schedule ([`Schedule::new`]).
+    pub fn of(mode: FlightMode, index: usize) -> Self {
+        match (mode, index) {
+            (FlightMode::Cruise, _) => PointClass::Cruise,
+            (_, 0) => PointClass::Hover,
+            _ => PointClass::Transition,
+        }
+    }
+
+    /// Its key in `[cascade.points]`.
+    pub fn key(self) -> &'static str {
+        match self {
+            PointClass::Hover => "hover",
+            PointClass::Transition => "transition",
+            PointClass::Cruise => "cruise",
+        }
+    }
+}
+
+impl ScheduleWeights {
+    /// The multipliers of a class.
+    pub fn of(&self, class: PointClass) -> &WeightScale {
+        match class {
+            PointClass::Hover => &self.hover,
+            PointClass::Transition => &self.transition,
+            PointClass::Cruise => &self.cruise,
+        }
+    }
+
+    /// The multipliers of a class, to change.
+    pub fn of_mut(&mut self, class: PointClass) -> &mut WeightScale {
+        match class {
+            PointClass::Hover => &mut self.hover,
+            PointClass::Transition => &mut self.transition,
+            PointClass::Cruise => &mut self.cruise,
+        }
+    }
+
+    /// The multipliers at point `index` of a `mode` schedule.
+    pub fn at(&self, mode: FlightMode, index: usize) -> &WeightScale {
+        self.of(PointClass::of(mode, index))
+    }
+
+    /// True when no class changes the shared weights.
+    pub fn is_unit(&self) -> bool {
+        PointClass::ALL.iter().all(|c| self.of(*c).is_unit())
+    }
+}
+
 /// The operating points of a run and the one in force.
 #[derive(Debug, Clone)]
 pub struct Schedule {

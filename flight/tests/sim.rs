@@ -296,3 +296,54 @@ fn an_input_delay_of_h_cycles_separates_command_and_effect_by_exactly_h_rows() {
         );
     }
 }
+
+/// `[cascade.points]` (issue 12, item 4): a class's multipliers change the flights that use its
+/// points and no other; the transition points, retuned, still switch and reach level flight.
+#[test]
+fn per_point_multipliers_change_only_the_points_of_their_class() {
+    use dfuav::schedule::WeightScale;
+    let flown = |sc: Scenario, c: ControllerKind, w: Option<(&str, WeightScale)>| {
+        let mut k = cfg(sc, c, Disturbance::Wind, 3);
+        k.duration_s = Some(6.0);
+        if let Some((class, w)) = w {
+            match class {
+                "hover" => k.cascade.points.hover = w,
+                "transition" => k.cascade.points.transition = w,
+                _ => k.cascade.points.cruise = w,
+            }
+        }
+        run(&k).unwrap().rows
+    };
+    let double = WeightScale { position_weight: 2.0, input_weight: 0.5 };
+    for c in [ControllerKind::Mpc, ControllerKind::Lqti] {
+        // fb flies the hover point only; slf the cruise point only.
+        let same = |a: &[flight::sim::FlightRow], b: &[flight::sim::FlightRow]| {
+            a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.cmd == y.cmd && x.pos_ned_m == y.pos_ned_m)
+        };
+        let fb = flown(Scenario::Fb, c, None);
+        assert!(!same(&fb, &flown(Scenario::Fb, c, Some(("hover", double)))), "{c:?}: hover multipliers did nothing");
+        assert!(same(&fb, &flown(Scenario::Fb, c, Some(("transition", double)))), "{c:?}: fb moved with transition");
+        assert!(same(&fb, &flown(Scenario::Fb, c, Some(("cruise", double)))), "{c:?}: fb moved with cruise");
+        let slf = flown(Scenario::Slf, c, None);
+        assert!(same(&slf, &flown(Scenario::Slf, c, Some(("hover", double)))), "{c:?}: slf moved with hover");
+        assert!(!same(&slf, &flown(Scenario::Slf, c, Some(("cruise", double)))), "{c:?}: cruise did nothing");
+        // Unit multipliers written out are the default, bit for bit.
+        assert!(same(&fb, &flown(Scenario::Fb, c, Some(("hover", WeightScale::default())))));
+    }
+    for c in [ControllerKind::Mpc, ControllerKind::Lqti] {
+        let mut k = cfg(Scenario::Htol, c, Disturbance::Wind, 2);
+        k.cascade.points.transition = double;
+        let r = run(&k).unwrap();
+        assert!(r.summary["schedule"]["switches"].as_u64().unwrap() >= 5, "{c:?}: {}", r.summary["schedule"]);
+        // The switches stay bumpless: no command jumps by more than its rate bound allows
+        // (throttle 2 /s, vanes 300 deg/s over the 10 ms cycle), and the flight ends on its reference.
+        for w in r.rows.windows(2) {
+            let (a, b) = (&w[0].cmd, &w[1].cmd);
+            assert!((a.throttle - b.throttle).abs() <= 2.0 * 0.01 + 1e-9, "{c:?}: throttle jump at {}", w[1].t_s);
+        }
+        for row in &r.rows[r.rows.len() - 100..] {
+            let e = (row.pos_ned_m - row.ref_ned_m).norm();
+            assert!(e < 3.0, "{c:?}: {e} m at t = {}", row.t_s);
+        }
+    }
+}

@@ -7,7 +7,7 @@ use control::tracker::{ControllerKind, TrackerError};
 use dfuav::Vehicle;
 use dfuav::linear::linearise;
 use dfuav::loops::LoopModels;
-use dfuav::schedule::Schedule;
+use dfuav::schedule::{Schedule, ScheduleWeights};
 use dfuav::trim::{FlightMode, Trim, TrimError};
 use nalgebra::Vector3;
 
@@ -68,11 +68,29 @@ impl InnerStage {
         outer_ts_s: f64,
         settings: &MpcSettings,
     ) -> Result<Self, StageError> {
+        Self::scheduled(kind, v, mode, cfg, outer_ts_s, settings, &ScheduleWeights::default())
+    }
+
+    /// As [`InnerStage::new`], each point's loop designed with `cfg.r` scaled by the point's
+    /// input-weight multiplier in `weights`.
+    pub fn scheduled(
+        kind: ControllerKind,
+        v: &Vehicle,
+        mode: FlightMode,
+        cfg: &InnerConfig,
+        outer_ts_s: f64,
+        settings: &MpcSettings,
+        weights: &ScheduleWeights,
+    ) -> Result<Self, StageError> {
         let schedule = Schedule::new(v, mode)?;
         let mut points = Vec::with_capacity(schedule.points().len());
-        for t in schedule.points() {
+        for (i, t) in schedule.points().iter().enumerate() {
+            let mut point_cfg = cfg.clone();
+            for r in &mut point_cfg.r {
+                *r *= weights.at(mode, i).input_weight;
+            }
             let models = LoopModels::new(v, &linearise(v, t), cfg.ts_s, outer_ts_s);
-            points.push(InnerLoop::new(kind, v, t, &models, cfg, settings)?);
+            points.push(InnerLoop::new(kind, v, t, &models, &point_cfg, settings)?);
         }
         let trim = schedule.points()[0];
         Ok(Self {

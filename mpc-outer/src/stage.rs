@@ -7,7 +7,7 @@ use control::tracker::{ControllerKind, TrackerError};
 use dfuav::Vehicle;
 use dfuav::linear::linearise;
 use dfuav::loops::{LoopModels, known_rate, outer_with_lag};
-use dfuav::schedule::Schedule;
+use dfuav::schedule::{Schedule, ScheduleWeights};
 use dfuav::trim::{FlightMode, Trim, TrimError};
 use nalgebra::Vector3;
 
@@ -101,7 +101,7 @@ pub struct OuterStage {
 
 impl OuterStage {
     /// One loop per operating point of the nominal vehicle `v` for a `mode` run; the loop solves
-    /// every `cfg.ts_s / inner_ts_s` cycles.
+    /// every `cfg.ts_s / inner_ts_s` cycles. Every point has the weights of `cfg`.
     pub fn new(
         kind: ControllerKind,
         v: &Vehicle,
@@ -109,6 +109,21 @@ impl OuterStage {
         cfg: &OuterConfig,
         inner: &AttitudeLoopDesign,
         settings: &MpcSettings,
+    ) -> Result<Self, StageError> {
+        Self::scheduled(kind, v, mode, cfg, inner, settings, &ScheduleWeights::default())
+    }
+
+    /// As [`OuterStage::new`], each point's loop designed with the weights of `cfg` scaled by the
+    /// point's multipliers in `weights` (position weight on `q`'s position entries, input weight on
+    /// `r` and, for the attitude loop's response, on its `r`).
+    pub fn scheduled(
+        kind: ControllerKind,
+        v: &Vehicle,
+        mode: FlightMode,
+        cfg: &OuterConfig,
+        inner: &AttitudeLoopDesign,
+        settings: &MpcSettings,
+        weights: &ScheduleWeights,
     ) -> Result<Self, StageError> {
         let inner_ts_s = inner.ts_s;
         let ratio = cfg.ts_s / inner_ts_s;
@@ -128,16 +143,26 @@ impl OuterStage {
         }
         let schedule = Schedule::new(v, mode)?;
         let mut points = Vec::with_capacity(schedule.points().len());
-        for t in schedule.points() {
+        for (i, t) in schedule.points().iter().enumerate() {
+            let scale = weights.at(mode, i);
+            let mut point_cfg = cfg.clone();
+            for q in &mut point_cfg.q[0..3] {
+                *q *= scale.position_weight;
+            }
+            for r in &mut point_cfg.r {
+                *r *= scale.input_weight;
+            }
+            let inner_r = inner.r.map(|r| r * scale.input_weight);
+            let point_inner = AttitudeLoopDesign { r: &inner_r, ..*inner };
             let lin = linearise(v, t);
             let models = LoopModels::new(v, &lin, inner_ts_s, cfg.ts_s);
             let outer = if cfg.inner_lag {
-                let lag = inner.lag(&models)?;
+                let lag = point_inner.lag(&models)?;
                 outer_with_lag(v, &lin, cfg.ts_s, [lag[0], lag[1]])
             } else {
                 models.outer.clone()
             };
-            points.push(OuterLoop::new(kind, t, &outer, cfg, settings)?);
+            points.push(OuterLoop::new(kind, t, &outer, &point_cfg, settings)?);
         }
         let trim = schedule.points()[0];
         Ok(Self {

@@ -4,6 +4,7 @@
 use control::mpc::MpcSettings;
 use control::tracker::ControllerKind;
 use dfuav::Vehicle;
+use dfuav::schedule::{PointClass, ScheduleWeights};
 use dfuav::trim::FlightMode;
 use estimator::EstimatorConfig;
 use estimator::stage::{EstimatorStage, Rates};
@@ -28,6 +29,11 @@ pub struct CascadeConfig {
     pub inner: InnerConfig,
     /// QP solver settings of both MPCs.
     pub solver: MpcSettings,
+    /// Per class of operating point (hover, transition, cruise), multipliers of the shared
+    /// position and input weights, applied when each point's loops are designed (`tune`'s step 3;
+    /// absent: 1, every point with the same weights).
+    #[serde(skip_serializing_if = "ScheduleWeights::is_unit")]
+    pub points: ScheduleWeights,
     /// Input delay h_s the controllers know of, in cycles: the estimator predicts with the input
     /// actually applied, and the loops act on the state predicted over the commands in flight.
     /// Set by the run from its disturbance set (not a tuning key).
@@ -43,6 +49,7 @@ impl Default for CascadeConfig {
             outer: OuterConfig::default(),
             inner: InnerConfig::default(),
             solver: MpcSettings::default(),
+            points: ScheduleWeights::default(),
             input_delay_cycles: 0,
         }
     }
@@ -194,6 +201,17 @@ impl CascadeConfig {
             &format!("use a throttle above `cascade.outer.throttle_min` = {} and at most 1", o.throttle_min),
         );
         c.positive("cascade.outer.throttle_rate_max_per_s", o.throttle_rate_max_per_s, 1e4);
+        for class in PointClass::ALL {
+            let w = self.points.of(class);
+            for (k, v) in [("position_weight", w.position_weight), ("input_weight", w.input_weight)] {
+                c.scalar(
+                    &format!("cascade.points.{}.{k}", class.key()),
+                    v,
+                    v > 0.0 && v <= 1e3,
+                    "use a finite multiplier of the shared weight in (0, 1000] (1 leaves it as it is)",
+                );
+            }
+        }
         let s = &self.solver;
         c.count("cascade.solver.max_iter", s.max_iter as usize, 1, 10_000, "interior-point iterations per solve");
         c.scalar(
@@ -223,6 +241,12 @@ impl CascadeConfig {
         }
     }
 
+    /// The keys a loop's design depends on, with the per-point multipliers when they are set.
+    fn keys(&self, section: &str, kind: ControllerKind) -> String {
+        let keys = design_keys(section, kind);
+        if self.points.is_unit() { keys } else { format!("{keys} and the multipliers `cascade.points.*`") }
+    }
+
     /// The estimator stage of this tuning.
     pub fn estimator_stage(&self, v: &Vehicle, mode: FlightMode) -> Result<EstimatorStage, CascadeError> {
         let rates = Rates { inner_ts_s: self.inner.ts_s, outer_ts_s: self.outer.ts_s };
@@ -239,9 +263,9 @@ impl CascadeConfig {
     /// The position-loop stage of this tuning.
     pub fn outer_stage(&self, kind: ControllerKind, v: &Vehicle, mode: FlightMode) -> Result<OuterStage, CascadeError> {
         let inner = mpc_outer::stage::AttitudeLoopDesign { ts_s: self.inner.ts_s, q: &self.inner.q, r: &self.inner.r };
-        OuterStage::new(kind, v, mode, &self.outer, &inner, &self.solver).map_err(|e| match e {
+        OuterStage::scheduled(kind, v, mode, &self.outer, &inner, &self.solver, &self.points).map_err(|e| match e {
             mpc_outer::stage::StageError::Loop(e) => {
-                CascadeError::Design { stage: "position loop", cause: e.to_string(), keys: design_keys("outer", kind) }
+                CascadeError::Design { stage: "position loop", cause: e.to_string(), keys: self.keys("outer", kind) }
             }
             e => e.into(),
         })
@@ -249,11 +273,15 @@ impl CascadeConfig {
 
     /// The attitude-loop stage of this tuning.
     pub fn inner_stage(&self, kind: ControllerKind, v: &Vehicle, mode: FlightMode) -> Result<InnerStage, CascadeError> {
-        InnerStage::new(kind, v, mode, &self.inner, self.outer.ts_s, &self.solver).map_err(|e| match e {
-            mpc_inner::stage::StageError::Loop(e) => {
-                CascadeError::Design { stage: "attitude loop", cause: e.to_string(), keys: design_keys("inner", kind) }
+        InnerStage::scheduled(kind, v, mode, &self.inner, self.outer.ts_s, &self.solver, &self.points).map_err(|e| {
+            match e {
+                mpc_inner::stage::StageError::Loop(e) => CascadeError::Design {
+                    stage: "attitude loop",
+                    cause: e.to_string(),
+                    keys: self.keys("inner", kind),
+                },
+                e => e.into(),
             }
-            e => e.into(),
         })
     }
 }

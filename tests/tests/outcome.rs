@@ -133,6 +133,11 @@ fn every_tuning_that_no_design_can_use_is_refused_naming_its_key() {
         ("mpc", "[cascade.solver]\nmax_iter = 0", "cascade.solver.max_iter"),
         ("mpc", "[cascade.solver]\ntol_gap = 0.0", "cascade.solver.tol_gap"),
         ("mpc", "[cascade.solver]\ntol_feas = nan", "cascade.solver.tol_feas"),
+        // Per-point multipliers of the shared weights (`tune`'s step 3).
+        ("mpc", "[cascade.points.hover]\nposition_weight = 0.0", "cascade.points.hover.position_weight"),
+        ("lqti", "[cascade.points.transition]\ninput_weight = nan", "cascade.points.transition.input_weight"),
+        ("mpc", "[cascade.points.cruise]\ninput_weight = 1e9", "cascade.points.cruise.input_weight"),
+        ("mpc", "[cascade.points.hover]\ninput_wieght = 2.0", "input_wieght"),
     ];
     for (i, (law, body, key)) in cases.iter().enumerate() {
         let cfg =
