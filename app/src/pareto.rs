@@ -50,6 +50,8 @@ pub struct Sweep {
     pub input_weights: Vec<f64>,
     /// (scenario, law, points).
     pub curves: Vec<(Scenario, Law, Vec<Point>)>,
+    /// Multipliers the design refused, per scenario and law, with the reason.
+    pub refused: Vec<String>,
 }
 
 /// The cascade of `law` with both loops' input weights multiplied by `k`.
@@ -82,8 +84,20 @@ pub fn sweep(seeds: &[u64], input_weights: &[f64], jobs: usize, tunings: &Tuning
         })
         .collect();
     let mut flown = Vec::with_capacity(runs.len());
+    let mut refused = Vec::new();
     for (r, &(sc, law, k, seed)) in fly_all(&runs, jobs).into_iter().zip(&keys) {
-        let r = r.with_context(|| format!("{} {} input weight x{k} seed {seed}", sc.name(), law.name()))?;
+        // A multiplier the design refuses (no stabilising DARE at some operating point) is a point
+        // the law cannot fly: left out of its curve and listed.
+        let r = match r {
+            Ok(r) => r,
+            Err(e) => {
+                if seed == seeds[0] {
+                    refused.push(format!("{} {} input weight x{k}: {e:#}", sc.name(), law.name()));
+                }
+                flown.push((sc, law, k, f64::NAN, f64::NAN, true));
+                continue;
+            }
+        };
         let tv: f64 = r.summary["input_total_variation"]
             .as_array()
             .map_or(f64::NAN, |a| a.iter().filter_map(serde_json::Value::as_f64).sum());
@@ -109,7 +123,7 @@ pub fn sweep(seeds: &[u64], input_weights: &[f64], jobs: usize, tunings: &Tuning
             curves.push((sc, law, points));
         }
     }
-    Ok(Sweep { seeds: seeds.to_vec(), input_weights: input_weights.to_vec(), curves })
+    Ok(Sweep { seeds: seeds.to_vec(), input_weights: input_weights.to_vec(), curves, refused })
 }
 
 /// A curve as (total variation, ln MSE), sorted by total variation, non-finite points left out.
@@ -277,6 +291,12 @@ pub fn write(out: &Path, s: &Sweep) -> Result<String> {
         ),
         &panels,
     )?;
+    if !s.refused.is_empty() {
+        let _ = writeln!(md, "\nRefused by the design (left out of the curves):\n");
+        for r in &s.refused {
+            let _ = writeln!(md, "- {r}");
+        }
+    }
     for (name, text) in [("pareto.md", &md), ("pareto.csv", &csv)] {
         let p = out.join(name);
         std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))?;

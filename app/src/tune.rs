@@ -176,6 +176,21 @@ fn evaluate_robust(law: Law, what: String, cascade: &CascadeConfig, seed: u64, j
     score_runs(what, cascade, &runs, jobs, failed_outcome)
 }
 
+/// The score of a step-3 candidate the design refuses (e.g. a DARE whose closed loop has no
+/// stabilising solution or whose eigenvalues do not converge at one operating point): every flight
+/// counted as failed, the refusal in its name. The procedure goes on with the other candidates.
+fn refused(what: String, cascade: &CascadeConfig, flights: usize, e: &anyhow::Error) -> Score {
+    let cause = format!("{e:#}");
+    let cause = cause.split(": designing").nth(1).unwrap_or(&cause).chars().take(160).collect::<String>();
+    Score {
+        what: format!("{what} (refused by the design: designing{cause})"),
+        score: FAILED_MSE.ln(),
+        total_variation: f64::NAN,
+        failures: flights,
+        cascade: cascade.clone(),
+    }
+}
+
 /// Scores closer than this to the best are ties (0.5 % in geometric-mean position MSE).
 const TIE: f64 = 0.005;
 
@@ -289,8 +304,11 @@ pub fn tune(seeds: &[u64], jobs: usize) -> Result<Tuned> {
             cm.points = w;
             cl.points = w;
             let sc = point_scenarios(class);
-            let m = evaluate_on(sc, Law::Mpc, what.clone(), &cm, seeds, jobs)?;
-            let l = evaluate_on(sc, Law::Lqti, what, &cl, seeds, jobs)?;
+            let flights = sc.len() * seeds.len();
+            let m = evaluate_on(sc, Law::Mpc, what.clone(), &cm, seeds, jobs)
+                .unwrap_or_else(|e| refused(what.clone(), &cm, flights, &e));
+            let l = evaluate_on(sc, Law::Lqti, what.clone(), &cl, seeds, jobs)
+                .unwrap_or_else(|e| refused(what.clone(), &cl, flights, &e));
             rows.push(((p, i), m, l));
         }
         let min = rows.iter().map(|r| r.1.score + r.2.score).fold(f64::INFINITY, f64::min);
