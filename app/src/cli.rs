@@ -417,6 +417,10 @@ enum Command {
         /// Parallel runs (the machine has 2 cores).
         #[arg(long, default_value_t = 2)]
         jobs: usize,
+        /// Run step 3 (the per-point multipliers) alone, from the laws' tunings of a previous run in
+        /// DIR (mpc.toml, lqti.toml, report.md); writes into --out.
+        #[arg(long, value_name = "DIR")]
+        points_from: Option<PathBuf>,
     },
     /// Monte-Carlo campaign: every scenario × law of a campaign file flown on N sampled draws
     /// (vehicle factors, turbulence, delays, initial offset) on every core; writes samples.csv,
@@ -744,11 +748,15 @@ results in {}",
             println!("{md}");
             println!("{} runs in {:.1} s; tables in {}", cells.len(), started.elapsed().as_secs_f64(), out.display());
         }
-        Command::Tune { out, seeds, jobs } => {
+        Command::Tune { out, seeds, jobs, points_from } => {
             anyhow::ensure!((1..=64).contains(&jobs), "--jobs = {jobs} is invalid: must be in [1, 64]");
             anyhow::ensure!(!seeds.is_empty(), "--seeds is empty: give at least one seed, e.g. --seeds 101,102");
             let started = std::time::Instant::now();
-            let t = crate::tune::tune(&seeds, jobs)?;
+            let t = match &points_from {
+                Some(dir) => crate::tune::tune_points_from(dir, &seeds, jobs)
+                    .with_context(|| format!("--points-from {}", dir.display()))?,
+                None => crate::tune::tune(&seeds, jobs)?,
+            };
             let md = crate::tune::write(&out, &t, &seeds)?;
             println!("{md}");
             println!("tuned in {:.1} s; run files in {}", started.elapsed().as_secs_f64(), out.display());

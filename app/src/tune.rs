@@ -20,9 +20,11 @@
 //!
 //! 3. **Per operating point**, the shared weights' multipliers (`[cascade.points]`: position
 //!    weight, input weight of both loops), class by class, on the scenarios that live there: the
-//!    hover point on the hover scenarios (arbitrary, adh, fb, lr, pirouette), then the transition
-//!    points on htol and ltoh (with the hover point's choice in force: both start and end in
-//!    hover), then the cruise point on slf. Each candidate of [`POINT_GRID`] is flown by both laws
+//!    hover point on the hover scenarios (arbitrary, adh, fb, lr, pirouette) and the autonomous
+//!    mission (its climb, descent and landing fly the hover point), then the transition points on
+//!    htol, ltoh and the mission (with the hover point's choice in force: all start and end in
+//!    hover), then the cruise point on slf. (Without the mission the hover point took input
+//!    weight ×0.5, which lost the mission's climb with both LQTIs on every held-out seed.) Each candidate of [`POINT_GRID`] is flown by both laws
 //!    at their step-2 knobs and the one with the smallest sum of both laws' scores is kept for both
 //!    (ties within [`TIE`] per law-sum go to the first in grid order, the unchanged weights).
 //!
@@ -75,8 +77,10 @@ pub const POINT_GRID: [(f64, f64); 9] =
 /// The scenarios that live at each class of operating point (step 3).
 fn point_scenarios(class: PointClass) -> &'static [Scenario] {
     match class {
-        PointClass::Hover => &[Scenario::Arbitrary, Scenario::Adh, Scenario::Fb, Scenario::Lr, Scenario::Pirouette],
-        PointClass::Transition => &[Scenario::Htol, Scenario::Ltoh],
+        PointClass::Hover => {
+            &[Scenario::Arbitrary, Scenario::Adh, Scenario::Fb, Scenario::Lr, Scenario::Pirouette, Scenario::Autonomous]
+        }
+        PointClass::Transition => &[Scenario::Htol, Scenario::Ltoh, Scenario::Autonomous],
         PointClass::Cruise => &[Scenario::Slf],
     }
 }
@@ -244,6 +248,19 @@ pub struct Tuned {
     pub points: Vec<(PointClass, Vec<PointRow>)>,
     /// Step 3's choice, in both laws' run files.
     pub chosen_points: ScheduleWeights,
+    /// Steps 0-2 taken from a previous run (`--points-from`).
+    pub previous: Option<Previous>,
+}
+
+/// Steps 0-2 of a previous run of the procedure: its report up to step 3, and each law's tuning
+/// with its description.
+pub struct Previous {
+    /// The report's steps 0-2.
+    pub report: String,
+    /// The MPC's tuning and description.
+    pub mpc: (CascadeConfig, String),
+    /// The LQTI's tuning and description.
+    pub lqti: (CascadeConfig, String),
 }
 
 /// One candidate of step 3: its (position-weight, input-weight) multipliers, the MPC's score, the
@@ -291,7 +308,52 @@ pub fn tune(seeds: &[u64], jobs: usize) -> Result<Tuned> {
         }
         lqti.push(evaluate(Law::Lqti, format!("q_int x{k}"), &c, seeds, jobs)?);
     }
-    let (mpc_tuned, lqti_tuned) = (best(&mpc).cascade.clone(), best(&lqti).cascade.clone());
+    let (points, chosen_points) = tune_points(&best(&mpc).cascade, &best(&lqti).cascade, seeds, jobs)?;
+    Ok(Tuned { rudder, shared, mpc, lqti, points, chosen_points, previous: None })
+}
+
+/// Step 3 alone, from the laws' tunings of a previous run of the procedure (`tune --points-from
+/// DIR`: DIR/mpc.toml and DIR/lqti.toml, their `[cascade.points]` reset to 1); the report keeps
+/// DIR/report.md's steps 0-2.
+pub fn tune_points_from(dir: &Path, seeds: &[u64], jobs: usize) -> Result<Tuned> {
+    let read = |name: &str| -> Result<(CascadeConfig, String)> {
+        let p = dir.join(name);
+        let mut c = SimConfig::from_toml_file(&p)?.cascade;
+        c.points = ScheduleWeights::default();
+        let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+        let what = text
+            .lines()
+            .next()
+            .and_then(|l| l.split("): ").nth(1))
+            .map(|w| w.trim_end_matches('.').split(", per-point").next().unwrap_or(w).to_owned())
+            .unwrap_or_default();
+        Ok((c, what))
+    };
+    let (mpc, mpc_what) = read("mpc.toml")?;
+    let (lqti, lqti_what) = read("lqti.toml")?;
+    let p = dir.join("report.md");
+    let report = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+    let steps_0_to_2 = report.split("\n## Step 3").next().unwrap_or(&report).trim_end().to_owned();
+    let (points, chosen_points) = tune_points(&mpc, &lqti, seeds, jobs)?;
+    let previous = Previous { report: steps_0_to_2, mpc: (mpc, mpc_what), lqti: (lqti, lqti_what) };
+    Ok(Tuned {
+        rudder: Vec::new(),
+        shared: Vec::new(),
+        mpc: Vec::new(),
+        lqti: Vec::new(),
+        points,
+        chosen_points,
+        previous: Some(previous),
+    })
+}
+
+/// Step 3 from the laws' tunings `mpc_tuned` and `lqti_tuned`.
+fn tune_points(
+    mpc_tuned: &CascadeConfig,
+    lqti_tuned: &CascadeConfig,
+    seeds: &[u64],
+    jobs: usize,
+) -> Result<(Vec<(PointClass, Vec<PointRow>)>, ScheduleWeights)> {
     let mut chosen_points = ScheduleWeights::default();
     let mut points = Vec::new();
     for class in PointClass::ALL {
@@ -316,7 +378,7 @@ pub fn tune(seeds: &[u64], jobs: usize) -> Result<Tuned> {
         *chosen_points.of_mut(class) = WeightScale { position_weight: *p, input_weight: *i };
         points.push((class, rows));
     }
-    Ok(Tuned { rudder, shared, mpc, lqti, points, chosen_points })
+    Ok((points, chosen_points))
 }
 
 fn score_row(md: &mut String, s: &Score) {
@@ -335,6 +397,21 @@ fn score_row(md: &mut String, s: &Score) {
 pub fn write(out: &Path, t: &Tuned, seeds: &[u64]) -> Result<String> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let seed_list: Vec<String> = seeds.iter().map(u64::to_string).collect();
+    if let Some(p) = &t.previous {
+        let mut md = p.report.clone();
+        md.push('\n');
+        step3_report(&mut md, t);
+        let (m, l) = (p.mpc.clone(), p.lqti.clone());
+        write_run_files(
+            out,
+            t,
+            seeds,
+            [("mpc.toml", Law::Mpc, &m.0, m.1.as_str()), ("lqti.toml", Law::Lqti, &l.0, l.1.as_str())],
+        )?;
+        let path = out.join("report.md");
+        std::fs::write(&path, &md).with_context(|| format!("writing {}", path.display()))?;
+        return Ok(md);
+    }
     let mut md = format!(
         "# Tuning (dfuav-stack tune, training seeds {}, wind set, every compared scenario)\n\n",
         seed_list.join(", ")
@@ -381,42 +458,17 @@ pub fn write(out: &Path, t: &Tuned, seeds: &[u64]) -> Result<String> {
         }
         let _ = writeln!(md, "\nChosen: **{}**.", best(list).what);
     }
-    for (class, rows) in &t.points {
-        let _ = writeln!(
-            md,
-            "\n## Step 3: the {} point(s), on {}\n\n| candidate | MPC score | MPC failed | LQTI score | LQTI failed | sum |\n|---|---|---|---|---|---|",
-            class.key(),
-            point_scenarios(*class).iter().map(|s| s.name()).collect::<Vec<_>>().join(", ")
-        );
-        for (_, m, l) in rows {
-            let _ = writeln!(
-                md,
-                "| {} | {:.3} | {} | {:.3} | {} | {:.3} |",
-                m.what,
-                m.score,
-                m.failures,
-                l.score,
-                l.failures,
-                m.score + l.score
-            );
-        }
-        let w = t.chosen_points.of(*class);
-        let _ = writeln!(md, "\nChosen: **position weight x{}, input weight x{}**.", w.position_weight, w.input_weight);
-    }
-    for (file, law, s) in [("mpc.toml", Law::Mpc, best(&t.mpc)), ("lqti.toml", Law::Lqti, best(&t.lqti))] {
-        let mut c = law.config(&SimConfig::new(Scenario::Autonomous, ControllerKind::Mpc, Disturbance::Wind, seeds[0]));
-        c.cascade = s.cascade.clone();
-        c.cascade.points = t.chosen_points;
-        let text = format!(
-            "# Written by `dfuav-stack tune` (training seeds {}): {}, per-point multipliers of step 3.\n# Fly any scenario with it: sim --config {} --scenario fb\n{}",
-            seed_list.join(", "),
-            s.what,
-            out.join(file).display(),
-            toml::to_string(&c).context("serialising the tuned run file")?
-        );
-        let p = out.join(file);
-        std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))?;
-    }
+    step3_report(&mut md, t);
+    let (bm, bl) = (best(&t.mpc), best(&t.lqti));
+    write_run_files(
+        out,
+        t,
+        seeds,
+        [
+            ("mpc.toml", Law::Mpc, &bm.cascade, bm.what.as_str()),
+            ("lqti.toml", Law::Lqti, &bl.cascade, bl.what.as_str()),
+        ],
+    )?;
     let pareto = |list: &[Score]| {
         let mut pts: Vec<(f64, f64)> = list.iter().map(|s| (s.total_variation, s.geometric_mse())).collect();
         pts.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -430,6 +482,59 @@ pub fn write(out: &Path, t: &Tuned, seeds: &[u64]) -> Result<String> {
     let p = out.join("report.md");
     std::fs::write(&p, &md).with_context(|| format!("writing {}", p.display()))?;
     Ok(md)
+}
+
+/// Step 3's sections of the report.
+fn step3_report(md: &mut String, t: &Tuned) {
+    for (class, rows) in &t.points {
+        let _ = writeln!(
+            md,
+            "\n## Step 3: the {} point(s), on {}\n\n| candidate | MPC score | MPC failed | LQTI score | LQTI failed | sum |\n|---|---|---|---|---|---|",
+            class.key(),
+            point_scenarios(*class).iter().map(|s| s.name()).collect::<Vec<_>>().join(", ")
+        );
+        for (_, m, l) in rows {
+            let base = m.what.split(" (refused").next().unwrap_or(&m.what);
+            let mut what = base.to_owned();
+            for (law, s) in [("MPC", m), ("LQTI", l)] {
+                if let Some(cause) = s.what.split(" (refused by the design: ").nth(1) {
+                    let _ = write!(what, " ({law} refused by the design: {}", cause.replace('|', "/"));
+                }
+            }
+            let _ = writeln!(
+                md,
+                "| {} | {:.3} | {} | {:.3} | {} | {:.3} |",
+                what,
+                m.score,
+                m.failures,
+                l.score,
+                l.failures,
+                m.score + l.score
+            );
+        }
+        let w = t.chosen_points.of(*class);
+        let _ = writeln!(md, "\nChosen: **position weight x{}, input weight x{}**.", w.position_weight, w.input_weight);
+    }
+}
+
+/// Writes each law's run file: its tuning with step 3's multipliers.
+fn write_run_files(out: &Path, t: &Tuned, seeds: &[u64], files: [(&str, Law, &CascadeConfig, &str); 2]) -> Result<()> {
+    let seed_list: Vec<String> = seeds.iter().map(u64::to_string).collect();
+    for (file, law, cascade, what) in files {
+        let mut c = law.config(&SimConfig::new(Scenario::Autonomous, ControllerKind::Mpc, Disturbance::Wind, seeds[0]));
+        c.cascade = cascade.clone();
+        c.cascade.points = t.chosen_points;
+        let text = format!(
+            "# Written by `dfuav-stack tune` (training seeds {}): {}, per-point multipliers of step 3.\n# Fly any scenario with it: sim --config {} --scenario fb\n{}",
+            seed_list.join(", "),
+            what,
+            out.join(file).display(),
+            toml::to_string(&c).context("serialising the tuned run file")?
+        );
+        let p = out.join(file);
+        std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]
