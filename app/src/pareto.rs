@@ -9,7 +9,8 @@
 //! LQTI's tuning, without feedforward). Per scenario, on the held-out seeds, wind set: each law's
 //! mean position MSE against its mean input total variation, one curve per law (`pareto.png`, one
 //! panel per scenario), and a table (`pareto.md`, `pareto.csv`) that says which law has the
-//! smaller error at equal effort: both curves interpolated (piecewise linear in ln MSE against
+//! smaller error at equal effort: each curve through the law's points whose flights all passed
+//! their outcome criteria, both curves interpolated (piecewise linear in ln MSE against
 //! total variation, over the candidates sorted by total variation) on the overlap of their
 //! effort ranges, at [`OVERLAP_SAMPLES`] evenly spaced efforts; "no overlap" when the ranges are
 //! disjoint.
@@ -126,11 +127,13 @@ pub fn sweep(seeds: &[u64], input_weights: &[f64], jobs: usize, tunings: &Tuning
     Ok(Sweep { seeds: seeds.to_vec(), input_weights: input_weights.to_vec(), curves, refused })
 }
 
-/// A curve as (total variation, ln MSE), sorted by total variation, non-finite points left out.
+/// A curve as (total variation, ln MSE), sorted by total variation: the points whose flights all
+/// passed their outcome criteria (a failed flight's error says how it failed, not how well it
+/// tracked: its point is in the table, not on the curve).
 fn curve(points: &[Point]) -> Vec<(f64, f64)> {
     let mut c: Vec<(f64, f64)> = points
         .iter()
-        .filter(|p| p.total_variation.is_finite() && p.mse_m2.is_finite() && p.mse_m2 > 0.0)
+        .filter(|p| p.failed == 0 && p.total_variation.is_finite() && p.mse_m2.is_finite() && p.mse_m2 > 0.0)
         .map(|p| (p.total_variation, p.mse_m2.ln()))
         .collect();
     c.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -219,21 +222,29 @@ pub fn write(out: &Path, s: &Sweep) -> Result<String> {
         "# Equal effort (dfuav-stack compare --pareto, held-out seeds {}, wind set)\n\n\
          Both loops' input weights (`cascade.outer.r`, `cascade.inner.r`) multiplied by {} for every law, each \
          law otherwise on its tuning. Per point: mean position MSE [m²] over the seeds / mean input total \
-         variation (failed flights in brackets). At equal effort: both curves interpolated on the overlap of \
-         their total-variation ranges ({OVERLAP_SAMPLES} efforts, linear in ln MSE); the ratio is the geometric \
+         variation (failed flights in brackets). At equal effort: each law's curve through its points with \
+         no failed flight, both curves interpolated on the overlap of their total-variation ranges ({OVERLAP_SAMPLES} efforts, linear in ln MSE); the ratio is the geometric \
          mean of MSE(MPC) / MSE(other) there.\n\n",
         seeds.join(", "),
         ks.join(", ")
     );
     md.push_str("| scenario | MPC vs LQTI at equal effort | MPC vs LQTI paper at equal effort |\n|---|---|---|\n");
+    let pair = |a: &[Point], b: &[Point], an: &str, bn: &str| -> String {
+        for (pts, n) in [(a, an), (b, bn)] {
+            if curve(pts).is_empty() {
+                return format!("no overlap ({n}: no point with every flight passed)");
+            }
+        }
+        verdict_text(&at_equal_effort(a, b), an, bn)
+    };
     for sc in Scenario::COMPARED {
         let m = of(sc, Law::Mpc);
         let _ = writeln!(
             md,
             "| {} | {} | {} |",
             sc.name(),
-            verdict_text(&at_equal_effort(m, of(sc, Law::Lqti)), "MPC", "LQTI"),
-            verdict_text(&at_equal_effort(m, of(sc, Law::LqtiPaper)), "MPC", "LQTI paper"),
+            pair(m, of(sc, Law::Lqti), "MPC", "LQTI"),
+            pair(m, of(sc, Law::LqtiPaper), "MPC", "LQTI paper"),
         );
     }
     let _ = writeln!(
@@ -331,6 +342,14 @@ mod tests {
         assert!(ratio < 1.0, "{ratio}");
         let Verdict::Overlap { a_lower, .. } = at_equal_effort(&b, &a) else { panic!() };
         assert_eq!(a_lower, 0);
+    }
+
+    #[test]
+    fn a_point_with_a_failed_flight_is_not_on_the_curve() {
+        let mut a = pts(&[(10.0, 1.0), (30.0, 0.25), (50.0, 500.0)]);
+        a[2].failed = 1;
+        let b = pts(&[(40.0, 0.2), (60.0, 0.1)]);
+        assert_eq!(at_equal_effort(&a, &b), Verdict::NoOverlap, "a's curve ends at TV 30");
     }
 
     #[test]
