@@ -330,16 +330,29 @@ fn per_point_multipliers_change_only_the_points_of_their_class() {
         // Unit multipliers written out are the default, bit for bit.
         assert!(same(&fb, &flown(Scenario::Fb, c, Some(("hover", WeightScale::default())))));
     }
+    // The largest change of each command from one cycle to the next (throttle, aileron, elevator, rudder).
+    let steps = |rows: &[flight::sim::FlightRow]| -> [f64; 4] {
+        let mut m = [0.0f64; 4];
+        for w in rows.windows(2) {
+            let (a, b) = (w[0].cmd.to_vector(), w[1].cmd.to_vector());
+            for i in 0..4 {
+                m[i] = m[i].max((a[i] - b[i]).abs());
+            }
+        }
+        m
+    };
     for c in [ControllerKind::Mpc, ControllerKind::Lqti] {
+        let shared = run(&cfg(Scenario::Htol, c, Disturbance::Wind, 2)).unwrap();
         let mut k = cfg(Scenario::Htol, c, Disturbance::Wind, 2);
         k.cascade.points.transition = double;
         let r = run(&k).unwrap();
         assert!(r.summary["schedule"]["switches"].as_u64().unwrap() >= 5, "{c:?}: {}", r.summary["schedule"]);
-        // The switches stay bumpless: no command jumps by more than its rate bound allows
-        // (throttle 2 /s, vanes 300 deg/s over the 10 ms cycle), and the flight ends on its reference.
-        for w in r.rows.windows(2) {
-            let (a, b) = (&w[0].cmd, &w[1].cmd);
-            assert!((a.throttle - b.throttle).abs() <= 2.0 * 0.01 + 1e-9, "{c:?}: throttle jump at {}", w[1].t_s);
+        // The switches between points designed with different weights stay bumpless: no command
+        // steps more from one cycle to the next than with one set of weights (the trim moves the
+        // commands too, so the bound is the shared-weights flight's own, with a margin).
+        let (a, b) = (steps(&shared.rows), steps(&r.rows));
+        for i in 0..4 {
+            assert!(b[i] <= 1.5 * a[i] + 1e-3, "{c:?}: input {i} steps {} against {} with shared weights", b[i], a[i]);
         }
         for row in &r.rows[r.rows.len() - 100..] {
             let e = (row.pos_ned_m - row.ref_ned_m).norm();
