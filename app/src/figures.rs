@@ -200,10 +200,13 @@ pub fn pareto_figure(path: &Path, caption: &str, laws: &[(&str, Vec<(f64, f64)>)
     draw_panels_x(path, caption, std::slice::from_ref(&panel), "mean input total variation")
 }
 
+/// One panel of [`pareto_grid`]: its title and each law's (name, points).
+pub type ParetoPanel<'a> = (String, Vec<(&'a str, Vec<(f64, f64)>)>);
+
 /// The equal-effort view: one panel per scenario (`panels`: title and its laws' curves), each law a
 /// line with a marker per candidate (x: mean input total variation, y: log10 of the mean position
 /// MSE [m²]), in a grid of three columns.
-pub fn pareto_grid(path: &Path, caption: &str, panels: &[(String, Vec<(&str, Vec<(f64, f64)>)>)]) -> Result<()> {
+pub fn pareto_grid(path: &Path, caption: &str, panels: &[ParetoPanel]) -> Result<()> {
     let colours = [BLUE, RED, GREEN, MAGENTA];
     let root = BitMapBackend::new(path, (W + 300, H + 300)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;

@@ -99,10 +99,8 @@ pub fn sweep(seeds: &[u64], input_weights: &[f64], jobs: usize, tunings: &Tuning
                 continue;
             }
         };
-        let tv: f64 = r.summary["input_total_variation"]
-            .as_array()
-            .map_or(f64::NAN, |a| a.iter().filter_map(serde_json::Value::as_f64).sum());
-        let failed = r.summary["outcome"]["passed"].as_bool() != Some(true);
+        let tv = r.summary.total_variation();
+        let failed = !r.summary.outcome.passed;
         flown.push((sc, law, k, pos_mse(&r.summary), tv, failed));
     }
     let mut curves = Vec::new();
@@ -180,7 +178,7 @@ pub fn at_equal_effort(a: &[Point], b: &[Point]) -> Verdict {
     }
     let lo = ca[0].0.max(cb[0].0);
     let hi = ca[ca.len() - 1].0.min(cb[cb.len() - 1].0);
-    if !(hi >= lo) {
+    if hi < lo || hi.is_nan() || lo.is_nan() {
         return Verdict::NoOverlap;
     }
     let n = if hi > lo { OVERLAP_SAMPLES } else { 1 };
@@ -279,7 +277,7 @@ pub fn write(out: &Path, s: &Sweep) -> Result<String> {
             }
         }
     }
-    let panels: Vec<(String, Vec<(&str, Vec<(f64, f64)>)>)> = Scenario::COMPARED
+    let panels: Vec<crate::figures::ParetoPanel> = Scenario::COMPARED
         .iter()
         .map(|&sc| {
             let series = LAWS

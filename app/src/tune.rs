@@ -47,8 +47,8 @@ use control::tracker::ControllerKind;
 use dfuav::trajectory::Scenario;
 
 use crate::compare::{Law, fly_all, pos_mse};
-use flight::summary::Summary;
 use dfuav::schedule::{PointClass, ScheduleWeights, WeightScale};
+use flight::summary::Summary;
 use runfile::cascade::CascadeConfig;
 use runfile::{Disturbance, SimConfig};
 
@@ -245,7 +245,7 @@ pub struct Tuned {
     pub lqti: Vec<Score>,
     /// Step 3: per class of operating point, its candidates: ((position, input) multipliers,
     /// MPC score, LQTI score).
-    pub points: Vec<(PointClass, Vec<PointRow>)>,
+    pub points: Vec<PointRows>,
     /// Step 3's choice, in both laws' run files.
     pub chosen_points: ScheduleWeights,
     /// Steps 0-2 taken from a previous run (`--points-from`).
@@ -266,6 +266,9 @@ pub struct Previous {
 /// One candidate of step 3: its (position-weight, input-weight) multipliers, the MPC's score, the
 /// LQTI's score.
 pub type PointRow = ((f64, f64), Score, Score);
+
+/// Step 3's candidates of one class of operating point.
+pub type PointRows = (PointClass, Vec<PointRow>);
 
 /// Runs the procedure on `seeds` with `jobs` workers, from the default tuning.
 pub fn tune(seeds: &[u64], jobs: usize) -> Result<Tuned> {
@@ -353,7 +356,7 @@ fn tune_points(
     lqti_tuned: &CascadeConfig,
     seeds: &[u64],
     jobs: usize,
-) -> Result<(Vec<(PointClass, Vec<PointRow>)>, ScheduleWeights)> {
+) -> Result<(Vec<PointRows>, ScheduleWeights)> {
     let mut chosen_points = ScheduleWeights::default();
     let mut points = Vec::new();
     for class in PointClass::ALL {

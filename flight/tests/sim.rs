@@ -346,7 +346,7 @@ fn per_point_multipliers_change_only_the_points_of_their_class() {
         let mut k = cfg(Scenario::Htol, c, Disturbance::Wind, 2);
         k.cascade.points.transition = double;
         let r = run(&k).unwrap();
-        assert!(r.summary["schedule"]["switches"].as_u64().unwrap() >= 5, "{c:?}: {}", r.summary["schedule"]);
+        assert!(r.summary.schedule.switches >= 5, "{c:?}: {:?}", r.summary.schedule);
         // The switches between points designed with different weights stay bumpless: no command
         // steps more from one cycle to the next than with one set of weights (the trim moves the
         // commands too, so the bound is the shared-weights flight's own, with a margin).
