@@ -99,7 +99,7 @@ impl StageTiming {
         }
     }
     fn end_ns(&self) -> u64 {
-        self.received_ns + self.window_ns
+        self.received_ns.saturating_add(self.window_ns)
     }
 }
 

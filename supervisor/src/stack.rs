@@ -901,7 +901,8 @@ impl<'a> Flight<'a> {
                 let timing = StageTiming::of(&s);
                 self.last_windows[i] = Some(LastWindow { cycle: k, timing });
                 if timing.injected {
-                    self.injected[1 + i] = Some((timing.received_ns, s.header.publish_ns + s.held_back_ns, k));
+                    self.injected[1 + i] =
+                        Some((timing.received_ns, s.header.publish_ns.saturating_add(s.held_back_ns), k));
                 }
             }
         }
