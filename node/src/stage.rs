@@ -38,9 +38,10 @@ pub trait Stage {
     fn step(&mut self, input: &Self::Input, r: &msg::Reference) -> Result<(Self::Output, msg::Status)>;
     /// After a step: forget what the cycle consumed besides its input.
     fn consumed(&mut self) {}
-    /// Whether the stage also wakes on its references (the estimator: under the realtime schedule a
-    /// reference can come after the measurement it goes with, and a stage that woke only on its
-    /// input would wait a whole period for the next one). The others get theirs a cycle ahead.
+    /// Whether the stage also wakes on its references under the realtime schedule (the estimator:
+    /// there a reference can come after the measurement it goes with, and a stage that woke only on
+    /// its input would wait a whole period for the next one). The others get theirs a cycle ahead;
+    /// in lockstep every stage does (the plant measures on the reference).
     const WAKES_ON_REFERENCE: bool = false;
     /// Whether the stage starts its next step from the command the plant applied when that was
     /// not the cascade's (the fallback's, or one held over a miss): it then takes the plant's
@@ -145,7 +146,9 @@ fn offer(applied: &mut Option<msg::ActuatorCmd>, c: &msg::ActuatorCmd) {
 /// Runs the stage `make` builds (after the loop's ports exist) until the shutdown tick, a
 /// termination signal, or the supervisor's death.
 pub fn run<S: Stage>(p: &mut Process, make: impl FnOnce(&Node) -> Result<S>) -> Result<()> {
-    let refs = match S::WAKES_ON_REFERENCE {
+    // (Lockstep: the plant measures on the reference, so it is always there first.)
+    let wake_on_refs = S::WAKES_ON_REFERENCE && p.realtime;
+    let refs = match wake_on_refs {
         true => p.node.subscriber(&topic::REFERENCE)?,
         false => p.node.quiet_subscriber(&topic::REFERENCE)?,
     };
@@ -169,7 +172,7 @@ pub fn run<S: Stage>(p: &mut Process, make: impl FnOnce(&Node) -> Result<S>) -> 
     let _attached = (
         waiter.attach(&p.ticks)?,
         waiter.attach(&inputs)?,
-        if S::WAKES_ON_REFERENCE { Some(waiter.attach(&refs)?) } else { None },
+        if wake_on_refs { Some(waiter.attach(&refs)?) } else { None },
     );
     let (mut refs_k, mut pending) = (References::default(), None::<(S::Input, u64, u64)>);
     let name = p.role.name();
