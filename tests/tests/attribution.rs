@@ -58,11 +58,21 @@ fn each_miss_has_its_cause_compute_fault_or_machine_and_the_counts_add_up() {
         record: false,
         witness: true,
     };
-    // From outside the stack: SIGSTOP mpc-outer for 150 ms, 6 s after it started (flight time
-    // 4-6 s: start-up takes 0-2 s), once the earlier stalls are over.
+    // From outside the stack: SIGSTOP mpc-outer for 150 ms once it has waited for 400 inputs
+    // (about 4 s of flight, one wait per cycle: the earlier stalls are over, 5 s of flight left).
     let stopper = std::thread::spawn(move || {
         let pid = child_pid("mpc-outer", run_id, Duration::from_secs(30)).expect("mpc-outer started");
-        std::thread::sleep(Duration::from_secs(6));
+        let waits = || {
+            let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+            s.lines()
+                .find_map(|l| l.strip_prefix("voluntary_ctxt_switches:"))
+                .and_then(|v| v.trim().parse::<u64>().ok())
+                .unwrap_or(0)
+        };
+        let t0 = Instant::now();
+        while waits() < 400 && t0.elapsed() < Duration::from_secs(60) {
+            std::thread::sleep(Duration::from_millis(10));
+        }
         let p = nix::unistd::Pid::from_raw(pid);
         let from = bus::msg::monotonic_ns();
         nix::sys::signal::kill(p, nix::sys::signal::Signal::SIGSTOP).unwrap();
