@@ -194,10 +194,10 @@ pub fn run<S: Stage>(p: &mut Process, make: impl FnOnce(&Node) -> Result<S>) -> 
                     stage.on_applied(&t.applied);
                 }
                 let t_s = k as f64 * ts_s;
-                let injected = inject.stall(name, k).is_some()
-                    || inject.transport_delay(S::OUTPUT.name).is_some()
-                    || faults.acts_at(t_s);
-                pause(inject.stall(name, k));
+                let stall = inject.stall(name, k);
+                let injected =
+                    stall.is_some() || inject.transport_delay(S::OUTPUT.name).is_some() || faults.acts_at(t_s);
+                pause(stall);
                 pause(faults.stall(t_s));
                 crate::inject::burn(inject.busy_stall(name, k));
                 stage.record_side(rec);

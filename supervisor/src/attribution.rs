@@ -53,6 +53,16 @@ impl Cause {
     /// Every cause, in report order.
     pub const ALL: [Cause; 4] = [Cause::Machine, Cause::Compute, Cause::Transport, Cause::Fault];
 
+    /// Its name in the reports (as serialised).
+    pub fn name(self) -> &'static str {
+        match self {
+            Cause::Machine => "machine",
+            Cause::Compute => "compute",
+            Cause::Transport => "transport",
+            Cause::Fault => "fault",
+        }
+    }
+
     /// The stack caused it (compute, transport), as opposed to the machine or an injection.
     pub fn stack_attributed(self) -> bool {
         matches!(self, Cause::Compute | Cause::Transport)
@@ -245,26 +255,22 @@ pub fn attribute(
         evidence,
         segments_us,
     };
-    let injected_here = t.measurement.is_some_and(|m| m.1)
-        || t.stages.iter().zip(["estimator", "mpc-outer", "mpc-inner"]).any(|(s, _)| s.is_some_and(|s| s.injected));
     if let Some(f) = fault {
         return done(Cause::Fault, "injection", f);
     }
-    if injected_here {
-        let who: Vec<&str> = std::iter::once(("plant", t.measurement.is_some_and(|m| m.1)))
-            .chain(
-                t.stages
-                    .iter()
-                    .zip(["estimator", "mpc-outer", "mpc-inner"])
-                    .map(|(s, n)| (n, s.is_some_and(|s| s.injected))),
-            )
-            .filter(|(_, i)| *i)
-            .map(|(n, _)| n)
-            .collect();
+    let injected: Vec<&str> = std::iter::once(("plant", t.measurement.is_some_and(|m| m.1)))
+        .chain(
+            ["estimator", "mpc-outer", "mpc-inner"]
+                .into_iter()
+                .zip(t.stages.iter().map(|s| s.is_some_and(|s| s.injected))),
+        )
+        .filter_map(|(n, i)| i.then_some(n))
+        .collect();
+    if let Some(first) = injected.first() {
         return done(
             Cause::Fault,
-            who[0],
-            format!("{} slept an injected delay or stall in this cycle", who.join(", ")),
+            first,
+            format!("{} slept an injected delay or stall in this cycle", injected.join(", ")),
         );
     }
     // The longest segment, the missing one included (it runs to the deadline).
@@ -683,19 +689,19 @@ impl Misses {
     pub fn report(&self) -> MissReport {
         MissReport {
             count: self.count(),
-            by_cause: Cause::ALL
-                .iter()
-                .map(|c| {
-                    (
-                        serde_json::to_value(c).ok().and_then(|v| v.as_str().map(str::to_owned)).unwrap_or_default(),
-                        self.of(*c),
-                    )
-                })
-                .collect(),
-            stack_attributed: Cause::ALL.iter().filter(|c| c.stack_attributed()).map(|c| self.of(*c)).sum(),
+            by_cause: self.by_cause(),
+            stack_attributed: self.stack_attributed(),
             list: self.list.clone(),
             rule: RULE,
         }
+    }
+    /// The counts by cause name.
+    pub fn by_cause(&self) -> std::collections::BTreeMap<String, u64> {
+        Cause::ALL.iter().map(|c| (c.name().to_owned(), self.of(*c))).collect()
+    }
+    /// Compute + transport: the misses the stack caused.
+    pub fn stack_attributed(&self) -> u64 {
+        Cause::ALL.iter().filter(|c| c.stack_attributed()).map(|c| self.of(*c)).sum()
     }
 }
 

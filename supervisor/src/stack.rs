@@ -719,9 +719,6 @@ impl<'a> Flight<'a> {
                 x if x == Source::MpcOuter as u32 => c.outer = Some(*s),
                 x if x == Source::MpcInner as u32 => c.inner = Some(*s),
                 x if x == Source::Estimator as u32 => {
-                    c.estimator_status = true;
-                    c.estimator_latency_ns = s.input_latency_ns;
-                    c.estimator_compute_ns = s.compute_ns;
                     c.est_status = Some(*s);
                 }
                 _ => {}
@@ -807,7 +804,9 @@ impl<'a> Flight<'a> {
             lat.record(Metric::E2e, e2e);
             if c.complete() {
                 // What the bus and the scheduler add: e2e less the three stages' compute.
-                let compute = c.estimator_compute_ns + if so.solved == 1 { so.compute_ns } else { 0 } + si.compute_ns;
+                let compute = c.est_status.map_or(0, |e| e.compute_ns)
+                    + if so.solved == 1 { so.compute_ns } else { 0 }
+                    + si.compute_ns;
                 lat.record(Metric::E2eTransport, e2e.saturating_sub(compute));
             }
         }
@@ -821,9 +820,9 @@ impl<'a> Flight<'a> {
             lat.record(Metric::HopAttitudeSetpoint, si.input_latency_ns);
             lat.record(Metric::StageMpcInner, si.compute_ns);
         }
-        if c.estimator_status {
-            lat.record(Metric::HopMeasurement, c.estimator_latency_ns);
-            lat.record(Metric::StageEstimator, c.estimator_compute_ns);
+        if let Some(e) = c.est_status {
+            lat.record(Metric::HopMeasurement, e.input_latency_ns);
+            lat.record(Metric::StageEstimator, e.compute_ns);
         }
         if self.realtime {
             lat.record(Metric::PlantLateness, t.lateness_ns);
@@ -972,8 +971,8 @@ impl<'a> Flight<'a> {
             deadline_misses: self.deadline_misses,
             stale_cycles: self.stale_cycles,
             first_miss_cycle: self.first_miss_cycle,
-            miss_causes: if self.realtime { self.misses.report().by_cause } else { BTreeMap::new() },
-            stack_attributed_misses: self.misses.report().stack_attributed,
+            miss_causes: if self.realtime { self.misses.by_cause() } else { BTreeMap::new() },
+            stack_attributed_misses: self.misses.stack_attributed(),
             sched_fifo_processes: self.ready.fifo + usize::from(self.ready.supervisor_fifo),
             memory_locked_processes: self.ready.locked + usize::from(self.ready.normal.1),
             topics,

@@ -163,11 +163,8 @@ pub(super) struct Collect {
     pub(super) truth: Option<msg::GroundTruth>,
     pub(super) outer: Option<msg::Status>,
     pub(super) inner: Option<msg::Status>,
-    pub(super) estimator_status: bool,
-    /// The estimator's Status of the cycle (its timing, for the attribution of a miss).
+    /// The estimator's Status of the cycle (its hop, compute and timing).
     pub(super) est_status: Option<msg::Status>,
-    pub(super) estimator_latency_ns: u64,
-    pub(super) estimator_compute_ns: u64,
 }
 
 impl Collect {
@@ -179,7 +176,7 @@ impl Collect {
             && self.truth.is_some()
             && self.outer.is_some()
             && self.inner.is_some()
-            && self.estimator_status
+            && self.est_status.is_some()
     }
 
     /// How many of the cycle's messages are in (progress, without building strings per wake).
@@ -192,7 +189,7 @@ impl Collect {
             self.truth.is_some(),
             self.outer.is_some(),
             self.inner.is_some(),
-            self.estimator_status,
+            self.est_status.is_some(),
         ]
         .into_iter()
         .filter(|h| *h)
@@ -209,7 +206,7 @@ impl Collect {
             ("ground_truth", self.truth.is_some()),
             ("status of mpc-outer", self.outer.is_some()),
             ("status of mpc-inner", self.inner.is_some()),
-            ("status of the estimator", self.estimator_status),
+            ("status of the estimator", self.est_status.is_some()),
         ] {
             if !have {
                 m.push(name);
