@@ -239,6 +239,35 @@ fn table(cells: &[Cell], metric: &str, sets: &[Disturbance]) -> (String, String)
     (md, csv)
 }
 
+/// Where the position error comes from, per scenario and law (wind set, means over the seeds):
+/// each class of the reference's motion with its share of the time, its position MSE and its
+/// share of the squared error (`flight::summary::ErrorByMotion`).
+fn by_motion(cells: &[Cell], d: Disturbance) -> String {
+    let mut md = String::from(
+        "| scenario | law | hold: time, MSE [m²], share | vertical: time, MSE [m²], share | horizontal: time, MSE [m²], share |\n|---|---|---|---|---|\n",
+    );
+    for sc in Scenario::COMPARED {
+        for law in LAWS {
+            let _ = write!(md, "| {} | {} |", sc.name(), law.name().to_uppercase());
+            for k in 0..3 {
+                let pick = |s: &Summary, f: fn(&flight::summary::MotionError) -> f64| {
+                    f(s.position_error_by_motion.classes()[k].1)
+                };
+                let t = mean(cells, sc, law, d, |s| pick(s, |c| c.time_fraction));
+                if t.is_nan() || t <= 0.0 {
+                    let _ = write!(md, " — |");
+                    continue;
+                }
+                let m = mean(cells, sc, law, d, |s| pick(s, |c| c.position_mse_m2));
+                let e = mean(cells, sc, law, d, |s| pick(s, |c| c.error_fraction));
+                let _ = write!(md, " {:.0} %, {:.3}, **{:.0} %** |", t * 100.0, m, e * 100.0);
+            }
+            md.push('\n');
+        }
+    }
+    md
+}
+
 /// Position MSE [m²] of a run.
 pub fn pos_mse(s: &Summary) -> f64 {
     s.position_mse()
@@ -375,6 +404,14 @@ pub fn write(out: &Path, cells: &[Cell]) -> Result<String> {
     let _ = writeln!(md, "## Table 2: MSE with disturbances (wind)\n\n{t2}");
     let _ = writeln!(md, "## Table 3: MSE with disturbances and uncertainties\n\n{t3}");
     let _ = writeln!(md, "## Table 4: MAE\n\n{t4}");
+    let _ = writeln!(
+        md,
+        "## Where the position error comes from (wind)\n\nEach cycle by what the reference does: hold (below {} m/s), \
+         vertical (climbing or descending at least as fast as it moves horizontally), horizontal; share of the \
+         flight's time, position MSE there, and share of the summed squared position error (means over the seeds).\n\n{}",
+        flight::summary::HOLD_SPEED_M_S,
+        by_motion(cells, Disturbance::Wind)
+    );
     let _ = writeln!(md, "## The paper's claims\n\n{cl}");
     let mut diverged = Vec::new();
     for c in cells {

@@ -193,6 +193,12 @@ pub(crate) fn summarise(cfg: &SimConfig, v: &Vehicle, rows: &[FlightRow], end: F
         landed_at_s: rows.iter().find(|r| !r.armed).map(|r| r.t_s),
         mse: obj(&se),
         mae: obj(&ae),
+        position_error_by_motion: {
+            let t: Vec<f64> = rows.iter().map(|r| r.t_s).collect();
+            let re: Vec<[f64; 3]> = rows.iter().map(|r| r.ref_ned_m.into()).collect();
+            let er: Vec<[f64; 3]> = rows.iter().map(|r| (r.pos_ned_m - r.ref_ned_m).into()).collect();
+            crate::summary::ErrorByMotion::of(&t, &re, &er)
+        },
         units: "mse/mae: m², m and rad², rad; attitude errors against the commanded attitude, paper axes".to_owned(),
         max_constraint_violation: viol.max(0.0),
         max_constraint_violation_at_s: viol_at,
@@ -315,6 +321,20 @@ impl SimResult {
             );
         }
         let _ = writeln!(s, "\n(MSE of angles in deg², MAE in deg.)\n");
+        let _ = writeln!(
+            s,
+            "| reference | share of time | position MSE [m²] | share of squared error |\n|---|---|---|---|"
+        );
+        for (name, c) in j.position_error_by_motion.classes() {
+            let _ = writeln!(
+                s,
+                "| {name} | {:.1} % | {:.4e} | {:.1} % |",
+                shown(c.time_fraction) * 100.0,
+                shown(c.position_mse_m2),
+                shown(c.error_fraction) * 100.0
+            );
+        }
+        let _ = writeln!(s);
         let _ = writeln!(s, "max constraint violation: {:.3e}", shown(j.max_constraint_violation));
         for (lp, o) in [("inner", &j.solver.inner), ("outer", &j.solver.outer)] {
             let _ = writeln!(

@@ -53,6 +53,8 @@ pub struct Summary {
     pub mse: Axes,
     /// Mean absolute errors per axis (m, rad).
     pub mae: Axes,
+    /// The position error split by what the reference does at each cycle: where the error comes from.
+    pub position_error_by_motion: ErrorByMotion,
     /// The units of `mse` and `mae`, in words.
     pub units: String,
     /// Largest violation of the commands' box and rate bounds (armed cycles).
@@ -122,6 +124,80 @@ impl Axes {
     /// The position axes' sum, N + E + D.
     pub fn position_sum(&self) -> f64 {
         self.n + self.e + self.d
+    }
+}
+
+/// [m/s] below this reference speed a cycle counts as `hold` in [`ErrorByMotion`].
+pub const HOLD_SPEED_M_S: f64 = 0.05;
+
+/// The position error split by the reference's motion at each cycle (its velocity by central
+/// differences of its positions): `hold` (speed below [`HOLD_SPEED_M_S`]), `vertical` (climbing or
+/// descending at least as fast as it moves horizontally), `horizontal` (the rest).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ErrorByMotion {
+    /// The reference at rest.
+    pub hold: MotionError,
+    /// Climbs and descents.
+    pub vertical: MotionError,
+    /// Horizontal motion (with or without a vertical component smaller than it).
+    pub horizontal: MotionError,
+}
+
+/// One class of [`ErrorByMotion`].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MotionError {
+    /// [-] fraction of the flight's cycles in this class.
+    #[serde(deserialize_with = "nan_if_null")]
+    pub time_fraction: f64,
+    /// [m²] position MSE (N + E + D) over these cycles (NaN when there are none).
+    #[serde(deserialize_with = "nan_if_null")]
+    pub position_mse_m2: f64,
+    /// [-] these cycles' share of the flight's summed squared position error (NaN when it is 0).
+    #[serde(deserialize_with = "nan_if_null")]
+    pub error_fraction: f64,
+}
+
+/// The class of a reference velocity (NED, m/s) in [`ErrorByMotion`]: 0 hold, 1 vertical, 2 horizontal.
+fn motion_class(v: [f64; 3]) -> usize {
+    let h = v[0].hypot(v[1]);
+    let z = v[2].abs();
+    if h.max(z) < HOLD_SPEED_M_S {
+        0
+    } else if z >= h {
+        1
+    } else {
+        2
+    }
+}
+
+impl ErrorByMotion {
+    /// From each cycle's time [s], reference position and position error (NED, m), in time order.
+    pub fn of(t_s: &[f64], ref_ned_m: &[[f64; 3]], err_ned_m: &[[f64; 3]]) -> Self {
+        let n = t_s.len().min(ref_ned_m.len()).min(err_ned_m.len());
+        let mut count = [0usize; 3];
+        let mut sq = [0.0f64; 3];
+        for (i, err) in err_ned_m.iter().take(n).enumerate() {
+            let (a, b) = (i.saturating_sub(1), (i + 1).min(n - 1));
+            let dt = t_s[b] - t_s[a];
+            let v = if dt > 0.0 { [0, 1, 2].map(|k| (ref_ned_m[b][k] - ref_ned_m[a][k]) / dt) } else { [0.0; 3] };
+            let c = motion_class(v);
+            count[c] += 1;
+            sq[c] += err.iter().map(|e| e * e).sum::<f64>();
+        }
+        let total: f64 = sq.iter().sum();
+        let class = |c: usize| MotionError {
+            time_fraction: if n > 0 { count[c] as f64 / n as f64 } else { f64::NAN },
+            position_mse_m2: if count[c] > 0 { sq[c] / count[c] as f64 } else { f64::NAN },
+            error_fraction: if total > 0.0 { sq[c] / total } else { f64::NAN },
+        };
+        Self { hold: class(0), vertical: class(1), horizontal: class(2) }
+    }
+
+    /// (name, class) in the order hold, vertical, horizontal.
+    pub fn classes(&self) -> [(&'static str, &MotionError); 3] {
+        [("hold", &self.hold), ("vertical", &self.vertical), ("horizontal", &self.horizontal)]
     }
 }
 
@@ -485,4 +561,48 @@ fn nan_if_null<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
 fn nan_if_null_array<'de, D: Deserializer<'de>>(d: D) -> Result<[f64; 4], D::Error> {
     let v = <[Option<f64>; 4]>::deserialize(d)?;
     Ok(v.map(|x| x.unwrap_or(f64::NAN)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_error_is_split_by_what_the_reference_does() {
+        // 1 s at rest, 1 s climbing at 1 m/s, 1 s flying north at 2 m/s while climbing at 1 m/s;
+        // position errors 0.1, 0.3, 0.2 m in each (on N, D and E).
+        let ts = 0.01;
+        let (mut t, mut r, mut e) = (Vec::new(), Vec::new(), Vec::new());
+        let mut p = [0.0, 0.0, -5.0];
+        for i in 0..300 {
+            let (v, err) = match i / 100 {
+                0 => ([0.0, 0.0, 0.0], [0.1, 0.0, 0.0]),
+                1 => ([0.0, 0.0, -1.0], [0.0, 0.0, 0.3]),
+                _ => ([2.0, 0.0, -1.0], [0.0, 0.2, 0.0]),
+            };
+            t.push(i as f64 * ts);
+            r.push(p);
+            e.push(err);
+            for k in 0..3 {
+                p[k] += v[k] * ts;
+            }
+        }
+        let m = ErrorByMotion::of(&t, &r, &e);
+        // The two cycles at each change of motion see the mean of both sides' velocities.
+        for (c, frac, mse) in
+            [(&m.hold, 1.0 / 3.0, 0.01), (&m.vertical, 1.0 / 3.0, 0.09), (&m.horizontal, 1.0 / 3.0, 0.04)]
+        {
+            assert!((c.time_fraction - frac).abs() < 0.011, "{c:?}");
+            assert!((c.position_mse_m2 - mse).abs() < 0.003, "{c:?}");
+        }
+        let shares: f64 = m.classes().iter().map(|(_, c)| c.error_fraction).sum();
+        assert!((shares - 1.0).abs() < 1e-12);
+        assert!((m.vertical.error_fraction - 0.09 / 0.14).abs() < 0.02, "{:?}", m.vertical);
+        // Nothing flown: NaN, not a panic.
+        let none = ErrorByMotion::of(&[], &[], &[]);
+        assert!(none.hold.time_fraction.is_nan() && none.vertical.position_mse_m2.is_nan());
+        // Written and read back by the same type.
+        let back: ErrorByMotion = serde_json::from_str(&serde_json::to_string(&none).unwrap()).unwrap();
+        assert!(back.horizontal.error_fraction.is_nan());
+    }
 }
