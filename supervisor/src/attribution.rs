@@ -166,6 +166,176 @@ pub struct Attribution {
     pub segments_us: [Option<f64>; 9],
 }
 
+/// An injection known to act on a missed cycle, as the supervisor knows it (fixed size: its words
+/// are written at the end of the run).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum FaultNote {
+    /// `process`'s injected delay or stall of cycle `cycle` ran until `into_ns` into the missed cycle.
+    Span {
+        /// The process that slept it.
+        process: &'static str,
+        /// The cycle it was injected on.
+        cycle: u64,
+        /// [ns] how far into the missed cycle it ran.
+        into_ns: u64,
+    },
+    /// Entry `0` of the supervisor's fault plan (a kill or a stop) acted on the cycle.
+    Plan(usize),
+}
+
+/// A miss's evidence in numbers (fixed size, no allocation at the miss): [`Miss::attribution`]
+/// writes its words. [ns] throughout.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Evidence {
+    /// An injection the caller knows of.
+    Noted(FaultNote),
+    /// Messages of the cycle flagged injected: bit 0 the plant, 1-3 the estimator, mpc-outer, mpc-inner.
+    Flagged(u8),
+    /// The stage was still busy with an earlier cycle's window.
+    Busy { name: &'static str, cycle: u64, after: u64, window: u64, cpu: u64, share: u64 },
+    /// The stage before published its status but not its output.
+    NoOutput { before: &'static str, d: u64, silent: u64 },
+    /// Nothing of the stage: it was stopped.
+    Stopped { name: &'static str, d: u64 },
+    /// Nothing of the stage: it was not running.
+    NotRunning { name: &'static str, d: u64, silent: u64 },
+    /// Nothing of the stage although its input was out and its core free.
+    LostWake { name: &'static str, d: u64, silent: u64 },
+    /// No message of the cycle came.
+    NoMessage,
+    /// The plant woke late or its core was taken.
+    PlantLate { lateness: u64, d: u64, silent: u64 },
+    /// The plant's own step.
+    PlantStep { d: u64, lateness: u64 },
+    /// A stage's CPU time over its share.
+    StageCpu { name: &'static str, cpu: u64, window: u64, share: u64 },
+    /// A stage's long window with little CPU time.
+    StageOff { name: &'static str, window: u64, cpu: u64, share: u64, silent: u64 },
+    /// A late reference, the supervisor's core taken.
+    ReferenceTaken { d: u64, silent: u64 },
+    /// A late reference, the supervisor's core free.
+    ReferenceBehind { d: u64, silent: u64 },
+    /// A hop, its receiver's core taken.
+    HopTaken { name: &'static str, d: u64, silent: u64 },
+    /// A hop slow while its receiver's core ran.
+    HopSlow { name: &'static str, d: u64, silent: u64 },
+}
+
+/// Names of the processes in [`Evidence::Flagged`]'s bit order.
+const FLAGGED: [&str; 4] = ["plant", "estimator", "mpc-outer", "mpc-inner"];
+
+/// One miss as the supervisor keeps it at the miss: the verdict and its raw evidence (fixed size,
+/// `Copy`); [`Miss::attribution`] is the same miss in words, for the report.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Miss {
+    /// The missed cycle.
+    pub cycle: u64,
+    /// [ns] CLOCK_MONOTONIC when its command was due.
+    pub deadline_ns: u64,
+    /// Why.
+    pub cause: Cause,
+    /// Where in the chain: a segment of [`SEGMENTS`] or the injection's process.
+    pub at: &'static str,
+    evidence: Evidence,
+    /// [µs] the chain's segments as the messages place them (`None`: not known), in [`SEGMENTS`] order.
+    pub segments_us: [Option<f64>; 9],
+}
+
+impl Miss {
+    /// The miss in words; `plan` describes an entry of the supervisor's fault plan.
+    pub fn attribution(&self, plan: &dyn Fn(usize) -> String) -> Attribution {
+        Attribution {
+            cycle: self.cycle,
+            deadline_ns: self.deadline_ns,
+            cause: self.cause,
+            at: self.at.to_owned(),
+            evidence: self.words(plan),
+            segments_us: self.segments_us,
+        }
+    }
+
+    fn words(&self, plan: &dyn Fn(usize) -> String) -> String {
+        match self.evidence {
+            Evidence::Noted(FaultNote::Span { process, cycle, into_ns }) => format!(
+                "{process}'s injected delay or stall of cycle {cycle} ran until {:.1} µs into this cycle",
+                into_ns as f64 / 1e3
+            ),
+            Evidence::Noted(FaultNote::Plan(i)) => plan(i),
+            Evidence::Flagged(bits) => {
+                let names: Vec<&str> = (0..4).filter(|i| bits & (1 << i) != 0).map(|i| FLAGGED[i]).collect();
+                format!("{} slept an injected delay or stall in this cycle", names.join(", "))
+            }
+            Evidence::Busy { name, cycle, after, window, cpu, share } => format!(
+                "{name} was still busy with cycle {cycle} until {:.1} µs after this cycle's input: window {:.1} µs, CPU {:.1} µs (share {:.1} µs)",
+                us(after),
+                us(window),
+                us(cpu),
+                us(share)
+            ),
+            Evidence::NoOutput { before, d, silent } => format!(
+                "{before} published its status but not its output in the {:.1} µs to the deadline; the witness on its core was kept off {:.1} µs of them",
+                us(d),
+                us(silent)
+            ),
+            Evidence::Stopped { name, d } => format!(
+                "{name} published nothing for the cycle in the {:.1} µs to its deadline: it was stopped (SIGSTOP from outside the stack)",
+                us(d)
+            ),
+            Evidence::NotRunning { name, d, silent } => format!(
+                "{name} published nothing for the cycle in the {:.1} µs to its deadline: it was not running; the witness on its core was kept off {:.1} µs of them",
+                us(d),
+                us(silent)
+            ),
+            Evidence::LostWake { name, d, silent } => format!(
+                "{name} published nothing for the cycle in the {:.1} µs to its deadline although its input was out, it was not stopped and its core was free (the witness ran but {:.1} µs): its wake-up came late or not at all",
+                us(d),
+                us(silent)
+            ),
+            Evidence::NoMessage => "no message of the cycle came".into(),
+            Evidence::PlantLate { lateness, d, silent } => format!(
+                "the plant woke {:.1} µs late at the boundary and measured {:.1} µs after it; witness on its core kept off {:.1} µs",
+                us(lateness),
+                us(d),
+                us(silent)
+            ),
+            Evidence::PlantStep { d, lateness } => {
+                format!("the plant's step took {:.1} µs after a wake {:.1} µs late", us(d), us(lateness))
+            }
+            Evidence::StageCpu { name, cpu, window, share } => format!(
+                "{name}: CPU {:.1} µs of a window of {:.1} µs, over its share {:.1} µs",
+                us(cpu),
+                us(window),
+                us(share)
+            ),
+            Evidence::StageOff { name, window, cpu, share, silent } => format!(
+                "{name}: window {:.1} µs but CPU {:.1} µs (share {:.1} µs): it was not running; witness on its core kept off {:.1} µs",
+                us(window),
+                us(cpu),
+                us(share),
+                us(silent)
+            ),
+            Evidence::ReferenceTaken { d, silent } => format!(
+                "the cycle's reference came {:.1} µs after the estimator's input; the supervisor's core was taken {:.1} µs of it (witness)",
+                us(d),
+                us(silent)
+            ),
+            Evidence::ReferenceBehind { d, silent } => format!(
+                "the cycle's reference came {:.1} µs after the estimator's input although the supervisor's core was free (witness kept off {:.1} µs): the supervisor was behind",
+                us(d),
+                us(silent)
+            ),
+            Evidence::HopTaken { name, d, silent } => {
+                format!("{name}: {:.1} µs, the receiver's core taken {:.1} µs of it (witness)", us(d), us(silent))
+            }
+            Evidence::HopSlow { name, d, silent } => format!(
+                "{name}: {:.1} µs while the witness on the receiver's core ran (kept off {:.1} µs)",
+                us(d),
+                us(silent)
+            ),
+        }
+    }
+}
+
 /// The machine's evidence: [ns] how much of [from, to] `core`'s witness was kept from running
 /// (any core when `None`).
 pub trait Gaps {
@@ -187,14 +357,15 @@ fn us(ns: u64) -> f64 {
 
 /// Attributes the miss of cycle `t.cycle`. `cores`: the core of the plant, estimator, mpc-outer,
 /// mpc-inner and the supervisor (`None`: unpinned); `fault`: an injection known to act on the cycle (the caller's
-/// spans and the supervisor's plan), in words; `last`: each stage's latest window before the cycle.
-pub fn attribute(
+/// spans and the supervisor's plan); `last`: each stage's latest window before the cycle. Allocates
+/// nothing: the words are [`Miss::attribution`]'s.
+pub fn assess(
     t: &CycleTiming,
     cores: [Option<usize>; 5],
     gaps: &dyn Gaps,
-    fault: Option<String>,
+    fault: Option<FaultNote>,
     last: &[Option<LastWindow>; 3],
-) -> Attribution {
+) -> Miss {
     let boundary = t.deadline_ns.saturating_sub(t.period_ns);
     let share = t.period_ns / 3;
     // The segments in time: [start, end] each; the first missing element ends the chain.
@@ -247,31 +418,23 @@ pub fn attribute(
         }
     }
     let segments_us = seg.map(|s| s.map(|(a, b)| us(b.saturating_sub(a))));
-    let done = |cause, at: &str, evidence: String| Attribution {
+    let done = |cause, at: &'static str, evidence: Evidence| Miss {
         cycle: t.cycle,
         deadline_ns: t.deadline_ns,
         cause,
-        at: at.to_owned(),
+        at,
         evidence,
         segments_us,
     };
     if let Some(f) = fault {
-        return done(Cause::Fault, "injection", f);
+        return done(Cause::Fault, "injection", Evidence::Noted(f));
     }
-    let injected: Vec<&str> = std::iter::once(("plant", t.measurement.is_some_and(|m| m.1)))
-        .chain(
-            ["estimator", "mpc-outer", "mpc-inner"]
-                .into_iter()
-                .zip(t.stages.iter().map(|s| s.is_some_and(|s| s.injected))),
-        )
-        .filter_map(|(n, i)| i.then_some(n))
-        .collect();
-    if let Some(first) = injected.first() {
-        return done(
-            Cause::Fault,
-            first,
-            format!("{} slept an injected delay or stall in this cycle", injected.join(", ")),
-        );
+    let flagged = std::iter::once(t.measurement.is_some_and(|m| m.1))
+        .chain(t.stages.iter().map(|s| s.is_some_and(|s| s.injected)))
+        .enumerate()
+        .fold(0u8, |bits, (i, f)| bits | (u8::from(f) << i));
+    if flagged != 0 {
+        return done(Cause::Fault, FLAGGED[flagged.trailing_zeros() as usize], Evidence::Flagged(flagged));
     }
     // The longest segment, the missing one included (it runs to the deadline).
     let missing_len = missing.map(|(_, from)| t.deadline_ns.saturating_sub(from));
@@ -309,14 +472,14 @@ pub fn attribute(
             return done(
                 cause,
                 name,
-                format!(
-                    "{name} was still busy with cycle {} until {:.1} µs after this cycle's input: window {:.1} µs, CPU {:.1} µs (share {:.1} µs)",
-                    w.cycle,
-                    us(w.timing.end_ns() - from),
-                    us(w.timing.window_ns),
-                    us(w.timing.cpu_ns),
-                    us(share)
-                ),
+                Evidence::Busy {
+                    name,
+                    cycle: w.cycle,
+                    after: w.timing.end_ns() - from,
+                    window: w.timing.window_ns,
+                    cpu: w.timing.cpu_ns,
+                    share,
+                },
             );
         }
         let silent = gaps.covered(receiver_core(i.max(1)), from, t.deadline_ns);
@@ -325,156 +488,77 @@ pub fn attribute(
             let (before, topic) = (stage_name(2 * s), SEGMENTS[2 * s + 1]);
             let silent = gaps.covered(cores[s], from, t.deadline_ns);
             let cause = if silent * 2 >= d { Cause::Machine } else { Cause::Transport };
-            return done(
-                cause,
-                topic,
-                format!(
-                    "{before} published its status but not its output in the {:.1} µs to the deadline; the witness on its core was kept off {:.1} µs of them",
-                    us(d),
-                    us(silent)
-                ),
-            );
+            return done(cause, topic, Evidence::NoOutput { before, d, silent });
         }
         if stage.is_some_and(|s| t.stopped[s]) {
-            return done(
-                Cause::Machine,
-                name,
-                format!(
-                    "{name} published nothing for the cycle in the {:.1} µs to its deadline: it was stopped (SIGSTOP from outside the stack)",
-                    us(d)
-                ),
-            );
+            return done(Cause::Machine, name, Evidence::Stopped { name, d });
         }
         if silent * 2 >= d || stage.is_none() {
-            return done(
-                Cause::Machine,
-                name,
-                format!(
-                    "{name} published nothing for the cycle in the {:.1} µs to its deadline: it was not running; the witness on its core was kept off {:.1} µs of them",
-                    us(d),
-                    us(silent)
-                ),
-            );
+            return done(Cause::Machine, name, Evidence::NotRunning { name, d, silent });
         }
-        return done(
-            Cause::Transport,
-            name,
-            format!(
-                "{name} published nothing for the cycle in the {:.1} µs to its deadline although its input was out, it was not stopped and its core was free (the witness ran but {:.1} µs): its wake-up came late or not at all",
-                us(d),
-                us(silent)
-            ),
-        );
+        return done(Cause::Transport, name, Evidence::LostWake { name, d, silent });
     }
     let longest = match missing {
         Some((1, _)) if reference_blocked => seg[8].map(|(a, b)| (8, b.saturating_sub(a))),
         _ => longest,
     };
     let Some((i, d)) = longest else {
-        return done(Cause::Machine, "plant", "no message of the cycle came".into());
+        return done(Cause::Machine, "plant", Evidence::NoMessage);
     };
     let (a, b) = seg[i].expect("the longest exists");
     match i {
         0 => {
             let silent = gaps.covered(cores[0], a, b);
-            if t.plant_lateness_ns * 2 >= d || silent * 2 >= d {
-                done(
-                    Cause::Machine,
-                    "plant",
-                    format!(
-                        "the plant woke {:.1} µs late at the boundary and measured {:.1} µs after it; witness on its core kept off {:.1} µs",
-                        us(t.plant_lateness_ns),
-                        us(d),
-                        us(silent)
-                    ),
-                )
+            let lateness = t.plant_lateness_ns;
+            if lateness * 2 >= d || silent * 2 >= d {
+                done(Cause::Machine, "plant", Evidence::PlantLate { lateness, d, silent })
             } else {
-                done(
-                    Cause::Compute,
-                    "plant",
-                    format!(
-                        "the plant's step took {:.1} µs after a wake {:.1} µs late",
-                        us(d),
-                        us(t.plant_lateness_ns)
-                    ),
-                )
+                done(Cause::Compute, "plant", Evidence::PlantStep { d, lateness })
             }
         }
         2 | 4 | 6 => {
             let s = t.stages[(i - 2) / 2].expect("a window of a stage that reported");
             let name = stage_name(i);
             if s.cpu_ns > share {
-                done(
-                    Cause::Compute,
-                    name,
-                    format!(
-                        "{name}: CPU {:.1} µs of a window of {:.1} µs, over its share {:.1} µs",
-                        us(s.cpu_ns),
-                        us(s.window_ns),
-                        us(share)
-                    ),
-                )
+                done(Cause::Compute, name, Evidence::StageCpu { name, cpu: s.cpu_ns, window: s.window_ns, share })
             } else {
                 let silent = gaps.covered(receiver_core(i), a, b);
                 done(
                     Cause::Machine,
                     name,
-                    format!(
-                        "{name}: window {:.1} µs but CPU {:.1} µs (share {:.1} µs): it was not running; witness on its core kept off {:.1} µs",
-                        us(s.window_ns),
-                        us(s.cpu_ns),
-                        us(share),
-                        us(silent)
-                    ),
+                    Evidence::StageOff { name, window: s.window_ns, cpu: s.cpu_ns, share, silent },
                 )
             }
         }
         8 => {
             let silent = gaps.covered(cores[4], a, b);
             if silent * 2 >= d {
-                done(
-                    Cause::Machine,
-                    "supervisor",
-                    format!(
-                        "the cycle's reference came {:.1} µs after the estimator's input; the supervisor's core was taken {:.1} µs of it (witness)",
-                        us(d),
-                        us(silent)
-                    ),
-                )
+                done(Cause::Machine, "supervisor", Evidence::ReferenceTaken { d, silent })
             } else {
-                done(
-                    Cause::Compute,
-                    "supervisor",
-                    format!(
-                        "the cycle's reference came {:.1} µs after the estimator's input although the supervisor's core was free (witness kept off {:.1} µs): the supervisor was behind",
-                        us(d),
-                        us(silent)
-                    ),
-                )
+                done(Cause::Compute, "supervisor", Evidence::ReferenceBehind { d, silent })
             }
         }
         _ => {
             let name = stage_name(i);
             let silent = gaps.covered(receiver_core(i), a, b);
             if silent * 2 >= d {
-                done(
-                    Cause::Machine,
-                    name,
-                    format!("{name}: {:.1} µs, the receiver's core taken {:.1} µs of it (witness)", us(d), us(silent)),
-                )
+                done(Cause::Machine, name, Evidence::HopTaken { name, d, silent })
             } else {
-                done(
-                    Cause::Transport,
-                    name,
-                    format!(
-                        "{name}: {:.1} µs while the witness on the receiver's core ran (kept off {:.1} µs)",
-                        us(d),
-                        us(silent)
-                    ),
-                )
+                done(Cause::Transport, name, Evidence::HopSlow { name, d, silent })
             }
         }
     }
+}
+
+/// [`assess`] in words at once (the tests; a report writes its words at the end of the run).
+pub fn attribute(
+    t: &CycleTiming,
+    cores: [Option<usize>; 5],
+    gaps: &dyn Gaps,
+    fault: Option<FaultNote>,
+    last: &[Option<LastWindow>; 3],
+) -> Attribution {
+    assess(t, cores, gaps, fault, last).attribution(&|i| format!("entry {i} of the fault plan"))
 }
 
 /// [ns] a gap the witness saw: from the deadline it should have woken at to when it woke.
@@ -657,10 +741,11 @@ pub const MAX_LISTED: usize = 512;
 /// The rule, in one line for latency.json.
 pub const RULE: &str = "fault: an injection acted on the cycle; else the chain's longest segment (boundary → measurement, each hop, each stage's window, or a stage that published nothing): machine when the plant woke late, a stage's CPU time is under its share (period/3) of a long window, a hop's receiver core was taken (witness), or a stage did not run; compute when a stage's CPU time exceeds its share; transport when a hop was slow while its receiver's core ran";
 
-/// Counts and lists the attributions of a run (preallocated: recording one allocates nothing).
+/// Counts and keeps the misses of a run (preallocated, each fixed size: keeping one allocates and
+/// formats nothing; the words are written by [`Misses::report`] at the end of the run).
 pub struct Misses {
     counts: [u64; 4],
-    list: Vec<Attribution>,
+    list: Vec<Miss>,
 }
 
 impl Default for Misses {
@@ -671,10 +756,10 @@ impl Default for Misses {
 
 impl Misses {
     /// Adds one.
-    pub fn push(&mut self, a: Attribution) {
-        self.counts[Cause::ALL.iter().position(|c| *c == a.cause).expect("a cause")] += 1;
+    pub fn push(&mut self, m: Miss) {
+        self.counts[Cause::ALL.iter().position(|c| *c == m.cause).expect("a cause")] += 1;
         if self.list.len() < MAX_LISTED {
-            self.list.push(a);
+            self.list.push(m);
         }
     }
     /// Misses attributed so far.
@@ -685,13 +770,13 @@ impl Misses {
     pub fn of(&self, cause: Cause) -> u64 {
         self.counts[Cause::ALL.iter().position(|c| *c == cause).expect("a cause")]
     }
-    /// The report.
-    pub fn report(&self) -> MissReport {
+    /// The report, every listed miss in words; `plan` describes an entry of the supervisor's fault plan.
+    pub fn report(&self, plan: &dyn Fn(usize) -> String) -> MissReport {
         MissReport {
             count: self.count(),
             by_cause: self.by_cause(),
             stack_attributed: self.stack_attributed(),
-            list: self.list.clone(),
+            list: self.list.iter().map(|m| m.attribution(plan)).collect(),
             rule: RULE,
         }
     }
@@ -786,8 +871,10 @@ mod tests {
         t.stages[0] = Some(StageTiming { injected: true, ..t.stages[0].unwrap() });
         let a = of(&t, &NoGaps, &[None; 3]);
         assert_eq!((a.cause, a.at.as_str()), (Cause::Fault, "estimator"), "{a:?}");
-        let a = attribute(&cycle(), [None; 5], &NoGaps, Some("stop of mpc-outer at 1.0 s".into()), &[None; 3]);
+        let span = FaultNote::Span { process: "mpc-outer", cycle: 6, into_ns: 1_000_000 };
+        let a = attribute(&cycle(), [None; 5], &NoGaps, Some(span), &[None; 3]);
         assert_eq!(a.cause, Cause::Fault);
+        assert_eq!(a.evidence, "mpc-outer's injected delay or stall of cycle 6 ran until 1000.0 µs into this cycle");
     }
 
     #[test]
@@ -860,12 +947,24 @@ mod tests {
         let mut m = Misses::default();
         let mut t = cycle();
         t.stages[2] = Some(StageTiming { window_ns: 2_500_000, cpu_ns: 2_400_000, ..t.stages[2].unwrap() });
-        m.push(of(&t, &NoGaps, &[None; 3]));
-        m.push(attribute(&cycle(), [None; 5], &NoGaps, Some("x".into()), &[None; 3]));
-        let r = m.report();
+        m.push(assess(&t, [Some(1); 5], &NoGaps, None, &[None; 3]));
+        m.push(assess(&cycle(), [None; 5], &NoGaps, Some(FaultNote::Plan(0)), &[None; 3]));
+        let r = m.report(&|i| format!("plan entry {i}"));
         assert_eq!((r.count, r.stack_attributed, r.list.len()), (2, 1, 2));
         assert_eq!(r.by_cause.values().sum::<u64>(), r.count);
         assert_eq!(r.by_cause["compute"], 1);
         assert_eq!(r.by_cause["fault"], 1);
+        // The words are written at the report, from the numbers kept at the miss.
+        assert!(r.list[0].evidence.starts_with("mpc-inner: CPU 2400.0 µs of a window of 2500.0 µs"), "{:?}", r.list[0]);
+        assert_eq!(r.list[1].evidence, "plan entry 0");
+        let mut t = cycle();
+        for i in [0, 2] {
+            t.stages[i] = Some(StageTiming { injected: true, ..t.stages[i].unwrap() });
+        }
+        let a = of(&t, &NoGaps, &[None; 3]);
+        assert_eq!(
+            (a.at.as_str(), a.evidence.as_str()),
+            ("estimator", "estimator, mpc-inner slept an injected delay or stall in this cycle")
+        );
     }
 }

@@ -256,21 +256,29 @@ impl<C: Clock> Recovery<C> {
 
     /// A fault the supervisor injected (kill, stop) acting on [from_ns, to_ns] (CLOCK_MONOTONIC):
     /// started by `to_ns` and not yet recovered from at `from_ns` (the loop flying again in time).
-    pub fn fault_acting(&self, from_ns: u64, to_ns: u64) -> Option<String> {
+    /// Its entry in the plan ([`Recovery::describe_fault`] says it in words).
+    pub fn fault_acting(&self, from_ns: u64, to_ns: u64) -> Option<usize> {
         let (now, now_ns) = (self.clock.now(), self.clock.monotonic_ns());
         let ns = |t: Instant| now_ns.saturating_sub(now.saturating_duration_since(t).as_nanos() as u64);
-        self.plan.iter().filter(|p| p.fault.kind.by_supervisor()).find_map(|p| {
-            let start = ns(p.started?);
-            let end = p.recovered.map_or(u64::MAX, ns);
-            (start <= to_ns && end >= from_ns).then(|| {
+        self.plan.iter().position(|p| {
+            p.fault.kind.by_supervisor()
+                && p.started.is_some_and(|s| ns(s) <= to_ns && p.recovered.map_or(u64::MAX, ns) >= from_ns)
+        })
+    }
+
+    /// Entry `i` of the fault plan, in words (a miss's evidence).
+    pub fn describe_fault(&self, i: usize) -> String {
+        self.plan.get(i).map_or_else(
+            || format!("entry {i} of the fault plan"),
+            |p| {
                 format!(
                     "the plan's {} of {} at {} s, until the loop flew again",
                     p.fault.kind.name(),
                     p.fault.target,
                     p.fault.at
                 )
-            })
-        })
+            },
+        )
     }
 
     /// True while the fallback flies.

@@ -841,8 +841,8 @@ impl<'a> Flight<'a> {
     }
 
     /// Why cycle k missed its deadline ([`crate::attribution`]).
-    fn attribute(&self, k: u64, c: &Collect, t: &msg::GroundTruth) -> crate::attribution::Attribution {
-        use crate::attribution::{CycleTiming, NoGaps, StageTiming, attribute};
+    fn attribute(&self, k: u64, c: &Collect, t: &msg::GroundTruth) -> crate::attribution::Miss {
+        use crate::attribution::{CycleTiming, FaultNote, NoGaps, StageTiming, assess};
         let period_ns = self.opts.realtime_hz.map_or(0, |hz| (1e9 / hz).round() as u64);
         let timing = CycleTiming {
             cycle: k,
@@ -868,15 +868,14 @@ impl<'a> Flight<'a> {
             .injected
             .iter()
             .zip(names)
-            .find_map(|(span, name)| {
-                span.filter(|(a, b, _)| *b > from && *a < to).map(|(_, b, j)| {
-                    format!(
-                        "{name}'s injected delay or stall of cycle {j} ran until {:.1} µs into this cycle",
-                        b.saturating_sub(from) as f64 / 1e3
-                    )
+            .find_map(|(span, process)| {
+                span.filter(|(a, b, _)| *b > from && *a < to).map(|(_, b, j)| FaultNote::Span {
+                    process,
+                    cycle: j,
+                    into_ns: b.saturating_sub(from),
                 })
             })
-            .or_else(|| self.recovery.as_ref().and_then(|r| r.fault_acting(from, to)));
+            .or_else(|| self.recovery.as_ref().and_then(|r| r.fault_acting(from, to)).map(FaultNote::Plan));
         let p = self.opts.pin;
         let cores = [
             p.core_of(Role::Plant),
@@ -886,8 +885,8 @@ impl<'a> Flight<'a> {
             p.supervisor,
         ];
         match &self.witness {
-            Some(w) => attribute(&timing, cores, w, fault, &self.last_windows),
-            None => attribute(&timing, cores, &NoGaps, fault, &self.last_windows),
+            Some(w) => assess(&timing, cores, w, fault, &self.last_windows),
+            None => assess(&timing, cores, &NoGaps, fault, &self.last_windows),
         }
     }
 
@@ -1016,7 +1015,11 @@ impl<'a> Flight<'a> {
             "deadline_misses": self.deadline_misses, "stale_cycles": self.stale_cycles,
         });
         if self.realtime {
-            extra["misses"] = serde_json::to_value(self.misses.report())?;
+            // (The misses' words are written now, from the numbers kept at each miss.)
+            let plan = |i: usize| {
+                self.recovery.as_ref().map_or_else(|| format!("entry {i} of the fault plan"), |r| r.describe_fault(i))
+            };
+            extra["misses"] = serde_json::to_value(self.misses.report(&plan))?;
             extra["witness"] = serde_json::to_value(&witness)?;
         }
         self.lat.write(&opts.out, extra)?;

@@ -130,9 +130,23 @@ impl Children {
     /// Whether `role`'s process is stopped now (SIGSTOP: state T in /proc), the evidence of an
     /// outage from outside the stack.
     pub(super) fn stopped(&self, role: Role) -> bool {
+        use std::io::{Read, Write};
         self.procs.iter().find(|(r, _, _)| *r == role).is_some_and(|(_, c, _)| {
-            let stat = std::fs::read_to_string(format!("/proc/{}/stat", c.id())).unwrap_or_default();
-            matches!(stat.rsplit(')').next().and_then(|r| r.split_whitespace().next()), Some("T" | "t"))
+            // On the supervisor's cycle path at a miss: the path and the file's text in stack
+            // buffers (no allocation; a short path is opened through a stack buffer too).
+            let mut path = [0u8; 32];
+            let mut w = &mut path[..];
+            if write!(w, "/proc/{}/stat", c.id()).is_err() {
+                return false;
+            }
+            let len = 32 - w.len();
+            let path = <std::ffi::OsStr as std::os::unix::ffi::OsStrExt>::from_bytes(&path[..len]);
+            let mut stat = [0u8; 512];
+            let n = std::fs::File::open(std::path::Path::new(path)).and_then(|mut f| f.read(&mut stat)).unwrap_or(0);
+            // The state is the first field after the command name in parentheses.
+            let stat = &stat[..n];
+            let state = stat.iter().rposition(|b| *b == b')').and_then(|i| stat[i + 1..].iter().find(|b| **b != b' '));
+            matches!(state, Some(b'T' | b't'))
         })
     }
 
