@@ -319,7 +319,8 @@ pub struct Status {
     /// cycle here: injected stalls, the step, the recording).
     pub window_ns: u64,
     /// [ns] the thread CPU time (`CLOCK_THREAD_CPUTIME_ID`) over the same window: far below
-    /// `window_ns`, the stage was not running for most of it.
+    /// `window_ns`, the stage was not running for most of it. Realtime only (the attribution's
+    /// evidence; reading it is a system call): 0 under lockstep.
     pub cpu_ns: u64,
     /// [ns] how long an injected delay holds the cycle's output back after this Status
     /// (`[inject]` or the fault plan; 0 without).

@@ -283,6 +283,13 @@ impl<T: Message> Subscriber<T> {
         &self.name
     }
 
+    /// Drops its listener: from now on it wakes nobody and costs its publishers no notification
+    /// (a [`Node::quiet_subscriber`] from here on; one the process needed to wake on only for a
+    /// while, as the supervisor on the announcements at start-up).
+    pub fn silence(&mut self) {
+        self.listener = None;
+    }
+
     /// Blocks until a notification arrives or `timeout` passes (no busy-polling).
     pub fn wait(&self, timeout: Duration) -> Result<(), BusError> {
         match &self.listener {

@@ -90,9 +90,9 @@ impl References {
     pub fn insert(&mut self, r: &msg::Reference) {
         self.0[(r.header.cycle % 2) as usize] = Some(*r);
     }
-    /// The reference of cycle `k`, if it is there.
-    pub fn get(&self, k: u64) -> Option<msg::Reference> {
-        self.0[(k % 2) as usize].filter(|r| r.header.cycle == k)
+    /// The reference of cycle `k`, if it is there (borrowed: a reference is 13.6 kB).
+    pub fn get(&self, k: u64) -> Option<&msg::Reference> {
+        self.0[(k % 2) as usize].as_ref().filter(|r| r.header.cycle == k)
     }
 }
 
@@ -185,7 +185,10 @@ pub fn run<S: Stage>(p: &mut Process, make: impl FnOnce(&Node) -> Result<S>) -> 
         if let Some(truths) = &truths {
             truths.drain(|t| others.offer(t))?;
         }
-        inputs.drain(|i| pending = Some((*i, msg::monotonic_ns(), crate::rt::thread_cpu_ns())))?;
+        // (The thread's CPU time, a system call each read, is the realtime attribution's evidence:
+        // lockstep has no deadline to miss and leaves `cpu_ns` 0.)
+        let cpu_now = || if realtime { crate::rt::thread_cpu_ns() } else { 0 };
+        inputs.drain(|i| pending = Some((*i, msg::monotonic_ns(), cpu_now())))?;
         if let Some((input, received, cpu0)) = pending {
             let k = input.header().cycle;
             if let Some(r) = refs_k.get(k).filter(|_| stage.ready(&input, realtime)) {
@@ -202,8 +205,8 @@ pub fn run<S: Stage>(p: &mut Process, make: impl FnOnce(&Node) -> Result<S>) -> 
                 crate::inject::burn(inject.busy_stall(name, k));
                 stage.record_side(rec);
                 rec.put(rec_in, &input);
-                rec.put(rec_ref, &r);
-                let (output, mut st) = match stage.step(&input, &r) {
+                rec.put(rec_ref, r);
+                let (output, mut st) = match stage.step(&input, r) {
                     Ok(out) => out,
                     // (The bus refuses non-finite inputs before they get here.)
                     Err(err) if stage.refuses(&err) => {
@@ -226,7 +229,7 @@ pub fn run<S: Stage>(p: &mut Process, make: impl FnOnce(&Node) -> Result<S>) -> 
                 st.held_back_ns = (hold.unwrap_or_default() + fate.delay.unwrap_or_default()).as_nanos() as u64;
                 // The window closes before the recording of the status itself.
                 st.window_ns = msg::monotonic_ns().saturating_sub(received);
-                st.cpu_ns = crate::rt::thread_cpu_ns().saturating_sub(cpu0);
+                st.cpu_ns = cpu_now().saturating_sub(cpu0);
                 rec.put(rec_status, &st);
                 // Status first: the supervisor wakes on the cycle's last message only.
                 status.send(st)?;

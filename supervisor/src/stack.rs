@@ -471,6 +471,10 @@ impl<'a> Stack<'a> {
             }
         }
         drop(on_status);
+        // From here on the statuses are drained when the supervisor wakes on the cycle's
+        // measurement or truth: a listener would cost every stage a notification (a sendto and
+        // the supervisor's recvfrom) per cycle for a wake nobody waits on.
+        self.subs.status.sub.silence();
         Ok(Ready { fifo, locked, supervisor_fifo, normal })
     }
 }
