@@ -105,15 +105,14 @@ impl FlightArgs {
         }
         for d in &self.inject_delay {
             let (t, us) = node::inject::Inject::parse_delay(d)?;
-            let t = t.parse::<runfile::inject::Topic>().map_err(|e| anyhow::anyhow!("--inject-delay `{d}`: {e}"))?;
             cfg.inject.transport_delay_us.insert(t, us);
         }
         for s in &self.inject_stall {
-            cfg.inject.stall.push(runfile::inject::Stall::from_runtime(&node::inject::Inject::parse_stall(s)?)?);
+            cfg.inject.stall.push(node::inject::Inject::parse_stall(s)?);
         }
         cfg.inject.validate()?;
         for f in &self.fault {
-            cfg.fault.push(runfile::faults::Fault::from_runtime(&node::faults::Fault::parse(f)?)?);
+            cfg.fault.push(node::faults::Fault::parse(f)?);
         }
         let dir = self.out.unwrap_or_else(|| {
             let c = match cfg.controller {

@@ -17,8 +17,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-/// The processes a fault can target.
-pub const TARGETS: [&str; 4] = ["plant", "estimator", "mpc-outer", "mpc-inner"];
+use crate::role::Role;
 
 /// [s] the longest fault window accepted.
 pub const MAX_DURATION_S: f64 = 3600.0;
@@ -73,8 +72,9 @@ impl FaultKind {
 pub struct Fault {
     /// What it does.
     pub kind: FaultKind,
-    /// plant, estimator, mpc-outer or mpc-inner.
-    pub target: String,
+    /// The process it hits (written as its name: plant, estimator, mpc-outer or mpc-inner).
+    #[serde(with = "crate::keys::target")]
+    pub target: Role,
     /// [s] flight time it starts.
     pub at: f64,
     /// [s] how long (stop, delay, stall: required; drop, corrupt: 0 = to the end of the flight).
@@ -90,38 +90,49 @@ fn one() -> f64 {
 }
 
 impl Fault {
-    /// Refuses a fault that cannot be injected, naming `fault[i].<key>`, its value and the fix.
-    pub fn validate(&self, i: usize) -> Result<()> {
-        if !TARGETS.contains(&self.target.as_str()) {
-            bail!("`fault[{i}].target` = `{}` is invalid: use one of {}", self.target, TARGETS.join(", "));
-        }
+    /// Every problem of fault `i` of a plan, each naming `fault[i].<key>`, its value and the fix.
+    pub fn problems(&self, i: usize) -> Vec<String> {
+        let mut errs = Vec::new();
         if !(self.at.is_finite() && (0.0..=MAX_DURATION_S).contains(&self.at)) {
-            bail!("`fault[{i}].at` = {} s is invalid: use 0 to {MAX_DURATION_S} s of flight time", self.at);
+            errs.push(format!(
+                "`fault[{i}].at` = {} s is invalid: use 0 to {MAX_DURATION_S} s of flight time",
+                self.at
+            ));
         }
-        if !(self.duration.is_finite() && (0.0..=MAX_DURATION_S).contains(&self.duration)) {
-            bail!("`fault[{i}].duration` = {} s is invalid: use 0 to {MAX_DURATION_S} s", self.duration);
+        let duration_ok = self.duration.is_finite() && (0.0..=MAX_DURATION_S).contains(&self.duration);
+        if !duration_ok {
+            errs.push(format!("`fault[{i}].duration` = {} s is invalid: use 0 to {MAX_DURATION_S} s", self.duration));
         }
         if !(self.probability.is_finite() && self.probability > 0.0 && self.probability <= 1.0) {
-            bail!("`fault[{i}].probability` = {} is invalid: use a chance in (0, 1]", self.probability);
+            errs.push(format!("`fault[{i}].probability` = {} is invalid: use a chance in (0, 1]", self.probability));
         }
         let k = self.kind;
-        if matches!(k, FaultKind::Stop | FaultKind::Delay | FaultKind::Stall) && self.duration <= 0.0 {
-            bail!(
+        if duration_ok && matches!(k, FaultKind::Stop | FaultKind::Delay | FaultKind::Stall) && self.duration <= 0.0 {
+            errs.push(format!(
                 "`fault[{i}].duration` = {} s is invalid for a {} fault: give how long, e.g. 0.2 s",
                 self.duration,
                 k.name()
-            );
+            ));
         }
-        if matches!(k, FaultKind::Delay | FaultKind::Stall) && self.duration > 10.0 {
-            bail!("`fault[{i}].duration` = {} s is invalid for a {} fault: use at most 10 s", self.duration, k.name());
+        if duration_ok && matches!(k, FaultKind::Delay | FaultKind::Stall) && self.duration > 10.0 {
+            errs.push(format!(
+                "`fault[{i}].duration` = {} s is invalid for a {} fault: use at most 10 s",
+                self.duration,
+                k.name()
+            ));
         }
-        if k == FaultKind::Mismatch && self.target != "plant" {
-            bail!(
+        if k == FaultKind::Mismatch && self.target != Role::Plant {
+            errs.push(format!(
                 "`fault[{i}].target` = `{}` is invalid for a mismatch fault: only the plant has a model to change",
-                self.target
-            );
+                self.target.name()
+            ));
         }
-        Ok(())
+        errs
+    }
+
+    /// Refuses a fault that cannot be injected, naming every `fault[i].<key>`, its value and the fix.
+    pub fn validate(&self, i: usize) -> Result<()> {
+        crate::keys::all_or_none(self.problems(i))
     }
 
     /// [s] the end of the fault's window (drop and corrupt with duration 0: never).
@@ -160,8 +171,17 @@ impl Fault {
             }
             None => 1.0,
         };
-        let f = Self { kind, target: target.to_owned(), at, duration: duration.unwrap_or(0.0), probability };
-        f.validate(0).map_err(|e| anyhow::anyhow!("--fault `{s}`: {}", e.to_string().replace("fault[0].", "")))?;
+        let target = Role::from_name(target).ok_or_else(|| {
+            anyhow::anyhow!(
+                "--fault `{s}`: `target` = `{target}` is invalid: use one of {}",
+                Role::ALL.map(Role::name).join(", ")
+            )
+        })?;
+        let f = Self { kind, target, at, duration: duration.unwrap_or(0.0), probability };
+        let problems = f.problems(0);
+        if !problems.is_empty() {
+            bail!("--fault `{s}`: {}", problems.join("; ").replace("fault[0].", ""));
+        }
         Ok(f)
     }
 }
@@ -184,9 +204,19 @@ pub fn parse_time(s: &str) -> Result<f64> {
     Ok(v * scale)
 }
 
-/// Refuses a plan with an invalid fault.
+/// Every problem of a plan.
+pub fn problems(plan: &[Fault]) -> Vec<String> {
+    plan.iter().enumerate().flat_map(|(i, f)| f.problems(i)).collect()
+}
+
+/// Refuses a plan with an invalid fault, naming every problem.
 pub fn validate(plan: &[Fault]) -> Result<()> {
-    plan.iter().enumerate().try_for_each(|(i, f)| f.validate(i))
+    crate::keys::all_or_none(problems(plan))
+}
+
+/// `[[fault]]` (a `deserialize_with` of the run file), an error in entry `i` named `fault[i]`.
+pub fn plan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<Fault>, D::Error> {
+    crate::keys::indexed(d, "fault")
 }
 
 /// How an output is corrupted (each kind in turn).
@@ -267,11 +297,11 @@ pub struct Injector {
 
 impl Injector {
     /// The faults of `plan` that `target` injects, with a random stream of `seed` for this target.
-    pub fn new(plan: &[Fault], target: &str, seed: u64) -> Self {
+    pub fn new(plan: &[Fault], target: Role, seed: u64) -> Self {
         let faults =
             plan.iter().filter(|f| f.target == target && !f.kind.by_supervisor()).map(|f| (f.clone(), false)).collect();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        rng.set_stream(16 + TARGETS.iter().position(|t| *t == target).unwrap_or(0) as u64);
+        rng.set_stream(16 + Role::ALL.iter().position(|t| *t == target).unwrap_or(0) as u64);
         Self { faults, rng, corruptions: 0 }
     }
 
@@ -385,7 +415,7 @@ mod tests {
     #[test]
     fn the_command_line_form_parses_every_kind_and_refuses_what_is_wrong() {
         let f = Fault::parse("stop:estimator@3s+200ms").unwrap();
-        assert_eq!((f.kind, f.target.as_str(), f.at, f.duration), (FaultKind::Stop, "estimator", 3.0, 0.2));
+        assert_eq!((f.kind, f.target, f.at, f.duration), (FaultKind::Stop, Role::Estimator, 3.0, 0.2));
         let f = Fault::parse("drop:plant@2.5+1500ms,p=0.1").unwrap();
         assert_eq!((f.kind, f.at, f.duration, f.probability), (FaultKind::Drop, 2.5, 1.5, 0.1));
         assert_eq!(Fault::parse("kill:mpc-inner@5s").unwrap().duration, 0.0);
@@ -429,15 +459,10 @@ mod tests {
 
     #[test]
     fn a_drop_plan_drops_about_its_probability_inside_its_window_only_and_is_reproducible() {
-        let plan = vec![Fault {
-            kind: FaultKind::Drop,
-            target: "estimator".into(),
-            at: 1.0,
-            duration: 10.0,
-            probability: 0.1,
-        }];
+        let plan =
+            vec![Fault { kind: FaultKind::Drop, target: Role::Estimator, at: 1.0, duration: 10.0, probability: 0.1 }];
         let run = || {
-            let mut inj = Injector::new(&plan, "estimator", 7);
+            let mut inj = Injector::new(&plan, Role::Estimator, 7);
             (0..2000).map(|k| inj.output(k as f64 * 0.01).drop).collect::<Vec<_>>()
         };
         let a = run();
@@ -446,6 +471,6 @@ mod tests {
         assert!(a[1100..].iter().all(|d| !d), "nothing after the window");
         let n = a[100..1100].iter().filter(|d| **d).count();
         assert!((60..=140).contains(&n), "{n} of 1000 dropped at p = 0.1");
-        assert!(Injector::new(&plan, "mpc-inner", 7).is_empty(), "another target's fault is not ours");
+        assert!(Injector::new(&plan, Role::MpcInner, 7).is_empty(), "another target's fault is not ours");
     }
 }

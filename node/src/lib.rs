@@ -5,20 +5,23 @@
 //!   waits for (`connect`), the announcement and the event loop;
 //! - `stage`: the one loop the three stages run (`Stage`, `stage::run`);
 //! - `faults`: fault plans (`[[fault]]`, `--fault`) and the `Injector` each process applies to
-//!   its own output; `inject`: injected delays and stalls (`[inject]`);
+//!   its own output, the fault's target a `Role`; `inject`: injected delays and stalls
+//!   (`[inject]`: delays keyed by the `inject::Topic` enum, stalls naming their stage as a `Role`);
+//!   `keys`: the serde helpers of those typed keys (a `Role` as its name, errors naming their entry);
 //! - `rt`: SCHED_FIFO, locked memory, absolute sleeps; `pin`: the `--pin` plan and affinity;
 //! - `record`: the process's flight recorder (`Rec`, over `flightrec`);
 //! - `clock`: a cycle's flight time and the `Clock` of the recovery ladder; `resume`: what a
 //!   restarted process resumes from.
 //!
 //! Used by the process loops (`plant::process`, `estimator::process`, `mpc_outer::process`,
-//! `mpc_inner::process`), by `runfile` (the fault and delay sections of a run file), `flight`
+//! `mpc_inner::process`), by `runfile` (whose `[inject]` and `[[fault]]` sections are these types), `flight`
 //! and the `supervisor`.
 #![warn(missing_docs)]
 
 pub mod clock;
 pub mod faults;
 pub mod inject;
+pub mod keys;
 pub mod pin;
 pub mod process;
 pub mod record;

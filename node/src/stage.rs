@@ -175,7 +175,9 @@ pub fn run<S: Stage>(p: &mut Process, make: impl FnOnce(&Node) -> Result<S>) -> 
         if wake_on_refs { Some(waiter.attach(&refs)?) } else { None },
     );
     let (mut refs_k, mut pending) = (References::default(), None::<(S::Input, u64, u64)>);
-    let name = p.role.name();
+    let role = p.role;
+    // The transport delay of the output is the same every cycle.
+    let hold = crate::inject::Topic::of(&S::OUTPUT).and_then(|t| p.inject.transport_delay(t));
     let (realtime, ts_s, inject) = (p.realtime, p.ts_s, p.inject);
     let (ticks, status, faults, rec) = (&p.ticks, &mut p.status, &mut p.faults, &mut p.rec);
     event_loop(&waiter, p.parent, || {
@@ -197,12 +199,11 @@ pub fn run<S: Stage>(p: &mut Process, make: impl FnOnce(&Node) -> Result<S>) -> 
                     stage.on_applied(&t.applied);
                 }
                 let t_s = k as f64 * ts_s;
-                let stall = inject.stall(name, k);
-                let injected =
-                    stall.is_some() || inject.transport_delay(S::OUTPUT.name).is_some() || faults.acts_at(t_s);
+                let stall = inject.stall(role, k);
+                let injected = stall.is_some() || hold.is_some() || faults.acts_at(t_s);
                 pause(stall);
                 pause(faults.stall(t_s));
-                crate::inject::burn(inject.busy_stall(name, k));
+                crate::inject::burn(inject.busy_stall(role, k));
                 stage.record_side(rec);
                 rec.put(rec_in, &input);
                 rec.put(rec_ref, r);
@@ -225,7 +226,6 @@ pub fn run<S: Stage>(p: &mut Process, make: impl FnOnce(&Node) -> Result<S>) -> 
                 // The output's fate is decided before the status, which says how long the
                 // output is held back after it.
                 let fate = if faults.is_empty() { Default::default() } else { faults.output(t_s) };
-                let hold = inject.transport_delay(S::OUTPUT.name);
                 st.held_back_ns = (hold.unwrap_or_default() + fate.delay.unwrap_or_default()).as_nanos() as u64;
                 // The window closes before the recording of the status itself.
                 st.window_ns = msg::monotonic_ns().saturating_sub(received);

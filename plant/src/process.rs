@@ -9,7 +9,7 @@ use bus::msg::{self, Source};
 use bus::port::{Waiter, Wake};
 use bus::topic;
 use node::clock::sim_time_ns;
-use node::inject::pause;
+use node::inject::{Topic, pause};
 use node::process::{FirstError, Process, connect, event_loop, is_fallback, parent_alive, shutdown_requested};
 use node::record::Rec;
 use node::resume::Resume;
@@ -79,7 +79,7 @@ pub fn lockstep(p: &mut Process, mut plant: Plant) -> Result<()> {
             t.cmd_received_ns = received;
             rec.put(rec_truth, &t);
             applied = Some(c.header.cycle);
-            pause(inject.transport_delay("ground_truth"));
+            pause(inject.transport_delay(Topic::GroundTruth));
             err.keep(truth.send(flag_divergence(t)));
         })?;
         refs.drain(|r| pending = Some(*r))?;
@@ -88,7 +88,7 @@ pub fn lockstep(p: &mut Process, mut plant: Plant) -> Result<()> {
             if (k == 0 && applied.is_none()) || (k > 0 && applied == Some(k - 1)) {
                 let m = plant.measure_msg(&r.header);
                 rec.put(rec_meas, &m);
-                pause(inject.transport_delay("measurement"));
+                pause(inject.transport_delay(Topic::Measurement));
                 err.keep(meas.send(m));
                 pending = None;
             }
@@ -182,7 +182,7 @@ pub fn realtime(
                    meas: &mut bus::port::Publisher<msg::Measurement>,
                    rec: &mut Rec| {
         let t_s = k as f64 * ts_s;
-        let injected = faults.acts_at(t_s) || inject.transport_delay("measurement").is_some();
+        let injected = faults.acts_at(t_s) || inject.transport_delay(Topic::Measurement).is_some();
         if let Some(d) = faults.stall(t_s) {
             std::thread::sleep(d);
         }
@@ -191,7 +191,7 @@ pub fn realtime(
             m.header.flags |= msg::flags::INJECTED;
         }
         rec.put(rec_meas, &m);
-        pause(inject.transport_delay("measurement"));
+        pause(inject.transport_delay(Topic::Measurement));
         faults.send(t_s, m, meas)
     };
     let (faults, rec) = (&mut p.faults, &mut p.rec);
@@ -254,7 +254,7 @@ pub fn realtime(
         t.deadline_misses = misses;
         t.deadline_ns = deadline;
         rec.put(rec_truth, &t);
-        pause(inject.transport_delay("ground_truth"));
+        pause(inject.transport_delay(Topic::GroundTruth));
         truth.send(flag_divergence(t))?;
         last = cmd;
         measure(&mut plant, faults, k + 1, &mut meas, rec)?;

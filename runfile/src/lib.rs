@@ -3,21 +3,18 @@
 //! - [`RunConfig`] (alias [`SimConfig`]): scenario, law, disturbance set, seed, vehicle, and its
 //!   sections: [`cascade::CascadeConfig`] (`[cascade]`, the tuning, and the stage designers),
 //!   [`recovery::RecoveryConfig`] (`[recovery]`), [`outcome::OutcomeConfig`] (`[outcome]`),
-//!   [`inject::Inject`] (`[inject]`: delays keyed by [`inject::Topic`], stalls naming their stage
-//!   as a `Role`), [`faults::Fault`] (`[[fault]]`, its target a `Role`) and [`PlantOverrides`]
-//!   (`[plant]`); [`RunConfig::validate`], which reports every problem of the file at once; what
-//!   a run derives from them (its plant, schedule, tuning, feedforward table, and the runtime's
-//!   `node::inject::Inject` and `node::faults::Fault`); [`write_run_file`].
+//!   `node::inject::Inject` (`[inject]`: delays keyed by `node::inject::Topic`, stalls naming
+//!   their stage as a `Role`), `node::faults::Fault` (`[[fault]]`, its target a `Role`), the types
+//!   the processes take as they are, and [`PlantOverrides`] (`[plant]`); [`RunConfig::validate`],
+//!   which reports every problem of the file at once; what a run derives from them (its plant,
+//!   schedule, tuning, feedforward table); [`write_run_file`].
 //! - Used by `flight` (the in-process loop), the processes of the stack, `supervisor` and the
 //!   binary, which all read the same file (`config.toml` of a run, `sim --config`).
 #![warn(missing_docs)]
 
 pub mod cascade;
-pub mod faults;
-pub mod inject;
 pub mod outcome;
 pub mod recovery;
-mod role;
 
 use std::path::Path;
 
@@ -114,7 +111,7 @@ pub struct RunConfig {
     pub cascade: CascadeConfig,
     /// Injected delays and stalls.
     #[serde(default)]
-    pub inject: crate::inject::Inject,
+    pub inject: node::inject::Inject,
     /// Detection and recovery policy (realtime schedule).
     #[serde(default)]
     pub recovery: crate::recovery::RecoveryConfig,
@@ -122,8 +119,8 @@ pub struct RunConfig {
     #[serde(default)]
     pub outcome: crate::outcome::OutcomeConfig,
     /// The fault plan (`[[fault]]`; realtime schedule only).
-    #[serde(default, skip_serializing_if = "Vec::is_empty", deserialize_with = "crate::faults::plan")]
-    pub fault: Vec<crate::faults::Fault>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty", deserialize_with = "node::faults::plan")]
+    pub fault: Vec<node::faults::Fault>,
     /// [s] fly only the first `duration_s` of the scenario (absent: all of it).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub duration_s: Option<f64>,
@@ -190,7 +187,7 @@ impl RunConfig {
             delay_compensation: true,
             vehicle: VehicleParams::default(),
             cascade: CascadeConfig::default(),
-            inject: crate::inject::Inject::default(),
+            inject: node::inject::Inject::default(),
             recovery: crate::recovery::RecoveryConfig::default(),
             outcome: crate::outcome::OutcomeConfig::default(),
             fault: Vec::new(),
@@ -208,7 +205,7 @@ impl RunConfig {
             errs.push(e.to_string());
         }
         errs.extend(self.inject.problems());
-        errs.extend(crate::faults::problems(&self.fault));
+        errs.extend(node::faults::problems(&self.fault));
         errs.extend(self.recovery.problems());
         if let Err(e) = self.cascade.validate() {
             errs.push(format!("{e:#}"));
@@ -220,23 +217,13 @@ impl RunConfig {
 
     /// Checks the whole run file, reporting every problem at once (one a line).
     pub fn validate(&self) -> Result<()> {
-        crate::role::all_or_none(self.problems())
-    }
-
-    /// The injection as the processes' runtime takes it.
-    pub fn inject_runtime(&self) -> node::inject::Inject {
-        self.inject.runtime()
-    }
-
-    /// The fault plan as the supervisor and the processes take it.
-    pub fn faults_runtime(&self) -> Vec<node::faults::Fault> {
-        crate::faults::runtime(&self.fault)
+        node::keys::all_or_none(self.problems())
     }
 
     /// Checks the keys no section checks alone: `duration_s` and `[plant]`, against the scenario
     /// and the disturbance set; every problem named with its key and the fix.
     pub fn validate_run(&self) -> Result<()> {
-        crate::role::all_or_none(self.run_problems())
+        node::keys::all_or_none(self.run_problems())
     }
 
     /// The problems [`RunConfig::validate_run`] reports.

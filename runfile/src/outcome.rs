@@ -52,7 +52,7 @@ impl Default for OutcomeConfig {
 impl OutcomeConfig {
     /// Checks every key, naming each one out of range.
     pub fn validate(&self) -> Result<()> {
-        crate::role::all_or_none(self.problems())
+        node::keys::all_or_none(self.problems())
     }
 
     /// Every key out of range, each named with its value and the fix.

@@ -48,7 +48,7 @@ impl Default for RecoveryConfig {
 impl RecoveryConfig {
     /// Refuses a policy that cannot work, naming `recovery.<key>`, its value and the fix.
     pub fn validate(&self) -> Result<()> {
-        crate::role::all_or_none(self.problems())
+        node::keys::all_or_none(self.problems())
     }
 
     /// Every key out of range, each named with its value and the fix.

@@ -1,9 +1,10 @@
-//! The run file's typed keys: the TOML a `node` type reads is the TOML the typed one reads and
-//! writes, and one `validate()` reports every problem of a file at once.
+//! The run file's typed keys (`node`'s fault and inject types, the ones the processes take): the
+//! TOML they read is the TOML they write, by name, and one `validate()` reports every problem of a
+//! file at once.
 
+use node::inject::Topic;
 use node::role::Role;
 use runfile::RunConfig;
-use runfile::inject::Topic;
 
 const PLAN: &str = r#"scenario = "hover"
 
@@ -38,15 +39,6 @@ target = "plant"
 at = 2
 "#;
 
-/// The sections as the processes' runtime types read them.
-#[derive(serde::Deserialize, serde::Serialize)]
-struct Runtime {
-    #[serde(default)]
-    inject: node::inject::Inject,
-    #[serde(default)]
-    fault: Vec<node::faults::Fault>,
-}
-
 /// The lines of the tables named `name` (`[name]`, `[name.x]`, `[[name]]`) of a TOML text.
 fn section(text: &str, name: &str) -> String {
     let mut inside = false;
@@ -65,7 +57,7 @@ fn section(text: &str, name: &str) -> String {
 }
 
 #[test]
-fn fault_targets_stall_stages_and_delay_topics_are_typed_and_the_toml_is_the_runtimes() {
+fn fault_targets_stall_stages_and_delay_topics_are_typed_and_written_by_name() {
     let cfg: RunConfig = toml::from_str(PLAN).unwrap();
     assert_eq!(cfg.fault[0].target, Role::Estimator);
     assert_eq!(cfg.fault[1].target, Role::Plant);
@@ -75,17 +67,16 @@ fn fault_targets_stall_stages_and_delay_topics_are_typed_and_the_toml_is_the_run
     assert_eq!(cfg.inject.transport_delay(Topic::Measurement), None, "0 µs is no delay");
     cfg.validate().unwrap();
 
-    // What the typed sections write is what the runtime's types write for the same file, and the
-    // runtime's types are what the typed ones hand over.
-    let rt: Runtime = toml::from_str(&PLAN.replace("scenario = \"hover\"\n", "")).unwrap();
+    // The sections are written with the names of the processes and topics, as they were read.
     let typed = toml::to_string(&cfg).unwrap();
-    let runtime_text = toml::to_string(&rt).unwrap();
-    for name in ["inject", "fault"] {
-        assert_eq!(section(&typed, name), section(&runtime_text, name), "[{name}]");
-        assert!(section(&typed, name).lines().count() > 4, "{typed}");
+    let (inject, fault) = (section(&typed, "inject"), section(&typed, "fault"));
+    for line in ["input_delay_cycles = 1", "reference = 5", "actuator_cmd = 200", "stage = \"mpc-outer\"", "cycles = 4"]
+    {
+        assert!(inject.lines().any(|l| l == line), "`{line}` not in:\n{inject}");
     }
-    assert_eq!(cfg.inject_runtime(), rt.inject);
-    assert_eq!(cfg.faults_runtime(), rt.fault);
+    for line in ["kind = \"stop\"", "target = \"estimator\"", "target = \"plant\"", "duration = 0.2"] {
+        assert!(fault.lines().any(|l| l == line), "`{line}` not in:\n{fault}");
+    }
     // And it reads back unchanged.
     assert_eq!(toml::from_str::<RunConfig>(&typed).unwrap(), cfg);
 }

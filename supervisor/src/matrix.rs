@@ -9,7 +9,8 @@ use serde::Serialize;
 
 use crate::recovery::FaultRecord;
 use crate::stack::{StackOptions, TopicReport};
-use node::faults::{Fault, FaultKind, TARGETS};
+use node::faults::{Fault, FaultKind};
+use node::role::Role;
 use runfile::SimConfig;
 
 /// [m] the hover position error a case must stay within.
@@ -77,8 +78,8 @@ pub fn cases(at_s: f64) -> Vec<Fault> {
         (FaultKind::Corrupt, 0.3, 1.0),
         (FaultKind::Delay, 0.005, 1.0),
     ] {
-        for t in TARGETS {
-            v.push(Fault { kind, target: t.to_owned(), at: at_s, duration, probability });
+        for target in Role::ALL {
+            v.push(Fault { kind, target, at: at_s, duration, probability });
         }
     }
     v
@@ -86,7 +87,7 @@ pub fn cases(at_s: f64) -> Vec<Fault> {
 
 /// The command-line form of `f`.
 pub fn spec(f: &Fault) -> String {
-    let mut s = format!("{}:{}@{}s", f.kind.name(), f.target, f.at);
+    let mut s = format!("{}:{}@{}s", f.kind.name(), f.target.name(), f.at);
     if f.duration > 0.0 {
         s += &format!("+{}ms", (f.duration * 1e3).round());
     }
@@ -99,8 +100,8 @@ pub fn spec(f: &Fault) -> String {
 /// Flies one case.
 pub fn run_case(o: &MatrixOptions, f: &Fault, n: usize) -> Result<Case> {
     let mut cfg = o.cfg.clone();
-    cfg.fault = vec![runfile::faults::Fault::from_runtime(f)?];
-    let dir = o.out.join(format!("{}-{}", f.kind.name(), f.target));
+    cfg.fault = vec![f.clone()];
+    let dir = o.out.join(format!("{}-{}", f.kind.name(), f.target.name()));
     let opts = StackOptions {
         cfg,
         out: dir.clone(),
@@ -156,8 +157,8 @@ pub fn run_case(o: &MatrixOptions, f: &Fault, n: usize) -> Result<Case> {
         why.push("not recovered".into());
     }
     let events = std::fs::read_to_string(dir.join("events.csv")).unwrap_or_default();
-    if f.kind == FaultKind::Kill && !events.lines().any(|l| l.contains(",up,") && l.contains(&f.target)) {
-        why.push(format!("{} not back", f.target));
+    if f.kind == FaultKind::Kill && !events.lines().any(|l| l.contains(",up,") && l.contains(f.target.name())) {
+        why.push(format!("{} not back", f.target.name()));
     }
     Ok(Case {
         fault: spec(f),

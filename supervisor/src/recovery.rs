@@ -176,10 +176,6 @@ fn index(role: Role) -> usize {
     }
 }
 
-fn role_of(target: &str) -> Option<Role> {
-    Role::ALL.into_iter().find(|r| r.name() == target)
-}
-
 fn role_of_source(source: u32) -> Option<Role> {
     Role::ALL.into_iter().find(|r| r.source() as u32 == source)
 }
@@ -208,8 +204,9 @@ impl<C: Clock> Recovery<C> {
             t0: now,
             hold,
             plan: cfg
-                .faults_runtime()
-                .into_iter()
+                .fault
+                .iter()
+                .cloned()
                 .map(|fault| Planned { fault, started: None, stopped: None, detected: None, recovered: None })
                 .collect(),
             events: Vec::new(),
@@ -274,7 +271,7 @@ impl<C: Clock> Recovery<C> {
                 format!(
                     "the plan's {} of {} at {} s, until the loop flew again",
                     p.fault.kind.name(),
-                    p.fault.target,
+                    p.fault.target.name(),
                     p.fault.at
                 )
             },
@@ -311,7 +308,7 @@ impl<C: Clock> Recovery<C> {
             p.started.is_some()
                 && p.detected.is_none()
                 && signal.detects(p.fault.kind)
-                && (!on_target || target == Some(p.fault.target.as_str()))
+                && (!on_target || target == Some(p.fault.target.name()))
         };
         let i = self.plan.iter().position(|p| pick(p, true)).or_else(|| self.plan.iter().position(|p| pick(p, false)));
         if let Some(i) = i {
@@ -319,9 +316,9 @@ impl<C: Clock> Recovery<C> {
             self.stage_streak = 0;
             self.plan[i].detected = Some((now, signal));
             let p = &self.plan[i];
-            let (kind, tgt) = (p.fault.kind.name(), p.fault.target.clone());
+            let (kind, tgt) = (p.fault.kind.name(), p.fault.target.name());
             let ms = p.started.map_or(0.0, |s| now.duration_since(s).as_secs_f64() * 1e3);
-            self.event("detected", &tgt, format!("{kind} fault detected by {} after {ms:.1} ms", signal.name()));
+            self.event("detected", tgt, format!("{kind} fault detected by {} after {ms:.1} ms", signal.name()));
         }
     }
 
@@ -395,10 +392,10 @@ impl<C: Clock> Recovery<C> {
             if !(due || cont) {
                 continue; // (the common case: nothing cloned, nothing allocated)
             }
-            let (kind, target, end) = (p.fault.kind, p.fault.target.clone(), p.fault.at + p.fault.duration);
+            let (kind, role, end) = (p.fault.kind, p.fault.target, p.fault.at + p.fault.duration);
+            let target = role.name();
             if due {
                 self.plan[i].started = Some(now);
-                let role = role_of(&target).expect("validated target");
                 let what = match kind {
                     FaultKind::Kill => {
                         children.signal(role, nix::sys::signal::Signal::SIGKILL);
@@ -410,15 +407,14 @@ impl<C: Clock> Recovery<C> {
                     }
                     k => format!("{} window opens (injected by {target})", k.name()),
                 };
-                self.event("fault", &target, what);
+                self.event("fault", target, what);
             }
             if let Some(pid) = self.plan[i].stopped.filter(|_| t >= end) {
                 self.plan[i].stopped = None;
-                let role = role_of(&target).expect("validated target");
                 if children.signal_pid(role, pid, nix::sys::signal::Signal::SIGCONT) {
-                    self.event("fault", &target, "SIGCONT sent".into());
+                    self.event("fault", target, "SIGCONT sent".into());
                 } else {
-                    self.event("fault", &target, "SIGCONT not sent: the process was restarted".into());
+                    self.event("fault", target, "SIGCONT not sent: the process was restarted".into());
                 }
             }
         }
@@ -622,8 +618,8 @@ impl<C: Clock> Recovery<C> {
                     let at = self.streak_start;
                     self.plan[i].recovered = Some(at);
                     let ms = self.plan[i].started.map_or(0.0, |s| at.saturating_duration_since(s).as_secs_f64() * 1e3);
-                    let (kind, tgt) = (self.plan[i].fault.kind.name(), self.plan[i].fault.target.clone());
-                    self.event("recovered", &tgt, format!("{kind} fault: nominal after {ms:.1} ms"));
+                    let (kind, tgt) = (self.plan[i].fault.kind.name(), self.plan[i].fault.target.name());
+                    self.event("recovered", tgt, format!("{kind} fault: nominal after {ms:.1} ms"));
                 }
             }
         }
@@ -669,7 +665,7 @@ impl<C: Clock> Recovery<C> {
                 };
                 FaultRecord {
                     kind: p.fault.kind.name().to_owned(),
-                    target: p.fault.target.clone(),
+                    target: p.fault.target.name().to_owned(),
                     at_s: p.fault.at,
                     detected_after_ms: after(p.detected.map(|d| d.0)),
                     recovered_after_ms: after(p.recovered),
@@ -789,8 +785,7 @@ mod tests {
 
     fn flight(name: &str, rate_hz: f64, faults: Vec<Fault>) -> Flight {
         let mut cfg = SimConfig::new(Scenario::Hover, ControllerKind::Mpc, Disturbance::None, 1);
-        cfg.fault =
-            faults.iter().map(|f| runfile::faults::Fault::from_runtime(f).expect("a fault of the test")).collect();
+        cfg.fault = faults;
         let v = Vehicle::new(cfg.vehicle.clone()).expect("vehicle");
         let dir = std::env::temp_dir().join(format!("dfuav-recovery-{}-{name}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
@@ -903,7 +898,7 @@ mod tests {
     }
 
     fn fault(kind: FaultKind, target: &str, at: f64, duration: f64) -> Fault {
-        Fault { kind, target: target.into(), at, duration, probability: 1.0 }
+        Fault { kind, target: Role::from_name(target).expect("a role"), at, duration, probability: 1.0 }
     }
 
     #[test]

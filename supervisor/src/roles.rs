@@ -86,8 +86,8 @@ pub fn run_role(role: Role, args: &RoleArgs) -> Result<()> {
     let v = Vehicle::new(cfg.vehicle.clone()).context("nominal vehicle")?;
     let node = Node::new(role.name(), &args.run_id)?;
     let rt = args.realtime_hz.is_some();
-    let faults = Injector::new(&cfg.faults_runtime(), role.name(), cfg.seed);
-    let inject = cfg.inject_runtime();
+    let faults = Injector::new(&cfg.fault, role, cfg.seed);
+    let inject = cfg.inject.clone();
     let resume = args.resume.as_deref().map(Resume::read).transpose()?;
     let mut rec = Rec::open(args.record.as_deref(), role)?;
     if let Some(r) = &resume {

@@ -628,7 +628,7 @@ impl<'a> Flight<'a> {
                 self.mission.observe(&m, r);
             }
             let n = self.mission.reference(last + 1)?;
-            node::inject::pause(self.cfg.inject.transport_delay(runfile::inject::Topic::Reference));
+            node::inject::pause(self.cfg.inject.transport_delay(node::inject::Topic::Reference));
             pubs.reference.send(n)?;
             self.last_sent += 1;
             // (The copy kept remembers when it went out: the evidence of a late reference.)

@@ -7,9 +7,9 @@ use std::time::{Duration, Instant};
 
 use control::tracker::ControllerKind;
 use dfuav::trajectory::Scenario;
+use node::inject::Stall;
 use node::role::Role;
 use runfile::Disturbance;
-use runfile::inject::Stall;
 use stack_tests::{config, scratch_in};
 
 const EXE: &str = env!("CARGO_BIN_EXE_dfuav-stack-it");

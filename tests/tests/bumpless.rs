@@ -6,10 +6,9 @@ use std::path::Path;
 
 use control::tracker::ControllerKind;
 use dfuav::trajectory::Scenario;
-use node::faults::FaultKind;
+use node::faults::{Fault, FaultKind};
 use node::role::Role;
 use runfile::Disturbance;
-use runfile::faults::Fault;
 use stack_tests::{config, scratch_in};
 
 const EXE: &str = env!("CARGO_BIN_EXE_dfuav-stack-it");

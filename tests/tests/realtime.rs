@@ -132,7 +132,7 @@ fn a_compute_stall_of_three_periods_is_held_then_flown_by_the_fallback_and_the_s
     let mut cfg = config(Scenario::Arbitrary, ControllerKind::Lqti, Disturbance::Wind, 8);
     // 100 Hz: a 10 ms period; the attitude loop stalls 30 ms in cycle 300; the fallback after 2
     // misses at the latest; a stage that sits 20 ms on its input is restarted.
-    cfg.inject.stall.push(runfile::inject::Stall {
+    cfg.inject.stall.push(node::inject::Stall {
         stage: node::role::Role::MpcInner,
         us: 30_000,
         from_cycle: 300,
