@@ -7,7 +7,7 @@ use iceoryx2::prelude::*;
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 /// Layout version of every message; part of every topic name and type name.
-pub const LAYOUT_VERSION: u32 = 4;
+pub const LAYOUT_VERSION: u32 = 5;
 
 /// Preview points a [`Reference`] carries (the position loop's horizon must not exceed it).
 pub const MAX_PREVIEW: usize = 64;
@@ -44,13 +44,14 @@ impl Header {
             origin_ns: self.origin_ns,
             publish_ns: 0,
             source: source as u32,
-            flags: self.flags & flags::DISARMED,
+            flags: self.flags & flags::ARMED,
         }
     }
 
-    /// True when the vehicle is disarmed.
-    pub fn disarmed(&self) -> bool {
-        self.flags & flags::DISARMED != 0
+    /// True when the vehicle is armed ([`flags::ARMED`]); a header without the flag (a zeroed
+    /// one too) is disarmed.
+    pub fn armed(&self) -> bool {
+        self.flags & flags::ARMED != 0
     }
 
     /// The cycle is in the landing phase ([`flags::LANDING`]).
@@ -65,8 +66,9 @@ pub mod flags {
     pub const FALLBACK: u32 = 1 << 0;
     /// The value is held from an earlier cycle (missed deadline).
     pub const HELD: u32 = 1 << 1;
-    /// The vehicle is disarmed (idle actuators).
-    pub const DISARMED: u32 = 1 << 2;
+    /// The vehicle is armed: the controllers fly it. Without it (after touchdown, or in a
+    /// zeroed header) the vehicle is disarmed: idle actuators, no steps.
+    pub const ARMED: u32 = 1 << 2;
     /// (Status announcement) the process runs under SCHED_FIFO.
     pub const FIFO: u32 = 1 << 3;
     /// (GroundTruth) the attitude loop's own command of the cycle was there by the deadline
@@ -105,7 +107,7 @@ pub enum Source {
 
 /// Schedule and shutdown (supervisor → all). Not sent per cycle: the Reference starts a lockstep cycle.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Tick.v4")]
+#[type_name("dfuav.Tick.v5")]
 #[repr(C)]
 pub struct Tick {
     /// Common header.
@@ -149,9 +151,10 @@ const _: () = assert!(core::mem::size_of::<PreviewPoint>() == 208);
 
 /// The reference of a cycle (supervisor → plant, estimator, mpc-outer, mpc-inner); it starts the
 /// lockstep cycle (the plant measures on it). The header's
-/// [`flags::DISARMED`] tells the controllers the vehicle has landed (idle actuators, no steps).
+/// [`flags::ARMED`] tells the controllers to fly; without it the vehicle has landed (idle
+/// actuators, no steps).
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("dfuav.Reference.v4")]
+#[type_name("dfuav.Reference.v5")]
 #[repr(C)]
 pub struct Reference {
     /// Common header.
@@ -181,7 +184,7 @@ impl Default for Reference {
 
 /// Sensor data (plant → estimator, supervisor).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Measurement.v4")]
+#[type_name("dfuav.Measurement.v5")]
 #[repr(C)]
 pub struct Measurement {
     /// Common header.
@@ -202,7 +205,7 @@ const _: () = assert!(core::mem::size_of::<Measurement>() == 152);
 /// command and flags, the actuator feedback they start from after a fallback or a hold, never the
 /// state).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.GroundTruth.v4")]
+#[type_name("dfuav.GroundTruth.v5")]
 #[repr(C)]
 pub struct GroundTruth {
     /// Common header.
@@ -235,7 +238,7 @@ const _: () = assert!(core::mem::size_of::<GroundTruth>() == 248);
 
 /// The estimate (estimator → mpc-outer, mpc-inner).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.StateEstimate.v4")]
+#[type_name("dfuav.StateEstimate.v5")]
 #[repr(C)]
 pub struct StateEstimate {
     /// Common header.
@@ -251,7 +254,7 @@ const _: () = assert!(core::mem::size_of::<StateEstimate>() == 200);
 
 /// What the position loop asks of the attitude loop (mpc-outer → mpc-inner).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.AttitudeSetpoint.v4")]
+#[type_name("dfuav.AttitudeSetpoint.v5")]
 #[repr(C)]
 pub struct AttitudeSetpoint {
     /// Common header.
@@ -267,7 +270,7 @@ const _: () = assert!(core::mem::size_of::<AttitudeSetpoint>() == 88);
 
 /// Actuator command (mpc-inner → plant).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.ActuatorCmd.v4")]
+#[type_name("dfuav.ActuatorCmd.v5")]
 #[repr(C)]
 pub struct ActuatorCmd {
     /// Common header.
@@ -291,7 +294,7 @@ const _: () = assert!(core::mem::size_of::<ActuatorCmd>() == 136);
 
 /// Health and cost of one process's last cycle (every process → supervisor).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Status.v4")]
+#[type_name("dfuav.Status.v5")]
 #[repr(C)]
 pub struct Status {
     /// Common header (`source` names the process).
@@ -768,6 +771,16 @@ impl Validate for Status {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_header_is_armed_only_with_its_flag_and_an_answer_keeps_that_flag_alone() {
+        assert!(!Header::default().armed(), "a zeroed header is disarmed");
+        assert!(!Reference::default().header.armed());
+        let h = Header { flags: flags::ARMED | flags::LANDING | flags::HELD, ..Default::default() };
+        assert!(h.armed() && h.landing());
+        assert_eq!(h.answer(Source::Estimator).flags, flags::ARMED);
+        assert_eq!(Header { flags: flags::LANDING, ..h }.answer(Source::Estimator).flags, 0);
+    }
 
     #[test]
     fn times_counts_and_estimates_from_another_process_are_bounded() {

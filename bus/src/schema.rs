@@ -119,7 +119,7 @@ uint64 sim_time_ns  # [ns] simulated time of the cycle
 uint64 origin_ns    # [ns] CLOCK_MONOTONIC time the cycle started
 uint64 publish_ns   # [ns] CLOCK_MONOTONIC time of publication
 uint32 source       # 1 supervisor, 2 plant, 3 estimator, 4 mpc-outer, 5 mpc-inner
-uint32 flags        # bit flags (fallback 1, held 2, disarmed 4, fifo 8, stage_cmd 16, mlocked 32, landing 64)
+uint32 flags        # bit flags (fallback 1, held 2, armed 4, fifo 8, stage_cmd 16, mlocked 32, landing 64)
 ";
 
 const PREVIEW_POINT_MSG: &str = "================================================================================

@@ -43,7 +43,7 @@ impl Stage for Estimator {
         let t0 = msg::monotonic_ns();
         let e = self.stage.step(m, r);
         let compute_ns = msg::monotonic_ns().saturating_sub(t0);
-        let solved = u32::from(!r.header.disarmed());
+        let solved = u32::from(r.header.armed());
         Ok((e, msg::Status { solved, compute_ns, ..msg::Status::running(e.header) }))
     }
 }

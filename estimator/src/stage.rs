@@ -129,8 +129,8 @@ impl EstimatorStage {
     /// flight, d̂). A disarmed reference passes through without stepping the filter.
     pub fn step(&mut self, meas: &msg::Measurement, r: &msg::Reference) -> msg::StateEstimate {
         let mut header = meas.header.answer(Source::Estimator);
-        header.flags |= r.header.flags & msg::flags::DISARMED;
-        if r.header.disarmed() {
+        header.flags |= r.header.flags & msg::flags::ARMED;
+        if !r.header.armed() {
             return msg::StateEstimate { header, ..Default::default() };
         }
         let reference = r.now.reference();

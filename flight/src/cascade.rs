@@ -82,6 +82,7 @@ mod tests {
         let mut p = Plant::new(&cfg, s0, trim.inputs).unwrap();
         let r = Reference { pos_ned_m: s0.pos_ned_m, ..Reference::default() };
         let mut r_msg = msg::Reference { now: msg::PreviewPoint::from_reference(&r), ..Default::default() };
+        r_msg.header.flags = msg::flags::ARMED;
         let mut h = Hold { pos_err_m: 0.0, att_track_err_rad: 0.0 };
         for k in 0..cycles {
             r_msg.header.cycle = k as u64;
@@ -209,6 +210,7 @@ mod tests {
                 *pp = point(t + j as f64 * 2.0 * ts);
             }
             r.header.cycle = k as u64;
+            r.header.flags = msg::flags::ARMED;
             let m = p.measure_msg(&r.header);
             let out = c.step(&m, &r).unwrap();
             p.apply(&out.cmd);

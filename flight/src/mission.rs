@@ -92,7 +92,7 @@ impl Mission {
     fn header(&self, k: u64) -> msg::Header {
         let t = k as f64 * self.ts_s;
         let landing = self.scenario.landing_from_s().is_some_and(|t0| t >= t0);
-        let flags = if self.landed { msg::flags::DISARMED } else { 0 } | if landing { msg::flags::LANDING } else { 0 };
+        let flags = if self.landed { 0 } else { msg::flags::ARMED } | if landing { msg::flags::LANDING } else { 0 };
         msg::Header {
             cycle: k,
             sim_time_ns: sim_time_ns(k, self.ts_s),
@@ -210,7 +210,7 @@ impl Recorder {
             return false;
         };
         let b = truth.state();
-        let armed = !r.header.disarmed();
+        let armed = r.header.armed();
         let mut row = FlightRow {
             cycle: k,
             t_s: t + self.ts_s,

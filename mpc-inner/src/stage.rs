@@ -132,7 +132,7 @@ impl InnerStage {
     ) -> Result<(msg::ActuatorCmd, msg::Status), StageError> {
         let header = sp.header.answer(Source::MpcInner);
         let mut status = msg::Status::running(header);
-        if r.header.disarmed() {
+        if !r.header.armed() {
             return Ok((msg::ActuatorCmd { header, ..Default::default() }, status));
         }
         finite("estimate", "x", &est.x)?;
@@ -217,6 +217,7 @@ mod tests {
         });
         let mut r = msg::Reference { now, ..Default::default() };
         r.header.cycle = cycle;
+        r.header.flags = msg::flags::ARMED;
         r
     }
 
@@ -311,7 +312,7 @@ mod tests {
     fn a_disarmed_reference_idles_the_actuators_without_a_step() {
         let (mut s, _) = stage(ControllerKind::Mpc);
         let mut r = hover(0);
-        r.header.flags |= msg::flags::DISARMED;
+        r.header.flags &= !msg::flags::ARMED;
         let est = msg::StateEstimate { header: header(0), ..Default::default() };
         let sp = msg::AttitudeSetpoint { header: header(0), throttle_dev: 0.2, ..Default::default() };
         let (cmd, st) = s.step(&est, &sp, &r).unwrap();

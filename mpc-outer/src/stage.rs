@@ -214,7 +214,7 @@ impl OuterStage {
     ) -> Result<(msg::AttitudeSetpoint, msg::Status), StageError> {
         let header = est.header.answer(Source::MpcOuter);
         let mut status = msg::Status::running(header);
-        if r.header.disarmed() {
+        if !r.header.armed() {
             return Ok((msg::AttitudeSetpoint { header, ..Default::default() }, status));
         }
         finite("estimate", "x", &est.x)?;
@@ -315,6 +315,7 @@ mod tests {
         });
         let mut r = msg::Reference { now, preview_len: (horizon + 1) as u32, ..Default::default() };
         r.header.cycle = cycle;
+        r.header.flags = msg::flags::ARMED;
         r.preview[..=horizon].fill(now);
         r
     }
@@ -392,7 +393,7 @@ mod tests {
         let cfg = OuterConfig::default();
         let mut s = stage(ControllerKind::Mpc, &cfg);
         let mut r = hover(0, cfg.horizon);
-        r.header.flags |= msg::flags::DISARMED;
+        r.header.flags &= !msg::flags::ARMED;
         let (sp, st) = s.step(&estimate(0, [0.0; 12]), &r).unwrap();
         assert_eq!(st.solved, 0);
         assert_eq!((sp.throttle_dev, sp.att_err_cmd_rad), (0.0, [0.0; 3]));
