@@ -1,5 +1,6 @@
 //! Latency histograms of a stack run, written as HdrHistogram percentile distributions (`.hgrm`,
-//! the text `HistogramLogProcessor` and the HdrHistogram plotter read) and summarised in latency.json.
+//! the text `HistogramLogProcessor` and the HdrHistogram plotter read) and summarised in latency.json
+//! (whose type is the supervisor's `latency::LatencyReport`: it holds the supervisor's keys too).
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -165,38 +166,21 @@ impl Latencies {
         Metric::ALL.iter().map(|m| (m.name(), &self.hist[*m as usize])).filter(|(_, h)| !h.is_empty()).collect()
     }
 
-    /// Writes `latency/<name>.hgrm` for every histogram and `latency.json` (`extra` merged in).
-    pub fn write(&self, dir: &Path, extra: serde_json::Value) -> Result<()> {
+    /// Writes `latency/<name>.hgrm` for every histogram.
+    pub fn write_hgrm(&self, dir: &Path) -> Result<()> {
         let ldir = dir.join("latency");
         std::fs::create_dir_all(&ldir).with_context(|| format!("creating {}", ldir.display()))?;
-        let mut hops = serde_json::Map::new();
-        let mut stages = serde_json::Map::new();
-        let named = self.named();
-        for (name, h) in &named {
+        for (name, h) in self.named() {
             let p = ldir.join(format!("{name}.hgrm"));
             std::fs::write(&p, hgrm(h)).with_context(|| format!("writing {}", p.display()))?;
-            let v = serde_json::to_value(Percentiles::of(h))?;
-            if let Some(t) = name.strip_prefix("hop.") {
-                hops.insert(t.to_owned(), v);
-            } else if let Some(t) = name.strip_prefix("stage.") {
-                stages.insert(t.to_owned(), v);
-            }
         }
-        let mut j = serde_json::json!({
-            "format": "dfuav.latency.v1",
-            "units": "µs; hops: publish → receipt by the process whose cycle it completes; e2e: Measurement publish → ActuatorCmd receipt by the plant",
-            "e2e": self.percentiles(Metric::E2e),
-            "e2e_transport": self.percentiles(Metric::E2eTransport),
-            "plant_lateness": self.percentiles(Metric::PlantLateness),
-            "hops": hops,
-            "stages": stages,
-        });
-        if let (Some(o), serde_json::Value::Object(e)) = (j.as_object_mut(), extra) {
-            o.extend(e);
-        }
-        let p = dir.join("latency.json");
-        std::fs::write(&p, serde_json::to_string_pretty(&j)? + "\n")
-            .with_context(|| format!("writing {}", p.display()))?;
+        Ok(())
+    }
+
+    /// Draws `latency/hops.png` and `latency/e2e_and_stages.png` (through the binary's figure hook).
+    pub fn figures(&self, dir: &Path) -> Result<()> {
+        let ldir = dir.join("latency");
+        let named = self.named();
         // Figures: the hops, and end to end with the stages.
         let pick = |f: &dyn Fn(&str) -> bool| -> Vec<(String, &Histogram<u64>)> {
             named.iter().filter(|(n, _)| f(n)).map(|(n, h)| ((*n).to_owned(), *h)).collect()

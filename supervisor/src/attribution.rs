@@ -33,10 +33,10 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 
 use bus::msg;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// Who missed: the four causes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Cause {
     /// The core did not run us (the plant woke late, a stage was not running, a hop's receiver's core was taken).
@@ -150,7 +150,8 @@ pub struct LastWindow {
 }
 
 /// One miss, attributed.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Attribution {
     /// The missed cycle.
     pub cycle: u64,
@@ -588,8 +589,9 @@ pub struct Witness {
     threshold_ns: u64,
 }
 
-/// What the witness saw over a run (latency.json `machine.witness`).
-#[derive(Debug, Clone, Serialize)]
+/// What the witness saw over a run (latency.json `witness`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct WitnessReport {
     /// [µs] its period.
     pub period_us: f64,
@@ -600,7 +602,8 @@ pub struct WitnessReport {
 }
 
 /// What the witness saw on one core.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct WitnessCore {
     /// The core.
     pub core: usize,
@@ -721,7 +724,8 @@ impl Gaps for Witness {
 }
 
 /// The misses of a run, attributed (latency.json `misses`).
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct MissReport {
     /// Deadline misses (every one attributed).
     pub count: u64,
@@ -731,8 +735,8 @@ pub struct MissReport {
     pub stack_attributed: u64,
     /// Each miss with its evidence (the first [`MAX_LISTED`]).
     pub list: Vec<Attribution>,
-    /// How the causes are decided.
-    pub rule: &'static str,
+    /// How the causes are decided ([`RULE`]).
+    pub rule: String,
 }
 
 /// Misses listed one by one in the report (all are counted).
@@ -777,7 +781,7 @@ impl Misses {
             by_cause: self.by_cause(),
             stack_attributed: self.stack_attributed(),
             list: self.list.iter().map(|m| m.attribution(plan)).collect(),
-            rule: RULE,
+            rule: RULE.to_owned(),
         }
     }
     /// The counts by cause name.

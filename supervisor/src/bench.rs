@@ -10,11 +10,13 @@ use bus::msg;
 use bus::port::{Node, Waiter, Wake};
 use bus::topic;
 use hdrhistogram::Histogram;
-use serde_json::json;
 
 use flight::latency::histogram_ns;
 use node::process::{FirstError, connect, event_loop, parent_alive, shutdown_requested};
 
+use crate::latency::{
+    Baseline, InProcess, LatencyReport, Machine, OVERHEAD_RATIO_DEFINITION, RecorderCost, RecorderRun,
+};
 use crate::stack::{StackOptions, StackReport};
 use flight::latency::Percentiles;
 use runfile::SimConfig;
@@ -46,7 +48,8 @@ pub struct BenchOptions {
 
 /// CPU time the hypervisor took from this VM (`steal` in /proc/stat) during a run: a CPU stolen for
 /// tens of milliseconds is a wake-up that tens of milliseconds late, whatever the process's priority.
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Steal {
     /// [ms] steal of each CPU over the run.
     pub per_cpu_ms: Vec<f64>,
@@ -200,12 +203,13 @@ pub fn raw_ping_pong(
 /// What the machine-noise probe measured on one core: a SCHED_FIFO thread (when permitted) that
 /// does nothing but sleep to absolute deadlines one period apart, as the plant does, with nothing
 /// of the stack running. Its late wakes are the machine's, not the stack's.
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Probe {
     /// The core it was pinned to.
     pub core: usize,
     /// `before` or `after` the stack run.
-    pub when: &'static str,
+    pub when: String,
     /// [µs] the period slept to.
     pub period_us: f64,
     /// It ran SCHED_FIFO.
@@ -244,7 +248,7 @@ fn probe_core(
             }
             let p = Probe {
                 core,
-                when,
+                when: when.to_owned(),
                 period_us: period_ns as f64 / 1e3,
                 fifo,
                 lateness: Percentiles::of(&h),
@@ -287,43 +291,34 @@ fn row(name: &str, p: &Percentiles) -> String {
 }
 
 /// The misses' attribution and the witness, from latency.json, in a few lines of the report.
-fn miss_lines(lat: &serde_json::Value) -> String {
-    let m = &lat["misses"];
+fn miss_lines(lat: &LatencyReport) -> String {
     let mut s = String::new();
-    if let Some(by) = m["by_cause"].as_object() {
-        let causes: Vec<String> = by.iter().map(|(c, n)| format!("{c} {n}")).collect();
+    if let Some(m) = &lat.misses {
+        let causes: Vec<String> = m.by_cause.iter().map(|(c, n)| format!("{c} {n}")).collect();
         s.push_str(&format!(
             "misses by cause: {} → {} stack-attributed (compute + transport) of {}\n",
             causes.join(", "),
-            m["stack_attributed"],
-            m["count"]
+            m.stack_attributed,
+            m.count
         ));
+        for a in m.list.iter().take(8) {
+            s.push_str(&format!("  cycle {}: {} at {}: {}\n", a.cycle, a.cause.name(), a.at, a.evidence));
+        }
     }
-    for a in m["list"].as_array().into_iter().flatten().take(8) {
-        s.push_str(&format!(
-            "  cycle {}: {} at {}: {}\n",
-            a["cycle"],
-            a["cause"].as_str().unwrap_or_default(),
-            a["at"].as_str().unwrap_or_default(),
-            a["evidence"].as_str().unwrap_or_default()
-        ));
-    }
-    if let Some(cores) = lat["witness"]["cores"].as_array() {
-        let per: Vec<String> = cores
+    if let Some(Some(w)) = &lat.witness {
+        let per: Vec<String> = w
+            .cores
             .iter()
             .map(|c| {
                 format!(
                     "core {} {} gaps, {:.1} ms in all, longest {:.2} ms",
-                    c["core"],
-                    c["gaps"],
-                    c["gap_total_ms"].as_f64().unwrap_or(f64::NAN),
-                    c["gap_max_ms"].as_f64().unwrap_or(f64::NAN)
+                    c.core, c.gaps, c.gap_total_ms, c.gap_max_ms
                 )
             })
             .collect();
         s.push_str(&format!(
-            "witness (lowest-priority sleeper on every core, during the run, period {} µs): {}\n\n",
-            lat["witness"]["period_us"],
+            "witness (lowest-priority sleeper on every core, during the run, period {:?} µs): {}\n\n",
+            w.period_us,
             per.join("; ")
         ));
     }
@@ -377,7 +372,7 @@ pub fn run(opts: &BenchOptions) -> Result<(String, StackReport)> {
                 ..stack_opts.clone()
             };
             let (_, r) = crate::stack::run(&o)?;
-            let lat: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("latency.json"))?)?;
+            let lat = LatencyReport::read(&out.join("latency.json"))?;
             Some((r, lat))
         }
         false => None,
@@ -393,38 +388,42 @@ pub fn run(opts: &BenchOptions) -> Result<(String, StackReport)> {
     let inproc = flight::sim::run(&opts.cfg)?;
     let inproc_cycle_us = inproc.loop_wall_s / inproc.rows.len().max(1) as f64 * 1e6;
 
-    let lat_path = opts.out.join("latency.json");
-    let mut lat: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&lat_path)?)?;
-    let transport_p99 = lat["e2e_transport"]["p99_us"].as_f64().unwrap_or(f64::NAN);
+    let mut lat = LatencyReport::read(&opts.out.join("latency.json"))?;
+    let transport_p99 = lat.e2e_transport.p99_us;
     let overhead_ratio = transport_p99 / (4.0 * raw_p.p99_us);
-    lat["baseline"] = json!({
-        "raw_hop": raw_p,
-        "in_process": { "cycles": inproc.rows.len(), "cycle_mean_us": inproc_cycle_us },
+    lat.baseline = Some(Baseline {
+        raw_hop: raw_p.clone(),
+        in_process: InProcess { cycles: inproc.rows.len() as u64, cycle_mean_us: inproc_cycle_us },
     });
-    lat["overhead_ratio"] = json!(overhead_ratio);
+    lat.overhead_ratio = Some(overhead_ratio);
     let recorder = report.recording.as_ref().map(|rec| {
         let without = unrecorded.as_ref().map(|(r, l)| {
-            let t = l["e2e_transport"]["p99_us"].as_f64().unwrap_or(f64::NAN);
-            json!({
-                "e2e_transport_p99_us": t,
-                "e2e_p99_us": l["e2e"]["p99_us"],
-                "overhead_ratio": t / (4.0 * raw_p.p99_us),
-                "deadline_misses": r.deadline_misses,
-            })
+            let t = l.e2e_transport.p99_us;
+            RecorderRun {
+                e2e_transport_p99_us: t,
+                e2e_p99_us: l.e2e.p99_us,
+                overhead_ratio: t / (4.0 * raw_p.p99_us),
+                deadline_misses: r.deadline_misses,
+            }
         });
-        json!({
-            "bytes": rec.bytes, "messages": rec.messages, "lost": rec.lost,
-            "bytes_per_cycle": rec.bytes as f64 / report.cycles.max(1) as f64,
-            "with": { "e2e_transport_p99_us": transport_p99, "e2e_p99_us": lat["e2e"]["p99_us"],
-                      "overhead_ratio": overhead_ratio, "deadline_misses": report.deadline_misses },
-            "without": without,
-        })
+        RecorderCost {
+            bytes: rec.bytes,
+            messages: rec.messages,
+            lost: rec.lost,
+            bytes_per_cycle: rec.bytes as f64 / report.cycles.max(1) as f64,
+            with: RecorderRun {
+                e2e_transport_p99_us: transport_p99,
+                e2e_p99_us: lat.e2e.p99_us,
+                overhead_ratio,
+                deadline_misses: report.deadline_misses,
+            },
+            without,
+        }
     });
-    lat["recorder"] = json!(recorder);
-    lat["machine"] = json!({ "steal": steal, "probe": probes });
-    lat["overhead_ratio_definition"] =
-        json!("e2e_transport p99 (e2e less the three stages' compute, per cycle) / (4 × raw one-way hop p99)");
-    std::fs::write(&lat_path, serde_json::to_string_pretty(&lat)? + "\n")?;
+    lat.recorder = Some(recorder);
+    lat.machine = Some(Machine { steal: steal.clone(), probe: probes.clone() });
+    lat.overhead_ratio_definition = Some(OVERHEAD_RATIO_DEFINITION.to_owned());
+    lat.write(&opts.out)?;
 
     let mut s = format!(
         "bench: {} {:?}, realtime at {} Hz, {} cycles, {} of 5 processes SCHED_FIFO, {} memory-locked; deadline misses {} (first at cycle {:?}), stale cycles {}\n\n",
@@ -440,19 +439,14 @@ pub fn run(opts: &BenchOptions) -> Result<(String, StackReport)> {
     );
     s.push_str(&miss_lines(&lat));
     s.push_str(&format!("{:<24} {:>7} {:>9} {:>9} {:>9} {:>9}\n", "[µs]", "count", "p50", "p99", "p99.9", "max"));
-    let get = |v: &serde_json::Value| serde_json::from_value::<Percentiles>(v.clone()).ok();
-    for (name, key) in [("e2e", "e2e"), ("e2e less compute", "e2e_transport"), ("plant lateness", "plant_lateness")] {
-        if let Some(p) = get(&lat[key]) {
-            s.push_str(&row(name, &p));
-        }
+    for (name, p) in
+        [("e2e", &lat.e2e), ("e2e less compute", &lat.e2e_transport), ("plant lateness", &lat.plant_lateness)]
+    {
+        s.push_str(&row(name, p));
     }
-    for group in ["hops", "stages"] {
-        if let Some(o) = lat[group].as_object() {
-            for (k, v) in o {
-                if let Some(p) = get(v) {
-                    s.push_str(&row(&format!("{} {k}", &group[..group.len() - 1]), &p));
-                }
-            }
+    for (group, ps) in [("hop", &lat.hops), ("stage", &lat.stages)] {
+        for (k, p) in ps {
+            s.push_str(&row(&format!("{group} {k}"), p));
         }
     }
     s.push_str(&row("raw iceoryx2 hop", &raw_p));
@@ -464,7 +458,8 @@ pub fn run(opts: &BenchOptions) -> Result<(String, StackReport)> {
         "in-process, same flight: {} cycles, {inproc_cycle_us:.1} µs per cycle (mean)\n",
         inproc.rows.len()
     ));
-    match (&report.recording, &lat["recorder"]["without"]) {
+    let without = lat.recorder.as_ref().and_then(|r| r.as_ref()).and_then(|r| r.without.as_ref());
+    match (&report.recording, without) {
         (Some(rec), without) => {
             s.push_str(&format!(
                 "flight recorder on: flight.mcap {:.1} MB ({:.0} B per cycle), {} messages, {} lost\n",
@@ -473,13 +468,13 @@ pub fn run(opts: &BenchOptions) -> Result<(String, StackReport)> {
                 rec.messages,
                 rec.lost
             ));
-            if without.is_object() {
+            if let Some(without) = without {
                 s.push_str(&format!(
                     "recorder cost: e2e less compute p99 {transport_p99:.1} µs with, {:.1} µs without; overhead ratio {overhead_ratio:.2} with, {:.2} without; misses {} with, {}\n",
-                    without["e2e_transport_p99_us"].as_f64().unwrap_or(f64::NAN),
-                    without["overhead_ratio"].as_f64().unwrap_or(f64::NAN),
+                    without.e2e_transport_p99_us,
+                    without.overhead_ratio,
                     report.deadline_misses,
-                    without["deadline_misses"]
+                    without.deadline_misses
                 ));
             }
         }

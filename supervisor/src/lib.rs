@@ -6,6 +6,7 @@
 //! - `recovery`: miss → hold → fallback → restart → release; `fallback`: the LQR hold;
 //! - `attribution`: why each deadline was missed (machine, compute, transport, fault), with the
 //!   machine's witness on every core;
+//! - `latency`: latency.json (`LatencyReport`), written and read back by one type;
 //! - `bench`: the stack against raw iceoryx2 and `sim`; `matrix`: the fault matrix.
 //!
 //! Used by the binary (`dfuav-stack`: `run`, `role`, `bench`, `faults`) and the end-to-end tests.
@@ -14,6 +15,7 @@
 pub mod attribution;
 pub mod bench;
 pub mod fallback;
+pub mod latency;
 pub mod matrix;
 pub mod recovery;
 pub mod roles;

@@ -16,7 +16,6 @@ use bus::topic;
 use dfuav::Vehicle;
 use hdrhistogram::Histogram;
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 
 use flight::cascade::CycleMsgs;
 use flight::latency::{Latencies, Metric, Percentiles};
@@ -1014,19 +1013,25 @@ impl<'a> Flight<'a> {
         std::fs::write(opts.out.join("stack.json"), report.to_json()?).context("writing stack.json")?;
         let rate_hz = opts.realtime_hz.unwrap_or(report.cycles_per_s);
         let witness = self.witness.as_mut().map(|w| w.finish());
-        let mut extra = json!({
-            "schedule": report.schedule, "rate_hz": rate_hz, "cycles": flown,
-            "deadline_misses": self.deadline_misses, "stale_cycles": self.stale_cycles,
-        });
+        self.lat.write_hgrm(&opts.out)?;
+        let mut lat = crate::latency::LatencyReport::of(
+            &self.lat,
+            &report.schedule,
+            rate_hz,
+            flown,
+            self.deadline_misses,
+            self.stale_cycles,
+        );
         if self.realtime {
             // (The misses' words are written now, from the numbers kept at each miss.)
             let plan = |i: usize| {
                 self.recovery.as_ref().map_or_else(|| format!("entry {i} of the fault plan"), |r| r.describe_fault(i))
             };
-            extra["misses"] = serde_json::to_value(self.misses.report(&plan))?;
-            extra["witness"] = serde_json::to_value(&witness)?;
+            lat.misses = Some(self.misses.report(&plan));
+            lat.witness = Some(witness);
         }
-        self.lat.write(&opts.out, extra)?;
+        lat.write(&opts.out)?;
+        self.lat.figures(&opts.out)?;
         Ok((result, report))
     }
 }

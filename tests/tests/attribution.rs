@@ -11,6 +11,8 @@ use node::inject::Stall;
 use node::role::Role;
 use runfile::Disturbance;
 use stack_tests::{config, scratch_in};
+use supervisor::attribution::{Attribution, Cause};
+use supervisor::latency::LatencyReport;
 
 const EXE: &str = env!("CARGO_BIN_EXE_dfuav-stack-it");
 
@@ -82,13 +84,12 @@ fn each_miss_has_its_cause_compute_fault_or_machine_and_the_counts_add_up() {
     });
     let (_, report) = supervisor::stack::run(&opts).unwrap_or_else(|e| panic!("{e:#}"));
     let (stop_ns, cont_ns) = stopper.join().unwrap();
-    let j: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("latency.json")).unwrap()).unwrap();
-    let m = &j["misses"];
+    let lat = LatencyReport::read(&dir.join("latency.json")).unwrap();
+    let m = lat.misses.as_ref().expect("a realtime run's misses");
     // Every miss attributed once: the counts add up, in latency.json and stack.json.
-    assert_eq!(m["count"], report.deadline_misses, "{m}");
-    let by: u64 = m["by_cause"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
-    assert_eq!(by, report.deadline_misses, "{m}");
+    assert_eq!(m.count, report.deadline_misses, "{m:?}");
+    let by: u64 = m.by_cause.values().sum();
+    assert_eq!(by, report.deadline_misses, "{m:?}");
     assert_eq!(report.miss_causes.values().sum::<u64>(), report.deadline_misses);
     assert_eq!(
         report.stack_attributed_misses,
@@ -96,27 +97,24 @@ fn each_miss_has_its_cause_compute_fault_or_machine_and_the_counts_add_up() {
         "{:?}",
         report.miss_causes
     );
-    let list = m["list"].as_array().unwrap();
-    let in_cycles = |a: u64, b: u64| list.iter().filter(move |x| (a..=b).contains(&x["cycle"].as_u64().unwrap()));
-    let show = |it: Vec<&serde_json::Value>| serde_json::to_string_pretty(&it).unwrap();
+    let list = &m.list;
+    let in_cycles = |a: u64, b: u64| list.iter().filter(move |x| (a..=b).contains(&x.cycle));
+    let show = |it: Vec<&Attribution>| serde_json::to_string_pretty(&it).unwrap();
     // The busy stall: its misses are mpc-outer's compute (the machine may add its own anywhere,
     // but not turn a 25 ms burn into anything else).
     let burn: Vec<_> = in_cycles(100, 102).collect();
     assert!(!burn.is_empty(), "a 25 ms burn at 100 Hz misses: {}", show(list.iter().collect()));
-    assert!(burn.iter().all(|a| a["cause"] == "compute" && a["at"] == "mpc-outer"), "{}", show(burn));
+    assert!(burn.iter().all(|a| a.cause == Cause::Compute && a.at == "mpc-outer"), "{}", show(burn));
     // The sleeping stall: the injection's.
     let slept: Vec<_> = in_cycles(200, 202).collect();
     assert!(!slept.is_empty(), "a 25 ms stall at 100 Hz misses: {}", show(list.iter().collect()));
-    assert!(slept.iter().all(|a| a["cause"] == "fault"), "{}", show(slept));
+    assert!(slept.iter().all(|a| a.cause == Cause::Fault), "{}", show(slept));
     // The outside SIGSTOP: mpc-outer did not run, machine (nothing of the stack's did it), never transport.
-    let stopped: Vec<_> = list
-        .iter()
-        .filter(|a| (stop_ns..=cont_ns + 20_000_000).contains(&a["deadline_ns"].as_u64().unwrap()))
-        .collect();
+    let stopped: Vec<_> = list.iter().filter(|a| (stop_ns..=cont_ns + 20_000_000).contains(&a.deadline_ns)).collect();
     assert!(!stopped.is_empty(), "a 150 ms SIGSTOP at 100 Hz misses: {}", show(list.iter().collect()));
-    assert!(stopped.iter().all(|a| a["cause"] != "transport"), "{}", show(stopped.clone()));
-    assert!(stopped.iter().any(|a| a["cause"] == "machine" && a["at"] == "mpc-outer"), "{}", show(stopped));
+    assert!(stopped.iter().all(|a| a.cause != Cause::Transport), "{}", show(stopped.clone()));
+    assert!(stopped.iter().any(|a| a.cause == Cause::Machine && a.at == "mpc-outer"), "{}", show(stopped));
     // The witness ran on every core.
-    let w = j["witness"]["cores"].as_array().unwrap();
-    assert!(!w.is_empty() && w.iter().all(|c| c["wakes"].as_u64().unwrap() > 100), "{}", j["witness"]);
+    let w = lat.witness.flatten().expect("the witness ran");
+    assert!(!w.cores.is_empty() && w.cores.iter().all(|c| c.wakes > 100), "{w:?}");
 }

@@ -8,6 +8,7 @@ use flight::latency::hgrm_total_count;
 use flight::sim;
 use runfile::Disturbance;
 use stack_tests::{config, fly_stack, fly_stack_at, scratch_in};
+use supervisor::latency::LatencyReport;
 
 const EXE: &str = env!("CARGO_BIN_EXE_dfuav-stack-it");
 
@@ -35,13 +36,12 @@ fn the_latency_files_parse_back_with_one_count_per_cycle() {
     }
     // The position loop solves every second cycle.
     assert_eq!(count(&dir, "stage.mpc-outer"), cycles.div_ceil(2));
-    let j: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("latency.json")).unwrap()).unwrap();
-    assert_eq!(j["cycles"], cycles);
-    assert_eq!(j["deadline_misses"], 0);
-    assert_eq!(j["e2e"]["count"], cycles);
-    assert_eq!(j["hops"]["actuator_cmd"]["count"], cycles);
-    assert!(j["stages"]["estimator"]["p50_us"].as_f64().unwrap() > 1.0, "the estimator's compute time is measured");
+    let j = LatencyReport::read(&dir.join("latency.json")).unwrap();
+    assert_eq!(j.cycles, cycles);
+    assert_eq!(j.deadline_misses, 0);
+    assert_eq!(j.e2e.count, cycles);
+    assert_eq!(j.hops["actuator_cmd"].count, cycles);
+    assert!(j.stages["estimator"].p50_us > 1.0, "the estimator's compute time is measured");
     assert_eq!(report.deadline_misses, 0);
 }
 
@@ -93,29 +93,26 @@ fn bench_reports_the_stack_against_a_raw_ping_pong_of_the_same_run() {
     ] {
         assert!(text.contains(want), "`{want}` not in: {text}");
     }
-    let j: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("latency.json")).unwrap()).unwrap();
-    assert_eq!(j["rate_hz"], 400.0);
+    // Read back by its type: every key there, the bench's too.
+    let j = LatencyReport::read(&dir.join("latency.json")).unwrap();
+    assert_eq!(j.rate_hz, 400.0);
     // The probe ran on every core before and after the stack, 40 wakes each (0.1 s at 400 Hz).
-    let probes = j["machine"]["probe"].as_array().unwrap();
+    let machine = j.machine.as_ref().expect("the bench's machine");
+    let probes = &machine.probe;
     assert!(probes.len() >= 2 && probes.len() % 2 == 0, "{probes:?}");
-    assert!(probes.iter().all(|p| p["lateness"]["count"] == 40), "{probes:?}");
-    assert_eq!(probes.iter().filter(|p| p["when"] == "before").count(), probes.len() / 2);
-    assert_eq!(j["cycles"], 300);
-    assert_eq!(j["baseline"]["raw_hop"]["count"], 300, "one raw round trip per cycle");
-    for k in ["e2e", "baseline"] {
-        assert!(j[k].is_object(), "{k}");
-    }
+    assert!(probes.iter().all(|p| p.lateness.count == 40), "{probes:?}");
+    assert_eq!(probes.iter().filter(|p| p.when == "before").count(), probes.len() / 2);
+    assert_eq!(j.cycles, 300);
+    assert_eq!(j.baseline.as_ref().expect("the bench's baseline").raw_hop.count, 300, "one raw round trip per cycle");
     for t in ["measurement", "state_estimate", "attitude_setpoint", "actuator_cmd"] {
-        assert!(j["hops"][t]["p99_us"].as_f64().unwrap() > 0.0, "hop {t}");
+        assert!(j.hops[t].p99_us > 0.0, "hop {t}");
     }
     for st in ["estimator", "mpc-outer", "mpc-inner"] {
-        assert!(j["stages"][st]["count"].as_u64().unwrap() > 0, "stage {st}");
+        assert!(j.stages[st].count > 0, "stage {st}");
     }
-    assert!(j["overhead_ratio"].as_f64().unwrap().is_finite());
-    assert!(j["deadline_misses"].is_u64());
+    assert!(j.overhead_ratio.is_some_and(f64::is_finite));
     // The machine's part: hypervisor steal sampled over the run, and each process's kernel counters.
-    assert!(j["machine"]["steal"]["windows"].as_u64().is_some_and(|n| n > 0), "{}", j["machine"]);
+    assert!(machine.steal.as_ref().is_some_and(|s| s.windows > 0), "{machine:?}");
     let stack = supervisor::stack::StackReport::read(&dir.join("stack.json")).unwrap();
     for p in ["supervisor", "plant", "estimator", "mpc-outer", "mpc-inner"] {
         assert!(stack.kernel.get(p).is_some_and(|k| k.voluntary_switches > 0), "{p}: {:?}", stack.kernel);
