@@ -35,7 +35,7 @@ pub struct LatencyReport {
     pub format: String,
     /// [`UNITS`].
     pub units: String,
-    /// `lockstep` or `realtime`.
+    /// `lockstep`, or `realtime at <rate> Hz`.
     pub schedule: String,
     /// [Hz] the cycle rate: the realtime rate, or the cycles per second lockstep flew.
     #[serde(deserialize_with = "nan_if_null")]
@@ -200,7 +200,8 @@ impl LatencyReport {
         if r.format != FORMAT {
             bail!("`format` = {:?}: this build reads {FORMAT:?}", r.format);
         }
-        let realtime = r.schedule == "realtime";
+        // `lockstep`, or `realtime at <rate> Hz`.
+        let realtime = r.schedule.starts_with("realtime");
         for (key, there) in [("misses", r.misses.is_some()), ("witness", r.witness.is_some())] {
             if there != realtime {
                 bail!(
@@ -316,7 +317,7 @@ mod tests {
         }
         // The realtime keys come with the realtime schedule, the bench's all together.
         let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
-        v["schedule"] = "realtime".into();
+        v["schedule"] = "realtime at 100 Hz".into();
         let e = LatencyReport::from_json(&v.to_string()).unwrap_err().to_string();
         assert!(e.contains("`misses`"), "{e}");
         let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
