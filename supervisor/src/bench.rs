@@ -118,6 +118,10 @@ pub fn echo(args: &crate::roles::RoleArgs) -> Result<()> {
         bail!("the bench (pid {}) is already gone", args.parent);
     }
     node::pin::pin_current(args.core)?;
+    // Like the stack's stages: SCHED_FIFO at the estimator's priority when the bench asks for it.
+    if args.fifo {
+        node::rt::request_fifo(ECHO, node::role::fifo_priority(node::role::Role::Estimator));
+    }
     let node = Node::new(ECHO, &args.run_id)?;
     let ticks = node.subscriber(&topic::TICK)?;
     let pings = node.subscriber(&topic::BENCH_PING)?;
@@ -137,7 +141,9 @@ pub fn echo(args: &crate::roles::RoleArgs) -> Result<()> {
 /// One-way latency of a raw iceoryx2 hop: `n` round trips ping → pong process → back, paced at
 /// `rate_hz` like the stack's cycles, each woken by a WaitSet; one-way = round trip / 2. The ping
 /// runs on the caller's core (`bench`: the pin plan's plant core), the pong on `pong_core` (the
-/// estimator's): the first hop of the chain.
+/// estimator's): the first hop of the chain. With `fifo` both ends run SCHED_FIFO at the plant's and
+/// the estimator's priorities, as the stack's processes do (the ping thread returns to SCHED_OTHER
+/// after), so that the baseline is taken under the same scheduling as the hops it is compared with.
 pub fn raw_ping_pong(
     exe: &Path,
     config: &Path,
@@ -145,14 +151,19 @@ pub fn raw_ping_pong(
     n: u64,
     rate_hz: f64,
     pong_core: Option<usize>,
+    fifo: bool,
 ) -> Result<Histogram<u64>> {
     let run_id = format!("raw{}", std::process::id());
     let node = Node::new("ping", &run_id)?;
     let mut ping = node.publisher(&topic::BENCH_PING)?;
     let pong = node.subscriber(&topic::BENCH_PONG)?;
     let mut tick = node.publisher(&topic::TICK)?;
-    let extra: Vec<String> = pong_core.map(|c| format!("--core={c}")).into_iter().collect();
+    let mut extra: Vec<String> = pong_core.map(|c| format!("--core={c}")).into_iter().collect();
+    if fifo {
+        extra.push("--fifo".into());
+    }
     let mut child = crate::roles::spawn_role(exe, ECHO, &run_id, config, logs, &extra, false)?;
+    let ping_fifo = fifo && node::rt::request_fifo("ping", node::role::fifo_priority(node::role::Role::Plant));
     let result = (|| -> Result<Histogram<u64>> {
         // The pong's subscriber exists once connected; a ping then waits in its queue.
         connect(&node, &ping, &topic::BENCH_PING)?;
@@ -190,6 +201,9 @@ pub fn raw_ping_pong(
         }
         Ok(h)
     })();
+    if ping_fifo {
+        node::rt::release_fifo();
+    }
     let _ = tick.send(msg::Tick { shutdown: 1, ..Default::default() });
     let start = Instant::now();
     while child.try_wait()?.is_none() && start.elapsed() < Duration::from_secs(5) {
@@ -382,7 +396,8 @@ pub fn run(opts: &BenchOptions) -> Result<(String, StackReport)> {
     // the chain (the same core under `chain`, across under `split`).
     node::pin::pin_current(opts.pin.core_of(node::role::Role::Plant))?;
     let pong_core = opts.pin.core_of(node::role::Role::Estimator);
-    let raw = raw_ping_pong(&opts.exe, &config, &opts.out.join("logs"), opts.cycles, opts.rate_hz, pong_core)?;
+    let raw =
+        raw_ping_pong(&opts.exe, &config, &opts.out.join("logs"), opts.cycles, opts.rate_hz, pong_core, opts.fifo)?;
     node::pin::pin_current(None)?;
     let raw_p = Percentiles::of(&raw);
     let inproc = flight::sim::run(&opts.cfg)?;
