@@ -258,8 +258,8 @@ fn by_motion(cells: &[Cell], d: Disturbance) -> String {
                     let _ = write!(md, " — |");
                     continue;
                 }
-                let m = mean(cells, sc, law, d, |s| pick(s, |c| c.position_mse_m2));
-                let e = mean(cells, sc, law, d, |s| pick(s, |c| c.error_fraction));
+                let m = mean(cells, sc, law, d, |s| pick(s, |c| c.position_mse_m2.unwrap_or(f64::NAN)));
+                let e = mean(cells, sc, law, d, |s| pick(s, |c| c.error_fraction.unwrap_or(f64::NAN)));
                 let _ = write!(md, " {:.0} %, {:.3}, **{:.0} %** |", t * 100.0, m, e * 100.0);
             }
             md.push('\n');

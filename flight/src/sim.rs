@@ -330,8 +330,8 @@ impl SimResult {
                 s,
                 "| {name} | {:.1} % | {:.4e} | {:.1} % |",
                 shown(c.time_fraction) * 100.0,
-                shown(c.position_mse_m2),
-                shown(c.error_fraction) * 100.0
+                c.position_mse_m2.unwrap_or(f64::NAN),
+                c.error_fraction.unwrap_or(f64::NAN) * 100.0
             );
         }
         let _ = writeln!(s);

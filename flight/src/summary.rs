@@ -148,15 +148,14 @@ pub struct ErrorByMotion {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MotionError {
-    /// [-] fraction of the flight's cycles in this class.
-    #[serde(deserialize_with = "nan_if_null")]
+    /// [-] fraction of the flight's cycles in this class (0 when nothing was flown).
     pub time_fraction: f64,
-    /// [m²] position MSE (N + E + D) over these cycles (NaN when there are none).
-    #[serde(deserialize_with = "nan_if_null")]
-    pub position_mse_m2: f64,
-    /// [-] these cycles' share of the flight's summed squared position error (NaN when it is 0).
-    #[serde(deserialize_with = "nan_if_null")]
-    pub error_fraction: f64,
+    /// [m²] position MSE (N + E + D) over these cycles (`None` when there are none).
+    #[serde(deserialize_with = "required")]
+    pub position_mse_m2: Option<f64>,
+    /// [-] these cycles' share of the flight's summed squared position error (`None` when it is 0).
+    #[serde(deserialize_with = "required")]
+    pub error_fraction: Option<f64>,
 }
 
 /// The class of a reference velocity (NED, m/s) in [`ErrorByMotion`]: 0 hold, 1 vertical, 2 horizontal.
@@ -188,9 +187,9 @@ impl ErrorByMotion {
         }
         let total: f64 = sq.iter().sum();
         let class = |c: usize| MotionError {
-            time_fraction: if n > 0 { count[c] as f64 / n as f64 } else { f64::NAN },
-            position_mse_m2: if count[c] > 0 { sq[c] / count[c] as f64 } else { f64::NAN },
-            error_fraction: if total > 0.0 { sq[c] / total } else { f64::NAN },
+            time_fraction: if n > 0 { count[c] as f64 / n as f64 } else { 0.0 },
+            position_mse_m2: (count[c] > 0).then(|| sq[c] / count[c] as f64),
+            error_fraction: (total > 0.0).then(|| sq[c] / total),
         };
         Self { hold: class(0), vertical: class(1), horizontal: class(2) }
     }
@@ -589,20 +588,22 @@ mod tests {
         }
         let m = ErrorByMotion::of(&t, &r, &e);
         // The two cycles at each change of motion see the mean of both sides' velocities.
-        for (c, frac, mse) in
-            [(&m.hold, 1.0 / 3.0, 0.01), (&m.vertical, 1.0 / 3.0, 0.09), (&m.horizontal, 1.0 / 3.0, 0.04)]
-        {
-            assert!((c.time_fraction - frac).abs() < 0.011, "{c:?}");
-            assert!((c.position_mse_m2 - mse).abs() < 0.003, "{c:?}");
+        let expected = [(&m.hold, 0.01), (&m.vertical, 0.09), (&m.horizontal, 0.04)];
+        for (c, mse) in expected {
+            assert!((c.time_fraction - 1.0 / 3.0).abs() < 0.011, "{c:?}");
+            assert!((c.position_mse_m2.unwrap() - mse).abs() < 0.003, "{c:?}");
         }
-        let shares: f64 = m.classes().iter().map(|(_, c)| c.error_fraction).sum();
+        let shares: f64 = m.classes().iter().map(|(_, c)| c.error_fraction.unwrap()).sum();
         assert!((shares - 1.0).abs() < 1e-12);
-        assert!((m.vertical.error_fraction - 0.09 / 0.14).abs() < 0.02, "{:?}", m.vertical);
-        // Nothing flown: NaN, not a panic.
+        assert!((m.vertical.error_fraction.unwrap() - 0.09 / 0.14).abs() < 0.02, "{:?}", m.vertical);
+        // Nothing flown: empty classes, not a panic, and equal to itself (lockstep compares summaries).
         let none = ErrorByMotion::of(&[], &[], &[]);
-        assert!(none.hold.time_fraction.is_nan() && none.vertical.position_mse_m2.is_nan());
+        assert!(none.hold.time_fraction == 0.0 && none.vertical.position_mse_m2.is_none());
+        assert_eq!(none, none);
         // Written and read back by the same type.
-        let back: ErrorByMotion = serde_json::from_str(&serde_json::to_string(&none).unwrap()).unwrap();
-        assert!(back.horizontal.error_fraction.is_nan());
+        for x in [m, none] {
+            let back: ErrorByMotion = serde_json::from_str(&serde_json::to_string(&x).unwrap()).unwrap();
+            assert_eq!(back, x);
+        }
     }
 }
