@@ -85,6 +85,8 @@ pub struct MpcQp {
     blocks: usize,
     /// Hessian P = 2 Tᵀ (Γᵀ Q̄ Γ + R̄ + Dᵀ R̄_Δ D) T (T the move-blocking map), dense.
     pub hessian: DMatrix<f64>,
+    /// P⁻¹ (P is SPD: R is): the unconstrained optimum is U = -P⁻¹ q.
+    hessian_inv: DMatrix<f64>,
     fx: DMatrix<f64>,
     fw: DMatrix<f64>,
     fxbar: DMatrix<f64>,
@@ -199,6 +201,10 @@ impl MpcQp {
         }
         let tt = t.transpose();
         let hessian = &tt * hessian * &t;
+        let Some(chol) = hessian.clone().cholesky() else {
+            return bad("the condensed Hessian is not positive definite: R must be positive definite".into());
+        };
+        let hessian_inv = chol.inverse();
         let (fx, fw, fxbar, fubar, fup) = (&tt * fx, &tt * fw, &tt * fxbar, &tt * fubar, &tt * fup);
         // Constraints on V: V ≤ u_max, -V ≤ -u_min, D V ≤ du + E u_p, -D V ≤ du - E u_p (changes only
         // happen at block starts), [Γ T V ≤ …, -Γ T V ≤ …].
@@ -224,6 +230,7 @@ impl MpcQp {
             block,
             blocks: nb,
             hessian,
+            hessian_inv,
             fx,
             fw,
             fxbar,
@@ -321,21 +328,35 @@ pub struct MpcSettings {
     pub tol_feas: f64,
     /// Iterative refinement of the KKT solves (clarabel's default is on; ours is off).
     pub iterative_refinement: bool,
+    /// Try the unconstrained optimum U = -P⁻¹ q first and take it when it meets every bound (then
+    /// it *is* the QP's optimum, to rounding: a convex QP whose unconstrained minimiser is feasible);
+    /// clarabel solves only the ticks where a bound is active. Off: clarabel solves every tick.
+    pub unconstrained_first: bool,
 }
 
 impl Default for MpcSettings {
     fn default() -> Self {
         // Refinement off: half the solve time at the same closed-loop result on our loops
         // (measured by `cargo bench -p supervisor --bench solver`).
-        Self { max_iter: 100, time_limit_s: None, tol_gap: 1e-8, tol_feas: 1e-8, iterative_refinement: false }
+        Self {
+            max_iter: 100,
+            time_limit_s: None,
+            tol_gap: 1e-8,
+            tol_feas: 1e-8,
+            iterative_refinement: false,
+            unconstrained_first: true,
+        }
     }
 }
 
 /// Counters of an MPC instance.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct MpcCounters {
-    /// Solves attempted.
+    /// Solves attempted (ticks).
     pub solves: u64,
+    /// Ticks answered by the unconstrained optimum, which met every bound (clarabel not called; see
+    /// [`MpcSettings::unconstrained_first`]).
+    pub unconstrained: u64,
     /// Solves that ended `AlmostSolved`.
     pub almost_solved: u64,
     /// Solves that failed (any other status).
@@ -354,7 +375,7 @@ pub struct MpcOutput {
     pub source: PlanSource,
     /// clarabel's status.
     pub status: SolverStatus,
-    /// Interior-point iterations.
+    /// Interior-point iterations (0: the unconstrained optimum met every bound, clarabel not called).
     pub iterations: u32,
     /// QP objective ½UᵀPU + qᵀU (without the constant).
     pub objective: f64,
@@ -375,6 +396,9 @@ pub struct MpcSolver {
     u0: DVector<f64>,
     dx: DVector<f64>,
     k_dx: DVector<f64>,
+    unconstrained_first: bool,
+    u_free: DVector<f64>,
+    slack: DVector<f64>,
 }
 
 fn dense_to_csc(m: &DMatrix<f64>, upper_only: bool) -> CscMatrix<f64> {
@@ -442,6 +466,9 @@ impl MpcSolver {
             u0: DVector::zeros(qp.m),
             dx: DVector::zeros(qp.n),
             k_dx: DVector::zeros(qp.m),
+            unconstrained_first: settings.unconstrained_first,
+            u_free: DVector::zeros(nv),
+            slack: DVector::zeros(n_rows),
             qp,
         })
     }
@@ -523,10 +550,40 @@ impl MpcSolver {
         }
     }
 
+    /// The unconstrained optimum U = -P⁻¹ q; when it meets every row of A_c U ≤ b it is the QP's
+    /// optimum and becomes the plan (true), else nothing changes (false). Allocates nothing.
+    fn try_unconstrained(&mut self, p: &MpcParams) -> bool {
+        for (f, q) in self.f.iter_mut().zip(&self.q) {
+            *f = -q;
+        }
+        self.u_free.gemv(1.0, &self.qp.hessian_inv, &self.f, 0.0);
+        self.slack.gemv(1.0, &self.qp.a_con, &self.u_free, 0.0);
+        let feasible = self.slack.iter().zip(&self.b).all(|(a, b)| a <= b);
+        if !feasible || !self.u_free.iter().all(|v| v.is_finite()) {
+            return false;
+        }
+        let (m, block) = (self.qp.m, self.qp.block);
+        for k in 0..self.qp.horizon {
+            let src = (k / block) * m;
+            self.plan[k * m..(k + 1) * m].copy_from_slice(&self.u_free.as_slice()[src..src + m]);
+        }
+        self.plan_age = 0;
+        self.has_plan = true;
+        self.u0.copy_from_slice(&self.plan[..m]);
+        Self::clip(&self.qp, &mut self.u0, p);
+        true
+    }
+
     /// One tick: updates q and b, solves, and falls back when the solve fails. Allocates nothing
     /// itself; clarabel's solve allocates once (its timers, see `control/tests/alloc.rs`).
     pub fn solve(&mut self, p: &MpcParams) -> Result<MpcOutput, MpcError> {
         self.assemble(p);
+        if self.unconstrained_first && self.try_unconstrained(p) {
+            self.counters.solves += 1;
+            self.counters.unconstrained += 1;
+            let objective = 0.5 * self.u_free.iter().zip(&self.q).map(|(u, q)| u * q).sum::<f64>();
+            return Ok(MpcOutput { source: PlanSource::Qp, status: SolverStatus::Solved, iterations: 0, objective });
+        }
         self.solver.update_q(&self.q).map_err(|e| MpcError::Solver(format!("update_q: {e:?}")))?;
         self.solver.update_b(&self.b).map_err(|e| MpcError::Solver(format!("update_b: {e:?}")))?;
         self.solver.solve();
@@ -634,6 +691,53 @@ mod tests {
     }
 
     #[test]
+    fn the_unconstrained_shortcut_answers_exactly_the_ticks_it_can_and_as_clarabel_does() {
+        // Same QPs, one solver taking the unconstrained optimum when it meets the bounds, one calling
+        // clarabel every tick: the plans agree to clarabel's tolerance, and the shortcut is taken on
+        // exactly the ticks where no bound is active at clarabel's optimum.
+        let mut prob = MpcProblem::double_integrator(12);
+        prob.state_bounds = Some((DVector::from_vec(vec![-3.0, -2.0]), DVector::from_vec(vec![3.0, 2.0])));
+        prob.move_block = 2;
+        let qp = MpcQp::condense(&prob).unwrap();
+        let off = MpcSettings { unconstrained_first: false, ..Default::default() };
+        let mut fast = MpcSolver::new(qp.clone(), &MpcSettings::default()).unwrap();
+        let mut slow = MpcSolver::new(qp, &off).unwrap();
+        let mut p = MpcParams::zeros(2, 1, 12, DVector::from_element(1, -1.0), DVector::from_element(1, 1.0));
+        let (mut taken, mut solved) = (0, 0);
+        for k in 0..60 {
+            let t = k as f64;
+            // Every third tick far out (bounds active), the others near the target.
+            let amp = if k % 3 == 0 { 1.0 } else { 0.05 };
+            p.x0 = DVector::from_vec(vec![2.0 * amp * (0.37 * t).sin(), amp * (0.23 * t).cos()]);
+            p.u_prev[0] = 0.6 * amp * (0.51 * t).sin();
+            p.x_target.fill(0.2 * (0.11 * t).cos());
+            let a = fast.solve(&p).unwrap();
+            let b = slow.solve(&p).unwrap();
+            assert_eq!(a.source, b.source, "tick {k}");
+            if b.source != PlanSource::Qp {
+                continue; // infeasible: both fall back alike
+            }
+            let gap = fast.plan().iter().zip(slow.plan()).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+            assert!(gap < 1e-5, "tick {k}: plans differ by {gap:.2e}");
+            assert!((a.objective - b.objective).abs() < 1e-6 * (1.0 + b.objective.abs()), "tick {k}: {a:?} {b:?}");
+            // Active at clarabel's optimum: a row within 1e-6 of its bound.
+            let u = DVector::from_column_slice(&slow.solver.solution.x);
+            let slack = DVector::from_column_slice(&slow.b) - &slow.qp.a_con * &u;
+            let active = slack.iter().any(|v| *v < 1e-6);
+            if a.iterations == 0 {
+                taken += 1;
+                assert!(!active, "tick {k}: the shortcut was taken with a bound active");
+            } else {
+                solved += 1;
+                assert!(active, "tick {k}: clarabel was called with no bound active");
+            }
+        }
+        assert!(taken > 5 && solved > 5, "both paths ran: {taken} shortcuts, {solved} clarabel solves");
+        assert_eq!(fast.counters().unconstrained, taken);
+        assert_eq!((fast.counters().solves, slow.counters().unconstrained), (60, 0));
+    }
+
+    #[test]
     fn unconstrained_solution_equals_the_lqr_law_with_a_lqr_terminal_cost() {
         // With R_Δ = 0, no active bound and P = DARE, the first move of any horizon is the LQR move.
         let mut prob = MpcProblem::double_integrator(5);
@@ -683,7 +787,10 @@ mod tests {
         // A push w that starts at step 10: with preview the optimal plan already reacts at step 0.
         let prob = MpcProblem::double_integrator(20);
         let qp = MpcQp::condense(&prob).unwrap();
-        let mut s = MpcSolver::new(qp, &MpcSettings::default()).unwrap();
+        // clarabel on every tick, so that its KKT residuals can be read; the shortcut must agree.
+        let off = MpcSettings { unconstrained_first: false, ..Default::default() };
+        let mut s = MpcSolver::new(qp.clone(), &off).unwrap();
+        let mut fast = MpcSolver::new(qp, &MpcSettings::default()).unwrap();
         let mut p = MpcParams::zeros(2, 1, 20, DVector::from_element(1, -1.0), DVector::from_element(1, 1.0));
         s.solve(&p).unwrap();
         assert!(s.u0()[0].abs() < 1e-7);
@@ -692,6 +799,8 @@ mod tests {
         }
         s.solve(&p).unwrap();
         assert!(s.u0()[0].abs() > 1e-3, "the plan should react ahead of the push: {}", s.u0()[0]);
+        assert_eq!(fast.solve(&p).unwrap().iterations, 0, "no bound is active: the shortcut answers");
+        assert!((fast.u0()[0] - s.u0()[0]).abs() < 1e-7, "shortcut {} vs clarabel {}", fast.u0()[0], s.u0()[0]);
         // And it is the optimum of the previewed problem: the KKT conditions hold.
         let (stat, primal, comp) = kkt_residuals(&s);
         assert!(stat < 1e-6 && primal < 1e-9 && comp < 1e-6, "KKT {stat:.2e} {primal:.2e} {comp:.2e}");

@@ -59,12 +59,20 @@ fn an_mpc_tick_allocates_what_its_clarabel_solve_does_and_nothing_more_on_every_
         p.x0[0] = 0.5 * (0.3 * k as f64).cos();
         p.x0[1] = v;
         let (out, n) = count(|| s.solve(&p).unwrap());
-        assert_eq!(n, per_solve, "tick {k} ({:?}) allocates {n}, its solve {per_solve}", out.source);
+        // A tick whose unconstrained optimum meets the bounds does not call clarabel (0 iterations).
+        let expect = if out.iterations == 0 { 0 } else { per_solve };
+        assert_eq!(
+            n, expect,
+            "tick {k} ({:?}, {} iterations) allocates {n}, its solve {expect}",
+            out.source, out.iterations
+        );
         assert!(s.u0().iter().all(|u| u.is_finite()));
-        seen.push(out.source);
+        seen.push((out.source, out.iterations > 0));
     }
-    for src in [PlanSource::Qp, PlanSource::ShiftedPlan, PlanSource::Lqr] {
-        assert!(seen.contains(&src), "the ticks never took the {src:?} path: {seen:?}");
+    for src in
+        [(PlanSource::Qp, false), (PlanSource::Qp, true), (PlanSource::ShiftedPlan, true), (PlanSource::Lqr, true)]
+    {
+        assert!(seen.contains(&src), "the ticks never took the {src:?} path (source, clarabel called): {seen:?}");
     }
 }
 
@@ -84,7 +92,8 @@ fn tracker_observer_and_target_ticks_allocate_nothing_but_the_solve() {
         let mut u = DVector::zeros(1);
         for k in 0..30 {
             let (out, n) = count(|| t.step(&x0, &wseq, &r, &u, &lo, &hi).unwrap());
-            let want = if kind == ControllerKind::Mpc { per_solve } else { 0 };
+            // An MPC tick whose unconstrained optimum meets the bounds does not call clarabel.
+            let want = if kind == ControllerKind::Mpc && out.iterations > 0 { per_solve } else { 0 };
             u.copy_from(t.u());
             assert_eq!(n, want, "{kind:?} tick {k} ({:?}) allocates {n}", out.source);
         }

@@ -245,10 +245,10 @@ impl Recorder {
                 // Saturating: a compute time from another process is bounded before use (a
                 // value above the histogram's range must not take the supervisor down).
                 self.h_outer.saturating_record(c.outer.compute_ns.max(1));
-                self.it_outer.saturating_record(c.outer.solver_iterations.clamp(1, 10_000));
+                self.it_outer.saturating_record(c.outer.solver_iterations.min(10_000));
             }
             self.h_inner.saturating_record(c.inner.compute_ns.max(1));
-            self.it_inner.saturating_record(c.inner.solver_iterations.clamp(1, 10_000));
+            self.it_inner.saturating_record(c.inner.solver_iterations.min(10_000));
             self.failures = (c.inner.solver_failures, c.outer.solver_failures);
         }
         let pos_err = (b.pos_ned_m - Vector3::from(r.now.pos_ned_m)).norm();

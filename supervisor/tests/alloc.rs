@@ -20,8 +20,10 @@ fn count<R>(f: impl FnOnce() -> R) -> (R, u64) {
 }
 
 /// Solves so far of every operating point's MPC of a stage.
-fn solves<'a>(trackers: impl Iterator<Item = &'a control::tracker::Tracker>) -> u64 {
-    trackers.map(|t| t.mpc_counters().map_or(0, |c| c.solves)).sum()
+fn solves<'a>(trackers: impl Iterator<Item = &'a control::tracker::Tracker>) -> (u64, u64) {
+    trackers
+        .map(|t| t.mpc_counters().map_or((0, 0), |c| (c.solves - c.unconstrained, c.solves)))
+        .fold((0, 0), |a, b| (a.0 + b.0, a.1 + b.1))
 }
 
 /// clarabel 0.11.1 allocates once per interior-point solve (`control/tests/alloc.rs`).
@@ -48,7 +50,7 @@ fn no_step_allocates_in_steady_state_but_the_mpc_loops_clarabel_solves() {
         let mut applied = [0.0; 4];
         let (mut e, mut o, mut i, mut p, mut sup, mut fb) = (0, 0, 0, 0, 0, 0);
         let (from, to) = (200, 600);
-        let (mut solves_o, mut solves_i) = (0, 0);
+        let (mut solves_o, mut solves_i) = ((0, 0), (0, 0));
         for k in 0..to {
             if k == from {
                 solves_o = solves(c.outer.points().iter().map(|l| l.tracker()));
@@ -81,17 +83,22 @@ fn no_step_allocates_in_steady_state_but_the_mpc_loops_clarabel_solves() {
                 (sup, fb) = (sup + cr + cm, fb + cf);
             }
         }
-        let solves_o = solves(c.outer.points().iter().map(|l| l.tracker())) - solves_o;
-        let solves_i = solves(c.inner.points().iter().map(|l| l.tracker())) - solves_i;
+        // (clarabel solves, ticks): a tick whose unconstrained optimum met the bounds calls no clarabel.
+        let (end_o, end_i) = (
+            solves(c.outer.points().iter().map(|l| l.tracker())),
+            solves(c.inner.points().iter().map(|l| l.tracker())),
+        );
+        let (solves_o, ticks_o) = (end_o.0 - solves_o.0, end_o.1 - solves_o.1);
+        let (solves_i, ticks_i) = (end_i.0 - solves_i.0, end_i.1 - solves_i.1);
         println!(
-            "{scenario:?} {kind:?}, cycles {from}..{to}: allocations: estimator {e}, position loop {o} ({solves_o} solves), \
-             attitude loop {i} ({solves_i} solves), plant {p}, supervisor {sup}, fallback {fb}"
+            "{scenario:?} {kind:?}, cycles {from}..{to}: allocations: estimator {e}, position loop {o} ({solves_o} solves of {ticks_o} ticks), \
+             attitude loop {i} ({solves_i} solves of {ticks_i} ticks), plant {p}, supervisor {sup}, fallback {fb}"
         );
         assert_eq!((e, p, sup, fb), (0, 0, 0, 0), "{scenario:?} {kind:?}: estimator, plant, supervisor, fallback");
         assert_eq!(o, solves_o * CLARABEL_ALLOCATIONS_PER_SOLVE, "{scenario:?} {kind:?}: position loop");
         assert_eq!(i, solves_i * CLARABEL_ALLOCATIONS_PER_SOLVE, "{scenario:?} {kind:?}: attitude loop");
         if kind == ControllerKind::Mpc {
-            assert!(solves_o >= (to - from) / 2 && solves_i == to - from, "the MPCs solved");
+            assert!(ticks_o >= (to - from) / 2 && ticks_i == to - from, "the MPCs solved");
         }
     }
 }
