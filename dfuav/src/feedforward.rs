@@ -187,6 +187,36 @@ impl<'a> Point<'a> {
     }
 }
 
+/// The steady trim of the nominal vehicle `v` flying the constant velocity `vel_ned_m_s` [NED] in
+/// still air, heading 0: no acceleration, no rotation; the tilt (e_x, e_y) is about `base`'s attitude
+/// and the Newton starts from `base`'s inputs. With a vertical velocity on the hover trim it is a
+/// steady climb or descent: an operating point that has the axial speed in it (the ram drag and
+/// the duct's lift depend on it). The scheduling speed is `base`'s.
+pub fn steady_trim(v: &Vehicle, base: &Trim, vel_ned_m_s: Vector3<f64>) -> Result<Trim, TrimError> {
+    let p = Point {
+        v,
+        base_ned: base.state.att_ned_from_body,
+        vel_ned: vel_ned_m_s,
+        acc_ned: Vector3::zeros(),
+        omega: Vector3::zeros(),
+        omega_dot: Vector3::zeros(),
+    };
+    let u = base.inputs;
+    let z0 = Z::new(u.throttle, u.aileron_rad, u.elevator_rad, u.rudder_rad, 0.0, 0.0);
+    let z = p.solve(z0, || format!("steady flight at {:?} m/s (NED)", vel_ned_m_s.as_slice()))?;
+    let (state, inputs) = p.state(&z);
+    let (_, pitch, _) = state.att_ned_from_body.euler_angles();
+    Ok(Trim {
+        speed_m_s: base.speed_m_s,
+        state,
+        inputs,
+        body_pitch_rad: pitch,
+        alpha_rad: base.alpha_rad,
+        residual: p.residual(&z).norm(),
+        iterations: 0,
+    })
+}
+
 /// The accelerated trims of a reference on a uniform time grid, built once before a flight.
 #[derive(Debug, Clone)]
 pub struct FeedforwardTable {
@@ -392,6 +422,30 @@ mod tests {
         assert!(ff.att_path_from_body.angle_to(&hover.state.att_ned_from_body) < 1e-9);
         assert!((ff.inputs.to_vector() - hover.inputs.to_vector()).norm() < 1e-9);
         assert!(ff.drift(&r).norm() < 1e-9);
+    }
+
+    #[test]
+    fn a_steady_climb_is_balanced_and_needs_more_throttle_than_a_descent() {
+        let v = Vehicle::nominal();
+        let hover = trim_mode(&v, FlightMode::Hover).unwrap();
+        let at = |w: f64| steady_trim(&v, &hover, Vector3::new(0.0, 0.0, -w)).unwrap();
+        let z = at(0.0);
+        assert!((z.inputs.to_vector() - hover.inputs.to_vector()).norm() < 1e-6, "{:?}", z.inputs);
+        let (up, down) = (at(4.0), at(-4.0));
+        for (t, w) in [(&up, 4.0), (&down, -4.0)] {
+            let d = v.state_derivative(&t.state, &t.inputs, &Wind::calm());
+            let dyn_rows = d.fixed_rows::<3>(3).norm() + d.fixed_rows::<3>(10).norm();
+            assert!(dyn_rows < 1e-8, "{w} m/s: residual {dyn_rows:.2e}");
+            assert!((t.state.vel_ned_m_s().z + w).abs() < 1e-9, "{w} m/s: {:?}", t.state.vel_ned_m_s());
+            println!(
+                "{w} m/s: throttle {:.4}, elevator {:.4} rad, pitch {:.2} deg",
+                t.inputs.throttle,
+                t.inputs.elevator_rad,
+                t.body_pitch_rad.to_degrees()
+            );
+        }
+        assert!(up.inputs.throttle > hover.inputs.throttle, "{} vs {}", up.inputs.throttle, hover.inputs.throttle);
+        assert!(down.inputs.throttle < hover.inputs.throttle, "{} vs {}", down.inputs.throttle, hover.inputs.throttle);
     }
 
     #[test]

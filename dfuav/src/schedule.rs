@@ -3,7 +3,10 @@
 //! stage uses) switched to the nearest one with hysteresis. Every stage runs its own copy on the
 //! same sequence of references, so all of them agree on the operating point without talking.
 
+use nalgebra::Vector3;
+
 use crate::Vehicle;
+use crate::feedforward::steady_trim;
 use crate::loops::Reference;
 use crate::trim::{FlightMode, Trim, TrimBranch, TrimError, trim_mode};
 
@@ -14,6 +17,12 @@ pub const HOVER_BRANCH_SPEEDS_M_S: [f64; 8] = [0.0, 2.5, 5.0, 7.5, 10.0, 12.5, 1
 
 /// [m/s] hysteresis of a switch: the active point is left only for one nearer by this much.
 pub const SWITCH_HYSTERESIS_M_S: f64 = 0.25;
+
+/// [m/s] climb rates (up positive) of the vertical operating points on the hover point: steady
+/// climbs and descents of the nominal vehicle in still air ([`crate::feedforward::steady_trim`]),
+/// whose linear models have the axial speed in them (the duct's ram drag and lift depend on it;
+/// docs/control.md, "Where the error comes from"). The hover point is the 0 m/s one.
+pub const VERTICAL_SPEEDS_M_S: [f64; 4] = [-4.0, -2.0, 2.0, 4.0];
 
 /// Multipliers of the shared weights at one class of operating points (issue 12, item 4): the
 /// position loop's position weight (`cascade.outer.q`'s position entries) and the input weights of
@@ -70,7 +79,8 @@ impl PointClass {
     /// Every class, in the order of the run file.
     pub const ALL: [PointClass; 3] = [PointClass::Hover, PointClass::Transition, PointClass::Cruise];
 
-    /// The class of point `index` of a `mode` schedule ([`Schedule::new`]).
+    /// The class of point `index` of a `mode` schedule's level points ([`Schedule::new`]; the
+    /// vertical points are of the hover class: [`Schedule::class`]).
     pub fn of(mode: FlightMode, index: usize) -> Self {
         match (mode, index) {
             (FlightMode::Cruise, _) => PointClass::Cruise,
@@ -124,7 +134,13 @@ impl ScheduleWeights {
 pub struct Schedule {
     branch: Option<TrimBranch>,
     fixed: Trim,
+    mode: FlightMode,
+    /// The level points first (hover branch or cruise), then the vertical points on the hover point.
     points: Vec<Trim>,
+    /// [m/s] the climb rate of each point (0 for the level points).
+    climb: Vec<f64>,
+    /// How many of `points` are level points.
+    level: usize,
     active: usize,
     /// Switches of operating point so far.
     pub switches: u64,
@@ -144,16 +160,47 @@ impl Schedule {
     pub fn new(v: &Vehicle, mode: FlightMode) -> Result<Self, TrimError> {
         if mode == FlightMode::Cruise {
             let t = trim_mode(v, FlightMode::Cruise)?;
-            return Ok(Self { branch: None, fixed: t, points: vec![t], active: 0, switches: 0 });
+            return Ok(Self {
+                branch: None,
+                fixed: t,
+                mode,
+                points: vec![t],
+                climb: vec![0.0],
+                level: 1,
+                active: 0,
+                switches: 0,
+            });
         }
         let branch = TrimBranch::hover_branch(v, 0.5f64.to_radians())?;
         let hover = trim_mode(v, FlightMode::Hover)?;
-        let points = HOVER_BRANCH_SPEEDS_M_S
+        let mut points: Vec<Trim> = HOVER_BRANCH_SPEEDS_M_S
             .into_iter()
             .filter(|s| *s <= branch.max_speed_m_s())
             .map(|s| if s == 0.0 { hover } else { *branch.point_at(s) })
             .collect();
-        Ok(Self { branch: Some(branch), fixed: hover, points, active: 0, switches: 0 })
+        let level = points.len();
+        let mut climb = vec![0.0; level];
+        for w in VERTICAL_SPEEDS_M_S {
+            points.push(steady_trim(v, &hover, Vector3::new(0.0, 0.0, -w))?);
+            climb.push(w);
+        }
+        Ok(Self { branch: Some(branch), fixed: hover, mode, points, climb, level, active: 0, switches: 0 })
+    }
+
+    /// The level-flight points (the hover branch's, or the cruise point): what a hold of level
+    /// flight (the supervisor's fallback) regulates to.
+    pub fn level_points(&self) -> &[Trim] {
+        &self.points[..self.level]
+    }
+
+    /// [m/s] the climb rate (up positive) of point `index`: 0 for a level point.
+    pub fn climb_rate(&self, index: usize) -> f64 {
+        self.climb[index]
+    }
+
+    /// The weight class of point `index`: the vertical points are of the hover point's.
+    pub fn class(&self, index: usize) -> PointClass {
+        PointClass::of(self.mode, if index < self.level { index } else { 0 })
     }
 
     /// The trim for a reference: interpolated on the branch, or the fixed cruise trim.
@@ -174,22 +221,43 @@ impl Schedule {
         self.active
     }
 
-    fn nearest(&self, speed: f64) -> usize {
-        let cur = self.points[self.active].speed_m_s;
-        let mut best = self.active;
-        for (i, p) in self.points.iter().enumerate() {
-            let best_d = (self.points[best].speed_m_s - speed).abs().min((cur - speed).abs());
-            if (p.speed_m_s - speed).abs() + SWITCH_HYSTERESIS_M_S < best_d {
-                best = i;
+    /// The nearest of `candidates` (indices, values) to `x`, leaving `current` only for one nearer
+    /// by the hysteresis.
+    fn nearest_of(current: (usize, f64), candidates: impl Iterator<Item = (usize, f64)>, x: f64) -> usize {
+        let (mut best, mut best_v) = current;
+        let cur_d = (current.1 - x).abs();
+        for (i, v) in candidates {
+            let best_d = (best_v - x).abs().min(cur_d);
+            if (v - x).abs() + SWITCH_HYSTERESIS_M_S < best_d {
+                (best, best_v) = (i, v);
             }
         }
         best
     }
 
+    /// The point for scheduling speed `speed` and climb rate `climb`: the nearest level point in
+    /// speed; on the hover point, the nearest of it and the vertical points in climb rate. Both
+    /// with the hysteresis.
+    fn nearest(&self, speed: f64, climb: f64) -> usize {
+        let level_active = if self.active < self.level { self.active } else { 0 };
+        let level = Self::nearest_of(
+            (level_active, self.points[level_active].speed_m_s),
+            self.points[..self.level].iter().map(|p| p.speed_m_s).enumerate(),
+            speed,
+        );
+        if level != 0 || self.level == self.points.len() {
+            return level;
+        }
+        let on_hover = self.active == 0 || self.active >= self.level;
+        let current = if on_hover { (self.active, self.climb[self.active]) } else { (0, 0.0) };
+        let vertical = std::iter::once((0, 0.0)).chain((self.level..self.points.len()).map(|i| (i, self.climb[i])));
+        Self::nearest_of(current, vertical, climb)
+    }
+
     /// The cycle's trim for `r`, and the switch of operating point it causes, if any.
     pub fn select(&mut self, r: &Reference) -> (Trim, Option<Switch>) {
         let trim = self.trim_for(r);
-        let next = self.nearest(trim.speed_m_s);
+        let next = self.nearest(trim.speed_m_s, -r.vel_ned_m_s.z);
         if next == self.active {
             return (trim, None);
         }
@@ -208,7 +276,8 @@ mod tests {
     fn the_point_follows_the_speed_with_hysteresis() {
         let v = Vehicle::nominal();
         let mut s = Schedule::new(&v, FlightMode::Hover).unwrap();
-        assert_eq!(s.points().len(), HOVER_BRANCH_SPEEDS_M_S.len());
+        assert_eq!(s.level_points().len(), HOVER_BRANCH_SPEEDS_M_S.len());
+        assert_eq!(s.points().len(), HOVER_BRANCH_SPEEDS_M_S.len() + VERTICAL_SPEEDS_M_S.len());
         let at = |speed: f64| Reference { speed_m_s: speed, ..Reference::default() };
         assert_eq!(s.select(&at(1.2)).1, None, "1.2 m/s is nearer 0 than 2.5 by less than the hysteresis");
         assert_eq!(s.select(&at(1.6)).1, Some(Switch { from: 0, to: 1 }));
@@ -217,5 +286,34 @@ mod tests {
         let (t, _) = s.select(&at(6.0));
         assert!((t.speed_m_s - 6.0).abs() < 1e-9, "the trim is interpolated: {}", t.speed_m_s);
         assert_eq!(s.switches, 3);
+    }
+
+    #[test]
+    fn on_the_hover_point_the_climb_rate_picks_a_vertical_point_with_hysteresis() {
+        let v = Vehicle::nominal();
+        let mut s = Schedule::new(&v, FlightMode::Hover).unwrap();
+        let n = HOVER_BRANCH_SPEEDS_M_S.len();
+        let at = |speed: f64, climb: f64| Reference {
+            speed_m_s: speed,
+            vel_ned_m_s: Vector3::new(0.0, 0.0, -climb),
+            ..Reference::default()
+        };
+        let idx = |w: f64| n + VERTICAL_SPEEDS_M_S.iter().position(|x| *x == w).unwrap();
+        assert_eq!(s.select(&at(0.0, 1.1)).1, None, "1.1 m/s up is within the band of hover");
+        assert_eq!(s.select(&at(0.0, 1.2)).1, Some(Switch { from: 0, to: idx(2.0) }));
+        assert_eq!(s.class(idx(2.0)), PointClass::Hover);
+        assert!((s.climb_rate(idx(2.0)) - 2.0).abs() < 1e-12);
+        assert_eq!(s.select(&at(0.0, 3.2)).1, Some(Switch { from: idx(2.0), to: idx(4.0) }));
+        assert_eq!(s.select(&at(0.0, 2.9)).1, None, "back within the band");
+        assert_eq!(s.select(&at(0.0, -0.8)).1, Some(Switch { from: idx(4.0), to: 0 }));
+        assert_eq!(s.select(&at(0.0, -1.3)).1, Some(Switch { from: 0, to: idx(-2.0) }));
+        // A horizontal speed leaves the vertical points for the branch.
+        assert_eq!(s.select(&at(1.6, -1.3)).1, Some(Switch { from: idx(-2.0), to: 1 }));
+        assert_eq!(s.select(&at(0.5, 3.9)).1, Some(Switch { from: 1, to: idx(4.0) }));
+        // The points are steady: the trim's velocity is the climb.
+        for w in VERTICAL_SPEEDS_M_S {
+            let t = &s.points()[idx(w)];
+            assert!((t.state.vel_ned_m_s().z + w).abs() < 1e-9, "{w}: {:?}", t.state.vel_ned_m_s());
+        }
     }
 }

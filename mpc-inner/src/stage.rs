@@ -87,7 +87,7 @@ impl InnerStage {
         for (i, t) in schedule.points().iter().enumerate() {
             let mut point_cfg = cfg.clone();
             for r in &mut point_cfg.r {
-                *r *= weights.at(mode, i).input_weight;
+                *r *= weights.of(schedule.class(i)).input_weight;
             }
             let models = LoopModels::new(v, &linearise(v, t), cfg.ts_s, outer_ts_s);
             points.push(InnerLoop::new(kind, v, t, &models, &point_cfg, settings)?);

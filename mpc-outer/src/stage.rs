@@ -144,7 +144,7 @@ impl OuterStage {
         let schedule = Schedule::new(v, mode)?;
         let mut points = Vec::with_capacity(schedule.points().len());
         for (i, t) in schedule.points().iter().enumerate() {
-            let scale = weights.at(mode, i);
+            let scale = weights.of(schedule.class(i));
             let mut point_cfg = cfg.clone();
             for q in &mut point_cfg.q[0..3] {
                 *q *= scale.position_weight;

@@ -194,7 +194,7 @@ impl<C: Clock> Recovery<C> {
         let schedule = dfuav::schedule::Schedule::new(v, cfg.schedule_mode())?;
         let ts_s = cfg.cascade.inner.ts_s;
         let bounds = crate::fallback::CommandBounds::of(v, &cfg.cascade.outer, ts_s);
-        let hold = LqrHold::design(v, schedule.points(), ts_s, bounds)?;
+        let hold = LqrHold::design(v, schedule.level_points(), ts_s, bounds)?;
         let now = clock.now();
         Ok(Self {
             clock,

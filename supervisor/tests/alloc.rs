@@ -46,7 +46,7 @@ fn no_step_allocates_in_steady_state_but_the_mpc_loops_clarabel_solves() {
         let schedule = dfuav::schedule::Schedule::new(&v, cfg.schedule_mode()).unwrap();
         let ts_s = cfg.cascade.inner.ts_s;
         let bounds = supervisor::fallback::CommandBounds::of(&v, &cfg.cascade.outer, ts_s);
-        let mut hold = LqrHold::design(&v, schedule.points(), ts_s, bounds).unwrap();
+        let mut hold = LqrHold::design(&v, schedule.level_points(), ts_s, bounds).unwrap();
         let mut applied = [0.0; 4];
         let (mut e, mut o, mut i, mut p, mut sup, mut fb) = (0, 0, 0, 0, 0, 0);
         let (from, to) = (200, 600);
