@@ -329,7 +329,7 @@ impl Recorder {
             perturbation: perturbation.as_ref(),
             outcome: self.outcome.summary(self.diverged_at),
             schedule: ScheduleSummary {
-                operating_points_m_s: self.schedule.points().iter().map(|t| t.speed_m_s).collect(),
+                operating_points_m_s: self.schedule.level_points().iter().map(|t| t.speed_m_s).collect(),
                 switches: self.schedule.switches,
             },
         };

@@ -276,7 +276,8 @@ pub struct Factor {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ScheduleSummary {
-    /// [m/s] the scheduling speeds of the operating points.
+    /// [m/s] the scheduling speeds of the level operating points (the vertical points on the hover
+    /// point, `dfuav::schedule::VERTICAL_SPEEDS_M_S`, are at 0 and not listed).
     pub operating_points_m_s: Vec<f64>,
     /// Switches of operating point during the flight.
     pub switches: u64,

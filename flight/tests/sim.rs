@@ -3,7 +3,7 @@
 use control::tracker::ControllerKind;
 use dfuav::trajectory::Scenario;
 use flight::sim::run;
-use flight::summary::{FailureReason, Summary};
+use flight::summary::Summary;
 use runfile::{Disturbance, SimConfig};
 
 fn cfg(scenario: Scenario, controller: ControllerKind, disturbance: Disturbance, seed: u64) -> SimConfig {
@@ -83,10 +83,11 @@ fn the_transition_scenarios_switch_operating_points_and_reach_level_flight() {
 #[test]
 fn the_autonomous_mission_takes_off_reaches_the_landing_site_and_touches_down() {
     // Seed 1 is the shipped run file's. The MPC lands upright on all 64 wind seeds 1-64 (seed 1:
-    // 1.1 m from the site); docs/control.md. The LQTI with the feedforward loses the climb on 20
-    // of those 64 seeds, seed 1 among them (vanes cycling between their limits from 7-10 s, a
-    // crash at 16.5 s): the open point of docs/control.md, asserted here as it is so that a
-    // change in it shows, not replaced by a seed where it happens to fly.
+    // 1.1 m from the site); docs/control.md. The LQTI with the feedforward lost the climb on seed
+    // 1 (vanes cycling between their limits from 7-10 s, a crash at 16.5 s) while the loops flew
+    // the hover point's model in the climb; with the vertical points (docs/control.md, Gain
+    // schedule) it flies and lands there too (1.4 m largest position error): asserted so that a
+    // change in it shows.
     let r = run(&cfg(Scenario::Autonomous, ControllerKind::Mpc, Disturbance::Wind, 1)).unwrap();
     let first = r.rows.first().unwrap();
     let last = r.rows.last().unwrap();
@@ -99,8 +100,8 @@ fn the_autonomous_mission_takes_off_reaches_the_landing_site_and_touches_down() 
     assert!(r.summary.outcome.passed, "{:?}", r.summary.outcome.failures);
 
     let r = run(&cfg(Scenario::Autonomous, ControllerKind::Lqti, Disturbance::Wind, 1)).unwrap();
-    let crash = r.summary.outcome.failures.iter().find(|f| f.reason == FailureReason::Crash).map(|f| f.at_s);
-    assert!(crash.is_some_and(|t| t < 20.0), "the LQTI's known climb loss on seed 1 changed: crash at {crash:?}");
+    assert!(r.summary.landed_at_s.is_some(), "the LQTI never touched down");
+    assert!(r.summary.outcome.passed, "the LQTI on seed 1: {:?}", r.summary.outcome.failures);
 }
 
 #[test]
