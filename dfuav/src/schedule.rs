@@ -18,11 +18,13 @@ pub const HOVER_BRANCH_SPEEDS_M_S: [f64; 8] = [0.0, 2.5, 5.0, 7.5, 10.0, 12.5, 1
 /// [m/s] hysteresis of a switch: the active point is left only for one nearer by this much.
 pub const SWITCH_HYSTERESIS_M_S: f64 = 0.25;
 
-/// [m/s] climb rates (up positive) of the vertical operating points on the hover point: steady
+/// [m/s] climb rates (up positive) of the vertical operating points on the hover point, every
+/// 1 m/s up to the 3.8 m/s of adh and the mission (a 2 m/s grid left the arbitrary scenario's
+/// 0.64-1 m/s climb on the hover point, and cost it 7-32 % of its position MSE in the wind set): steady
 /// climbs and descents of the nominal vehicle in still air ([`crate::feedforward::steady_trim`]),
 /// whose linear models have the axial speed in them (the duct's ram drag and lift depend on it;
 /// docs/control.md, "Where the error comes from"). The hover point is the 0 m/s one.
-pub const VERTICAL_SPEEDS_M_S: [f64; 4] = [-4.0, -2.0, 2.0, 4.0];
+pub const VERTICAL_SPEEDS_M_S: [f64; 8] = [-4.0, -3.0, -2.0, -1.0, 1.0, 2.0, 3.0, 4.0];
 
 /// Multipliers of the shared weights at one class of operating points (issue 12, item 4): the
 /// position loop's position weight (`cascade.outer.q`'s position entries) and the input weights of
@@ -299,16 +301,16 @@ mod tests {
             ..Reference::default()
         };
         let idx = |w: f64| n + VERTICAL_SPEEDS_M_S.iter().position(|x| *x == w).unwrap();
-        assert_eq!(s.select(&at(0.0, 1.1)).1, None, "1.1 m/s up is within the band of hover");
-        assert_eq!(s.select(&at(0.0, 1.2)).1, Some(Switch { from: 0, to: idx(2.0) }));
-        assert_eq!(s.class(idx(2.0)), PointClass::Hover);
-        assert!((s.climb_rate(idx(2.0)) - 2.0).abs() < 1e-12);
-        assert_eq!(s.select(&at(0.0, 3.2)).1, Some(Switch { from: idx(2.0), to: idx(4.0) }));
-        assert_eq!(s.select(&at(0.0, 2.9)).1, None, "back within the band");
-        assert_eq!(s.select(&at(0.0, -0.8)).1, Some(Switch { from: idx(4.0), to: 0 }));
-        assert_eq!(s.select(&at(0.0, -1.3)).1, Some(Switch { from: 0, to: idx(-2.0) }));
+        assert_eq!(s.select(&at(0.0, 0.6)).1, None, "0.6 m/s up is within the band of hover");
+        assert_eq!(s.select(&at(0.0, 0.7)).1, Some(Switch { from: 0, to: idx(1.0) }));
+        assert_eq!(s.class(idx(1.0)), PointClass::Hover);
+        assert!((s.climb_rate(idx(1.0)) - 1.0).abs() < 1e-12);
+        assert_eq!(s.select(&at(0.0, 3.2)).1, Some(Switch { from: idx(1.0), to: idx(3.0) }));
+        assert_eq!(s.select(&at(0.0, 3.6)).1, None, "within the band");
+        assert_eq!(s.select(&at(0.0, -0.1)).1, Some(Switch { from: idx(3.0), to: 0 }));
+        assert_eq!(s.select(&at(0.0, -1.3)).1, Some(Switch { from: 0, to: idx(-1.0) }));
         // A horizontal speed leaves the vertical points for the branch.
-        assert_eq!(s.select(&at(1.6, -1.3)).1, Some(Switch { from: idx(-2.0), to: 1 }));
+        assert_eq!(s.select(&at(1.6, -1.3)).1, Some(Switch { from: idx(-1.0), to: 1 }));
         assert_eq!(s.select(&at(0.5, 3.9)).1, Some(Switch { from: 1, to: idx(4.0) }));
         // The points are steady: the trim's velocity is the climb.
         for w in VERTICAL_SPEEDS_M_S {

@@ -86,7 +86,7 @@ fn the_autonomous_mission_takes_off_reaches_the_landing_site_and_touches_down() 
     // 1.1 m from the site); docs/control.md. The LQTI with the feedforward lost the climb on seed
     // 1 (vanes cycling between their limits from 7-10 s, a crash at 16.5 s) while the loops flew
     // the hover point's model in the climb; with the vertical points (docs/control.md, Gain
-    // schedule) it flies and lands there too (1.4 m largest position error): asserted so that a
+    // schedule) it flies and lands there too (1.5 m largest position error): asserted so that a
     // change in it shows.
     let r = run(&cfg(Scenario::Autonomous, ControllerKind::Mpc, Disturbance::Wind, 1)).unwrap();
     let first = r.rows.first().unwrap();
