@@ -7,7 +7,8 @@
 //! $X = \Phi x_0 + \Gamma U + \Lambda W$, and the QP is $\min \tfrac12 U^T P U + q^T U$ s.t. $A_c U \le b$
 //! with P and $A_c$ fixed (built once per operating point) and q, b affine in the parameters
 //! $(x_0, W, \bar X, \bar U, u_{prev}, u_{min}, u_{max})$, so a tick is a few matrix-vector products,
-//! `update_q`, `update_b` and `solve`.
+//! `update_q`, `update_b` and `solve`; and a tick whose unconstrained optimum $-P^{-1} q$ meets every
+//! bound (most of them in flight) is that optimum, without `solve`.
 //! P (terminal) is the DARE solution of (A, B, Q, R).
 #![allow(non_snake_case)]
 
@@ -401,6 +402,14 @@ pub struct MpcSolver {
     slack: DVector<f64>,
 }
 
+/// The plan over the horizon (`plan`, N m) from the held decisions `v` (one per block of `block` steps).
+fn expand_plan(plan: &mut [f64], v: &[f64], m: usize, block: usize) {
+    for (k, u) in plan.chunks_exact_mut(m).enumerate() {
+        let src = (k / block) * m;
+        u.copy_from_slice(&v[src..src + m]);
+    }
+}
+
 fn dense_to_csc(m: &DMatrix<f64>, upper_only: bool) -> CscMatrix<f64> {
     let (mut ii, mut jj, mut vv) = (Vec::new(), Vec::new(), Vec::new());
     for j in 0..m.ncols() {
@@ -562,14 +571,10 @@ impl MpcSolver {
         if !feasible || !self.u_free.iter().all(|v| v.is_finite()) {
             return false;
         }
-        let (m, block) = (self.qp.m, self.qp.block);
-        for k in 0..self.qp.horizon {
-            let src = (k / block) * m;
-            self.plan[k * m..(k + 1) * m].copy_from_slice(&self.u_free.as_slice()[src..src + m]);
-        }
+        expand_plan(&mut self.plan, self.u_free.as_slice(), self.qp.m, self.qp.block);
         self.plan_age = 0;
         self.has_plan = true;
-        self.u0.copy_from_slice(&self.plan[..m]);
+        self.u0.copy_from_slice(&self.plan[..self.qp.m]);
         Self::clip(&self.qp, &mut self.u0, p);
         true
     }
@@ -613,11 +618,7 @@ impl MpcSolver {
         let u0 = &mut self.u0;
         let source;
         if accepted && sol.x.iter().all(|v| v.is_finite()) {
-            let block = self.qp.block;
-            for k in 0..nh {
-                let src = (k / block) * m;
-                self.plan[k * m..(k + 1) * m].copy_from_slice(&sol.x[src..src + m]);
-            }
+            expand_plan(&mut self.plan, &sol.x, m, self.qp.block);
             self.plan_age = 0;
             self.has_plan = true;
             u0.copy_from_slice(&self.plan[..m]);
