@@ -120,11 +120,6 @@ impl ScheduleWeights {
         }
     }
 
-    /// The multipliers at point `index` of a `mode` schedule.
-    pub fn at(&self, mode: FlightMode, index: usize) -> &WeightScale {
-        self.of(PointClass::of(mode, index))
-    }
-
     /// True when no class changes the shared weights.
     pub fn is_unit(&self) -> bool {
         PointClass::ALL.iter().all(|c| self.of(*c).is_unit())

@@ -228,7 +228,7 @@ pub struct SolverStats {
     /// [µs] worst.
     #[serde(deserialize_with = "nan_if_null")]
     pub max_us: f64,
-    /// Median interior-point iterations (0 for LQTI).
+    /// Median interior-point iterations (0 for LQTI, and for an MPC tick answered by its unconstrained optimum).
     pub iterations_p50: u64,
     /// QP solves that failed (fallback used).
     pub failures: u64,
