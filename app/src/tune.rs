@@ -109,8 +109,11 @@ impl Score {
     }
 }
 
+/// [`evaluate_on`] the compared scenarios; a tuning the design refuses scores as all its flights
+/// failed ([`refused`]), as in every step of the procedure.
 fn evaluate(law: Law, what: String, cascade: &CascadeConfig, seeds: &[u64], jobs: usize) -> Result<Score> {
-    evaluate_on(&Scenario::COMPARED, law, what, cascade, seeds, jobs)
+    let flights = Scenario::COMPARED.len() * seeds.len();
+    or_refused(evaluate_on(&Scenario::COMPARED, law, what.clone(), cascade, seeds, jobs), what, cascade, flights)
 }
 
 /// [`evaluate`] on `scenarios` only.
@@ -131,7 +134,7 @@ fn evaluate_on(
             (law.config(&c), None)
         })
         .collect();
-    // A tuning the design refuses is an error of the procedure's grid, named with its run.
+    // A tuning the design refuses is an error here, named with its run (the callers score it).
     score_runs(what, cascade, &runs, jobs, failed_outcome)
 }
 
@@ -177,12 +180,22 @@ fn evaluate_robust(law: Law, what: String, cascade: &CascadeConfig, seed: u64, j
         .flat_map(|&sc| (0..ROBUST_SAMPLES).map(move |i| (sc, i)))
         .map(|(sc, i)| (c.run_config(&draws, sc, law, i, &tunings), None))
         .collect();
-    score_runs(what, cascade, &runs, jobs, failed_outcome)
+    let flights = ROBUST_SCENARIOS.len() * ROBUST_SAMPLES;
+    or_refused(score_runs(what.clone(), cascade, &runs, jobs, failed_outcome), what, cascade, flights)
 }
 
-/// The score of a step-3 candidate the design refuses (e.g. a DARE whose closed loop has no
-/// stabilising solution or whose eigenvalues do not converge at one operating point): every flight
-/// counted as failed, the refusal in its name. The procedure goes on with the other candidates.
+/// A candidate's score, or when the design refused it ([`refused`]) all its `flights` failed; any
+/// other error stops the procedure.
+fn or_refused(score: Result<Score>, what: String, cascade: &CascadeConfig, flights: usize) -> Result<Score> {
+    match score {
+        Err(e) if format!("{e:#}").contains(": designing") => Ok(refused(what, cascade, flights, &e)),
+        score => score,
+    }
+}
+
+/// The score of a candidate the design refuses (e.g. a DARE whose closed loop has no stabilising
+/// solution at one operating point): every flight counted as failed, the refusal in its name. The
+/// procedure goes on with the other candidates.
 fn refused(what: String, cascade: &CascadeConfig, flights: usize, e: &anyhow::Error) -> Score {
     let cause = format!("{e:#}");
     let cause = cause.split(": designing").nth(1).unwrap_or(&cause).chars().take(160).collect::<String>();
@@ -370,10 +383,8 @@ fn tune_points(
             cl.points = w;
             let sc = point_scenarios(class);
             let flights = sc.len() * seeds.len();
-            let m = evaluate_on(sc, Law::Mpc, what.clone(), &cm, seeds, jobs)
-                .unwrap_or_else(|e| refused(what.clone(), &cm, flights, &e));
-            let l = evaluate_on(sc, Law::Lqti, what.clone(), &cl, seeds, jobs)
-                .unwrap_or_else(|e| refused(what.clone(), &cl, flights, &e));
+            let m = or_refused(evaluate_on(sc, Law::Mpc, what.clone(), &cm, seeds, jobs), what.clone(), &cm, flights)?;
+            let l = or_refused(evaluate_on(sc, Law::Lqti, what.clone(), &cl, seeds, jobs), what.clone(), &cl, flights)?;
             rows.push(((p, i), m, l));
         }
         let min = rows.iter().map(|r| r.1.score + r.2.score).fold(f64::INFINITY, f64::min);
@@ -473,7 +484,12 @@ pub fn write(out: &Path, t: &Tuned, seeds: &[u64]) -> Result<String> {
         ],
     )?;
     let pareto = |list: &[Score]| {
-        let mut pts: Vec<(f64, f64)> = list.iter().map(|s| (s.total_variation, s.geometric_mse())).collect();
+        // (A candidate the design refused flew nothing: no point.)
+        let mut pts: Vec<(f64, f64)> = list
+            .iter()
+            .filter(|s| s.total_variation.is_finite())
+            .map(|s| (s.total_variation, s.geometric_mse()))
+            .collect();
         pts.sort_by(|a, b| a.0.total_cmp(&b.0));
         pts
     };

@@ -53,6 +53,13 @@ fn finite(m: &DMatrix<f64>, what: &'static str) -> Result<(), LinalgError> {
 }
 
 /// Spectral radius of a square matrix (Schur form, nalgebra's default tolerance), bounded.
+///
+/// The eigenvalues of a matrix are those of its independent diagonal blocks (index sets that no
+/// entry couples, in either direction), so each block is decomposed alone. A matrix whose channels
+/// do not couple has repeated eigenvalues when two channels are alike (the position loop's north
+/// and east axes with equal weights: each eigenvalue twice), and on those the QR sweeps of the
+/// whole matrix can stall where each block's converge at once. A block whose sweeps still do not
+/// settle is tried once more transposed (the same eigenvalues, another sequence of sweeps).
 pub fn spectral_radius(m: &DMatrix<f64>) -> Result<f64, LinalgError> {
     const WHAT: &str = "eigenvalues";
     finite(m, WHAT)?;
@@ -60,13 +67,50 @@ pub fn spectral_radius(m: &DMatrix<f64>) -> Result<f64, LinalgError> {
         return Ok(0.0);
     }
     let cap = cap_of(m);
-    let schur = nalgebra::linalg::Schur::try_new(m.clone(), f64::EPSILON, cap).ok_or(LinalgError::NotConverged {
-        what: WHAT,
-        cap,
-        rows: m.nrows(),
-        cols: m.ncols(),
-    })?;
-    Ok(schur.complex_eigenvalues().iter().map(|c| c.norm()).fold(0.0, f64::max))
+    let not_converged = LinalgError::NotConverged { what: WHAT, cap, rows: m.nrows(), cols: m.ncols() };
+    let mut radius = 0.0_f64;
+    for block in independent_blocks(m) {
+        let b = m.select_rows(&block).select_columns(&block);
+        let schur = nalgebra::linalg::Schur::try_new(b.clone(), f64::EPSILON, cap)
+            .or_else(|| nalgebra::linalg::Schur::try_new(b.transpose(), f64::EPSILON, cap))
+            .ok_or_else(|| not_converged.clone())?;
+        radius = schur.complex_eigenvalues().iter().map(|c| c.norm()).fold(radius, f64::max);
+    }
+    Ok(radius)
+}
+
+/// The index sets of a square matrix's independent diagonal blocks: `i` and `j` share a block
+/// when an entry (i, j) or (j, i) is not zero (connected components, union-find). Each set is in
+/// increasing order, the sets by their smallest index; one set when everything couples.
+fn independent_blocks(m: &DMatrix<f64>) -> Vec<Vec<usize>> {
+    fn root(parent: &mut [usize], mut i: usize) -> usize {
+        while parent[i] != i {
+            parent[i] = parent[parent[i]];
+            i = parent[i];
+        }
+        i
+    }
+    let n = m.nrows();
+    let mut parent: Vec<usize> = (0..n).collect();
+    for i in 0..n {
+        for j in 0..n {
+            if i != j && m[(i, j)] != 0.0 {
+                let (a, b) = (root(&mut parent, i), root(&mut parent, j));
+                parent[a.max(b)] = a.min(b);
+            }
+        }
+    }
+    let mut blocks: Vec<Vec<usize>> = Vec::new();
+    let mut block_of = vec![usize::MAX; n];
+    for i in 0..n {
+        let r = root(&mut parent, i);
+        if block_of[r] == usize::MAX {
+            block_of[r] = blocks.len();
+            blocks.push(Vec::new());
+        }
+        blocks[block_of[r]].push(i);
+    }
+    blocks
 }
 
 /// Singular values of a matrix in decreasing order (nalgebra's default tolerance), bounded.
@@ -114,6 +158,58 @@ mod tests {
         assert_eq!(singular_values(&a).unwrap(), a.clone().svd(false, false).singular_values);
         assert_eq!(pseudo_inverse(&a, 1e-10).unwrap(), a.clone().pseudo_inverse(1e-10).unwrap());
         assert_eq!(rank(&a, 1e-9).unwrap(), 3);
+    }
+
+    /// The closed loop of the LQTI's position loop at a vertical operating point (9 states: the
+    /// position, velocity and integral of each axis; north and east alike) with `q_int` x0.0625 of
+    /// the default and the position weight x4: the sweeps of the whole matrix do not converge
+    /// within the cap (`tune` stopped on it). Decomposed by axis, each 3 x 3 block does.
+    fn decoupled_closed_loop() -> DMatrix<f64> {
+        let (p, v, i) = (
+            [0.9934203117817959, 0.9934203117817959, 0.9979434168239079],
+            [0.9659758593277761, 0.9659758593277761, 0.89649520729628],
+            [1.0, 1.0, 1.0],
+        );
+        let (pv, vp) = (
+            [0.015682247513527724, 0.015682247513527724, 0.018964936291134042],
+            [-0.020617718805198092, -0.020617718805198092, -0.20565518133920224],
+        );
+        let (pi, vi) = (
+            [3.429424316117968e-4, 3.429424316117968e-4, 1.1171497091831517e-4],
+            [1.0746239619349037e-3, 1.0746239619349037e-3, 1.117132672755088e-2],
+        );
+        let mut a = DMatrix::<f64>::zeros(9, 9);
+        for k in 0..3 {
+            a[(k, k)] = p[k];
+            a[(k, 3 + k)] = pv[k];
+            a[(k, 6 + k)] = pi[k];
+            a[(3 + k, k)] = vp[k];
+            a[(3 + k, 3 + k)] = v[k];
+            a[(3 + k, 6 + k)] = vi[k];
+            a[(6 + k, k)] = -0.02;
+            a[(6 + k, 6 + k)] = i[k];
+        }
+        a
+    }
+
+    #[test]
+    fn a_matrix_of_alike_uncoupled_channels_is_decomposed_block_by_block() {
+        let a = decoupled_closed_loop();
+        assert!(
+            nalgebra::linalg::Schur::try_new(a.clone(), f64::EPSILON, cap_of(&a)).is_none(),
+            "the whole matrix's sweeps stall"
+        );
+        assert_eq!(independent_blocks(&a), vec![vec![0, 3, 6], vec![1, 4, 7], vec![2, 5, 8]]);
+        let rho = spectral_radius(&a).unwrap();
+        // Each block alone (the same value whichever way it is reached).
+        let block =
+            |k: usize| spectral_radius(&a.select_rows(&[k, 3 + k, 6 + k]).select_columns(&[k, 3 + k, 6 + k])).unwrap();
+        assert_eq!(rho, block(0).max(block(1)).max(block(2)));
+        // LAPACK (numpy.linalg.eigvals) on the same matrix: 0.9988824817871075.
+        assert!((rho - 0.9988824817871075).abs() < 1e-12, "{rho}");
+        // A coupled matrix is one block.
+        let full = DMatrix::from_row_slice(3, 3, &[1.1, 0.2, 0.0, 0.0, 0.95, 0.3, 0.1, 0.0, 1.3]);
+        assert_eq!(independent_blocks(&full), vec![vec![0, 1, 2]]);
     }
 
     #[test]
