@@ -80,19 +80,30 @@ impl AppliedByOthers {
     }
 }
 
-/// The references of the current and the next cycle (the supervisor sends reference k + 1 while
-/// cycle k is still being computed).
-#[derive(Default)]
-pub struct References([Option<msg::Reference>; 2]);
+/// The references of the cycles a stage may still step: the current one, the next (the supervisor
+/// sends reference k + 1 while cycle k is still being computed) and, realtime, those a supervisor
+/// that was held up sends at once when it runs again (every reference it owes, in one burst: with
+/// two slots a burst of more than two lost the ones the stage was about to step on).
+pub struct References(Box<[Option<msg::Reference>; REFERENCE_SLOTS]>);
+
+/// Slots of [`References`]: a burst after a supervisor held up for up to this many periods keeps
+/// every reference the stage has not stepped yet.
+pub const REFERENCE_SLOTS: usize = 8;
+
+impl Default for References {
+    fn default() -> Self {
+        Self(Box::new([None; REFERENCE_SLOTS]))
+    }
+}
 
 impl References {
     /// Keeps `r` in its cycle's slot.
     pub fn insert(&mut self, r: &msg::Reference) {
-        self.0[(r.header.cycle % 2) as usize] = Some(*r);
+        self.0[(r.header.cycle % REFERENCE_SLOTS as u64) as usize] = Some(*r);
     }
     /// The reference of cycle `k`, if it is there (borrowed: a reference is 13.6 kB).
     pub fn get(&self, k: u64) -> Option<&msg::Reference> {
-        self.0[(k % 2) as usize].as_ref().filter(|r| r.header.cycle == k)
+        self.0[(k % REFERENCE_SLOTS as u64) as usize].as_ref().filter(|r| r.header.cycle == k)
     }
 }
 
@@ -267,18 +278,22 @@ mod tests {
     }
 
     #[test]
-    fn a_stage_loop_keeps_the_references_of_the_current_and_the_next_cycle() {
+    fn a_stage_loop_keeps_the_references_of_a_burst_after_a_held_up_supervisor() {
         let mut refs = References::default();
         assert!(refs.get(0).is_none());
-        refs.insert(&reference(4));
-        refs.insert(&reference(5));
-        assert_eq!(refs.get(4).map(|r| r.header.cycle), Some(4));
-        assert_eq!(refs.get(5).map(|r| r.header.cycle), Some(5));
-        // Cycle 6 takes 4's slot: 4 is gone, and a slot never answers for another cycle.
-        refs.insert(&reference(6));
+        // A supervisor held up for seven periods sends references 4 to 10 at once while the
+        // stage still has cycle 4 to step (it had two slots: 4 was overwritten by 6).
+        for k in 4..=10 {
+            refs.insert(&reference(k));
+        }
+        for k in 4..=10 {
+            assert_eq!(refs.get(k).map(|r| r.header.cycle), Some(k));
+        }
+        // Cycle 12 takes 4's slot: 4 is gone, and a slot never answers for another cycle.
+        refs.insert(&reference(4 + REFERENCE_SLOTS as u64));
         assert!(refs.get(4).is_none());
-        assert_eq!(refs.get(6).map(|r| r.header.cycle), Some(6));
-        assert!(refs.get(8).is_none() && refs.get(7).is_none());
+        assert_eq!(refs.get(12).map(|r| r.header.cycle), Some(12));
+        assert!(refs.get(11).is_none() && refs.get(20).is_none());
     }
 
     #[test]

@@ -17,6 +17,9 @@
 //!     (period / 3), else *machine* (wall ≫ CPU: it was not running);
 //!   - a hop: *machine* when the receiver's core was taken for at least half of it (the
 //!     witness, below), else *transport*;
+//!   - a late reference (the estimator waited for it): the supervisor's, *machine* when its
+//!     core was taken or when the wake that sent it came at least half the lateness after the
+//!     input it was waiting for ([`SupervisorWake`]: the kernel did not run it), else *compute*;
 //!   - "did not run": what the stage was doing — still busy with an earlier cycle's window (that
 //!     window's verdict), or nothing of it at all: *machine* (stopped, killed or starved from
 //!     outside the stack; the stage is named).
@@ -136,8 +139,34 @@ pub struct CycleTiming {
     /// [ns] when the supervisor sent the cycle's reference (the estimator steps on it and its
     /// measurement), if it did.
     pub reference_ns: Option<u64>,
+    /// The supervisor's wake that sent the cycle's reference, if it was sent from a wake.
+    pub reference_wake: Option<SupervisorWake>,
     /// The estimator, mpc-outer, mpc-inner were stopped (SIGSTOP: state T) when the miss was attributed.
     pub stopped: [bool; 3],
+}
+
+/// One wake of the supervisor's cycle loop: when it began to wait, when the wait returned, and
+/// the publish time of the first measurement or ground truth it then collected (what it waited
+/// for). The wait's return after both is the kernel waking it; a message that came before the
+/// wait began found it busy.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct SupervisorWake {
+    /// [ns] CLOCK_MONOTONIC when it began to wait.
+    pub waited_from_ns: u64,
+    /// [ns] when the wait returned.
+    pub woke_ns: u64,
+    /// [ns] publish time of the first measurement or truth the wake collected (`u64::MAX`: none).
+    pub first_input_ns: u64,
+}
+
+impl SupervisorWake {
+    /// [ns] how long after its input came (and it waited) the supervisor woke: the kernel's part.
+    pub fn wake_latency_ns(&self) -> u64 {
+        if self.first_input_ns == u64::MAX {
+            return 0;
+        }
+        self.woke_ns.saturating_sub(self.first_input_ns.max(self.waited_from_ns))
+    }
 }
 
 /// A stage's latest window before the cycle being attributed (what it was busy with).
@@ -214,6 +243,8 @@ enum Evidence {
     StageOff { name: &'static str, window: u64, cpu: u64, share: u64, silent: u64 },
     /// A late reference, the supervisor's core taken.
     ReferenceTaken { d: u64, silent: u64 },
+    /// A late reference, the supervisor's core free but the supervisor woken late.
+    ReferenceWokenLate { d: u64, latency: u64, silent: u64 },
     /// A late reference, the supervisor's core free.
     ReferenceBehind { d: u64, silent: u64 },
     /// A hop, its receiver's core taken.
@@ -318,6 +349,12 @@ impl Miss {
             Evidence::ReferenceTaken { d, silent } => format!(
                 "the cycle's reference came {:.1} µs after the estimator's input; the supervisor's core was taken {:.1} µs of it (witness)",
                 us(d),
+                us(silent)
+            ),
+            Evidence::ReferenceWokenLate { d, latency, silent } => format!(
+                "the cycle's reference came {:.1} µs after the estimator's input; the supervisor, waiting for its input, was woken {:.1} µs after it came (its core free: witness kept off {:.1} µs): the kernel did not run it",
+                us(d),
+                us(latency),
                 us(silent)
             ),
             Evidence::ReferenceBehind { d, silent } => format!(
@@ -533,8 +570,12 @@ pub fn assess(
         }
         8 => {
             let silent = gaps.covered(cores[4], a, b);
+            let latency = t.reference_wake.map_or(0, |w| w.wake_latency_ns());
             if silent * 2 >= d {
                 done(Cause::Machine, "supervisor", Evidence::ReferenceTaken { d, silent })
+            } else if latency * 2 >= d {
+                // Its input was there and it was waiting for it: the kernel did not run it.
+                done(Cause::Machine, "supervisor", Evidence::ReferenceWokenLate { d, latency, silent })
             } else {
                 done(Cause::Compute, "supervisor", Evidence::ReferenceBehind { d, silent })
             }
@@ -743,7 +784,7 @@ pub struct MissReport {
 pub const MAX_LISTED: usize = 512;
 
 /// The rule, in one line for latency.json.
-pub const RULE: &str = "fault: an injection acted on the cycle; else the chain's longest segment (boundary → measurement, each hop, each stage's window, or a stage that published nothing): machine when the plant woke late, a stage's CPU time is under its share (period/3) of a long window, a hop's receiver core was taken (witness), or a stage did not run; compute when a stage's CPU time exceeds its share; transport when a hop was slow while its receiver's core ran";
+pub const RULE: &str = "fault: an injection acted on the cycle; else the chain's longest segment (boundary → measurement, each hop, each stage's window, or a stage that published nothing): machine when the plant woke late, a stage's CPU time is under its share (period/3) of a long window, a hop's receiver core was taken (witness), a late reference's supervisor had its core taken or was woken late for the input it waited on, or a stage did not run; compute when a stage's CPU time exceeds its share; transport when a hop was slow while its receiver's core ran";
 
 /// Counts and keeps the misses of a run (preallocated, each fixed size: keeping one allocates and
 /// formats nothing; the words are written by [`Misses::report`] at the end of the run).
@@ -937,6 +978,20 @@ mod tests {
         assert_eq!((a.cause, a.at.as_str()), (Cause::Compute, "supervisor"), "{a:?}");
         let a = of(&t, &Covered(u64::MAX), &[None; 3]);
         assert_eq!((a.cause, a.at.as_str()), (Cause::Machine, "supervisor"), "{a:?}");
+        // Its core free, the supervisor waited for the measurement it sends the reference on, and
+        // the kernel woke it 1.5 ms after that came: the machine's.
+        let prompt = SupervisorWake { waited_from_ns: B - 600_000, woke_ns: B - 490_000, first_input_ns: B - 500_000 };
+        t.reference_wake = Some(prompt);
+        assert_eq!(of(&t, &NoGaps, &[None; 3]).cause, Cause::Compute, "woken at once: it was behind");
+        t.reference_wake = Some(SupervisorWake { woke_ns: B + 1_000_000, ..prompt });
+        let a = of(&t, &NoGaps, &[None; 3]);
+        assert_eq!((a.cause, a.at.as_str()), (Cause::Machine, "supervisor"), "{a:?}");
+        assert!(a.evidence.contains("woken 1500.0 µs after it came"), "{}", a.evidence);
+        // The same late wake, but the input came while it was still busy (before it began to
+        // wait): only the wait's own part is the kernel's, the rest is the supervisor's.
+        t.reference_wake =
+            Some(SupervisorWake { waited_from_ns: B + 900_000, ..SupervisorWake { woke_ns: B + 1_000_000, ..prompt } });
+        assert_eq!(of(&t, &NoGaps, &[None; 3]).cause, Cause::Compute);
         // Present, it waited inside its window: the wait is the reference's, not the window's.
         let mut t = cycle();
         let e = t.stages[0].unwrap();

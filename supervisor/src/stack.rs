@@ -30,6 +30,7 @@ use runfile::SimConfig;
 mod children;
 mod collect;
 
+use crate::attribution::SupervisorWake;
 pub use children::{Children, ProcCounters};
 use children::{kernel_counters, kernel_snapshot};
 use collect::{Collect, CycleWindow, Follow, Seen, placeholder};
@@ -288,10 +289,12 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                 }
                 Completion::Waiting => {}
             }
+            let waited_from_ns = msg::monotonic_ns();
             match waiter.wait(f.idle)? {
                 Wake::Terminate => bail!("terminated at cycle {k}"),
                 Wake::Timeout | Wake::Notified => {}
             }
+            f.wake = SupervisorWake { waited_from_ns, woke_ns: msg::monotonic_ns(), first_input_ns: u64::MAX };
             let before = f.pending.get(k).map_or(0, Collect::have);
             let diverged = f.collect(k, &subs, &mut pubs)?;
             let c = f.pending.entry(k);
@@ -508,6 +511,9 @@ struct Flight<'a> {
     /// The messages of the cycles in flight, and the references sent.
     pending: CycleWindow<Collect>,
     sent: CycleWindow<msg::Reference>,
+    /// The wake that sent each reference (the evidence of a late one), and the latest wake.
+    sent_by: CycleWindow<SupervisorWake>,
+    wake: SupervisorWake,
     last_sent: u64,
     /// The messages of the last recorded cycle (what a realtime stage skipped is held from it).
     held: CycleMsgs,
@@ -562,6 +568,8 @@ impl<'a> Flight<'a> {
             seen: [Seen::default(); 4],
             pending: CycleWindow::new(),
             sent: CycleWindow::new(),
+            sent_by: CycleWindow::new(),
+            wake: SupervisorWake::default(),
             last_sent: 0,
             held: placeholder(&Collect::default()),
             kernel_start: Vec::new(),
@@ -633,6 +641,7 @@ impl<'a> Flight<'a> {
             // (The copy kept remembers when it went out: the evidence of a late reference.)
             let n = msg::Reference { header: msg::Header { publish_ns: msg::monotonic_ns(), ..n.header }, ..n };
             self.sent.insert(self.last_sent, n);
+            self.sent_by.insert(self.last_sent, self.wake);
         }
         Ok(())
     }
@@ -670,7 +679,7 @@ impl<'a> Flight<'a> {
     /// its state as diverged.
     fn collect(&mut self, k: u64, subs: &Subs, pubs: &mut Pubs) -> Result<bool> {
         let slot = |h: &msg::Header| (h.cycle >= k && h.cycle < k + 256).then_some(h.cycle);
-        let Self { recovery, children, pending, sent, mission, truth_hop, seen, last_sent, .. } = self;
+        let Self { recovery, children, pending, sent, mission, truth_hop, seen, last_sent, wake, .. } = self;
         // The fallback answers the newest measurement of the wake, once the truths are in
         // (its command starts from the one the plant applied the cycle before).
         let mut newest_meas: Option<msg::Measurement> = None;
@@ -678,6 +687,7 @@ impl<'a> Flight<'a> {
             if let Some(r) = recovery.as_mut() {
                 r.observe_measurement(m, &mut *children);
             }
+            wake.first_input_ns = wake.first_input_ns.min(m.header.publish_ns);
             if newest_meas.is_none_or(|n| n.header.cycle < m.header.cycle) {
                 newest_meas = Some(*m);
             }
@@ -737,6 +747,7 @@ impl<'a> Flight<'a> {
             if let Some(r) = recovery.as_mut() {
                 r.on_truth(m, &mut *children);
             }
+            wake.first_input_ns = wake.first_input_ns.min(m.header.publish_ns);
             let _ = truth_hop.record(msg::monotonic_ns().saturating_sub(m.header.publish_ns).max(1));
             if let Some(c) = slot(&m.header) {
                 pending.entry(c).truth.get_or_insert(*m);
@@ -861,6 +872,7 @@ impl<'a> Flight<'a> {
                 c.cmd.filter(|m| !node::process::is_fallback(m)).map(|m| m.header.publish_ns),
             ],
             reference_ns: self.sent.get(k).map(|r| r.header.publish_ns).filter(|t| *t > 0),
+            reference_wake: self.sent_by.get(k).copied().filter(|w| w.woke_ns > 0),
             // (Read from /proc only for a stage that published nothing: the evidence it needs.)
             stopped: [(Role::Estimator, c.est_status), (Role::MpcOuter, c.outer), (Role::MpcInner, c.inner)]
                 .map(|(r, s)| s.is_none() && self.children.stopped(r)),
