@@ -8,7 +8,7 @@ use std::sync::OnceLock;
 use anyhow::Result;
 use hdrhistogram::Histogram;
 
-use crate::sim::FlightRow;
+use crate::row::FlightRow;
 
 /// Draws the figures of a run.
 pub trait Draw: Sync {

@@ -15,7 +15,8 @@ use nalgebra::Vector3;
 use node::clock::sim_time_ns;
 
 use crate::cascade::CycleMsgs;
-use crate::sim::{Control, FlightEnd, FlightRow, SimResult, summarise};
+use crate::result::{FlightEnd, SimResult, summarise};
+use crate::row::{Control, FlightRow};
 use crate::summary::{ScheduleSummary, SolverStats};
 use runfile::SimConfig;
 

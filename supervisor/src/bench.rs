@@ -15,7 +15,7 @@ use flight::latency::histogram_ns;
 use node::process::{FirstError, connect, event_loop, parent_alive, shutdown_requested};
 
 use crate::latency::{
-    Baseline, InProcess, LatencyReport, Machine, OVERHEAD_RATIO_DEFINITION, RecorderCost, RecorderRun,
+    Baseline, InProcess, LatencyReport, Machine, OVERHEAD_RATIO_DEFINITION, Probe, RecorderCost, RecorderRun, Steal,
 };
 use crate::stack::{StackOptions, StackReport};
 use flight::latency::Percentiles;
@@ -44,23 +44,6 @@ pub struct BenchOptions {
     pub record_cost: bool,
     /// [s] the machine-noise probe's time on each core, before and after the stack (0: no probe).
     pub probe_s: f64,
-}
-
-/// CPU time the hypervisor took from this VM (`steal` in /proc/stat) during a run: a CPU stolen for
-/// tens of milliseconds is a wake-up that tens of milliseconds late, whatever the process's priority.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Steal {
-    /// [ms] steal of each CPU over the run.
-    pub per_cpu_ms: Vec<f64>,
-    /// [ms] the largest steal of all CPUs together within one sampling window.
-    pub worst_window_ms: f64,
-    /// [ms] the sampling window.
-    pub window_ms: u64,
-    /// Windows in which some CPU was stolen.
-    pub windows_with_steal: u64,
-    /// Windows sampled.
-    pub windows: u64,
 }
 
 /// Steal ticks (USER_HZ) of each CPU, from /proc/stat; `None` where the file is not Linux's.
@@ -212,26 +195,6 @@ pub fn raw_ping_pong(
     let _ = child.kill();
     let _ = child.wait();
     result
-}
-
-/// What the machine-noise probe measured on one core: a SCHED_FIFO thread (when permitted) that
-/// does nothing but sleep to absolute deadlines one period apart, as the plant does, with nothing
-/// of the stack running. Its late wakes are the machine's, not the stack's.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Probe {
-    /// The core it was pinned to.
-    pub core: usize,
-    /// `before` or `after` the stack run.
-    pub when: String,
-    /// [µs] the period slept to.
-    pub period_us: f64,
-    /// It ran SCHED_FIFO.
-    pub fifo: bool,
-    /// Wake-up lateness against each deadline.
-    pub lateness: Percentiles,
-    /// Wakes later than a whole period: where a plant would have missed its deadline.
-    pub late_wakes: u64,
 }
 
 /// Sleeps to absolute deadlines `period_ns` apart on `core` for `duration` and records how late

@@ -15,7 +15,6 @@ use flight::latency::{Latencies, Metric, Percentiles};
 use serde::{Deserialize, Deserializer, Serialize};
 
 use crate::attribution::{MissReport, WitnessReport};
-use crate::bench::{Probe, Steal};
 
 /// The `format` of the documents this module writes and reads.
 pub const FORMAT: &str = "dfuav.latency.v1";
@@ -257,6 +256,43 @@ fn required<'de, D: Deserializer<'de>, T: Deserialize<'de>>(d: D) -> Result<T, D
 /// A number written `null` when it was not finite, read back as NaN.
 fn nan_if_null<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
     Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
+/// CPU time the hypervisor took from this VM (`steal` in /proc/stat) during a run: a CPU stolen for
+/// tens of milliseconds is a wake-up that tens of milliseconds late, whatever the process's priority.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Steal {
+    /// [ms] steal of each CPU over the run.
+    pub per_cpu_ms: Vec<f64>,
+    /// [ms] the largest steal of all CPUs together within one sampling window.
+    pub worst_window_ms: f64,
+    /// [ms] the sampling window.
+    pub window_ms: u64,
+    /// Windows in which some CPU was stolen.
+    pub windows_with_steal: u64,
+    /// Windows sampled.
+    pub windows: u64,
+}
+
+/// What the machine-noise probe measured on one core: a SCHED_FIFO thread (when permitted) that
+/// does nothing but sleep to absolute deadlines one period apart, as the plant does, with nothing
+/// of the stack running. Its late wakes are the machine's, not the stack's.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Probe {
+    /// The core it was pinned to.
+    pub core: usize,
+    /// `before` or `after` the stack run.
+    pub when: String,
+    /// [µs] the period slept to.
+    pub period_us: f64,
+    /// It ran SCHED_FIFO.
+    pub fifo: bool,
+    /// Wake-up lateness against each deadline.
+    pub lateness: Percentiles,
+    /// Wakes later than a whole period: where a plant would have missed its deadline.
+    pub late_wakes: u64,
 }
 
 #[cfg(test)]
