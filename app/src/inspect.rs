@@ -4,12 +4,13 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use bus::msg::LAYOUT_VERSION;
+use bus::port::{LiveTopic, list_live};
 use bus::port::{Message, Node};
-use bus::topic::{self, LiveTopic, Topic};
+use bus::topic::{self, Topic};
 
 /// Lists the topics of every stack on this machine.
 pub fn topics() -> Result<String> {
-    let live = topic::list_live().context("listing the iceoryx2 services")?;
+    let live = list_live().context("listing the iceoryx2 services")?;
     if live.is_empty() {
         return Ok("no dfuav-stack topics on this machine\n".into());
     }
@@ -33,7 +34,7 @@ pub fn resolve_run_id(given: Option<String>) -> Result<String> {
         topic::check_run_id(&id).map_err(anyhow::Error::msg)?;
         return Ok(id);
     }
-    let live: Vec<LiveTopic> = topic::list_live()?;
+    let live: Vec<LiveTopic> = list_live()?;
     let mut ids: Vec<String> = live.into_iter().map(|t| t.run_id).collect();
     ids.dedup();
     match ids.len() {

@@ -28,7 +28,8 @@
 //!    at their step-2 knobs and the one with the smallest sum of both laws' scores is kept for both
 //!    (ties within [`TIE`] per law-sum go to the first in grid order, the unchanged weights).
 //!
-//! A score is the mean over every compared scenario × training seed (wind set) of ln(position MSE
+//! A score is the mean over every compared scenario × training seed × disturbance set of
+//! [`SETS`] (wind, and wind + ±30 % uncertainty: the vehicle drawn per seed) of ln(position MSE
 //! [m²]), a flight that fails its outcome criteria (diverged, crashed, tipped over, left its
 //! reference, or in an actuator limit cycle: `[outcome]`) counting as ln(1000): a geometric mean,
 //! so that no one scenario dominates and a failure costs more than any flight. (Steps 1 and 2
@@ -55,6 +56,11 @@ use runfile::{Disturbance, SimConfig};
 /// [default training seeds] disjoint from `compare`'s default held-out seeds.
 pub const TRAINING_SEEDS: [u64; 3] = [101, 102, 103];
 
+/// The disturbance sets of steps 1-3, both of `compare`'s: scored on the wind set alone, the
+/// procedure took the largest weights the nominal vehicle flies (position x4, input x0.5 at hover)
+/// and the MPC passed 18 of 36 held-out flights under uncertainty, against 27 at the previous tuning.
+pub const SETS: [Disturbance; 2] = [Disturbance::Wind, Disturbance::WindUncertainty];
+
 /// Rudder-weight multipliers of step 0.
 const RUDDER_WEIGHT: [f64; 4] = [1.0, 2.0, 4.0, 8.0];
 /// Draws of step 0's training campaign.
@@ -63,7 +69,7 @@ pub const ROBUST_SAMPLES: usize = 16;
 const ROBUST_SCENARIOS: [Scenario; 3] = [Scenario::Htol, Scenario::Ltoh, Scenario::Fb];
 
 /// Position-weight multipliers of step 1.
-const POSITION_WEIGHT: [f64; 4] = [0.5, 1.0, 2.0, 4.0];
+const POSITION_WEIGHT: [f64; 6] = [0.5, 1.0, 2.0, 4.0, 8.0, 16.0];
 /// MPC horizons of step 2 [steps of the position loop].
 const MPC_HORIZON: [usize; 3] = [15, 25, 40];
 /// MPC `r_delta` multipliers of step 2.
@@ -112,11 +118,11 @@ impl Score {
 /// [`evaluate_on`] the compared scenarios; a tuning the design refuses scores as all its flights
 /// failed ([`refused`]), as in every step of the procedure.
 fn evaluate(law: Law, what: String, cascade: &CascadeConfig, seeds: &[u64], jobs: usize) -> Result<Score> {
-    let flights = Scenario::COMPARED.len() * seeds.len();
+    let flights = Scenario::COMPARED.len() * seeds.len() * SETS.len();
     or_refused(evaluate_on(&Scenario::COMPARED, law, what.clone(), cascade, seeds, jobs), what, cascade, flights)
 }
 
-/// [`evaluate`] on `scenarios` only.
+/// [`evaluate`] on `scenarios` only (each on every seed and set of [`SETS`]).
 fn evaluate_on(
     scenarios: &[Scenario],
     law: Law,
@@ -127,9 +133,9 @@ fn evaluate_on(
 ) -> Result<Score> {
     let runs: Vec<(SimConfig, Option<std::path::PathBuf>)> = scenarios
         .iter()
-        .flat_map(|&sc| seeds.iter().map(move |&seed| (sc, seed)))
-        .map(|(sc, seed)| {
-            let mut c = SimConfig::new(sc, ControllerKind::Mpc, Disturbance::Wind, seed);
+        .flat_map(|&sc| seeds.iter().flat_map(move |&seed| SETS.map(|set| (sc, seed, set))))
+        .map(|(sc, seed, set)| {
+            let mut c = SimConfig::new(sc, ControllerKind::Mpc, set, seed);
             c.cascade = cascade.clone();
             (law.config(&c), None)
         })
@@ -382,7 +388,7 @@ fn tune_points(
             cm.points = w;
             cl.points = w;
             let sc = point_scenarios(class);
-            let flights = sc.len() * seeds.len();
+            let flights = sc.len() * seeds.len() * SETS.len();
             let m = or_refused(evaluate_on(sc, Law::Mpc, what.clone(), &cm, seeds, jobs), what.clone(), &cm, flights)?;
             let l = or_refused(evaluate_on(sc, Law::Lqti, what.clone(), &cl, seeds, jobs), what.clone(), &cl, flights)?;
             rows.push(((p, i), m, l));
@@ -427,10 +433,10 @@ pub fn write(out: &Path, t: &Tuned, seeds: &[u64]) -> Result<String> {
         return Ok(md);
     }
     let mut md = format!(
-        "# Tuning (dfuav-stack tune, training seeds {}, wind set, every compared scenario)\n\n",
+        "# Tuning (dfuav-stack tune, training seeds {}, wind and wind+uncertainty sets, every compared scenario)\n\n",
         seed_list.join(", ")
     );
-    md.push_str("Score: mean ln(position MSE [m²]) over scenarios × seeds (a flight that fails its outcome criteria counts as ln 1000); lower is better.\n\n");
+    md.push_str("Score: mean ln(position MSE [m²]) over scenarios × seeds × sets (a flight that fails its outcome criteria counts as ln 1000); lower is better.\n\n");
     let _ = writeln!(
         md,
         "## Step 0: the shared rudder weight (both laws), on a training campaign\n\n{ROBUST_SAMPLES} uncertain vehicles (±30 %, Latin hypercube, campaign seed {}) × htol, ltoh, fb, wind + uncertainty; a flight that fails its outcome criteria counts as ln 1000.\n\n| candidate | MPC score | MPC failed | LQTI score | LQTI failed | sum |\n|---|---|---|---|---|---|",

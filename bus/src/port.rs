@@ -444,6 +444,43 @@ pub fn cleanup_dead_nodes() -> Result<(usize, Vec<String>), BusError> {
     Ok((cleaned, failed))
 }
 
+/// One published topic of a running stack.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LiveTopic {
+    /// The stack's run id.
+    pub run_id: String,
+    /// The topic's short name.
+    pub topic: String,
+    /// Layout version in the service name.
+    pub version: u32,
+    /// Nodes attached to the service now (when readable).
+    pub nodes: usize,
+}
+
+/// The topics of every stack visible on this machine (iceoryx2 publish-subscribe services named
+/// `dfuav/<run-id>/<topic>/v<version>`), sorted.
+pub fn list_live() -> Result<Vec<LiveTopic>, BusError> {
+    use iceoryx2::prelude::*;
+    use iceoryx2::service::static_config::messaging_pattern::MessagingPattern;
+    let mut out = Vec::new();
+    ipc::Service::list(Config::global_config(), |s| {
+        if matches!(s.static_details.messaging_pattern(), MessagingPattern::PublishSubscribe(_)) {
+            let name = s.static_details.name().as_str();
+            let parts: Vec<&str> = name.split('/').collect();
+            if let ["dfuav", run, topic, v] = parts.as_slice() {
+                if let Some(version) = v.strip_prefix('v').and_then(|x| x.parse().ok()) {
+                    let nodes = s.dynamic_details.as_ref().map_or(0, |d| d.nodes.len());
+                    out.push(LiveTopic { run_id: (*run).to_owned(), topic: (*topic).to_owned(), version, nodes });
+                }
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| BusError { what: "list services", topic: "dfuav/*".into(), reason: format!("{e:?}") })?;
+    out.sort_by(|a, b| (&a.run_id, &a.topic).cmp(&(&b.run_id, &b.topic)));
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -20,7 +20,7 @@ fn read(p: &Path) -> String {
 
 /// Nothing of stack `run_id` is left: no service, no node.
 fn assert_gone(run_id: &str) {
-    let left: Vec<_> = bus::topic::list_live().unwrap().into_iter().filter(|t| t.run_id == run_id).collect();
+    let left: Vec<_> = bus::port::list_live().unwrap().into_iter().filter(|t| t.run_id == run_id).collect();
     assert!(left.is_empty(), "services of {run_id} left after the run: {left:?}");
     assert_eq!(supervisor::stack::live_nodes(run_id).unwrap(), 0, "nodes of {run_id} left");
 }

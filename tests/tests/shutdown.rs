@@ -83,7 +83,7 @@ fn a_killed_supervisor_takes_its_children_along_and_the_next_start_cleans_up() {
     let start = Instant::now();
     let flying = || {
         supervisor::stack::live_nodes(run_id).unwrap() == 5
-            && bus::topic::list_live().unwrap().iter().any(|t| t.run_id == run_id && t.topic == "ground_truth")
+            && bus::port::list_live().unwrap().iter().any(|t| t.run_id == run_id && t.topic == "ground_truth")
     };
     while !flying() {
         assert!(start.elapsed() < Duration::from_secs(60), "the stack did not start");
@@ -111,6 +111,6 @@ fn a_killed_supervisor_takes_its_children_along_and_the_next_start_cleans_up() {
     assert!(cleaned >= 1, "the dead supervisor node was found and cleaned");
     assert!(failed.is_empty(), "dead nodes that could not be cleaned: {failed:?}");
     assert_eq!(supervisor::stack::live_nodes(run_id).unwrap(), 0);
-    let left: Vec<_> = bus::topic::list_live().unwrap().into_iter().filter(|t| t.run_id == run_id).collect();
+    let left: Vec<_> = bus::port::list_live().unwrap().into_iter().filter(|t| t.run_id == run_id).collect();
     assert!(left.is_empty(), "services left: {left:?}");
 }

@@ -17,6 +17,7 @@
 //! intervals computed as for independent draws are conservative. `sampling = "monte-carlo"` gives
 //! independent draws.
 
+pub mod figures;
 pub mod report;
 
 use std::collections::BTreeMap;

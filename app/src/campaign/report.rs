@@ -656,7 +656,7 @@ pub fn write(
         let cfg = c.run_config(draws, w.scenario, w.law, w.index, tunings);
         runfile::write_run_file(&cfg, &samples.join(sample_file_name(w.scenario, w.law, w.index)))?;
     }
-    crate::figures::campaign_figures(&dir.join("figures"), &rep, &records).context("drawing the campaign figures")?;
+    super::figures::campaign_figures(&dir.join("figures"), &rep, &records).context("drawing the campaign figures")?;
     Ok(md)
 }
 
