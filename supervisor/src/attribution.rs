@@ -989,8 +989,7 @@ mod tests {
         assert!(a.evidence.contains("woken 1500.0 µs after it came"), "{}", a.evidence);
         // The same late wake, but the input came while it was still busy (before it began to
         // wait): only the wait's own part is the kernel's, the rest is the supervisor's.
-        t.reference_wake =
-            Some(SupervisorWake { waited_from_ns: B + 900_000, ..SupervisorWake { woke_ns: B + 1_000_000, ..prompt } });
+        t.reference_wake = Some(SupervisorWake { waited_from_ns: B + 900_000, woke_ns: B + 1_000_000, ..prompt });
         assert_eq!(of(&t, &NoGaps, &[None; 3]).cause, Cause::Compute);
         // Present, it waited inside its window: the wait is the reference's, not the window's.
         let mut t = cycle();

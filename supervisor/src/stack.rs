@@ -679,7 +679,7 @@ impl<'a> Flight<'a> {
     /// its state as diverged.
     fn collect(&mut self, k: u64, subs: &Subs, pubs: &mut Pubs) -> Result<bool> {
         let slot = |h: &msg::Header| (h.cycle >= k && h.cycle < k + 256).then_some(h.cycle);
-        let Self { recovery, children, pending, sent, mission, truth_hop, seen, last_sent, wake, .. } = self;
+        let Self { recovery, children, pending, sent, sent_by, mission, truth_hop, seen, last_sent, wake, .. } = self;
         // The fallback answers the newest measurement of the wake, once the truths are in
         // (its command starts from the one the plant applied the cycle before).
         let mut newest_meas: Option<msg::Measurement> = None;
@@ -770,6 +770,8 @@ impl<'a> Flight<'a> {
                 };
                 pubs.reference.send(rj)?;
                 sent.insert(j, rj);
+                // (Its evidence is this wake now, not the one that first sent it.)
+                sent_by.insert(j, *wake);
                 *last_sent = (*last_sent).max(j);
             }
             let outputs =
