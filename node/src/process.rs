@@ -126,6 +126,9 @@ pub struct Process<'a> {
     pub faults: Injector,
     /// Its flight recorder (`--record`).
     pub rec: Rec,
+    /// When its tick and status ports were opened (the start of its set-up, logged at the
+    /// announcement: a restart's time to fly is the supervisor's outage).
+    opened: std::time::Instant,
 }
 
 /// Whether SCHED_FIFO was asked for (for a process that announces more than once).
@@ -147,7 +150,8 @@ impl<'a> Process<'a> {
     ) -> Result<Self> {
         let ticks = node.subscriber(&topic::TICK)?;
         let status = node.publisher(&topic::STATUS)?;
-        Ok(Self { node, role, ticks, status, parent, realtime, fifo, ts_s, inject, faults, rec })
+        let opened = std::time::Instant::now();
+        Ok(Self { node, role, ticks, status, parent, realtime, fifo, ts_s, inject, faults, rec, opened })
     }
 
     /// Announces that every port is connected (Status, state 0). SCHED_FIFO is asked for here,
@@ -161,7 +165,15 @@ impl<'a> Process<'a> {
         }
         let fifo = if FIFO_GRANTED.load(Ordering::Relaxed) { msg::flags::FIFO } else { 0 };
         // Realtime: every page mapped by now (code, heap, the ports' shared memory) stays in RAM.
+        let before_lock = std::time::Instant::now();
         let locked = if self.fifo && lock_memory(self.role.name()) { msg::flags::MLOCKED } else { 0 };
+        let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+        tracing::info!(
+            "{}: ready {:.1} ms after opening its ports (memory lock {:.1} ms)",
+            self.role.name(),
+            ms(self.opened.elapsed()),
+            ms(before_lock.elapsed())
+        );
         let header = msg::Header { source: self.role.source() as u32, flags: fifo | locked, ..Default::default() };
         self.status.send(msg::Status::announcement(header))?;
         Ok(())

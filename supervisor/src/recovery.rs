@@ -516,14 +516,15 @@ impl<C: Clock> Recovery<C> {
             return None;
         }
         self.procs[i].starting = false;
-        self.procs[i].started_at = None;
+        let after =
+            self.procs[i].started_at.take().map_or(0.0, |at| self.clock.now().duration_since(at).as_secs_f64() * 1e3);
         // It is counted from now on (its predecessor's last Status is not its own).
         self.last_out[i] = Some(self.cycle);
         self.waiting[i] = None;
         if role == Role::Plant {
             self.last_plant_at = self.clock.now();
         }
-        self.event("up", role.name(), "the restarted process is connected".into());
+        self.event("up", role.name(), format!("the restarted process is connected, {after:.1} ms after its start"));
         (role == Role::Plant).then(|| self.last_truth.map_or(0, |t| t.header.cycle + 1))
     }
 

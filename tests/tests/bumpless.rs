@@ -44,15 +44,43 @@ fn fly(kind: ControllerKind, name: &str) {
     assert_eq!(result.rows.last().unwrap().cycle + 1, cycles, "{name}: the flight completes");
     let lost = result.summary.recovery.expect("a realtime run's recovery counters").lost_cycles;
     assert_eq!(result.rows.len() as u64 + lost, cycles, "{name}");
-    // Every outage was flown by the fallback and handed back.
-    let engaged = events.lines().filter(|l| l.contains("LQR hold engaged")).count();
-    let released = events.lines().filter(|l| l.contains(",release,")).count();
-    assert!(engaged >= 6, "{name}: {engaged} engagements for 6 outages: {events}");
-    assert!(released >= 6, "{name}: {released} hand-backs: {events}");
-    for target in ["estimator", "mpc-outer", "mpc-inner"] {
-        let ups = events.lines().filter(|l| l.contains(",up,") && l.contains(target)).count();
-        assert!(ups >= 2, "{name}: {target} restarted after its stop and its kill: {events}");
+    // Every outage was flown by the fallback and handed back. Outages can overlap: a restart that
+    // takes seconds on a stalled machine leaves the fallback engaged when the next fault comes (a
+    // stage stopped then, with no input to answer, is not even seen as late), so each fault is
+    // checked against the hold's state rather than counted against engagements.
+    let records = result.summary.faults.as_deref().expect("a run with faults has fault records");
+    assert_eq!(records.len(), 6, "{name}: {records:?}");
+    assert!(records.iter().all(|r| r.recovered_after_ms.is_some()), "{name}: every outage recovered: {records:?}");
+    let rows: Vec<Vec<&str>> = events.lines().skip(1).map(|l| l.splitn(5, ',').collect()).collect();
+    let at = |r: &Vec<&str>| r[0].parse::<f64>().unwrap();
+    let engages = |r: &Vec<&str>| r[2] == "fallback" && r[4].starts_with("\"LQR hold engaged");
+    let engaged_in = |from: f64, to: f64| {
+        let before = rows.iter().filter(|r| at(r) <= from);
+        let state = before.fold(false, |e, r| (e || engages(r)) && r[2] != "release");
+        state || rows.iter().any(|r| engages(r) && (from..=to).contains(&at(r)))
+    };
+    let faults: Vec<&Vec<&str>> =
+        rows.iter().filter(|r| r[2] == "fault" && matches!(r[4], "\"SIGSTOP sent\"" | "\"SIGKILL sent\"")).collect();
+    assert_eq!(faults.len(), 6, "{name}: {events}");
+    for f in &faults {
+        let kind = if f[4].contains("SIGSTOP") { "stop" } else { "kill" };
+        let recovered = rows
+            .iter()
+            .find(|r| r[2] == "recovered" && r[3] == f[3] && r[4].contains(&format!("{kind} fault")) && at(r) >= at(f))
+            .unwrap_or_else(|| panic!("{name}: {kind} of {} recovered: {events}", f[3]));
+        assert!(engaged_in(at(f), at(recovered)), "{name}: {kind} of {} flown by the fallback: {events}", f[3]);
+        if kind == "kill" {
+            let up = rows.iter().any(|r| r[2] == "up" && r[3] == f[3] && at(r) > at(f));
+            assert!(up, "{name}: {} restarted after its kill: {events}", f[3]);
+        }
     }
+    let last_fault = faults.iter().map(|f| at(f)).fold(0.0, f64::max);
+    assert!(
+        rows.iter().any(|r| r[2] == "release" && at(r) > last_fault),
+        "{name}: handed back after the last outage: {events}"
+    );
+    let engaged = rows.iter().filter(|r| engages(r)).count();
+    let released = rows.iter().filter(|r| r[2] == "release").count();
     // No step of the applied command beyond the loops' rates, no command outside their box.
     let v = dfuav::Vehicle::new(cfg.vehicle.clone()).unwrap();
     let vane_step = v.vane_rate_limit_rad_s * cfg.cascade.inner.ts_s;
