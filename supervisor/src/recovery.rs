@@ -94,7 +94,12 @@ impl Signal {
     fn detects(self, k: FaultKind) -> bool {
         match self {
             Self::Died => k == FaultKind::Kill,
-            Self::Misses | Self::Silent => matches!(k, FaultKind::Stop | FaultKind::Stall | FaultKind::Delay),
+            // A killed process is late and then silent before its exit can be reaped: the
+            // kernel tears its locked memory down first, which took over 100 ms on a loaded
+            // machine (the fault matrix, kill:estimator, the restart scheduled on silence).
+            Self::Misses | Self::Silent => {
+                matches!(k, FaultKind::Stop | FaultKind::Stall | FaultKind::Delay | FaultKind::Kill)
+            }
             Self::Gap => k == FaultKind::Drop,
             Self::Reject => k == FaultKind::Corrupt,
             Self::Late => matches!(k, FaultKind::Delay | FaultKind::Stall | FaultKind::Stop),
@@ -721,6 +726,8 @@ mod tests {
         respawns: Vec<(Role, PathBuf)>,
         /// The next respawns fail.
         fail_respawn: bool,
+        /// A killed process's exit is not reported (its teardown outlasts the test).
+        slow_exit: bool,
     }
 
     impl Table {
@@ -731,6 +738,7 @@ mod tests {
                 signals: Vec::new(),
                 respawns: Vec::new(),
                 fail_respawn: false,
+                slow_exit: false,
             }
         }
         fn kill(&mut self, role: Role) {
@@ -744,7 +752,7 @@ mod tests {
     impl ProcessTable for Table {
         fn signal(&mut self, role: Role, sig: Sig) -> Option<i32> {
             self.signals.push((role, sig));
-            if sig == Sig::SIGKILL {
+            if sig == Sig::SIGKILL && !self.slow_exit {
                 self.kill(role);
             }
             Some(self.pids[index(role)])
@@ -1297,6 +1305,25 @@ mod tests {
         assert_eq!(rec[0].recovered_after_ms, Some((ms * 10.0).round() / 10.0));
         let order: Vec<&str> = f.r.events.iter().map(|e| e.event).collect();
         assert_eq!(order, ["fault", "detected", "fallback", "restart", "restart", "up", "release", "recovered"]);
+    }
+
+    #[test]
+    fn a_kill_whose_exit_is_not_reaped_in_time_is_detected_by_the_misses_and_restarted() {
+        // The kernel tears a killed process's locked memory down before its exit can be reaped:
+        // the stage is late, then silent, and the kill is still detected, restarted, recovered.
+        let mut f = flight("kill-slow-exit", 100.0, vec![fault(FaultKind::Kill, "estimator", 0.1, 0.0)]);
+        f.procs.slow_exit = true;
+        while f.procs.respawned(Role::Estimator) == 0 && f.k < 100 {
+            let answering = if f.procs.signals.is_empty() { 3 } else { 0 };
+            f.cycle(answering).unwrap();
+        }
+        assert_eq!(f.procs.respawned(Role::Estimator), 1, "restarted on silence");
+        f.up(Role::Estimator);
+        f.good(f.cfg.release_after_cycles);
+        assert!(!f.r.in_fallback());
+        let rec = f.r.records();
+        assert_eq!(rec[0].detected_by.as_deref(), Some("consecutive deadline misses"), "{rec:?}");
+        assert!(rec[0].recovered_after_ms.is_some(), "{rec:?}");
     }
 
     #[test]
