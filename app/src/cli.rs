@@ -405,7 +405,7 @@ enum Command {
         input_weights: Vec<f64>,
     },
     /// Tune both laws by one automatic procedure on training seeds: the shared position weight,
-    /// then each law's own knobs (MPC horizon and r_delta, LQTI integral weights); writes run files.
+    /// then each law's own knobs (MPC horizon and r_delta, then its integral action; LQTI integral weights); writes run files.
     Tune {
         /// Output directory (mpc.toml, lqti.toml, report.md, pareto.png).
         #[arg(long, default_value = "runs/tuning")]

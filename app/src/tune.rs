@@ -14,9 +14,11 @@
 //!    with their own knobs at their defaults, and the value with the smallest sum of both laws'
 //!    scores is kept for both: the laws share Q and R.
 //! 2. **Each law's own knobs**, by the same grid search at the shared weights: the MPC's horizon
-//!    and input-increment weight `r_delta`; the LQTI's integral weights `q_int` (both loops).
-//!    Candidates within 0.005 of the best score are ties, won by the first in grid order (the
-//!    cheapest: the shortest horizon).
+//!    and input-increment weight `r_delta`, then from the best of those its integral action
+//!    (`mpc_integral`, the LQTI's integrator in its prediction model) over the `q_int` grid; the
+//!    LQTI's integral weights `q_int` over the same grid (both loops). Candidates within 0.005
+//!    of the best score are ties, won by the first in grid order (the cheapest: the shortest
+//!    horizon, the MPC without integrator).
 //!
 //! 3. **Per operating point**, the shared weights' multipliers (`[cascade.points]`: position
 //!    weight, input weight of both loops), class by class, on the scenarios that live there: the
@@ -74,8 +76,9 @@ const POSITION_WEIGHT: [f64; 6] = [0.5, 1.0, 2.0, 4.0, 8.0, 16.0];
 const MPC_HORIZON: [usize; 3] = [15, 25, 40];
 /// MPC `r_delta` multipliers of step 2.
 const MPC_R_DELTA: [f64; 4] = [0.0625, 0.25, 1.0, 4.0];
-/// LQTI `q_int` multipliers of step 2.
-const LQTI_Q_INT: [f64; 6] = [0.0625, 0.125, 0.25, 1.0, 4.0, 16.0];
+/// `q_int` multipliers of step 2: the LQTI's integral weight, and the MPC's when it takes
+/// integral action (the same grid for both laws).
+const Q_INT: [f64; 6] = [0.0625, 0.125, 0.25, 1.0, 4.0, 16.0];
 /// Step 3's candidates per class of operating point: (position-weight, input-weight) multipliers,
 /// the unchanged weights first.
 pub const POINT_GRID: [(f64, f64); 9] =
@@ -217,10 +220,6 @@ fn refused(what: String, cascade: &CascadeConfig, flights: usize, e: &anyhow::Er
 /// Scores closer than this to the best are ties (0.5 % in geometric-mean position MSE).
 const TIE: f64 = 0.005;
 
-/// Step 2's choice: the first candidate in grid order within [`TIE`] of the best score. The grids
-/// run from the cheapest candidate up (shorter MPC horizons first), so a tie goes to the one that
-/// costs the least compute: the horizon moves the score by less than 1e-3 and the mission's
-/// real-time factor from 55× (15) to 40× (40).
 /// One candidate of a shared sweep: the multiplier, the MPC's score, the LQTI's score.
 pub type SharedRow = (f64, Score, Score);
 
@@ -246,6 +245,10 @@ fn shared_sweep(
     Ok((rows, chosen))
 }
 
+/// Step 2's choice: the first candidate in grid order within [`TIE`] of the best score. The grids
+/// run from the cheapest candidate up (shorter MPC horizons first), so a tie goes to the one that
+/// costs the least compute: the horizon moves the score by less than 1e-3 and the mission's
+/// real-time factor from 55× (15) to 40× (40).
 fn best(scores: &[Score]) -> &Score {
     let min = scores.iter().map(|s| s.score).fold(f64::INFINITY, f64::min);
     scores.iter().find(|s| s.score <= min + TIE).expect("a non-empty grid")
@@ -322,8 +325,20 @@ pub fn tune(seeds: &[u64], jobs: usize) -> Result<Tuned> {
             mpc.push(evaluate(Law::Mpc, format!("horizon {h}, r_delta x{k}"), &c, seeds, jobs)?);
         }
     }
+    // Then, from the best of those, integral action (the LQTI's integrator in the MPC's model,
+    // `mpc_integral`) over the LQTI's q_int grid; without it (the paper's offset-free MPC, the
+    // disturbance estimate alone) stays the choice on a tie.
+    let (base, what) = (best(&mpc).cascade.clone(), best(&mpc).what.clone());
+    for k in Q_INT {
+        let mut c = base.clone();
+        (c.outer.mpc_integral, c.inner.mpc_integral) = (true, true);
+        for q in c.outer.q_int.iter_mut().chain(c.inner.q_int.iter_mut()) {
+            *q *= k;
+        }
+        mpc.push(evaluate(Law::Mpc, format!("{what}, integral q_int x{k}"), &c, seeds, jobs)?);
+    }
     let mut lqti = Vec::new();
-    for k in LQTI_Q_INT {
+    for k in Q_INT {
         let mut c = chosen.clone();
         for q in c.outer.q_int.iter_mut().chain(c.inner.q_int.iter_mut()) {
             *q *= k;
@@ -468,7 +483,7 @@ pub fn write(out: &Path, t: &Tuned, seeds: &[u64]) -> Result<String> {
             m.score + l.score
         );
     }
-    for (name, list) in [("MPC (horizon, r_delta)", &t.mpc), ("LQTI (q_int)", &t.lqti)] {
+    for (name, list) in [("MPC (horizon, r_delta; then integral action, q_int)", &t.mpc), ("LQTI (q_int)", &t.lqti)] {
         let _ = writeln!(
             md,
             "\n## Step 2: {name}\n\n| candidate | score | geo. MSE [m²] | input total variation | failed |\n|---|---|---|---|---|"

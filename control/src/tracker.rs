@@ -61,6 +61,10 @@ pub struct TrackerDesign {
     pub ts_s: f64,
     /// Solver settings (MPC).
     pub settings: MpcSettings,
+    /// MPC with integral action: the LQTI's integrator q⁺ = q + T_s (r − H x), weighed by
+    /// `Q_int`, as states of the MPC's prediction model (see [`Integral`]). Off: the MPC's only
+    /// offset-free mechanism is the estimator's disturbance.
+    pub mpc_integral: bool,
 }
 
 /// Diagonal weights of a loop, one entry per state or input.
@@ -110,6 +114,7 @@ impl TrackerDesign {
             du_max,
             ts_s,
             settings: settings.clone(),
+            mpc_integral: false,
         }
     }
 }
@@ -219,6 +224,57 @@ impl Law {
     }
 }
 
+/// The integrator an MPC with integral action carries: the LQTI's q⁺ = q + T_s (r − H x) on
+/// the tracked outputs, appended to the prediction model's state,
+/// $z = [x; q]$, $A_I = \begin{bmatrix} A & 0 \\ -T_s H & I \end{bmatrix}$, $B_I = [B; 0]$, state
+/// weight blkdiag(Q, Q_int), terminal cost the DARE of the augmented system. With no bound active
+/// and R_Δ = 0 the MPC's first move is then the LQTI's; what it adds is the preview and the
+/// constraints. The integrator holds while the applied move sits on a bound (anti-windup, as the
+/// LQTI's).
+#[derive(Debug, Clone)]
+pub struct Integral {
+    h: DMatrix<f64>,
+    ts: f64,
+    du_max: DVector<f64>,
+    q: DVector<f64>,
+    /// Ticks the integrator was held by anti-windup.
+    pub windup_holds: u64,
+}
+
+impl Integral {
+    /// The integrator state q (tracked-output units × s).
+    pub fn state(&self) -> &DVector<f64> {
+        &self.q
+    }
+
+    /// After a move `u` from `x`: q += T_s (r − H x), unless a component of `u` sits on its box
+    /// or rate bound (then held, counted). Allocates nothing.
+    fn advance(
+        &mut self,
+        x: &DVector<f64>,
+        r: &DVector<f64>,
+        u: &DVector<f64>,
+        u_prev: &DVector<f64>,
+        u_min: &DVector<f64>,
+        u_max: &DVector<f64>,
+    ) {
+        const ON_BOUND: f64 = 1e-7;
+        let on_bound = (0..u.len()).any(|i| {
+            let lo = u_min[i].max(u_prev[i] - self.du_max[i]);
+            let hi = u_max[i].min(u_prev[i] + self.du_max[i]);
+            u[i] <= lo + ON_BOUND || u[i] >= hi - ON_BOUND
+        });
+        if on_bound {
+            self.windup_holds += 1;
+            return;
+        }
+        for j in 0..self.q.len() {
+            let hx: f64 = (0..x.len()).map(|c| self.h[(j, c)] * x[c]).sum();
+            self.q[j] += self.ts * (r[j] - hx);
+        }
+    }
+}
+
 /// A designed loop, built once.
 pub struct Tracker {
     n: usize,
@@ -230,6 +286,8 @@ pub struct Tracker {
     u: DVector<f64>,
     u_target: DVector<f64>,
     x_target: DVector<f64>,
+    /// The MPC's integrator, when it has integral action.
+    integral: Option<Integral>,
     /// Ticks whose target input lay outside the box (clipped).
     pub target_clips: u64,
     /// Spectral radius of the unconstrained closed loop: A - B K_LQR for the MPC (its terminal law
@@ -243,12 +301,36 @@ impl Tracker {
         let n = d.A.nrows();
         let m = d.B.ncols();
         let target = TargetCalculator::new(&d.A, &d.B, &d.H)?;
+        let tracked = d.H.nrows();
+        let integral = (kind == ControllerKind::Mpc && d.mpc_integral).then(|| Integral {
+            h: d.H.clone(),
+            ts: d.ts_s,
+            du_max: d.du_max.clone(),
+            q: DVector::zeros(tracked),
+            windup_holds: 0,
+        });
+        // The prediction model's state: x, and q with integral action.
+        let nz = n + integral.as_ref().map_or(0, |_| tracked);
+        let (A, B, Q) = match &integral {
+            Some(_) => {
+                let mut a = DMatrix::<f64>::identity(nz, nz);
+                a.view_mut((0, 0), (n, n)).copy_from(&d.A);
+                a.view_mut((n, 0), (tracked, n)).copy_from(&(-&d.H * d.ts_s));
+                let mut b = DMatrix::<f64>::zeros(nz, m);
+                b.view_mut((0, 0), (n, m)).copy_from(&d.B);
+                let mut q = DMatrix::<f64>::zeros(nz, nz);
+                q.view_mut((0, 0), (n, n)).copy_from(&d.Q);
+                q.view_mut((n, n), (tracked, tracked)).copy_from(&d.Q_int);
+                (a, b, q)
+            }
+            None => (d.A.clone(), d.B.clone(), d.Q.clone()),
+        };
         let law = match kind {
             ControllerKind::Mpc => {
                 let qp = MpcQp::condense(&MpcProblem {
-                    A: d.A.clone(),
-                    B: d.B.clone(),
-                    Q: d.Q.clone(),
+                    A,
+                    B,
+                    Q,
                     R: d.R.clone(),
                     R_delta: d.R_delta.clone(),
                     horizon: d.horizon,
@@ -283,10 +365,11 @@ impl Tracker {
             horizon: d.horizon,
             target,
             law,
-            params: MpcParams::zeros(n, m, d.horizon, DVector::from_element(m, -1.0), DVector::from_element(m, 1.0)),
+            params: MpcParams::zeros(nz, m, d.horizon, DVector::from_element(m, -1.0), DVector::from_element(m, 1.0)),
             u: DVector::zeros(m),
             u_target: DVector::zeros(m),
             x_target: DVector::zeros(n),
+            integral,
             target_clips: 0,
         })
     }
@@ -319,15 +402,22 @@ impl Tracker {
         }
     }
 
-    /// LQTI anti-windup holds so far, when the loop runs the LQTI.
+    /// Integrator anti-windup holds so far, when the loop has an integrator (the LQTI, or the
+    /// MPC with integral action).
     pub fn lqti_windup_holds(&self) -> Option<u64> {
         match &self.law {
-            Law::Mpc(_) => None,
+            Law::Mpc(_) => self.integral.as_ref().map(|i| i.windup_holds),
             Law::Lqti(l) => Some(l.windup_holds),
         }
     }
 
-    /// Forgets the MPC plan (after a switch of operating point); nothing for the LQTI.
+    /// The MPC's integrator, when it has integral action.
+    pub fn mpc_integral(&self) -> Option<&Integral> {
+        self.integral.as_ref()
+    }
+
+    /// Forgets the MPC plan (after a switch of operating point); nothing for the LQTI (nor for
+    /// the MPC's integrator, which the switch hands over).
     pub fn reset(&mut self) {
         match &mut self.law {
             Law::Mpc(m) => m.reset(),
@@ -335,20 +425,26 @@ impl Tracker {
         }
     }
 
-    /// The LQTI's integral term K_q q and its integrator state q (for the hand-over at a switch
-    /// of operating point), when the loop runs the LQTI. Allocates nothing.
+    /// The integral term and the integrator state q (for the hand-over at a switch of operating
+    /// point), when the loop has an integrator: the LQTI's K_q q, or the MPC's q itself (its
+    /// share of the move is the QP's, not a gain's). Allocates nothing.
     pub fn lqti_integral(&mut self) -> Option<(&DVector<f64>, &DVector<f64>)> {
         match &mut self.law {
-            Law::Mpc(_) => None,
+            Law::Mpc(_) => self.integral.as_ref().map(|i| (&i.q, &i.q)),
             Law::Lqti(l) => Some(l.integral_term()),
         }
     }
 
-    /// Takes over the LQTI integral of the loop this one replaces (bumpless: the integral term
-    /// K_q q is kept, see [`Lqti::take_over_integral`]); nothing for the MPC.
+    /// Takes over the integral of the loop this one replaces (bumpless: the LQTI keeps the
+    /// integral term K_q q, see [`Lqti::take_over_integral`]; the MPC's integrator takes q,
+    /// and its rate bounds keep the move continuous); nothing for an MPC without integrator.
     pub fn take_over_integral(&mut self, term: &DVector<f64>, q_prev: &DVector<f64>) {
         match &mut self.law {
-            Law::Mpc(_) => {}
+            Law::Mpc(_) => {
+                if let Some(i) = &mut self.integral {
+                    i.q.copy_from(q_prev);
+                }
+            }
             Law::Lqti(l) => l.take_over_integral(term, q_prev),
         }
     }
@@ -372,6 +468,8 @@ impl Tracker {
         u_max: &DVector<f64>,
     ) -> Result<TrackerOutput, TrackerError> {
         let (n, m) = (self.n, self.m);
+        // The prediction model's state: n, and the integrator's r with integral action.
+        let nz = n + self.integral.as_ref().map_or(0, |i| i.q.len());
         let given = (w.len() / n).max(1);
         let steps = match self.law {
             Law::Mpc(_) => self.horizon,
@@ -388,9 +486,16 @@ impl Tracker {
                 clipped |= c != u_t[i];
                 p.u_target[k * m + i] = c;
             }
-            p.w.rows_mut(k * n, n).copy_from_slice(wk);
+            p.w.rows_mut(k * nz, n).copy_from_slice(wk);
             // x̄ of step k applies to the predicted state x_{k+1}.
-            p.x_target.rows_mut(k * n, n).copy_from_slice(x_t);
+            p.x_target.rows_mut(k * nz, n).copy_from_slice(x_t);
+            if let Some(int) = &self.integral {
+                // q⁺ = q − T_s H x + T_s r; its target is 0 (H x̄ = r holds it still there).
+                for (j, rj) in r.iter().enumerate() {
+                    p.w[k * nz + n + j] = int.ts * rj;
+                    p.x_target[k * nz + n + j] = 0.0;
+                }
+            }
             if k == 0 {
                 self.u_target.copy_from(&p.u_target.rows(0, m));
                 self.x_target.copy_from_slice(x_t);
@@ -402,12 +507,18 @@ impl Tracker {
         match &mut self.law {
             Law::Mpc(mpc) => {
                 let p = &mut self.params;
-                p.x0.copy_from(x0);
+                p.x0.rows_mut(0, n).copy_from(x0);
+                if let Some(int) = &self.integral {
+                    p.x0.rows_mut(n, int.q.len()).copy_from(&int.q);
+                }
                 p.u_prev.copy_from(u_prev);
                 p.u_min.copy_from(u_min);
                 p.u_max.copy_from(u_max);
                 let out = mpc.solve(p)?;
                 self.u.copy_from(mpc.u0());
+                if let Some(int) = &mut self.integral {
+                    int.advance(x0, r, &self.u, u_prev, u_min, u_max);
+                }
                 Ok(TrackerOutput { source: out.source, status: Some(out.status), iterations: out.iterations })
             }
             Law::Lqti(lqti) => {
@@ -422,6 +533,73 @@ impl Tracker {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A double integrator (position, velocity; acceleration input) tracking its position, with
+    /// the weights of both laws.
+    fn double_integrator(mpc_integral: bool, r_delta: f64) -> TrackerDesign {
+        let ts = 0.05;
+        let A = DMatrix::from_row_slice(2, 2, &[1.0, ts, 0.0, 1.0]);
+        let B = DMatrix::from_row_slice(2, 1, &[0.5 * ts * ts, ts]);
+        let w = LoopWeights { q: &[10.0, 1.0], r: &[0.1], r_delta: &[r_delta], q_int: &[5.0] };
+        let du = DVector::from_element(1, 100.0);
+        let mut d = TrackerDesign::tracking_leading_states(&A, &B, w, 20, 1, du, ts, &MpcSettings::default());
+        d.mpc_integral = mpc_integral;
+        d
+    }
+
+    /// Flies `t` 200 steps towards position 1 with an unmodelled constant acceleration of -0.5
+    /// (the loop's affine term knows nothing of it); the inputs and the last position.
+    fn fly(t: &mut Tracker, d: &TrackerDesign) -> (Vec<f64>, f64) {
+        let (mut x, mut u_prev) = (DVector::zeros(2), DVector::zeros(1));
+        let (lo, hi) = (DVector::from_element(1, -50.0), DVector::from_element(1, 50.0));
+        let (w, r) = (DVector::zeros(2), DVector::from_element(1, 1.0));
+        let push = DVector::from_vec(vec![-0.5 * 0.5 * d.ts_s * d.ts_s, -0.5 * d.ts_s]);
+        let mut us = Vec::new();
+        for _ in 0..200 {
+            t.step(&x, &w, &r, &u_prev, &lo, &hi).unwrap();
+            let u = t.u().clone();
+            x = &d.A * &x + &d.B * &u + &push;
+            us.push(u[0]);
+            u_prev = u;
+        }
+        (us, x[0])
+    }
+
+    #[test]
+    fn the_mpc_with_integral_action_and_no_increment_weight_moves_as_the_lqti_and_removes_the_offset() {
+        // The augmented MPC's terminal cost is the augmented DARE, so with no bound active and
+        // R_Δ = 0 its first move is the LQTI's law, step for step.
+        let d = double_integrator(true, 0.0);
+        let (mpc, end_mpc) = fly(&mut Tracker::new(ControllerKind::Mpc, &d).unwrap(), &d);
+        let (lqti, end_lqti) = fly(&mut Tracker::new(ControllerKind::Lqti, &d).unwrap(), &d);
+        let worst = mpc.iter().zip(&lqti).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        assert!(worst < 1e-7, "largest difference of the moves {worst}");
+        assert!((end_mpc - 1.0).abs() < 1e-3 && (end_lqti - 1.0).abs() < 1e-3, "{end_mpc} {end_lqti}");
+        // Without it the disturbance nobody estimated leaves an offset.
+        let d = double_integrator(false, 0.0);
+        let (_, end) = fly(&mut Tracker::new(ControllerKind::Mpc, &d).unwrap(), &d);
+        assert!((end - 1.0).abs() > 0.01, "an MPC without integrator has an offset here: {end}");
+    }
+
+    #[test]
+    fn the_mpc_integrator_holds_while_the_move_is_on_its_bound_and_hands_its_state_over() {
+        let d = double_integrator(true, 1.0);
+        let mut t = Tracker::new(ControllerKind::Mpc, &d).unwrap();
+        let (x, w, r) = (DVector::zeros(2), DVector::zeros(2), DVector::from_element(1, 1.0));
+        let (lo, hi, u_prev) = (DVector::from_element(1, -0.01), DVector::from_element(1, 0.01), DVector::zeros(1));
+        t.step(&x, &w, &r, &u_prev, &lo, &hi).unwrap();
+        assert!((t.u()[0] - 0.01).abs() < 1e-7, "on its bound: {}", t.u()[0]);
+        assert_eq!(t.lqti_windup_holds(), Some(1));
+        assert_eq!(t.mpc_integral().unwrap().state()[0], 0.0, "held");
+        let wide = (DVector::from_element(1, -50.0), DVector::from_element(1, 50.0));
+        t.step(&x, &w, &r, &u_prev, &wide.0, &wide.1).unwrap();
+        let q = t.mpc_integral().unwrap().state()[0];
+        assert!((q - d.ts_s).abs() < 1e-12, "q += T_s (r - H x) = {q}");
+        let mut other = Tracker::new(ControllerKind::Mpc, &d).unwrap();
+        let (term, q_prev) = t.lqti_integral().map(|(a, b)| (a.clone(), b.clone())).unwrap();
+        other.take_over_integral(&term, &q_prev);
+        assert_eq!(other.mpc_integral().unwrap().state()[0], q);
+    }
 
     #[test]
     fn the_lag_of_a_first_order_closed_loop_is_its_time_constant() {

@@ -82,8 +82,11 @@ fn tracker_observer_and_target_ticks_allocate_nothing_but_the_solve() {
     let prob = MpcProblem::double_integrator(10);
     let settings = MpcSettings::default();
     let w = LoopWeights { q: &[1.0, 0.1], r: &[0.01], r_delta: &[0.1], q_int: &[5.0] };
-    for kind in [ControllerKind::Mpc, ControllerKind::Lqti] {
-        let d = TrackerDesign::tracking_leading_states(&prob.A, &prob.B, w, 10, 1, prob.du_max.clone(), 0.1, &settings);
+    // The MPC with and without integral action, and the LQTI.
+    for (kind, integral) in [(ControllerKind::Mpc, false), (ControllerKind::Mpc, true), (ControllerKind::Lqti, false)] {
+        let mut d =
+            TrackerDesign::tracking_leading_states(&prob.A, &prob.B, w, 10, 1, prob.du_max.clone(), 0.1, &settings);
+        d.mpc_integral = integral;
         let mut t = Tracker::new(kind, &d).unwrap();
         let (x0, r) = (DVector::from_vec(vec![0.2, 0.0]), DVector::from_element(1, 1.0));
         // A previewed affine term: one per step, varying along the horizon.
@@ -95,7 +98,7 @@ fn tracker_observer_and_target_ticks_allocate_nothing_but_the_solve() {
             // An MPC tick whose unconstrained optimum meets the bounds does not call clarabel.
             let want = if kind == ControllerKind::Mpc && out.iterations > 0 { per_solve } else { 0 };
             u.copy_from(t.u());
-            assert_eq!(n, want, "{kind:?} tick {k} ({:?}) allocates {n}", out.source);
+            assert_eq!(n, want, "{kind:?} (integral {integral}) tick {k} ({:?}) allocates {n}", out.source);
         }
     }
 

@@ -37,6 +37,10 @@ pub struct InnerConfig {
     pub r_delta: [f64; 3],
     /// LQTI integral weights on the attitude error.
     pub q_int: [f64; 3],
+    /// The MPC with integral action: the LQTI's integrator, weighed by `q_int`, in its prediction
+    /// model (`control::tracker::Integral`); off, its only offset-free mechanism is the
+    /// estimator's disturbance.
+    pub mpc_integral: bool,
 }
 
 impl Default for InnerConfig {
@@ -52,6 +56,7 @@ impl Default for InnerConfig {
             r: [5.0, 5.0, 5.0],
             r_delta: [5.0, 5.0, 5.0],
             q_int: [50.0, 50.0, 20.0],
+            mpc_integral: false,
         }
     }
 }
@@ -88,7 +93,7 @@ impl InnerLoop {
         let step = v.vane_rate_limit_rad_s * cfg.ts_s;
         let w = LoopWeights { q: &cfg.q, r: &cfg.r, r_delta: &cfg.r_delta, q_int: &cfg.q_int };
         let du_max = DVector::from_element(3, step);
-        let design = TrackerDesign::tracking_leading_states(
+        let mut design = TrackerDesign::tracking_leading_states(
             &m.A,
             &m.B,
             w,
@@ -98,6 +103,7 @@ impl InnerLoop {
             cfg.ts_s,
             settings,
         );
+        design.mpc_integral = cfg.mpc_integral;
         let lim = v.vane_limit_rad;
         let t = trim.inputs;
         let trim_vanes = Vector3::new(t.aileron_rad, t.elevator_rad, t.rudder_rad);

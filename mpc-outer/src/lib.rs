@@ -38,6 +38,10 @@ pub struct OuterConfig {
     pub r_delta: [f64; 3],
     /// LQTI integral weights on the position error.
     pub q_int: [f64; 3],
+    /// The MPC with integral action: the LQTI's integrator, weighed by `q_int`, in its prediction
+    /// model (`control::tracker::Integral`); off, its only offset-free mechanism is the
+    /// estimator's disturbance.
+    pub mpc_integral: bool,
     /// [deg] largest tilt command about the trim attitude.
     pub tilt_max_deg: f64,
     /// [deg/s] largest tilt-command rate.
@@ -68,6 +72,7 @@ impl Default for OuterConfig {
             r: [20.0, 400.0, 400.0],
             r_delta: [50.0, 50.0, 50.0],
             q_int: [0.2, 0.2, 0.4],
+            mpc_integral: false,
             tilt_max_deg: 45.0,
             tilt_rate_max_deg_s: 90.0,
             throttle_min: 0.3,
@@ -130,7 +135,7 @@ impl OuterLoop {
         let q: Vec<f64> = cfg.q.iter().copied().chain(std::iter::repeat_n(cfg.q_tilt, n - 6)).collect();
         let w = LoopWeights { q: &q, r: &cfg.r, r_delta: &cfg.r_delta, q_int: &cfg.q_int };
         let du_max = DVector::from_vec(vec![cfg.throttle_rate_max_per_s * cfg.ts_s, tilt_step, tilt_step]);
-        let design = TrackerDesign::tracking_leading_states(
+        let mut design = TrackerDesign::tracking_leading_states(
             &m.A,
             &m.B,
             w,
@@ -140,6 +145,7 @@ impl OuterLoop {
             cfg.ts_s,
             settings,
         );
+        design.mpc_integral = cfg.mpc_integral;
         let tilt = cfg.tilt_max_deg.to_radians();
         let mut me = Self {
             tracker: Tracker::new(kind, &design)?,

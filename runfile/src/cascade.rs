@@ -83,7 +83,7 @@ pub enum CascadeError {
 /// The tuning keys a loop's design depends on, for `law`, as a list for a message.
 fn design_keys(section: &str, kind: ControllerKind) -> String {
     let keys: &[&str] = match kind {
-        ControllerKind::Mpc => &["q", "r", "r_delta", "horizon", "move_block", "ts_s"],
+        ControllerKind::Mpc => &["q", "r", "r_delta", "horizon", "move_block", "ts_s", "mpc_integral", "q_int"],
         ControllerKind::Lqti => &["q_int", "q", "r", "ts_s"],
     };
     keys.iter().map(|k| format!("`cascade.{section}.{k}`")).collect::<Vec<_>>().join(", ")
