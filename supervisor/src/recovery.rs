@@ -94,9 +94,10 @@ impl Signal {
     fn detects(self, k: FaultKind) -> bool {
         match self {
             Self::Died => k == FaultKind::Kill,
-            // A killed process is late and then silent before its exit can be reaped: the
-            // kernel tears its locked memory down first, which took over 100 ms on a loaded
-            // machine (the fault matrix, kill:estimator, the restart scheduled on silence).
+            // A killed process is late and then silent before its exit can be reaped: its exit
+            // is reported only once the kernel has torn the process down, which took over
+            // 100 ms on a loaded machine (the fault matrix, kill:estimator: the restart was
+            // scheduled on silence before the exit was seen).
             Self::Misses | Self::Silent => {
                 matches!(k, FaultKind::Stop | FaultKind::Stall | FaultKind::Delay | FaultKind::Kill)
             }
