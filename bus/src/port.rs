@@ -405,19 +405,25 @@ impl Waiter {
 /// Nodes of stack `run_id` alive now (every node a [`Node`] of that run id opened and has not
 /// dropped, in any process).
 pub fn live_nodes(run_id: &str) -> Result<usize, BusError> {
+    Ok(live_node_ids(run_id)?.len())
+}
+
+/// The ids of the live nodes of stack `run_id` (as [`cleanup_dead_nodes`] names a node it could
+/// not clean).
+pub fn live_node_ids(run_id: &str) -> Result<Vec<String>, BusError> {
     use iceoryx2::node::NodeView;
     let prefix = format!("dfuav-{run_id}-");
-    let mut n = 0;
+    let mut ids = Vec::new();
     iceoryx2::node::Node::<ipc::Service>::list(Config::global_config(), |s| {
         if let NodeState::Alive(v) = s {
             if v.details().as_ref().is_some_and(|d| d.name().as_str().starts_with(&prefix)) {
-                n += 1;
+                ids.push(format!("{:?}", v.id()));
             }
         }
         CallbackProgression::Continue
     })
     .map_err(|e| bus_err("list nodes", &format!("{prefix}*"), e))?;
-    Ok(n)
+    Ok(ids)
 }
 
 /// Removes what dead nodes of any stack left in shared memory (a crashed or killed process), and

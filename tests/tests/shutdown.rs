@@ -90,6 +90,7 @@ fn a_killed_supervisor_takes_its_children_along_and_the_next_start_cleans_up() {
         std::thread::sleep(Duration::from_millis(20));
     }
     std::thread::sleep(Duration::from_millis(500));
+    let ours = bus::port::live_node_ids(run_id).unwrap();
     assert!(sup.try_wait().unwrap().is_none(), "the mission is still flying when the supervisor is killed");
     let children: Vec<i32> = std::fs::read_to_string(format!("/proc/{sup_pid}/task/{sup_pid}/children"))
         .unwrap()
@@ -109,7 +110,12 @@ fn a_killed_supervisor_takes_its_children_along_and_the_next_start_cleans_up() {
     // The supervisor's node died without cleaning up; the next start removes its resources.
     let (cleaned, failed) = bus::port::cleanup_dead_nodes().unwrap();
     assert!(cleaned >= 1, "the dead supervisor node was found and cleaned");
-    assert!(failed.is_empty(), "dead nodes that could not be cleaned: {failed:?}");
+    // Only this stack's nodes are this test's to judge: the cleanup sweeps the whole machine, where
+    // iceoryx2 0.10 can leave another run's node half removed (a service tag left in its
+    // directory after its details went, a leftover like iceoryx2 issue #1967's), which no later
+    // cleanup removes.
+    let mine: Vec<&String> = failed.iter().filter(|f| ours.iter().any(|id| f.contains(id.as_str()))).collect();
+    assert!(mine.is_empty(), "dead nodes of this stack that could not be cleaned: {mine:?} (of {ours:?})");
     assert_eq!(supervisor::stack::live_nodes(run_id).unwrap(), 0);
     let left: Vec<_> = bus::port::list_live().unwrap().into_iter().filter(|t| t.run_id == run_id).collect();
     assert!(left.is_empty(), "services left: {left:?}");
