@@ -15,7 +15,8 @@
 //!    scores is kept for both: the laws share Q and R.
 //! 2. **Each law's own knobs**, by the same grid search at the shared weights: the MPC's horizon
 //!    and input-increment weight `r_delta`, then from the best of those its integral action
-//!    (`mpc_integral`, the LQTI's integrator in its prediction model) over the `q_int` grid; the
+//!    (`mpc_integral`, the LQTI's integrator in its prediction model) over the `q_int` grid, in
+//!    the position loop alone and in both loops; the
 //!    LQTI's integral weights `q_int` over the same grid (both loops). Candidates within 0.005
 //!    of the best score are ties, won by the first in grid order (the cheapest: the shortest
 //!    horizon, the MPC without integrator).
@@ -78,7 +79,7 @@ const MPC_HORIZON: [usize; 3] = [15, 25, 40];
 const MPC_R_DELTA: [f64; 4] = [0.0625, 0.25, 1.0, 4.0];
 /// `q_int` multipliers of step 2: the LQTI's integral weight, and the MPC's when it takes
 /// integral action (the same grid for both laws).
-const Q_INT: [f64; 6] = [0.0625, 0.125, 0.25, 1.0, 4.0, 16.0];
+const Q_INT: [f64; 8] = [0.015625, 0.03125, 0.0625, 0.125, 0.25, 1.0, 4.0, 16.0];
 /// Step 3's candidates per class of operating point: (position-weight, input-weight) multipliers,
 /// the unchanged weights first.
 pub const POINT_GRID: [(f64, f64); 9] =
@@ -328,14 +329,23 @@ pub fn tune(seeds: &[u64], jobs: usize) -> Result<Tuned> {
     // Then, from the best of those, integral action (the LQTI's integrator in the MPC's model,
     // `mpc_integral`) over the LQTI's q_int grid; without it (the paper's offset-free MPC, the
     // disturbance estimate alone) stays the choice on a tie.
+    // In the position loop alone first, then in both loops.
     let (base, what) = (best(&mpc).cascade.clone(), best(&mpc).what.clone());
-    for k in Q_INT {
-        let mut c = base.clone();
-        (c.outer.mpc_integral, c.inner.mpc_integral) = (true, true);
-        for q in c.outer.q_int.iter_mut().chain(c.inner.q_int.iter_mut()) {
-            *q *= k;
+    for both in [false, true] {
+        for k in Q_INT {
+            let mut c = base.clone();
+            (c.outer.mpc_integral, c.inner.mpc_integral) = (true, both);
+            for q in c.outer.q_int.iter_mut() {
+                *q *= k;
+            }
+            if both {
+                for q in c.inner.q_int.iter_mut() {
+                    *q *= k;
+                }
+            }
+            let loops = if both { "both loops" } else { "position loop" };
+            mpc.push(evaluate(Law::Mpc, format!("{what}, integral ({loops}) q_int x{k}"), &c, seeds, jobs)?);
         }
-        mpc.push(evaluate(Law::Mpc, format!("{what}, integral q_int x{k}"), &c, seeds, jobs)?);
     }
     let mut lqti = Vec::new();
     for k in Q_INT {
