@@ -404,7 +404,7 @@ impl Tracker {
 
     /// Integrator anti-windup holds so far, when the loop has an integrator (the LQTI, or the
     /// MPC with integral action).
-    pub fn lqti_windup_holds(&self) -> Option<u64> {
+    pub fn windup_holds(&self) -> Option<u64> {
         match &self.law {
             Law::Mpc(_) => self.integral.as_ref().map(|i| i.windup_holds),
             Law::Lqti(l) => Some(l.windup_holds),
@@ -428,7 +428,7 @@ impl Tracker {
     /// The integral term and the integrator state q (for the hand-over at a switch of operating
     /// point), when the loop has an integrator: the LQTI's K_q q, or the MPC's q itself (its
     /// share of the move is the QP's, not a gain's). Allocates nothing.
-    pub fn lqti_integral(&mut self) -> Option<(&DVector<f64>, &DVector<f64>)> {
+    pub fn integral(&mut self) -> Option<(&DVector<f64>, &DVector<f64>)> {
         match &mut self.law {
             Law::Mpc(_) => self.integral.as_ref().map(|i| (&i.q, &i.q)),
             Law::Lqti(l) => Some(l.integral_term()),
@@ -589,14 +589,14 @@ mod tests {
         let (lo, hi, u_prev) = (DVector::from_element(1, -0.01), DVector::from_element(1, 0.01), DVector::zeros(1));
         t.step(&x, &w, &r, &u_prev, &lo, &hi).unwrap();
         assert!((t.u()[0] - 0.01).abs() < 1e-7, "on its bound: {}", t.u()[0]);
-        assert_eq!(t.lqti_windup_holds(), Some(1));
+        assert_eq!(t.windup_holds(), Some(1));
         assert_eq!(t.mpc_integral().unwrap().state()[0], 0.0, "held");
         let wide = (DVector::from_element(1, -50.0), DVector::from_element(1, 50.0));
         t.step(&x, &w, &r, &u_prev, &wide.0, &wide.1).unwrap();
         let q = t.mpc_integral().unwrap().state()[0];
         assert!((q - d.ts_s).abs() < 1e-12, "q += T_s (r - H x) = {q}");
         let mut other = Tracker::new(ControllerKind::Mpc, &d).unwrap();
-        let (term, q_prev) = t.lqti_integral().map(|(a, b)| (a.clone(), b.clone())).unwrap();
+        let (term, q_prev) = t.integral().map(|(a, b)| (a.clone(), b.clone())).unwrap();
         other.take_over_integral(&term, &q_prev);
         assert_eq!(other.mpc_integral().unwrap().state()[0], q);
     }

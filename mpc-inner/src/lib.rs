@@ -130,12 +130,14 @@ impl InnerLoop {
         &self.tracker
     }
 
-    /// The LQTI's integral term K_q q and integrator q, to hand over at a switch (LQTI only).
-    pub fn lqti_integral(&mut self) -> Option<(&DVector<f64>, &DVector<f64>)> {
-        self.tracker.lqti_integral()
+    /// The integrator's term and state (the LQTI's K_q q and q, the MPC's q with integral action),
+    /// to hand over at a switch; `None` for an MPC without integrator.
+    pub fn integral(&mut self) -> Option<(&DVector<f64>, &DVector<f64>)> {
+        self.tracker.integral()
     }
 
-    /// Takes over the LQTI integral term of the loop this one replaces (bumpless; LQTI only).
+    /// Takes over the integral of the loop this one replaces (bumpless; see
+    /// [`Tracker::take_over_integral`]).
     pub fn take_over_integral(&mut self, term: &DVector<f64>, q_prev: &DVector<f64>) {
         self.tracker.take_over_integral(term, q_prev);
     }

@@ -224,14 +224,14 @@ impl OuterStage {
         let trim = r.now.trim(&level);
         if let Some(sw) = switch.filter(|_| self.cycle > 0) {
             self.handover.copy_from(self.points[sw.from].u_prev());
-            let lqti = self.points[sw.from].lqti_integral().map(|(t, q)| {
+            let integral = self.points[sw.from].integral().map(|(t, q)| {
                 self.int_term.copy_from(t);
                 self.int_q.copy_from(q);
             });
             let to = &mut self.points[sw.to];
             to.set_trim(&self.trim);
             to.take_over(&self.handover);
-            if lqti.is_some() {
+            if integral.is_some() {
                 to.take_over_integral(&self.int_term, &self.int_q);
             }
         }
