@@ -65,6 +65,25 @@ fn the_mpc_never_violates_its_input_and_rate_bounds() {
 }
 
 #[test]
+fn the_committed_mpc_with_its_position_loop_integrator_keeps_its_bounds_across_the_switches() {
+    // The committed tuning's MPC carries an integrator in its position loop, handed over at every
+    // switch of operating point: the applied moves keep the box and rate bounds through htol's and
+    // ltoh's switches.
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/tuning/mpc.toml");
+    let tuned = SimConfig::from_toml_file(&dir).unwrap();
+    assert!(tuned.cascade.outer.mpc_integral && !tuned.cascade.inner.mpc_integral);
+    for sc in [Scenario::Htol, Scenario::Ltoh] {
+        let mut c = cfg(sc, ControllerKind::Mpc, Disturbance::Wind, 3);
+        c.cascade = tuned.cascade.clone();
+        let r = run(&c).unwrap();
+        let s = &r.summary;
+        assert!(s.schedule.switches >= 5, "{}: {:?}", sc.name(), s.schedule);
+        assert!(s.max_constraint_violation <= 1e-9, "{}: violation {}", sc.name(), s.max_constraint_violation);
+        assert!(!s.diverged && r.rows.iter().all(|r| r.cmd.is_finite()), "{}", sc.name());
+    }
+}
+
+#[test]
 fn the_transition_scenarios_switch_operating_points_and_reach_level_flight() {
     for c in [ControllerKind::Mpc, ControllerKind::Lqti] {
         let r = run(&cfg(Scenario::Htol, c, Disturbance::Wind, 2)).unwrap();
