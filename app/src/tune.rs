@@ -16,10 +16,9 @@
 //! 2. **Each law's own knobs**, by the same grid search at the shared weights: the MPC's horizon
 //!    and input-increment weight `r_delta`, then from the best of those its integral action
 //!    (`mpc_integral`, the LQTI's integrator in its prediction model) over the `q_int` grid, in
-//!    the position loop alone and in both loops; the
-//!    LQTI's integral weights `q_int` over the same grid (both loops). Candidates within 0.005
-//!    of the best score are ties, won by the first in grid order (the cheapest: the shortest
-//!    horizon, the MPC without integrator).
+//!    the position loop alone and in both loops; the LQTI's integral weights `q_int` over the
+//!    same grid (both loops). Candidates within 0.005 of the best score are ties, won by the
+//!    first in grid order (the cheapest: the shortest horizon, the MPC without integrator).
 //!
 //! 3. **Per operating point**, the shared weights' multipliers (`[cascade.points]`: position
 //!    weight, input weight of both loops), class by class, on the scenarios that live there: the
@@ -327,9 +326,9 @@ pub fn tune(seeds: &[u64], jobs: usize) -> Result<Tuned> {
         }
     }
     // Then, from the best of those, integral action (the LQTI's integrator in the MPC's model,
-    // `mpc_integral`) over the LQTI's q_int grid; without it (the paper's offset-free MPC, the
-    // disturbance estimate alone) stays the choice on a tie.
-    // In the position loop alone first, then in both loops.
+    // `mpc_integral`) over the LQTI's q_int grid, in the position loop alone first, then in both
+    // loops; without it (the paper's offset-free MPC, the disturbance estimate alone) stays the
+    // choice on a tie.
     let (base, what) = (best(&mpc).cascade.clone(), best(&mpc).what.clone());
     for both in [false, true] {
         for k in Q_INT {
