@@ -130,6 +130,10 @@ impl RecorderBuilder {
         let writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .compression_level(1)
+            // Compressed on the writer thread itself: mcap's default is a zstd worker per physical
+            // core, two more threads in every realtime process of a 2-core machine, each with an
+            // 8 MB stack that the process's memory lock then pins.
+            .compression_threads(0)
             // Small chunks: a killed process loses at most its last one (about 0.1 s of a flight).
             .chunk_size(Some(128 * 1024))
             .profile("")
