@@ -536,6 +536,20 @@ pub fn assess(
         }
         return done(Cause::Transport, name, Evidence::LostWake { name, d, silent });
     }
+    // A stage still busy with an earlier cycle's compute overrun when this cycle's input was
+    // published: the overrun decides, as for a missing segment (the cycles after a compute stall
+    // inherit it, whichever later segment came out longest).
+    for (i, w) in last.iter().enumerate() {
+        if let (Some((a, _)), Some(w)) = (seg[1 + 2 * i], w)
+            && w.timing.end_ns() > a
+            && w.timing.cpu_ns > share
+        {
+            let name = stage_name(2 + 2 * i);
+            let after = w.timing.end_ns() - a;
+            let (window, cpu) = (w.timing.window_ns, w.timing.cpu_ns);
+            return done(Cause::Compute, name, Evidence::Busy { name, cycle: w.cycle, after, window, cpu, share });
+        }
+    }
     let longest = match missing {
         Some((1, _)) if reference_blocked => seg[8].map(|(a, b)| (8, b.saturating_sub(a))),
         _ => longest,
@@ -904,6 +918,38 @@ mod tests {
         assert_eq!((a.cause, a.at.as_str()), (Cause::Transport, "hop state_estimate"), "{a:?}");
         let a = of(&t, &Covered(2_900_000), &[None; 3]);
         assert_eq!((a.cause, a.at.as_str()), (Cause::Machine, "hop state_estimate"), "{a:?}");
+    }
+
+    #[test]
+    fn a_cycle_that_inherits_an_earlier_compute_overrun_is_compute_whichever_segment_is_longest() {
+        // mpc-outer's window of cycle 6 burned past its share and ran 2 ms into cycle 7, delaying
+        // its input; the attitude setpoint's hop is then the longest segment, its receiver's core
+        // taken (the full-suite run's cycle 102 after a 25 ms burn): the overrun decides.
+        let mut t = cycle();
+        let s = t.stages[1].unwrap();
+        t.stages[1] = Some(StageTiming { received_ns: s.received_ns + 2_000_000, hop_ns: 2_010_000, ..s });
+        let s2 = t.stages[2].unwrap();
+        t.stages[2] = Some(StageTiming { received_ns: s2.received_ns + 6_000_000, hop_ns: 4_010_000, ..s2 });
+        t.cmd_publish_ns = t.cmd_publish_ns.map(|c| c + 6_000_000);
+        let burned = |cpu| {
+            [
+                None,
+                Some(LastWindow {
+                    cycle: 6,
+                    timing: StageTiming { received_ns: B - P, window_ns: P + 2_050_000, cpu_ns: cpu, ..s },
+                }),
+                None,
+            ]
+        };
+        let a = of(&t, &Covered(u64::MAX), &burned(P + 2_000_000));
+        assert_eq!((a.cause, a.at.as_str()), (Cause::Compute, "mpc-outer"), "{a:?}");
+        assert!(a.evidence.contains("still busy with cycle 6"), "{}", a.evidence);
+        // The same delay off the CPU (the stage was not running): the longest segment decides.
+        let a = of(&t, &Covered(u64::MAX), &burned(100_000));
+        assert_eq!((a.cause, a.at.as_str()), (Cause::Machine, "hop attitude_setpoint"), "{a:?}");
+        // No earlier window: likewise.
+        let a = of(&t, &Covered(u64::MAX), &[None; 3]);
+        assert_eq!((a.cause, a.at.as_str()), (Cause::Machine, "hop attitude_setpoint"), "{a:?}");
     }
 
     #[test]
