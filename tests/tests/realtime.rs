@@ -124,14 +124,16 @@ fn bench_reports_the_stack_against_a_raw_ping_pong_of_the_same_run() {
 }
 
 #[test]
-fn a_compute_stall_of_three_periods_is_held_then_flown_by_the_fallback_and_the_stage_restarted() {
+fn a_compute_stall_of_five_periods_is_held_then_flown_by_the_fallback_and_the_stage_restarted() {
     let dir = scratch("stall");
     let mut cfg = config(Scenario::Arbitrary, ControllerKind::Lqti, Disturbance::Wind, 8);
-    // 100 Hz: a 10 ms period; the attitude loop stalls 30 ms in cycle 300; the fallback after 2
-    // misses at the latest; a stage that sits 20 ms on its input is restarted.
+    // 100 Hz: a 10 ms period; the attitude loop stalls 50 ms in cycle 300; the fallback after 2
+    // misses at the latest; a stage that sits 20 ms on its input is restarted. (The supervisor
+    // sees the sitting only on a wake between 20 ms and the stage's late answer: with a 30 ms
+    // stall that window was one period, and a CI machine's late wake let the answer come first.)
     cfg.inject.stall.push(node::inject::Stall {
         stage: node::role::Role::MpcInner,
-        us: 30_000,
+        us: 50_000,
         from_cycle: 300,
         cycles: 1,
         busy: false,
@@ -139,7 +141,7 @@ fn a_compute_stall_of_three_periods_is_held_then_flown_by_the_fallback_and_the_s
     cfg.recovery.fallback_after_misses = 2;
     cfg.recovery.heartbeat_ms = 20;
     let (result, report) = fly_stack_at(&cfg, Path::new(EXE), "stall", &dir, Some(100.0));
-    assert!(report.deadline_misses >= 2, "a 3-period stall misses at least 2 deadlines: {}", report.deadline_misses);
+    assert!(report.deadline_misses >= 2, "a 5-period stall misses at least 2 deadlines: {}", report.deadline_misses);
     // Nothing before the stall missed unless the machine did (then the first miss is earlier).
     assert!(report.first_miss_cycle.is_some_and(|k| k <= 300), "{:?}", report.first_miss_cycle);
     // The held cycles apply the last valid command: cycle 300 holds cycle 299's.
