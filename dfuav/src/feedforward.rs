@@ -101,6 +101,36 @@ pub const FEEDFORWARD_VANE_MARGIN: f64 = 0.95;
 /// [-] the largest throttle a feedforward may ask for (the rest is the loops' margin).
 pub const FEEDFORWARD_THROTTLE_MAX: f64 = 0.9;
 
+/// [1/s] how fast the fraction of a cut feedforward may change (`smooth_cut`): from 0 to all of
+/// the reference's acceleration in 0.5 s at the fastest.
+pub const FEEDFORWARD_SCALE_RATE_PER_S: f64 = 0.5;
+
+fn scales_of(sol: &[Solved]) -> Vec<f64> {
+    sol.iter().map(|p| p.scale).collect()
+}
+
+/// [s] half-width of the window that rounds the corners of a cut feedforward's fraction
+/// (`smooth_cut`), so the attitude trajectory of pass 1 has no kink for pass 2 to differentiate.
+pub const FEEDFORWARD_SCALE_WINDOW_S: f64 = 0.1;
+
+/// Smooth fractions nowhere above `s`: first the largest that change by at most `step` per point
+/// (min over j of s[j] + step |i − j|, a forward and a backward pass), then the mean over ±`h`
+/// points of the minimum over ±`h` points (every minimum in point i's mean covers i, so it stays
+/// below; it rounds the corners the first step leaves). Equal to `s` where `s` is constant.
+fn smooth_cut(s: &[f64], step: f64, h: usize) -> Vec<f64> {
+    let mut e = s.to_vec();
+    for i in 1..e.len() {
+        e[i] = e[i].min(e[i - 1] + step);
+    }
+    for i in (0..e.len().saturating_sub(1)).rev() {
+        e[i] = e[i].min(e[i + 1] + step);
+    }
+    let n = e.len();
+    let span = |i: usize| i.saturating_sub(h)..(i + h + 1).min(n);
+    let m: Vec<f64> = (0..n).map(|i| e[span(i)].iter().copied().fold(f64::INFINITY, f64::min)).collect();
+    (0..n).map(|i| (m[span(i)].iter().sum::<f64>() / span(i).len() as f64).min(s[i])).collect()
+}
+
 /// The trim inputs lie inside the throttle margin and within the vane margin.
 fn within_authority(v: &Vehicle, z: &Z) -> bool {
     let vane = FEEDFORWARD_VANE_MARGIN * v.vane_limit_rad;
@@ -118,15 +148,17 @@ struct Solved {
 }
 
 impl<'a> Point<'a> {
-    /// The same point asking for `k` times its accelerations and rates.
-    fn scaled(&self, k: f64) -> Point<'a> {
+    /// The same point asking for `k` times its accelerations, and its rates too unless they are
+    /// `own` (pass 2's: the rates of the already cut attitude trajectory, not the reference's).
+    fn scaled(&self, k: f64, own: bool) -> Point<'a> {
+        let r = if own { 1.0 } else { k };
         Point {
             v: self.v,
             base_ned: self.base_ned,
             vel_ned: self.vel_ned,
             acc_ned: self.acc_ned * k,
-            omega: self.omega * k,
-            omega_dot: self.omega_dot * k,
+            omega: self.omega * r,
+            omega_dot: self.omega_dot * r,
         }
     }
 
@@ -273,7 +305,16 @@ impl FeedforwardTable {
                 (q * heading_rate[i], q * heading_acc[i])
             })
             .collect();
-        let mut sol = Self::solve_all(v, &refs, &acc, &bases, &rates)?;
+        let step = FEEDFORWARD_SCALE_RATE_PER_S * dt_s;
+        let window = (FEEDFORWARD_SCALE_WINDOW_S / dt_s).round() as usize;
+        let mut sol = Self::solve_all(v, &refs, &acc, &bases, &rates, None, false)?;
+        // A cut point's fraction, chosen alone, jumps from point to point (and back to 1 where
+        // the authority returns): an acceleration fed forward in steps, and an attitude trajectory
+        // whose differences (pass 2) spike. The cut is smoothed in time below every point's own.
+        let mut caps = sol.iter().any(|p| p.scale < 1.0).then(|| smooth_cut(&scales_of(&sol), step, window));
+        if let Some(c) = &caps {
+            sol = Self::solve_all(v, &refs, &acc, &bases, &rates, Some(c), false)?;
+        }
         // Pass 2: the rates of the pass-1 attitude trajectory.
         let atts: Vec<UnitQuaternion<f64>> = sol.iter().map(|p| p.att_ned).collect();
         let omega = rate(&|a, b| (atts[a].inverse() * atts[b]).scaled_axis());
@@ -281,7 +322,15 @@ impl FeedforwardTable {
         for i in 0..n {
             rates[i] = (omega[i], omega_dot[i]);
         }
-        sol = Self::solve_all(v, &refs, &acc, &bases, &rates)?;
+        sol = Self::solve_all(v, &refs, &acc, &bases, &rates, caps.as_deref(), true)?;
+        // The rates may cut a point further (or cut one for the first time): smoothed once more,
+        // unless only the grid's two end points on either side are cut (their rates are one-sided
+        // differences; smoothing would spread that over the approach to the end).
+        let cap_of = |caps: &Option<Vec<f64>>, i: usize| caps.as_ref().map_or(1.0, |c| c[i]);
+        if sol.iter().enumerate().any(|(i, p)| (2..n.saturating_sub(2)).contains(&i) && p.scale < cap_of(&caps, i)) {
+            caps = Some(smooth_cut(&scales_of(&sol), step, window));
+            sol = Self::solve_all(v, &refs, &acc, &bases, &rates, caps.as_deref(), true)?;
+        }
         let points = (0..n)
             .map(|i| {
                 let p = &sol[i];
@@ -304,6 +353,8 @@ impl FeedforwardTable {
         acc: &[Vector3<f64>],
         bases: &[(Trim, UnitQuaternion<f64>)],
         rates: &[(Vector3<f64>, Vector3<f64>)],
+        caps: Option<&[f64]>,
+        own_rates: bool,
     ) -> Result<Vec<Solved>, TrimError> {
         let mut out = Vec::with_capacity(refs.len());
         let mut guess: Option<(Z, UnitQuaternion<f64>)> = None;
@@ -344,34 +395,46 @@ impl FeedforwardTable {
                 let u = base.inputs;
                 Z::new(u.throttle, u.aileron_rad, u.elevator_rad, u.rudder_rad, 0.0, 0.0)
             };
-            // A point that does not solve, or solves outside the authority, is cut back below.
-            let full = p.solve(z0, what).or_else(|_| p.solve(cold(), what)).ok();
+            // At most the point's cap of its accelerations (1 unless smoothed: `smooth_cut`). A
+            // point that does not solve, or solves outside the authority, is cut back below.
+            let cap = caps.map_or(1.0, |c| c[i]);
+            let capped = p.scaled(cap, own_rates);
+            let full = capped.solve(z0, what).or_else(|_| capped.solve(cold(), what)).ok();
             let mut z = full.unwrap_or(z0);
-            let mut scale = 1.0;
+            let mut scale = cap;
+            let mut own = own_rates;
             if full.is_none() || !within_authority(v, &z) {
                 // Beyond the actuators' authority: feed forward the largest fraction of the
                 // reference's accelerations that stays inside it (bisection; 0 is a level trim's
                 // acceleration-free balance, inside by the branch's construction).
-                let (mut lo, mut hi) = (0.0, 1.0);
-                let mut best = None;
-                for _ in 0..FEEDFORWARD_BISECTIONS {
-                    let mid = 0.5 * (lo + hi);
-                    let q = p.scaled(mid);
-                    match q.solve(z, what).or_else(|_| q.solve(cold(), what)) {
-                        Ok(zq) if within_authority(v, &zq) => {
-                            lo = mid;
-                            best = Some(zq);
+                let bisect = |own: bool| {
+                    let (mut lo, mut hi) = (0.0, cap);
+                    let mut best = None;
+                    for _ in 0..FEEDFORWARD_BISECTIONS {
+                        let mid = 0.5 * (lo + hi);
+                        let q = p.scaled(mid, own);
+                        match q.solve(z, what).or_else(|_| q.solve(cold(), what)) {
+                            Ok(zq) if within_authority(v, &zq) => {
+                                lo = mid;
+                                best = Some(zq);
+                            }
+                            _ => hi = mid,
                         }
-                        _ => hi = mid,
                     }
-                }
-                scale = lo;
-                z = match best {
-                    Some(zq) => zq,
-                    None => p.scaled(0.0).solve(cold(), what)?,
+                    best.map(|zq| (lo, zq))
+                };
+                // Rates of the trajectory that no fraction holds (at the grid's ends, where they
+                // are one-sided differences) are cut with the fraction, as the reference's are.
+                let found = bisect(own_rates).or_else(|| {
+                    own = false;
+                    if own_rates { bisect(false) } else { None }
+                });
+                (scale, z) = match found {
+                    Some(f) => f,
+                    None => (0.0, p.scaled(0.0, false).solve(cold(), what)?),
                 };
             }
-            let p = p.scaled(scale);
+            let p = p.scaled(scale, own);
             let (s, u) = p.state(&z);
             guess = Some((z, s.att_ned_from_body));
             out.push(Solved {
@@ -472,5 +535,50 @@ mod tests {
         let a_ned = t.state.att_ned_from_body
             * (Vector3::new(d[3], d[4], d[5]) + t.state.omega_body_rad_s.cross(&t.state.vel_body_m_s));
         assert!((a_ned - ff.acc_ned_m_s2).norm() < 1e-6, "{a_ned:?}");
+    }
+
+    #[test]
+    fn a_cut_fraction_is_smoothed_below_every_point_and_a_constant_one_is_left_alone() {
+        assert_eq!(smooth_cut(&[1.0; 50], 0.01, 5), vec![1.0; 50]);
+        // A cut that jumps back to all of the acceleration (ltoh's shape before the smoothing).
+        let s: Vec<f64> = (0..300).map(|i| if (100..140).contains(&i) { 0.3 } else { 1.0 }).collect();
+        let e = smooth_cut(&s, 0.01, 5);
+        assert!(e.iter().zip(&s).all(|(e, s)| e <= s), "never above a point's own");
+        assert!(e.windows(2).all(|w| (w[1] - w[0]).abs() <= 0.01 + 1e-12), "at most one step per point");
+        assert_eq!(e[0], 1.0);
+        assert_eq!(e[299], 1.0);
+        assert!((e[120] - 0.3).abs() < 1e-12, "the cut itself is kept: {}", e[120]);
+    }
+
+    #[test]
+    fn ltohs_cut_feedforward_turns_the_trim_smoothly_within_the_margins() {
+        // ltoh decelerates beyond the elevator (docs/control.md, Scenarios): the fraction fed
+        // forward is cut, and used to jump between neighbouring points, so the trim attitude
+        // stepped by 10° in 50 ms and the elevator from -5° to the margin.
+        let v = Vehicle::nominal();
+        let speed = trim_mode(&v, FlightMode::Cruise).unwrap().speed_m_s;
+        let sched = Schedule::new(&v, FlightMode::Hover).unwrap();
+        let sc = Scenario::Ltoh;
+        let tab = FeedforwardTable::new(&v, |t| sc.reference(t, speed), |r| sched.trim_for(r), 0.01, sc.duration_s())
+            .unwrap();
+        let (cut, least) = tab.limited();
+        assert!(cut > 100 && least < 0.5, "ltoh is beyond the authority: {cut} points, least {least}");
+        let pitch: Vec<f64> = tab.points.iter().map(|p| p.att_path_from_body.euler_angles().1.to_degrees()).collect();
+        let (at, step) = pitch
+            .windows(2)
+            .map(|w| (w[1] - w[0]).abs())
+            .enumerate()
+            .fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a });
+        // (The largest step, 1.0° at 8.70 s, is the duct's angle of attack crossing the stall at
+        // 5.8 m/s, where the rates are smooth; it was 10° in 50 ms at 7.85 s before the smoothing.)
+        assert!(step < 1.5, "the trim pitch moves {step:.2}° in cycle {at} (fraction {})", tab.scales[at]);
+        let rate = tab.scales.windows(2).map(|w| (w[1] - w[0]).abs()).fold(0.0, f64::max);
+        assert!(rate <= FEEDFORWARD_SCALE_RATE_PER_S * 0.01 + 1e-12, "the fraction moves {rate} in one cycle");
+        let vane = FEEDFORWARD_VANE_MARGIN * v.vane_limit_rad + 1e-9;
+        assert!(
+            tab.points
+                .iter()
+                .all(|p| p.inputs.elevator_rad.abs() <= vane && p.inputs.throttle <= FEEDFORWARD_THROTTLE_MAX)
+        );
     }
 }
