@@ -7,7 +7,7 @@ use iceoryx2::prelude::*;
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 /// Layout version of every message; part of every topic name and type name.
-pub const LAYOUT_VERSION: u32 = 5;
+pub const LAYOUT_VERSION: u32 = 6;
 
 /// Preview points a [`Reference`] carries (the position loop's horizon must not exceed it).
 pub const MAX_PREVIEW: usize = 64;
@@ -107,7 +107,7 @@ pub enum Source {
 
 /// Schedule and shutdown (supervisor → all). Not sent per cycle: the Reference starts a lockstep cycle.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Tick.v5")]
+#[type_name("dfuav.Tick.v6")]
 #[repr(C)]
 pub struct Tick {
     /// Common header.
@@ -154,7 +154,7 @@ const _: () = assert!(core::mem::size_of::<PreviewPoint>() == 208);
 /// [`flags::ARMED`] tells the controllers to fly; without it the vehicle has landed (idle
 /// actuators, no steps).
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("dfuav.Reference.v5")]
+#[type_name("dfuav.Reference.v6")]
 #[repr(C)]
 pub struct Reference {
     /// Common header.
@@ -184,7 +184,7 @@ impl Default for Reference {
 
 /// Sensor data (plant → estimator, supervisor).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Measurement.v5")]
+#[type_name("dfuav.Measurement.v6")]
 #[repr(C)]
 pub struct Measurement {
     /// Common header.
@@ -205,7 +205,7 @@ const _: () = assert!(core::mem::size_of::<Measurement>() == 152);
 /// command and flags, the actuator feedback they start from after a fallback or a hold, never the
 /// state).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.GroundTruth.v5")]
+#[type_name("dfuav.GroundTruth.v6")]
 #[repr(C)]
 pub struct GroundTruth {
     /// Common header.
@@ -233,12 +233,16 @@ pub struct GroundTruth {
     /// [ns] CLOCK_MONOTONIC boundary the cycle's command was due at (realtime schedule; 0 in
     /// lockstep, where nothing is due).
     pub deadline_ns: u64,
+    /// [ns] the plant thread's CPU time (`CLOCK_THREAD_CPUTIME_ID`) from its wake at the boundary to
+    /// this message: the step that opens the next cycle, beside its wall time (realtime schedule;
+    /// 0 in lockstep).
+    pub step_cpu_ns: u64,
 }
-const _: () = assert!(core::mem::size_of::<GroundTruth>() == 248);
+const _: () = assert!(core::mem::size_of::<GroundTruth>() == 256);
 
 /// The estimate (estimator → mpc-outer, mpc-inner).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.StateEstimate.v5")]
+#[type_name("dfuav.StateEstimate.v6")]
 #[repr(C)]
 pub struct StateEstimate {
     /// Common header.
@@ -254,7 +258,7 @@ const _: () = assert!(core::mem::size_of::<StateEstimate>() == 200);
 
 /// What the position loop asks of the attitude loop (mpc-outer → mpc-inner).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.AttitudeSetpoint.v5")]
+#[type_name("dfuav.AttitudeSetpoint.v6")]
 #[repr(C)]
 pub struct AttitudeSetpoint {
     /// Common header.
@@ -270,7 +274,7 @@ const _: () = assert!(core::mem::size_of::<AttitudeSetpoint>() == 88);
 
 /// Actuator command (mpc-inner → plant).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.ActuatorCmd.v5")]
+#[type_name("dfuav.ActuatorCmd.v6")]
 #[repr(C)]
 pub struct ActuatorCmd {
     /// Common header.
@@ -294,7 +298,7 @@ const _: () = assert!(core::mem::size_of::<ActuatorCmd>() == 136);
 
 /// Health and cost of one process's last cycle (every process → supervisor).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Status.v5")]
+#[type_name("dfuav.Status.v6")]
 #[repr(C)]
 pub struct Status {
     /// Common header (`source` names the process).
@@ -443,6 +447,7 @@ impl GroundTruth {
             deadline_misses: 0,
             effective: [0.0; 4],
             deadline_ns: 0,
+            step_cpu_ns: 0,
         }
     }
     /// The true state, bit for bit what was written.

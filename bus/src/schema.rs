@@ -216,6 +216,7 @@ uint64 lateness_ns                 # [ns] plant wake-up lateness (realtime)
 uint64 deadline_misses             # commands missed so far
 float64[4] effective               # command the actuators were given (after the input delay)
 uint64 deadline_ns                 # [ns] when the cycle's command was due (realtime)
+uint64 step_cpu_ns                 # [ns] plant thread CPU time from its wake to this message (realtime)
 "
 );
 recordable!(
@@ -522,7 +523,7 @@ mod tests {
         );
         check::<GroundTruth>(
             &fields!(GroundTruth: pos_ned_m, vel_body_m_s, att_ned_from_body_wxyz, omega_body_rad_s, cmd_received_ns,
-                applied, lateness_ns, deadline_misses, effective, deadline_ns),
+                applied, lateness_ns, deadline_misses, effective, deadline_ns, step_cpu_ns),
             true,
         );
         check::<StateEstimate>(&fields!(StateEstimate: x, d, cov_trace), true);

@@ -224,6 +224,7 @@ pub fn realtime(
             sleep_until(deadline);
         }
         let lateness_ns = msg::monotonic_ns().saturating_sub(deadline);
+        let cpu_at_wake = node::rt::thread_cpu_ns();
         let (cmd, received) = match got {
             Some((c, r)) => (c, r),
             None => {
@@ -253,6 +254,7 @@ pub fn realtime(
         t.lateness_ns = lateness_ns;
         t.deadline_misses = misses;
         t.deadline_ns = deadline;
+        t.step_cpu_ns = node::rt::thread_cpu_ns().saturating_sub(cpu_at_wake);
         rec.put(rec_truth, &t);
         pause(inject.transport_delay(Topic::GroundTruth));
         truth.send(flag_divergence(t))?;

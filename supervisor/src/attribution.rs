@@ -12,7 +12,8 @@
 //!   fault the supervisor injects (kill, stop) between its start and the loop's recovery;
 //! - else the chain's **longest segment** says:
 //!   - the plant's (boundary → its measurement): *machine* when the plant woke late (its
-//!     lateness is most of it) or the core was taken (the witness), else *compute*;
+//!     lateness is most of it), the core was taken (the witness) or its thread ran less than half
+//!     the time since its wake (`GroundTruth::step_cpu_ns`), else *compute*;
 //!   - a stage's window: *compute* when its CPU time alone exceeds its share of the period
 //!     (period / 3), else *machine* (wall ≫ CPU: it was not running);
 //!   - a hop: *machine* when the receiver's core was taken for at least half of it (the
@@ -127,6 +128,9 @@ pub struct CycleTiming {
     pub deadline_ns: u64,
     /// [ns] how late the plant woke at the cycle's boundary (its GroundTruth of the cycle before).
     pub plant_lateness_ns: u64,
+    /// [ns] the plant thread's CPU time from that wake to its GroundTruth of the cycle before (the
+    /// step that opens this cycle), when it reported one.
+    pub plant_step_cpu_ns: Option<u64>,
     /// [ns] the measurement's publish time, and whether the plant injected on it.
     pub measurement: Option<(u64, bool)>,
     /// The estimator, mpc-outer, mpc-inner.
@@ -235,8 +239,10 @@ enum Evidence {
     NoMessage,
     /// The plant woke late or its core was taken.
     PlantLate { lateness: u64, d: u64, silent: u64 },
-    /// The plant's own step.
-    PlantStep { d: u64, lateness: u64 },
+    /// The plant's own step (its CPU time, when it reported one).
+    PlantStep { d: u64, lateness: u64, cpu: Option<u64> },
+    /// The plant's step took long on the wall clock with little CPU time: it was not running.
+    PlantOff { d: u64, lateness: u64, cpu: u64 },
     /// A stage's CPU time over its share.
     StageCpu { name: &'static str, cpu: u64, window: u64, share: u64 },
     /// A stage's long window with little CPU time.
@@ -330,9 +336,21 @@ impl Miss {
                 us(d),
                 us(silent)
             ),
-            Evidence::PlantStep { d, lateness } => {
-                format!("the plant's step took {:.1} µs after a wake {:.1} µs late", us(d), us(lateness))
-            }
+            Evidence::PlantStep { d, lateness, cpu } => match cpu {
+                Some(c) => format!(
+                    "the plant's step took {:.1} µs after a wake {:.1} µs late, {:.1} µs of it on its CPU",
+                    us(d),
+                    us(lateness),
+                    us(c)
+                ),
+                None => format!("the plant's step took {:.1} µs after a wake {:.1} µs late", us(d), us(lateness)),
+            },
+            Evidence::PlantOff { d, lateness, cpu } => format!(
+                "the plant measured {:.1} µs after the boundary (woke {:.1} µs late) but ran only {:.1} µs of CPU in it: it was not running",
+                us(d),
+                us(lateness),
+                us(cpu)
+            ),
             Evidence::StageCpu { name, cpu, window, share } => format!(
                 "{name}: CPU {:.1} µs of a window of {:.1} µs, over its share {:.1} µs",
                 us(cpu),
@@ -562,10 +580,15 @@ pub fn assess(
         0 => {
             let silent = gaps.covered(cores[0], a, b);
             let lateness = t.plant_lateness_ns;
-            if lateness * 2 >= d || silent * 2 >= d {
+            // The step's CPU time against its wall time since the wake, as for a stage's window
+            // (the value is another process's: saturating, never trusted to be small).
+            let cpu = t.plant_step_cpu_ns;
+            if lateness.saturating_mul(2) >= d || silent.saturating_mul(2) >= d {
                 done(Cause::Machine, "plant", Evidence::PlantLate { lateness, d, silent })
+            } else if let Some(c) = cpu.filter(|c| c.saturating_mul(2) < d.saturating_sub(lateness)) {
+                done(Cause::Machine, "plant", Evidence::PlantOff { d, lateness, cpu: c })
             } else {
-                done(Cause::Compute, "plant", Evidence::PlantStep { d, lateness })
+                done(Cause::Compute, "plant", Evidence::PlantStep { d, lateness, cpu })
             }
         }
         2 | 4 | 6 => {
@@ -798,7 +821,7 @@ pub struct MissReport {
 pub const MAX_LISTED: usize = 512;
 
 /// The rule, in one line for latency.json.
-pub const RULE: &str = "fault: an injection acted on the cycle; else the chain's longest segment (boundary → measurement, each hop, each stage's window, or a stage that published nothing): machine when the plant woke late, a stage's CPU time is under its share (period/3) of a long window, a hop's receiver core was taken (witness), a late reference's supervisor had its core taken or was woken late for the input it waited on, or a stage did not run; compute when a stage's CPU time exceeds its share; transport when a hop was slow while its receiver's core ran";
+pub const RULE: &str = "fault: an injection acted on the cycle; else the chain's longest segment (boundary → measurement, each hop, each stage's window, or a stage that published nothing): machine when the plant woke late or ran under half its step's wall time on its CPU, a stage's CPU time is under its share (period/3) of a long window, a hop's receiver core was taken (witness), a late reference's supervisor had its core taken or was woken late for the input it waited on, or a stage did not run; compute when a stage's CPU time exceeds its share; transport when a hop was slow while its receiver's core ran";
 
 /// Counts and keeps the misses of a run (preallocated, each fixed size: keeping one allocates and
 /// formats nothing; the words are written by [`Misses::report`] at the end of the run).
@@ -950,6 +973,40 @@ mod tests {
         // No earlier window: likewise.
         let a = of(&t, &Covered(u64::MAX), &[None; 3]);
         assert_eq!((a.cause, a.at.as_str()), (Cause::Machine, "hop attitude_setpoint"), "{a:?}");
+    }
+
+    #[test]
+    fn a_slow_plant_step_is_compute_on_its_cpu_and_machine_off_it() {
+        // The plant measured 1.2 ms after the boundary (the rest of the chain 1.18 ms later than
+        // `cycle`'s, so its command misses the deadline), woke 10 µs late, its core free.
+        let mut t = cycle();
+        let late = 1_180_000;
+        t.plant_lateness_ns = 10_000;
+        t.measurement = Some((B + 20_000 + late, false));
+        for s in t.stages.iter_mut().flatten() {
+            s.received_ns += late;
+        }
+        t.outputs = t.outputs.map(|o| o.map(|o| o + late));
+        t.cmd_publish_ns = t.cmd_publish_ns.map(|c| c + late);
+        // No CPU time reported (an older plant): the step itself, compute.
+        let a = of(&t, &NoGaps, &[None; 3]);
+        assert_eq!((a.cause, a.at.as_str()), (Cause::Compute, "plant"), "{a:?}");
+        // 1.1 ms of CPU in it: compute, with the CPU time in the evidence.
+        t.plant_step_cpu_ns = Some(1_100_000);
+        let a = of(&t, &NoGaps, &[None; 3]);
+        assert_eq!((a.cause, a.at.as_str()), (Cause::Compute, "plant"), "{a:?}");
+        assert!(a.evidence.contains("1100.0 µs of it on its CPU"), "{}", a.evidence);
+        // 80 µs of CPU: it was not running, machine; at the bound (half the time since the wake)
+        // still compute.
+        t.plant_step_cpu_ns = Some(80_000);
+        let a = of(&t, &NoGaps, &[None; 3]);
+        assert_eq!((a.cause, a.at.as_str()), (Cause::Machine, "plant"), "{a:?}");
+        assert!(a.evidence.contains("ran only 80.0 µs of CPU"), "{}", a.evidence);
+        t.plant_step_cpu_ns = Some((1_200_000 - 10_000) / 2);
+        assert_eq!(of(&t, &NoGaps, &[None; 3]).cause, Cause::Compute);
+        // A rogue value cannot overflow the judgement.
+        t.plant_step_cpu_ns = Some(u64::MAX);
+        assert_eq!(of(&t, &NoGaps, &[None; 3]).cause, Cause::Compute);
     }
 
     #[test]

@@ -532,6 +532,8 @@ struct Flight<'a> {
     injected: [Option<(u64, u64, u64)>; 4],
     /// [ns] the plant's wake lateness at the last recorded cycle's end (the next one's start).
     last_lateness_ns: u64,
+    /// [ns] the plant's step CPU time in its GroundTruth of the cycle before (0: none reported).
+    last_step_cpu_ns: Option<u64>,
 }
 
 impl<'a> Flight<'a> {
@@ -584,6 +586,7 @@ impl<'a> Flight<'a> {
             last_windows: [None; 3],
             injected: [None; 4],
             last_lateness_ns: 0,
+            last_step_cpu_ns: None,
         }
     }
 
@@ -865,6 +868,7 @@ impl<'a> Flight<'a> {
             period_ns,
             deadline_ns: t.deadline_ns,
             plant_lateness_ns: self.last_lateness_ns,
+            plant_step_cpu_ns: self.last_step_cpu_ns,
             measurement: c.meas.map(|m| (m.header.publish_ns, m.header.flags & msg::flags::INJECTED != 0)),
             stages: [c.est_status, c.outer, c.inner].map(|s| s.as_ref().map(StageTiming::of)),
             cmd_publish_ns: c.cmd.filter(|m| !node::process::is_fallback(m)).map(|m| m.header.publish_ns),
@@ -926,6 +930,7 @@ impl<'a> Flight<'a> {
             self.injected[0] = Some((t.deadline_ns.saturating_sub(period_ns), m.header.publish_ns, k));
         }
         self.last_lateness_ns = t.lateness_ns;
+        self.last_step_cpu_ns = (t.step_cpu_ns > 0).then_some(t.step_cpu_ns);
     }
 
     /// Finish: the shutdown tick, the processes' exits, stack.json, latency.json, events.csv and

@@ -162,6 +162,7 @@ impl Forge for msg::GroundTruth {
             deadline_misses: r.next(),
             effective: r.fill(),
             deadline_ns: r.next(),
+            step_cpu_ns: r.next(),
         }
     }
     fn nan(_: &mut Rng) -> Self {
@@ -175,7 +176,8 @@ impl Forge for msg::GroundTruth {
         t.header.cycle = u64::MAX / 2;
         t.header.source = Source::Plant as u32;
         t.header.flags = msg::flags::HELD;
-        (t.lateness_ns, t.deadline_misses, t.cmd_received_ns, t.deadline_ns) = (u64::MAX, u64::MAX, u64::MAX, u64::MAX);
+        (t.lateness_ns, t.deadline_misses, t.cmd_received_ns, t.deadline_ns, t.step_cpu_ns) =
+            (u64::MAX, u64::MAX, u64::MAX, u64::MAX, u64::MAX);
         t
     }
     fn valid(_: &mut Rng) -> Self {
