@@ -413,6 +413,10 @@ enum Command {
         /// Training seeds (comma-separated); keep them apart from compare's.
         #[arg(long, value_delimiter = ',', default_values_t = crate::tune::TRAINING_SEEDS)]
         seeds: Vec<u64>,
+        /// Seeds a tie of steps 2 and 3 is settled on (comma-separated; apart from --seeds and from
+        /// compare's): the candidates within 0.005 of the best are rescored on them.
+        #[arg(long, value_delimiter = ',', default_values_t = crate::tune::TIE_SEEDS)]
+        tie_seeds: Vec<u64>,
         /// Parallel runs (the machine has 2 cores).
         #[arg(long, default_value_t = 2)]
         jobs: usize,
@@ -676,12 +680,13 @@ results in {}",
             let (mut best, mut rows) = (None, Vec::new());
             for r in rates {
                 bar.set_message(format!("{r} Hz"));
+                let rate_out = if sweep { out.join(format!("{r}hz")) } else { out.clone() };
                 let o = supervisor::bench::BenchOptions {
                     cfg: cfg.clone(),
                     rate_hz: r,
                     cycles,
                     pin,
-                    out: if sweep { out.join(format!("{r}hz")) } else { out.clone() },
+                    out: rate_out.clone(),
                     exe: exe.clone(),
                     fifo: !no_fifo,
                     record: !no_record,
@@ -689,15 +694,28 @@ results in {}",
                     probe_s,
                 };
                 let (text, report) = supervisor::bench::run(&o).map_err(|e| e.context(StackFailed))?;
-                bar.suspend(|| println!("{text}"));
+                // A compute miss whose work, replayed from the recording, fits its share and ran
+                // at least twice as slowly in the run is the machine's (docs/stack.md).
+                let check = crate::replay::check_misses(&rate_out)
+                    .with_context(|| format!("checking the compute misses of {} by replay", rate_out.display()))?;
+                bar.suspend(|| {
+                    println!("{text}");
+                    if let Some(c) = &check {
+                        println!("{}", crate::replay::render_check(c));
+                    }
+                });
                 bar.inc(1);
+                let stack_attributed = check.as_ref().map_or(report.stack_attributed_misses, |c| c.stack_attributed);
+                let checked = match &check {
+                    Some(_) => format!(", {} before the replay check", report.stack_attributed_misses),
+                    None => String::new(),
+                };
                 rows.push(format!(
-                    "{r:>7} Hz: {} misses, {} stack-attributed ({})",
+                    "{r:>7} Hz: {} misses, {stack_attributed} stack-attributed{checked} ({})",
                     report.deadline_misses,
-                    report.stack_attributed_misses,
                     report.miss_causes.iter().map(|(c, n)| format!("{c} {n}")).collect::<Vec<_>>().join(", ")
                 ));
-                if report.stack_attributed_misses > 0 && sweep {
+                if stack_attributed > 0 && sweep {
                     break;
                 }
                 best = Some(r);
@@ -747,14 +765,23 @@ results in {}",
             println!("{md}");
             println!("{} runs in {:.1} s; tables in {}", cells.len(), started.elapsed().as_secs_f64(), out.display());
         }
-        Command::Tune { out, seeds, jobs, points_from } => {
+        Command::Tune { out, seeds, tie_seeds, jobs, points_from } => {
             anyhow::ensure!((1..=64).contains(&jobs), "--jobs = {jobs} is invalid: must be in [1, 64]");
             anyhow::ensure!(!seeds.is_empty(), "--seeds is empty: give at least one seed, e.g. --seeds 101,102");
+            anyhow::ensure!(
+                !tie_seeds.is_empty(),
+                "--tie-seeds is empty: give at least one seed apart from --seeds, e.g. --tie-seeds 104,105"
+            );
+            if let Some(s) = tie_seeds.iter().find(|s| seeds.contains(s)) {
+                anyhow::bail!(
+                    "--tie-seeds contains {s}, which is also a training seed (--seeds): a tie must be settled on seeds the step did not score on"
+                );
+            }
             let started = std::time::Instant::now();
             let t = match &points_from {
-                Some(dir) => crate::tune::tune_points_from(dir, &seeds, jobs)
+                Some(dir) => crate::tune::tune_points_from(dir, &seeds, &tie_seeds, jobs)
                     .with_context(|| format!("--points-from {}", dir.display()))?,
-                None => crate::tune::tune(&seeds, jobs)?,
+                None => crate::tune::tune(&seeds, &tie_seeds, jobs)?,
             };
             let md = crate::tune::write(&out, &t, &seeds)?;
             println!("{md}");

@@ -24,6 +24,9 @@ const STATUS_TIMING: [&str; 6] = ["compute_ns", "input_latency_ns", "rejects", "
 fn check_status(r: &mut StageReplay, e: &Entry, replayed: &mut msg::Status) -> Result<()> {
     let recorded = decode::<msg::Status>(e)?;
     replayed.header.flags |= recorded.header.flags & msg::flags::INJECTED;
+    if replayed.solved == 1 {
+        r.solves.insert(recorded.header.cycle, (recorded.compute_ns, replayed.compute_ns));
+    }
     check(r, e, &recorded, replayed, &STATUS_TIMING);
     Ok(())
 }
@@ -63,6 +66,9 @@ pub struct StageReplay {
     pub lost: u64,
     /// It resumed from a restart's state.
     pub resumed: bool,
+    /// [ns] per cycle the stage solved: (the recorded solve's wall time, the replayed one's).
+    #[serde(skip)]
+    pub solves: BTreeMap<u64, (u64, u64)>,
 }
 
 /// Which stages `replay` runs.
@@ -136,6 +142,7 @@ pub fn replay(run_dir: &Path, stage: ReplayStage, config: Option<&Path>) -> Resu
             first: None,
             lost: 0,
             resumed: resume.is_some(),
+            solves: BTreeMap::new(),
         };
         let entries = complete_prefix(&entries, &mut r);
         match process.as_str() {
@@ -282,6 +289,102 @@ fn replay_inner(cfg: &SimConfig, v: &dfuav::Vehicle, entries: &[&Entry], r: &mut
         }
     }
     Ok(())
+}
+
+/// Replays of each stage in [`check_misses`]: the least cost of the replays per cycle is kept,
+/// so that a stall of the machine during one replay does not count against the stage.
+pub const CHECK_REPLAYS: u32 = 3;
+
+/// Checks the compute misses of a bench run (`run_dir/latency.json`, `misses.list[].work`) against
+/// the same work replayed in-process from its recording
+/// ([`supervisor::attribution::judge_replayed`]): a window whose solve the machine ran at least
+/// twice as slowly as it runs, and whose work fits its share, is the machine's. Writes
+/// `misses.replay_check` into latency.json and returns it (`None`: no compute miss of a stage, or
+/// no recording).
+pub fn check_misses(run_dir: &Path) -> Result<Option<supervisor::attribution::ReplayCheck>> {
+    use supervisor::attribution::{Cause, REPLAY_RULE, ReplayCheck, ReplayedWork, judge_replayed};
+    let mut lat = supervisor::latency::LatencyReport::read(&run_dir.join("latency.json"))?;
+    let Some(misses) = lat.misses.as_mut() else { return Ok(None) };
+    let stages: std::collections::BTreeSet<String> = misses
+        .list
+        .iter()
+        .filter_map(|a| a.work.as_ref())
+        .filter(|w| w.stage == "mpc-outer" || w.stage == "mpc-inner")
+        .map(|w| w.stage.clone())
+        .collect();
+    if stages.is_empty() || !run_dir.join("flight.mcap").exists() {
+        return Ok(None);
+    }
+    // Per stage and cycle: (the recorded solve, the least replayed solve) [ns].
+    let mut solves: BTreeMap<(String, u64), (u64, u64)> = BTreeMap::new();
+    for stage in &stages {
+        let which = if stage == "mpc-outer" { ReplayStage::MpcOuter } else { ReplayStage::MpcInner };
+        for _ in 0..CHECK_REPLAYS {
+            for r in replay(run_dir, which, None)? {
+                if r.diverged > 0 {
+                    bail!(
+                        "{}#{} replays differently from its recording ({} of {} outputs): its replayed solves are not the recorded ones",
+                        r.process,
+                        r.incarnation,
+                        r.diverged,
+                        r.outputs
+                    );
+                }
+                for (cycle, (rec, rep)) in r.solves {
+                    let e = solves.entry((r.process.clone(), cycle)).or_insert((rec, u64::MAX));
+                    e.1 = e.1.min(rep);
+                }
+            }
+        }
+    }
+    let mut checked = Vec::new();
+    for a in misses.list.iter().filter(|a| a.cause == Cause::Compute) {
+        let Some(w) = &a.work else { continue };
+        let Some(&(rec, rep)) = solves.get(&(w.stage.clone(), w.cycle)) else { continue };
+        let (recorded_solve_us, replayed_solve_us) = (rec as f64 / 1e3, rep as f64 / 1e3);
+        let (cause, work_us) = judge_replayed(w.cpu_us, recorded_solve_us, replayed_solve_us, w.share_us);
+        checked.push(ReplayedWork {
+            cycle: a.cycle,
+            work: w.clone(),
+            recorded_solve_us,
+            replayed_solve_us,
+            work_us,
+            cause,
+        });
+    }
+    let machine = checked.iter().filter(|c| c.cause == Cause::Machine).count() as u64;
+    let check = ReplayCheck {
+        rule: REPLAY_RULE.to_owned(),
+        replays: CHECK_REPLAYS,
+        checked,
+        stack_attributed: misses.stack_attributed.saturating_sub(machine),
+    };
+    misses.replay_check = Some(check.clone());
+    lat.write(run_dir)?;
+    Ok(Some(check))
+}
+
+/// The replay check in a few lines of the bench's report.
+pub fn render_check(c: &supervisor::attribution::ReplayCheck) -> String {
+    let mut s = format!(
+        "replay check of the compute misses ({} replays of each stage from flight.mcap): {} stack-attributed after it\n",
+        c.replays, c.stack_attributed
+    );
+    for w in &c.checked {
+        s += &format!(
+            "  cycle {}: {} window of cycle {}: CPU {:.1} µs in the run, solve {:.1} µs in the run, {:.1} µs replayed; work {:.1} µs against a share of {:.1} µs: {}\n",
+            w.cycle,
+            w.work.stage,
+            w.work.cycle,
+            w.work.cpu_us,
+            w.recorded_solve_us,
+            w.replayed_solve_us,
+            w.work_us,
+            w.work.share_us,
+            w.cause.name()
+        );
+    }
+    s
 }
 
 /// The report a user reads: one line per stage incarnation, and the first divergence of each.

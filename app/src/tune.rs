@@ -17,8 +17,12 @@
 //!    and input-increment weight `r_delta`, then from the best of those its integral action
 //!    (`mpc_integral`, the LQTI's integrator in its prediction model) over the `q_int` grid, in
 //!    the position loop alone and in both loops; the LQTI's integral weights `q_int` over the
-//!    same grid (both loops). Candidates within 0.005 of the best score are ties, won by the
-//!    first in grid order (the cheapest: the shortest horizon, the MPC without integrator).
+//!    same grid (both loops). Candidates within 0.005 of the best score are ties: each is
+//!    rescored on [`TIE_SEEDS`] (seeds neither the training nor `compare` uses) and the best
+//!    pooled score wins; a tie that survives goes to the first in grid order (the cheapest: the
+//!    shortest horizon, the MPC without integrator). ([`settle`]; before, the first in grid order
+//!    won every tie, which decided the LQTI's integral weight between ×0.03125 and ×0.125 at
+//!    training scores −1.078 and −1.075 and with it the hover verdict of `compare`.)
 //!
 //! 3. **Per operating point**, the shared weights' multipliers (`[cascade.points]`: position
 //!    weight, input weight of both loops), class by class, on the scenarios that live there: the
@@ -28,7 +32,7 @@
 //!    hover), then the cruise point on slf. (Without the mission the hover point took input
 //!    weight ×0.5, which lost the mission's climb with both LQTIs on every held-out seed.) Each candidate of [`POINT_GRID`] is flown by both laws
 //!    at their step-2 knobs and the one with the smallest sum of both laws' scores is kept for both
-//!    (ties within [`TIE`] per law-sum go to the first in grid order, the unchanged weights).
+//!    (ties within [`TIE`] per law-sum are settled on the tie seeds in the same way).
 //!
 //! A score is the mean over every compared scenario × training seed × disturbance set of
 //! [`SETS`] (wind, and wind + ±30 % uncertainty: the vehicle drawn per seed) of ln(position MSE
@@ -245,13 +249,74 @@ fn shared_sweep(
     Ok((rows, chosen))
 }
 
-/// Step 2's choice: the first candidate in grid order within [`TIE`] of the best score. The grids
-/// run from the cheapest candidate up (shorter MPC horizons first), so a tie goes to the one that
-/// costs the least compute: the horizon moves the score by less than 1e-3 and the mission's
-/// real-time factor from 55× (15) to 40× (40).
-fn best(scores: &[Score]) -> &Score {
-    let min = scores.iter().map(|s| s.score).fold(f64::INFINITY, f64::min);
-    scores.iter().find(|s| s.score <= min + TIE).expect("a non-empty grid")
+/// Seeds a tie is settled on ([`settle`]): disjoint from the training seeds and from `compare`'s
+/// held-out seeds, so that the verdict is still decided on seeds no step looked at.
+pub const TIE_SEEDS: [u64; 3] = [104, 105, 106];
+
+/// A tie settled on the tie seeds: the candidates within [`TIE`] of the best training score, each
+/// rescored on the tie seeds.
+#[derive(Debug, Clone)]
+pub struct TieBreak {
+    /// The step and law, in words (e.g. "Step 2, LQTI").
+    pub step: String,
+    /// Per tied candidate, in grid order: (candidate, training score, tie-seed score, pooled score).
+    pub rows: Vec<(String, f64, f64, f64)>,
+    /// The candidate chosen.
+    pub chosen: String,
+}
+
+/// The choice among scored candidates (in grid order) of one step: the best score, or, when other
+/// candidates lie within [`TIE`] of it, the best pooled score (training and tie seeds, weighted by
+/// their numbers of seeds) among those, each rescored on the tie seeds by `rescore(i)`. A tie
+/// that survives pooling goes to the first in grid order. The grids run from the cheapest
+/// candidate up (shorter MPC horizons first), so such a tie goes to the one that costs the least
+/// compute: the horizon moves the score by less than 1e-3 and the mission's real-time factor from
+/// 55× (15) to 40× (40). Returns the chosen index and the tie-break if there was one.
+fn settle(
+    step: &str,
+    candidates: &[(String, f64)],
+    seeds: (usize, usize),
+    mut rescore: impl FnMut(usize) -> Result<f64>,
+) -> Result<(usize, Option<TieBreak>)> {
+    let min = candidates.iter().map(|c| c.1).fold(f64::INFINITY, f64::min);
+    let band: Vec<usize> = (0..candidates.len()).filter(|&i| candidates[i].1 <= min + TIE).collect();
+    let first = *band.first().context("a step with no candidate")?;
+    if band.len() == 1 || seeds.1 == 0 {
+        return Ok((first, None));
+    }
+    let (nt, nx) = (seeds.0 as f64, seeds.1 as f64);
+    let mut rows = Vec::new();
+    for &i in &band {
+        let extra = rescore(i)?;
+        let pooled = (candidates[i].1 * nt + extra * nx) / (nt + nx);
+        rows.push((i, extra, pooled));
+    }
+    let min = rows.iter().map(|r| r.2).fold(f64::INFINITY, f64::min);
+    let chosen = rows.iter().find(|r| r.2 <= min + TIE).map_or(first, |r| r.0);
+    let tie = TieBreak {
+        step: step.to_owned(),
+        rows: rows.iter().map(|&(i, x, p)| (candidates[i].0.clone(), candidates[i].1, x, p)).collect(),
+        chosen: candidates[chosen].0.clone(),
+    };
+    Ok((chosen, Some(tie)))
+}
+
+/// [`settle`] a step of one law's candidates, rescoring on `tie_seeds` with `law`.
+fn settle_law(
+    step: &str,
+    law: Law,
+    scores: &[Score],
+    seeds: &[u64],
+    tie_seeds: &[u64],
+    jobs: usize,
+    ties: &mut Vec<TieBreak>,
+) -> Result<usize> {
+    let candidates: Vec<(String, f64)> = scores.iter().map(|s| (s.what.clone(), s.score)).collect();
+    let (i, tie) = settle(step, &candidates, (seeds.len(), tie_seeds.len()), |i| {
+        Ok(evaluate(law, scores[i].what.clone(), &scores[i].cascade, tie_seeds, jobs)?.score)
+    })?;
+    ties.extend(tie);
+    Ok(i)
 }
 
 /// The outcome of the procedure.
@@ -265,6 +330,12 @@ pub struct Tuned {
     pub mpc: Vec<Score>,
     /// Step 2: the LQTI's candidates.
     pub lqti: Vec<Score>,
+    /// Step 2's choices: indices into `mpc` and `lqti`.
+    pub chosen: (usize, usize),
+    /// The ties of steps 2 and 3, settled on the tie seeds, in the order they arose.
+    pub ties: Vec<TieBreak>,
+    /// The seeds ties were settled on.
+    pub tie_seeds: Vec<u64>,
     /// Step 3: per class of operating point, its candidates: ((position, input) multipliers,
     /// MPC score, LQTI score).
     pub points: Vec<PointRows>,
@@ -292,8 +363,10 @@ pub type PointRow = ((f64, f64), Score, Score);
 /// Step 3's candidates of one class of operating point.
 pub type PointRows = (PointClass, Vec<PointRow>);
 
-/// Runs the procedure on `seeds` with `jobs` workers, from the default tuning.
-pub fn tune(seeds: &[u64], jobs: usize) -> Result<Tuned> {
+/// Runs the procedure on `seeds` with `jobs` workers, from the default tuning; ties of steps 2 and
+/// 3 are settled on `tie_seeds` ([`settle`]).
+pub fn tune(seeds: &[u64], tie_seeds: &[u64], jobs: usize) -> Result<Tuned> {
+    let mut ties = Vec::new();
     let (rudder, base) = shared_sweep(
         &RUDDER_WEIGHT,
         |k| {
@@ -329,7 +402,8 @@ pub fn tune(seeds: &[u64], jobs: usize) -> Result<Tuned> {
     // `mpc_integral`) over the LQTI's q_int grid, in the position loop alone first, then in both
     // loops; without it (the paper's offset-free MPC, the disturbance estimate alone) stays the
     // choice on a tie.
-    let (base, what) = (best(&mpc).cascade.clone(), best(&mpc).what.clone());
+    let first = settle_law("Step 2, MPC (horizon, r_delta)", Law::Mpc, &mpc, seeds, tie_seeds, jobs, &mut ties)?;
+    let (base, what) = (mpc[first].cascade.clone(), mpc[first].what.clone());
     for both in [false, true] {
         for k in Q_INT {
             let mut c = base.clone();
@@ -354,14 +428,27 @@ pub fn tune(seeds: &[u64], jobs: usize) -> Result<Tuned> {
         }
         lqti.push(evaluate(Law::Lqti, format!("q_int x{k}"), &c, seeds, jobs)?);
     }
-    let (points, chosen_points) = tune_points(&best(&mpc).cascade, &best(&lqti).cascade, seeds, jobs)?;
-    Ok(Tuned { rudder, shared, mpc, lqti, points, chosen_points, previous: None })
+    let m = settle_law("Step 2, MPC (with integral action)", Law::Mpc, &mpc, seeds, tie_seeds, jobs, &mut ties)?;
+    let l = settle_law("Step 2, LQTI", Law::Lqti, &lqti, seeds, tie_seeds, jobs, &mut ties)?;
+    let (points, chosen_points) = tune_points(&mpc[m].cascade, &lqti[l].cascade, seeds, tie_seeds, jobs, &mut ties)?;
+    Ok(Tuned {
+        rudder,
+        shared,
+        mpc,
+        lqti,
+        chosen: (m, l),
+        ties,
+        tie_seeds: tie_seeds.to_vec(),
+        points,
+        chosen_points,
+        previous: None,
+    })
 }
 
 /// Step 3 alone, from the laws' tunings of a previous run of the procedure (`tune --points-from
 /// DIR`: DIR/mpc.toml and DIR/lqti.toml, their `[cascade.points]` reset to 1); the report keeps
 /// DIR/report.md's steps 0-2.
-pub fn tune_points_from(dir: &Path, seeds: &[u64], jobs: usize) -> Result<Tuned> {
+pub fn tune_points_from(dir: &Path, seeds: &[u64], tie_seeds: &[u64], jobs: usize) -> Result<Tuned> {
     let read = |name: &str| -> Result<(CascadeConfig, String)> {
         let p = dir.join(name);
         let mut c = SimConfig::from_toml_file(&p)?.cascade;
@@ -380,13 +467,17 @@ pub fn tune_points_from(dir: &Path, seeds: &[u64], jobs: usize) -> Result<Tuned>
     let p = dir.join("report.md");
     let report = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
     let steps_0_to_2 = report.split("\n## Step 3").next().unwrap_or(&report).trim_end().to_owned();
-    let (points, chosen_points) = tune_points(&mpc, &lqti, seeds, jobs)?;
+    let mut ties = Vec::new();
+    let (points, chosen_points) = tune_points(&mpc, &lqti, seeds, tie_seeds, jobs, &mut ties)?;
     let previous = Previous { report: steps_0_to_2, mpc: (mpc, mpc_what), lqti: (lqti, lqti_what) };
     Ok(Tuned {
         rudder: Vec::new(),
         shared: Vec::new(),
         mpc: Vec::new(),
         lqti: Vec::new(),
+        chosen: (0, 0),
+        ties,
+        tie_seeds: tie_seeds.to_vec(),
         points,
         chosen_points,
         previous: Some(previous),
@@ -398,7 +489,9 @@ fn tune_points(
     mpc_tuned: &CascadeConfig,
     lqti_tuned: &CascadeConfig,
     seeds: &[u64],
+    tie_seeds: &[u64],
     jobs: usize,
+    ties: &mut Vec<TieBreak>,
 ) -> Result<(Vec<PointRows>, ScheduleWeights)> {
     let mut chosen_points = ScheduleWeights::default();
     let mut points = Vec::new();
@@ -417,9 +510,24 @@ fn tune_points(
             let l = or_refused(evaluate_on(sc, Law::Lqti, what.clone(), &cl, seeds, jobs), what.clone(), &cl, flights)?;
             rows.push(((p, i), m, l));
         }
-        let min = rows.iter().map(|r| r.1.score + r.2.score).fold(f64::INFINITY, f64::min);
-        let ((p, i), _, _) = rows.iter().find(|r| r.1.score + r.2.score <= min + TIE).expect("a non-empty grid");
-        *chosen_points.of_mut(class) = WeightScale { position_weight: *p, input_weight: *i };
+        let candidates: Vec<(String, f64)> = rows
+            .iter()
+            .map(|((p, i), m, l)| (format!("position weight x{p}, input weight x{i}"), m.score + l.score))
+            .collect();
+        let sc = point_scenarios(class);
+        let step = format!("Step 3, the {} point(s), both laws' sum", class.key());
+        let (k, tie) = settle(&step, &candidates, (seeds.len(), tie_seeds.len()), |k| {
+            let (_, m, l) = &rows[k];
+            let flights = sc.len() * tie_seeds.len() * SETS.len();
+            let score = |law: Law, s: &Score| {
+                let e = evaluate_on(sc, law, s.what.clone(), &s.cascade, tie_seeds, jobs);
+                Ok::<f64, anyhow::Error>(or_refused(e, s.what.clone(), &s.cascade, flights)?.score)
+            };
+            Ok(score(Law::Mpc, m)? + score(Law::Lqti, l)?)
+        })?;
+        ties.extend(tie);
+        let ((p, i), _, _) = rows[k];
+        *chosen_points.of_mut(class) = WeightScale { position_weight: p, input_weight: i };
         points.push((class, rows));
     }
     Ok((points, chosen_points))
@@ -492,7 +600,10 @@ pub fn write(out: &Path, t: &Tuned, seeds: &[u64]) -> Result<String> {
             m.score + l.score
         );
     }
-    for (name, list) in [("MPC (horizon, r_delta; then integral action, q_int)", &t.mpc), ("LQTI (q_int)", &t.lqti)] {
+    for (name, list, chosen, law) in [
+        ("MPC (horizon, r_delta; then integral action, q_int)", &t.mpc, t.chosen.0, "MPC"),
+        ("LQTI (q_int)", &t.lqti, t.chosen.1, "LQTI"),
+    ] {
         let _ = writeln!(
             md,
             "\n## Step 2: {name}\n\n| candidate | score | geo. MSE [m²] | input total variation | failed |\n|---|---|---|---|---|"
@@ -500,10 +611,11 @@ pub fn write(out: &Path, t: &Tuned, seeds: &[u64]) -> Result<String> {
         for s in list {
             score_row(&mut md, s);
         }
-        let _ = writeln!(md, "\nChosen: **{}**.", best(list).what);
+        tie_report(&mut md, t, &format!("Step 2, {law}"));
+        let _ = writeln!(md, "\nChosen: **{}**.", list[chosen].what);
     }
     step3_report(&mut md, t);
-    let (bm, bl) = (best(&t.mpc), best(&t.lqti));
+    let (bm, bl) = (&t.mpc[t.chosen.0], &t.lqti[t.chosen.1]);
     write_run_files(
         out,
         t,
@@ -561,8 +673,28 @@ fn step3_report(md: &mut String, t: &Tuned) {
                 m.score + l.score
             );
         }
+        tie_report(md, t, &format!("Step 3, the {} point", class.key()));
         let w = t.chosen_points.of(*class);
         let _ = writeln!(md, "\nChosen: **position weight x{}, input weight x{}**.", w.position_weight, w.input_weight);
+    }
+}
+
+/// The ties of `t` whose step starts with `step`, each as a table of its candidates' training,
+/// tie-seed and pooled scores.
+fn tie_report(md: &mut String, t: &Tuned, step: &str) {
+    let seeds: Vec<String> = t.tie_seeds.iter().map(u64::to_string).collect();
+    for tie in t.ties.iter().filter(|x| x.step.starts_with(step)) {
+        let _ = writeln!(
+            md,
+            "\n{}: {} candidates within {TIE} of the best training score, rescored on tie seeds {} (pooled: weighted by seeds; a tie that survives goes to the first).\n\n| candidate | training score | tie-seed score | pooled |\n|---|---|---|---|",
+            tie.step,
+            tie.rows.len(),
+            seeds.join(", ")
+        );
+        for (what, train, extra, pooled) in &tie.rows {
+            let _ = writeln!(md, "| {what} | {train:.3} | {extra:.3} | {pooled:.3} |");
+        }
+        let _ = writeln!(md, "\nSettled: **{}**.", tie.chosen);
     }
 }
 
@@ -590,6 +722,38 @@ fn write_run_files(out: &Path, t: &Tuned, seeds: &[u64], files: [(&str, Law, &Ca
 mod tests {
     use super::*;
     use crate::compare::Tunings;
+
+    /// A clear best is chosen without a rescore; a tie is settled by the tie seeds alone among the
+    /// tied candidates; a tie that survives pooling goes to the first in grid order.
+    #[test]
+    fn a_tie_is_settled_on_the_tie_seeds_and_only_a_tie() {
+        let c = |v: &[f64]| v.iter().enumerate().map(|(i, &x)| (format!("c{i}"), x)).collect::<Vec<_>>();
+        let mut asked = Vec::new();
+        let (i, tie) = settle("s", &c(&[-1.0, -1.1, -0.5]), (3, 3), |i| {
+            asked.push(i);
+            Ok(0.0)
+        })
+        .unwrap();
+        assert_eq!((i, tie.is_none(), asked.len()), (1, true, 0), "a clear best needs no rescore");
+        // c1 and c3 tie (within 0.005) on training; c3 is better on the tie seeds, c0 is not in the band.
+        let mut asked = Vec::new();
+        let extra = [0.0, -1.0, 9.0, -1.2];
+        let (i, tie) = settle("s", &c(&[-1.0, -1.100, -0.5, -1.098]), (3, 3), |i| {
+            asked.push(i);
+            Ok(extra[i])
+        })
+        .unwrap();
+        let tie = tie.unwrap();
+        assert_eq!((i, asked), (3, vec![1, 3]));
+        assert_eq!(tie.chosen, "c3");
+        assert!((tie.rows[1].3 - (-1.098 - 1.2) / 2.0).abs() < 1e-12, "pooled by seeds: {:?}", tie.rows);
+        // Equal on the tie seeds too: the first in grid order.
+        let (i, _) = settle("s", &c(&[-1.099, -1.1]), (3, 1), |_| Ok(-2.0)).unwrap();
+        assert_eq!(i, 0);
+        // No tie seeds: the first in the band, as before the tie-break.
+        let (i, tie) = settle("s", &c(&[-1.099, -1.1]), (3, 0), |_| unreachable!()).unwrap();
+        assert_eq!((i, tie.is_none()), (0, true));
+    }
 
     #[test]
     fn a_flight_that_fails_its_outcome_counts_as_failed_even_when_it_did_not_diverge() {

@@ -198,6 +198,72 @@ pub struct Attribution {
     pub evidence: String,
     /// [µs] the chain's segments as the messages place them (`None`: not known), in [`SEGMENTS`] order.
     pub segments_us: [Option<f64>; 9],
+    /// (compute, a stage's window) the work judged: which stage's window of which cycle, its CPU
+    /// time and its share, for [`ReplayCheck`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub work: Option<StageWork>,
+}
+
+/// A stage window a compute verdict judged ([`Attribution::work`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageWork {
+    /// The stage.
+    pub stage: String,
+    /// The cycle of the window (the missed one, or an earlier one it was still busy with).
+    pub cycle: u64,
+    /// [µs] its thread CPU time over the window.
+    pub cpu_us: f64,
+    /// [µs] its share of the period.
+    pub share_us: f64,
+}
+
+/// A compute miss checked against the same work replayed in-process ([`judge_replayed`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReplayedWork {
+    /// The missed cycle.
+    pub cycle: u64,
+    /// The stage and the cycle of its window.
+    pub work: StageWork,
+    /// [µs] the solve's wall time in the run (`Status.compute_ns`).
+    pub recorded_solve_us: f64,
+    /// [µs] the same solve replayed from the recording (the least of the replays).
+    pub replayed_solve_us: f64,
+    /// [µs] the work the window holds at the replayed cost: the replayed solve plus the window's
+    /// CPU time outside the solve in the run.
+    pub work_us: f64,
+    /// Compute when the work exceeds the share or the run's CPU time was under twice it, else
+    /// machine: the core ran the same work at least twice as slowly as it runs.
+    pub cause: Cause,
+}
+
+/// The compute misses of a run checked against their work replayed (latency.json
+/// `misses.replay_check`; `bench` with the recorder on).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReplayCheck {
+    /// How the verdicts are reached ([`REPLAY_RULE`]).
+    pub rule: String,
+    /// Replays of each stage (the least cost per cycle is kept).
+    pub replays: u32,
+    /// Each compute miss whose window was replayed.
+    pub checked: Vec<ReplayedWork>,
+    /// The misses the stack caused after the check: the run's compute + transport less the
+    /// compute misses the check found to be the machine's.
+    pub stack_attributed: u64,
+}
+
+/// [`ReplayCheck::rule`].
+pub const REPLAY_RULE: &str = "a compute miss's stage window is replayed in-process from flight.mcap (the same inputs, the same solve, bit for bit); work = the replayed solve's wall time + the window's CPU time outside the solve in the run; machine when work <= share and the run's CPU time >= 2 x work (the core ran the same work at least twice as slowly), else compute";
+
+/// The verdict of [`ReplayedWork::cause`] and the work [µs]: the stage's window in the run took
+/// `cpu_us` of CPU, its solve `solve_us` of wall time; the same solve replayed takes
+/// `replayed_us`; the stage's share is `share_us`.
+pub fn judge_replayed(cpu_us: f64, solve_us: f64, replayed_us: f64, share_us: f64) -> (Cause, f64) {
+    let work = replayed_us + (cpu_us - solve_us).max(0.0);
+    let machine = work.is_finite() && work <= share_us && cpu_us >= 2.0 * work;
+    (if machine { Cause::Machine } else { Cause::Compute }, work)
 }
 
 /// An injection known to act on a missed cycle, as the supervisor knows it (fixed size: its words
@@ -289,7 +355,20 @@ impl Miss {
             at: self.at.to_owned(),
             evidence: self.words(plan),
             segments_us: self.segments_us,
+            work: self.work(),
         }
+    }
+
+    /// The stage window a compute verdict judged.
+    fn work(&self) -> Option<StageWork> {
+        let (name, cycle, cpu, share) = match self.evidence {
+            Evidence::StageCpu { name, cpu, share, .. } if self.cause == Cause::Compute => {
+                (name, self.cycle, cpu, share)
+            }
+            Evidence::Busy { name, cycle, cpu, share, .. } if self.cause == Cause::Compute => (name, cycle, cpu, share),
+            _ => return None,
+        };
+        Some(StageWork { stage: name.to_owned(), cycle, cpu_us: us(cpu), share_us: us(share) })
     }
 
     fn words(&self, plan: &dyn Fn(usize) -> String) -> String {
@@ -815,6 +894,9 @@ pub struct MissReport {
     pub list: Vec<Attribution>,
     /// How the causes are decided ([`RULE`]).
     pub rule: String,
+    /// (bench, recorder on) the compute misses checked against their work replayed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub replay_check: Option<ReplayCheck>,
 }
 
 /// Misses listed one by one in the report (all are counted).
@@ -860,6 +942,7 @@ impl Misses {
             stack_attributed: self.stack_attributed(),
             list: self.list.iter().map(|m| m.attribution(plan)).collect(),
             rule: RULE.to_owned(),
+            replay_check: None,
         }
     }
     /// The counts by cause name.
@@ -924,12 +1007,30 @@ mod tests {
         t.stages[2] = Some(StageTiming { window_ns: 2_500_000, cpu_ns: 2_400_000, ..t.stages[2].unwrap() });
         let a = of(&t, &NoGaps, &[None; 3]);
         assert_eq!((a.cause, a.at.as_str()), (Cause::Compute, "mpc-inner"), "{a:?}");
+        let w = a.work.as_ref().expect("a compute verdict names the work it judged");
+        assert_eq!((w.stage.as_str(), w.cycle, w.cpu_us), ("mpc-inner", a.cycle, 2400.0));
         // Same window, a tenth of it on the CPU: the stage waited for its core.
         t.stages[2] = Some(StageTiming { window_ns: 2_500_000, cpu_ns: 240_000, ..t.stages[2].unwrap() });
         let a = of(&t, &NoGaps, &[None; 3]);
         assert_eq!((a.cause, a.at.as_str()), (Cause::Machine, "mpc-inner"), "{a:?}");
         assert!(a.evidence.contains("window 2500.0 µs but CPU 240.0 µs"), "{}", a.evidence);
+        assert_eq!(a.work, None, "only a compute verdict is checked by replay");
         assert_eq!(a.segments_us[6], Some(2500.0));
+    }
+
+    /// The 500 Hz bench's compute miss (docs/stack.md): mpc-inner's window took 1444 µs of CPU,
+    /// its solve 1761 µs of wall time, against a share of 667 µs; the same solve replayed takes
+    /// 380 µs: the machine's. A solve that is itself over the share, or a run only a little
+    /// slower than the replay, stays compute.
+    #[test]
+    fn a_compute_miss_whose_work_replays_within_its_share_at_half_the_cost_is_the_machines() {
+        let (c, work) = judge_replayed(1444.0, 1761.0, 380.0, 667.0);
+        assert_eq!((c, work), (Cause::Machine, 380.0));
+        // The window's CPU outside the solve counts as work: 1444 − 1000 = 444 µs more.
+        assert_eq!(judge_replayed(1444.0, 1000.0, 380.0, 667.0), (Cause::Compute, 824.0));
+        assert_eq!(judge_replayed(1444.0, 1400.0, 700.0, 667.0).0, Cause::Compute, "the work itself is over");
+        assert_eq!(judge_replayed(700.0, 700.0, 400.0, 667.0).0, Cause::Compute, "under twice the replay");
+        assert_eq!(judge_replayed(1444.0, 1761.0, f64::NAN, 667.0).0, Cause::Compute, "no replayed cost");
     }
 
     #[test]
@@ -967,6 +1068,11 @@ mod tests {
         let a = of(&t, &Covered(u64::MAX), &burned(P + 2_000_000));
         assert_eq!((a.cause, a.at.as_str()), (Cause::Compute, "mpc-outer"), "{a:?}");
         assert!(a.evidence.contains("still busy with cycle 6"), "{}", a.evidence);
+        assert_eq!(
+            a.work.as_ref().map(|w| (w.stage.as_str(), w.cycle)),
+            Some(("mpc-outer", 6)),
+            "the window of cycle 6"
+        );
         // The same delay off the CPU (the stage was not running): the longest segment decides.
         let a = of(&t, &Covered(u64::MAX), &burned(100_000));
         assert_eq!((a.cause, a.at.as_str()), (Cause::Machine, "hop attitude_setpoint"), "{a:?}");

@@ -135,3 +135,46 @@ fn a_realtime_run_with_a_kill_a_stop_and_restarts_replays_bit_for_bit_every_inca
         assert!(r["outputs"].as_u64().unwrap() > 0, "{r}");
     }
 }
+
+/// `bench`'s replay check (docs/stack.md "Deadline misses"): a compute miss whose stage window,
+/// replayed from the recording, costs at most its share and under half the run's CPU time is the
+/// machine's; one whose replayed work is over its share stays compute; latency.json keeps the
+/// verdicts and reads back with them.
+#[test]
+fn a_compute_miss_is_checked_against_its_work_replayed_from_the_recording() {
+    use supervisor::attribution::{Attribution, Cause, MissReport, StageWork};
+    let dir = scratch("replay-check");
+    let d = dir.to_str().unwrap();
+    let (code, _, err) = run(&["run", "--scenario", "fb", "--seed", "5", "--cycles", "120", "--out", d]);
+    assert_eq!(code, 0, "{err}");
+    // A lockstep run misses nothing: give it two compute misses of mpc-inner's window of cycle 60.
+    let path = dir.join("latency.json");
+    let mut lat = supervisor::latency::LatencyReport::read(&path).unwrap();
+    let miss = |cpu_us: f64, share_us: f64| Attribution {
+        cycle: 60,
+        deadline_ns: 0,
+        cause: Cause::Compute,
+        at: "mpc-inner".to_owned(),
+        evidence: "set by the test".to_owned(),
+        segments_us: [None; 9],
+        work: Some(StageWork { stage: "mpc-inner".to_owned(), cycle: 60, cpu_us, share_us }),
+    };
+    lat.misses = Some(MissReport {
+        count: 2,
+        by_cause: [("compute".to_owned(), 2)].into_iter().collect(),
+        stack_attributed: 2,
+        // 5 s of CPU against a 1 s share: the solve replays in far less (machine); a share of
+        // 1 ns: no replay fits it (compute).
+        list: vec![miss(5e6, 1e6), miss(5e6, 1e-3)],
+        rule: String::new(),
+        replay_check: None,
+    });
+    lat.write(&dir).unwrap();
+    let c = dfuav_stack::replay::check_misses(&dir).unwrap().expect("two compute misses of a recorded stage");
+    assert_eq!(c.checked.len(), 2);
+    assert_eq!((c.checked[0].cause, c.checked[1].cause), (Cause::Machine, Cause::Compute), "{c:?}");
+    assert!(c.checked[0].replayed_solve_us > 0.0 && c.checked[0].recorded_solve_us > 0.0, "{c:?}");
+    assert_eq!(c.stack_attributed, 1);
+    let back = supervisor::latency::LatencyReport::read(&path).unwrap();
+    assert_eq!(back.misses.unwrap().replay_check, Some(c));
+}
