@@ -406,6 +406,40 @@ pub fn render(replays: &[StageReplay]) -> String {
         if r.lost > 0 {
             s += &format!("  the recording lacks {} records: replayed up to the first gap\n", r.lost);
         }
+        s += &solve_lines(r);
     }
+    s
+}
+
+/// The stage's solves in the run against the same solves replayed: the medians and maxima, and
+/// the cycles the run took the longest over their replay (the machine's or the stage's: a solve
+/// that replays fast was slowed by its core).
+fn solve_lines(r: &StageReplay) -> String {
+    if r.solves.is_empty() {
+        return String::new();
+    }
+    let us = |ns: u64| ns as f64 / 1e3;
+    let pct = |mut v: Vec<u64>, q: f64| {
+        v.sort_unstable();
+        v[((v.len() - 1) as f64 * q).round() as usize]
+    };
+    let rec: Vec<u64> = r.solves.values().map(|v| v.0).collect();
+    let rep: Vec<u64> = r.solves.values().map(|v| v.1).collect();
+    let mut s = format!(
+        "  solves: {}; wall time in the run p50 {:.1} µs, max {:.1} µs; replayed p50 {:.1} µs, max {:.1} µs\n",
+        r.solves.len(),
+        us(pct(rec.clone(), 0.5)),
+        us(pct(rec, 1.0)),
+        us(pct(rep.clone(), 0.5)),
+        us(pct(rep, 1.0))
+    );
+    let mut over: Vec<(u64, u64, u64)> = r.solves.iter().map(|(&c, &(a, b))| (c, a, b)).collect();
+    over.sort_by_key(|&(_, a, b)| std::cmp::Reverse(a.saturating_sub(b)));
+    let worst: Vec<String> = over
+        .iter()
+        .take(3)
+        .map(|&(c, a, b)| format!("cycle {c}: {:.1} µs in the run, {:.1} µs replayed", us(a), us(b)))
+        .collect();
+    s += &format!("  longest over their replay: {}\n", worst.join("; "));
     s
 }
