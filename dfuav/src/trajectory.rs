@@ -38,6 +38,11 @@ pub enum Scenario {
     Htol,
     /// Level flight to hover: the reverse of htol `[P; A]`.
     Ltoh,
+    /// ltoh climbing [`LTOH_CLIMB_M`] over its deceleration (a smooth step with the speed ramp),
+    /// `[A]`: the level deceleration asks more of the elevator than the airframe has between 13
+    /// and 9 m/s; climbing turns the relative wind up at the duct, as the wind set's 1.2 m/s
+    /// downdraft does (docs/control.md, Scenarios).
+    LtohClimb,
     /// Take off from NED (0, 0, 0), climb to 30 m, transition west to 6.25 m/s and back, hover,
     /// descend and land at NED (0, -50, 0), heading west throughout `[P: ends; A: path]`.
     Autonomous,
@@ -47,7 +52,7 @@ pub enum Scenario {
 
 impl Scenario {
     /// All scenarios.
-    pub const ALL: [Scenario; 12] = [
+    pub const ALL: [Scenario; 13] = [
         Scenario::Arbitrary,
         Scenario::Adh,
         Scenario::Fb,
@@ -58,6 +63,7 @@ impl Scenario {
         Scenario::Slf,
         Scenario::Htol,
         Scenario::Ltoh,
+        Scenario::LtohClimb,
         Scenario::Autonomous,
         Scenario::Hover,
     ];
@@ -88,6 +94,7 @@ impl Scenario {
             Scenario::Slf => "slf",
             Scenario::Htol => "htol",
             Scenario::Ltoh => "ltoh",
+            Scenario::LtohClimb => "ltoh-climb",
             Scenario::Autonomous => "autonomous",
             Scenario::Hover => "hover",
         }
@@ -100,7 +107,7 @@ impl Scenario {
             Scenario::Fb | Scenario::Lr | Scenario::FbPaper | Scenario::LrPaper => 8.0 * PI,
             Scenario::Adh => 60.0,
             Scenario::Slf | Scenario::Hover => 30.0,
-            Scenario::Htol | Scenario::Ltoh => 20.0,
+            Scenario::Htol | Scenario::Ltoh | Scenario::LtohClimb => 20.0,
             Scenario::Autonomous => AUTONOMOUS_END_S,
         }
     }
@@ -110,7 +117,7 @@ impl Scenario {
     pub fn mode(self) -> FlightMode {
         match self {
             Scenario::Slf => FlightMode::Cruise,
-            Scenario::Htol | Scenario::Ltoh => FlightMode::Transition,
+            Scenario::Htol | Scenario::Ltoh | Scenario::LtohClimb => FlightMode::Transition,
             _ => FlightMode::Hover,
         }
     }
@@ -166,14 +173,22 @@ impl Scenario {
                 speed_m_s: cruise_speed_m_s,
                 ..hover(cruise_speed_m_s * t, 0.0, 100.0, cruise_speed_m_s, 0.0, 0.0)
             },
-            Scenario::Htol | Scenario::Ltoh => {
+            Scenario::Htol | Scenario::Ltoh | Scenario::LtohClimb => {
                 // Speed profile v(t) and its integral (distance north).
                 let (v, d) = if self == Scenario::Htol {
                     speed_ramp(t, 2.0, TRANSITION_RAMP_S, 0.0, TRANSITION_TOP_SPEED_M_S)
                 } else {
                     speed_ramp(t, 2.0, TRANSITION_RAMP_S, TRANSITION_TOP_SPEED_M_S, 0.0)
                 };
-                Reference { speed_m_s: v, ..hover(d, 0.0, 40.0, v, 0.0, 0.0) }
+                let (alt, rate) = match self {
+                    Scenario::LtohClimb => {
+                        let (s, ds) = smooth_step(((t - 2.0) / TRANSITION_RAMP_S).clamp(0.0, 1.0));
+                        let inside = (2.0..2.0 + TRANSITION_RAMP_S).contains(&t);
+                        (40.0 + LTOH_CLIMB_M * s, if inside { LTOH_CLIMB_M * ds / TRANSITION_RAMP_S } else { 0.0 })
+                    }
+                    _ => (40.0, 0.0),
+                };
+                Reference { speed_m_s: v, ..hover(d, 0.0, alt, v, 0.0, rate) }
             }
             Scenario::Autonomous => autonomous(t),
         }
@@ -197,6 +212,11 @@ pub const TRANSITION_TOP_SPEED_M_S: f64 = 15.0;
 /// saturated the elevator at the edge of the post-stall trims (trim elevator -21° of ±25°) for some
 /// turbulence seeds; 12 s holds for the seeds tested (docs/control.md).
 pub const TRANSITION_RAMP_S: f64 = 12.0;
+
+/// [m] the climb of `ltoh-climb` over its deceleration `[A]`: a smooth step of 10 m with the speed
+/// ramp climbs at 1.1-1.5 m/s while the speed falls from 12.6 to 9 m/s, where the level trims
+/// already need 21-22.4° of the 25° elevator.
+pub const LTOH_CLIMB_M: f64 = 10.0;
 
 const AUTONOMOUS_END_S: f64 = 56.0;
 
@@ -309,6 +329,25 @@ mod tests {
         assert!((h.speed_m_s - TRANSITION_TOP_SPEED_M_S).abs() < 1e-12);
         assert_eq!(Scenario::Ltoh.reference(20.0, 0.0).speed_m_s, 0.0);
         assert_eq!(Scenario::Htol.reference(1.0, 0.0).speed_m_s, 0.0);
+    }
+
+    #[test]
+    fn ltoh_climb_is_ltoh_with_a_smooth_climb_whose_rate_is_its_altitudes_derivative() {
+        let (c, l) = (Scenario::LtohClimb, Scenario::Ltoh);
+        for t in [0.0, 1.0, 2.0, 5.0, 8.0, 11.0, 14.0, 20.0] {
+            let (rc, rl) = (c.reference(t, 0.0), l.reference(t, 0.0));
+            assert_eq!(
+                (rc.speed_m_s, rc.pos_ned_m.x, rc.vel_ned_m_s.x),
+                (rl.speed_m_s, rl.pos_ned_m.x, rl.vel_ned_m_s.x)
+            );
+            let alt = |t: f64| -c.reference(t, 0.0).pos_ned_m.z;
+            let h = 1e-5;
+            let rate = (alt(t + h) - alt((t - h).max(0.0))) / (t + h - (t - h).max(0.0));
+            assert!((-rc.vel_ned_m_s.z - rate).abs() < 1e-4, "t = {t}: {} vs {rate}", -rc.vel_ned_m_s.z);
+        }
+        let alt = |t: f64| -c.reference(t, 0.0).pos_ned_m.z;
+        assert_eq!((alt(0.0), alt(20.0)), (40.0, 40.0 + LTOH_CLIMB_M));
+        assert_eq!(c.mode(), l.mode());
     }
 
     #[test]

@@ -380,3 +380,18 @@ fn per_point_multipliers_change_only_the_points_of_their_class() {
         }
     }
 }
+
+/// ltoh's level deceleration asks more of the elevator than the nominal airframe has between 13
+/// and 9 m/s: in still air both laws fail it (elevator on its bound, attitude error past the
+/// criterion). Climbing 10 m over the same deceleration (`ltoh-climb`) turns the relative wind up
+/// at the duct, as the wind set's downdraft does, and both laws fly it (docs/control.md, Scenarios).
+#[test]
+fn a_climbing_deceleration_is_flown_in_still_air_where_the_level_one_is_not() {
+    for c in [ControllerKind::Mpc, ControllerKind::Lqti] {
+        let level = run(&cfg(Scenario::Ltoh, c, Disturbance::None, 1)).unwrap().summary;
+        assert!(!level.outcome.passed, "{c:?}: the level ltoh passed in still air");
+        let climb = run(&cfg(Scenario::LtohClimb, c, Disturbance::None, 1)).unwrap().summary;
+        assert!(climb.outcome.passed, "{c:?}: {:?}", climb.outcome.failures);
+        assert!(climb.position_mse() < 0.1, "{c:?}: position MSE {} m²", climb.position_mse());
+    }
+}
