@@ -136,20 +136,33 @@ fn a_realtime_run_with_a_kill_a_stop_and_restarts_replays_bit_for_bit_every_inca
     }
 }
 
-/// `bench`'s replay check (docs/stack.md "Deadline misses"): a compute miss whose stage window,
-/// replayed from the recording, costs at most its share and under half the run's CPU time is the
-/// machine's; one whose replayed work is over its share stays compute; latency.json keeps the
-/// verdicts and reads back with them.
+/// `bench`'s replay check (docs/stack.md "Deadline misses"): each compute miss of a recorded stage
+/// is judged on the same solve replayed from the recording ([`judge_replayed`], unit-tested on its
+/// own), against the solve the run recorded; a window whose replayed work is over its share stays
+/// compute; latency.json keeps the verdicts and reads back with them.
 #[test]
 fn a_compute_miss_is_checked_against_its_work_replayed_from_the_recording() {
-    use supervisor::attribution::{Attribution, Cause, MissReport, StageWork};
+    use supervisor::attribution::{Attribution, Cause, MissReport, StageWork, judge_replayed};
     let dir = scratch("replay-check");
     let d = dir.to_str().unwrap();
     let (code, _, err) = run(&["run", "--scenario", "fb", "--seed", "5", "--cycles", "120", "--out", d]);
     assert_eq!(code, 0, "{err}");
-    // A lockstep run misses nothing: give it two compute misses of mpc-inner's window of cycle 60.
+    // The solve mpc-inner recorded at cycle 60.
+    let rec = Recording::read(&dir.join("flight.mcap")).unwrap();
+    let status = rec
+        .entries
+        .iter()
+        .filter(|e| e.topic == "/mpc-inner/out/status")
+        .map(|e| e.decode::<bus::msg::Status>().unwrap())
+        .find(|s| s.header.cycle == 60)
+        .unwrap();
+    let recorded_us = status.compute_ns as f64 / 1e3;
+    // A lockstep run misses nothing: give it two compute misses of mpc-inner's window of cycle 60
+    // (and the keys a realtime run writes with them).
     let path = dir.join("latency.json");
     let mut lat = supervisor::latency::LatencyReport::read(&path).unwrap();
+    lat.schedule = "realtime at 100 Hz".to_owned();
+    lat.witness = Some(None);
     let miss = |cpu_us: f64, share_us: f64| Attribution {
         cycle: 60,
         deadline_ns: 0,
@@ -163,18 +176,24 @@ fn a_compute_miss_is_checked_against_its_work_replayed_from_the_recording() {
         count: 2,
         by_cause: [("compute".to_owned(), 2)].into_iter().collect(),
         stack_attributed: 2,
-        // 5 s of CPU against a 1 s share: the solve replays in far less (machine); a share of
-        // 1 ns: no replay fits it (compute).
-        list: vec![miss(5e6, 1e6), miss(5e6, 1e-3)],
+        // The window's CPU the recorded solve against a share of 1 s; then against 1 ns, which no
+        // replay fits.
+        list: vec![miss(recorded_us, 1e6), miss(recorded_us, 1e-3)],
         rule: String::new(),
         replay_check: None,
     });
     lat.write(&dir).unwrap();
     let c = dfuav_stack::replay::check_misses(&dir).unwrap().expect("two compute misses of a recorded stage");
     assert_eq!(c.checked.len(), 2);
-    assert_eq!((c.checked[0].cause, c.checked[1].cause), (Cause::Machine, Cause::Compute), "{c:?}");
-    assert!(c.checked[0].replayed_solve_us > 0.0 && c.checked[0].recorded_solve_us > 0.0, "{c:?}");
-    assert_eq!(c.stack_attributed, 1);
+    for w in &c.checked {
+        assert_eq!(w.recorded_solve_us, recorded_us, "the run's solve, from its Status");
+        assert!(w.replayed_solve_us > 0.0, "{w:?}");
+        let (cause, work) = judge_replayed(w.work.cpu_us, w.recorded_solve_us, w.replayed_solve_us, w.work.share_us);
+        assert_eq!((w.cause, w.work_us), (cause, work));
+    }
+    assert_eq!(c.checked[1].cause, Cause::Compute, "a share no replay fits");
+    let machine = c.checked.iter().filter(|w| w.cause == Cause::Machine).count() as u64;
+    assert_eq!(c.stack_attributed, 2 - machine);
     let back = supervisor::latency::LatencyReport::read(&path).unwrap();
     assert_eq!(back.misses.unwrap().replay_check, Some(c));
 }
