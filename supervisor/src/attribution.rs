@@ -32,8 +32,8 @@
 //! process) or nothing at all (a vCPU stall). A hop is a wait, with nothing of the chain
 //! running, so a gap that covers it is the machine's.
 
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::thread::JoinHandle;
 
 use bus::msg;
@@ -729,9 +729,47 @@ struct Gap {
 /// Most gaps a witness keeps per core (preallocated; later ones are counted only).
 const MAX_GAPS: usize = 1 << 16;
 
+/// A witness's gaps, written by its thread alone and read by the supervisor without a lock: each
+/// gap's two words are stored before the count that publishes them (release), and a reader reads
+/// only the gaps the count (acquire) covers. A lock here was a priority inversion: the witness of
+/// the stack's core, at the lowest SCHED_FIFO priority, could be preempted by the stack's
+/// processes while it held the lock to push a gap, and the supervisor, attributing a miss on the
+/// other core, blocked on it for as long: references late "with the supervisor's core free".
+struct GapStore {
+    words: Box<[AtomicU64]>,
+    len: AtomicUsize,
+}
+
+impl GapStore {
+    fn new() -> Self {
+        Self { words: (0..2 * MAX_GAPS).map(|_| AtomicU64::new(0)).collect(), len: AtomicUsize::new(0) }
+    }
+
+    /// Appends a gap (the witness thread only); false when the store is full.
+    fn push(&self, g: Gap) -> bool {
+        let n = self.len.load(Ordering::Relaxed);
+        if n >= MAX_GAPS {
+            return false;
+        }
+        self.words[2 * n].store(g.from_ns, Ordering::Relaxed);
+        self.words[2 * n + 1].store(g.to_ns, Ordering::Relaxed);
+        self.len.store(n + 1, Ordering::Release);
+        true
+    }
+
+    /// The gaps published so far, newest first.
+    fn newest_first(&self) -> impl Iterator<Item = Gap> + '_ {
+        let n = self.len.load(Ordering::Acquire);
+        (0..n).rev().map(|i| Gap {
+            from_ns: self.words[2 * i].load(Ordering::Relaxed),
+            to_ns: self.words[2 * i + 1].load(Ordering::Relaxed),
+        })
+    }
+}
+
 struct CoreWitness {
     core: usize,
-    gaps: Arc<Mutex<Vec<Gap>>>,
+    gaps: Arc<GapStore>,
     overflow: Arc<AtomicU64>,
     wakes: Arc<AtomicU64>,
     fifo: Arc<AtomicBool>,
@@ -788,7 +826,7 @@ impl Witness {
         let cores = cores
             .iter()
             .map(|&core| {
-                let gaps = Arc::new(Mutex::new(Vec::with_capacity(MAX_GAPS)));
+                let gaps = Arc::new(GapStore::new());
                 let (overflow, wakes, got_fifo) =
                     (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)), Arc::new(AtomicBool::new(false)));
                 let (g, o, w, f, s) = (gaps.clone(), overflow.clone(), wakes.clone(), got_fifo.clone(), stop.clone());
@@ -806,10 +844,7 @@ impl Witness {
                             let now = msg::monotonic_ns();
                             w.fetch_add(1, Ordering::Relaxed);
                             if now.saturating_sub(next) > threshold {
-                                let mut v = g.lock().unwrap_or_else(|e| e.into_inner());
-                                if v.len() < MAX_GAPS {
-                                    v.push(Gap { from_ns: next, to_ns: now });
-                                } else {
+                                if !g.push(Gap { from_ns: next, to_ns: now }) {
                                     o.fetch_add(1, Ordering::Relaxed);
                                 }
                                 next = now;
@@ -839,15 +874,14 @@ impl Witness {
                 .cores
                 .iter()
                 .map(|c| {
-                    let g = c.gaps.lock().unwrap_or_else(|e| e.into_inner());
-                    let len = |g: &Gap| g.to_ns - g.from_ns;
+                    let len = |g: Gap| g.to_ns - g.from_ns;
                     WitnessCore {
                         core: c.core,
                         fifo: c.fifo.load(Ordering::Relaxed),
                         wakes: c.wakes.load(Ordering::Relaxed),
-                        gaps: g.len() as u64,
-                        gap_total_ms: g.iter().map(len).sum::<u64>() as f64 / 1e6,
-                        gap_max_ms: g.iter().map(len).max().unwrap_or(0) as f64 / 1e6,
+                        gaps: c.gaps.newest_first().count() as u64,
+                        gap_total_ms: c.gaps.newest_first().map(len).sum::<u64>() as f64 / 1e6,
+                        gap_max_ms: c.gaps.newest_first().map(len).max().unwrap_or(0) as f64 / 1e6,
                         dropped: c.overflow.load(Ordering::Relaxed),
                     }
                 })
@@ -866,11 +900,10 @@ impl Gaps for Witness {
     fn covered(&self, core: Option<usize>, from_ns: u64, to_ns: u64) -> u64 {
         let mut best = 0;
         for c in self.cores.iter().filter(|c| core.is_none_or(|k| k == c.core)) {
-            // (Read on a miss only; the witness holds the lock to push a gap, rarely.)
-            let g = c.gaps.lock().unwrap_or_else(|e| e.into_inner());
-            let covered: u64 = g
-                .iter()
-                .rev()
+            // (Read on a miss only, without a lock: GapStore.)
+            let covered: u64 = c
+                .gaps
+                .newest_first()
                 .take_while(|g| g.to_ns + 1_000_000_000 > from_ns)
                 .map(|g| g.to_ns.min(to_ns).saturating_sub(g.from_ns.max(from_ns)))
                 .sum();
@@ -1016,6 +1049,23 @@ mod tests {
         assert!(a.evidence.contains("window 2500.0 µs but CPU 240.0 µs"), "{}", a.evidence);
         assert_eq!(a.work, None, "only a compute verdict is checked by replay");
         assert_eq!(a.segments_us[6], Some(2500.0));
+    }
+
+    /// The witness's gaps are read without a lock, newest first, and a full store refuses more
+    /// (counted by the caller) without losing what it holds.
+    #[test]
+    fn the_gap_store_publishes_whole_gaps_newest_first_and_refuses_past_its_capacity() {
+        let g = GapStore::new();
+        assert_eq!(g.newest_first().count(), 0);
+        assert!(g.push(Gap { from_ns: 1, to_ns: 2 }) && g.push(Gap { from_ns: 3, to_ns: 5 }));
+        let got: Vec<Gap> = g.newest_first().collect();
+        assert_eq!(got, vec![Gap { from_ns: 3, to_ns: 5 }, Gap { from_ns: 1, to_ns: 2 }]);
+        for i in 2..MAX_GAPS as u64 {
+            assert!(g.push(Gap { from_ns: 2 * i, to_ns: 2 * i + 1 }));
+        }
+        assert!(!g.push(Gap { from_ns: 0, to_ns: 1 }), "full");
+        assert_eq!(g.newest_first().count(), MAX_GAPS);
+        assert_eq!(g.newest_first().last(), Some(Gap { from_ns: 1, to_ns: 2 }));
     }
 
     /// The 500 Hz bench's compute miss (docs/stack.md): mpc-inner's window took 1444 µs of CPU,
