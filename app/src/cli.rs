@@ -694,10 +694,20 @@ results in {}",
                     probe_s,
                 };
                 let (text, report) = supervisor::bench::run(&o).map_err(|e| e.context(StackFailed))?;
-                // A compute miss whose work, replayed from the recording, fits its share and ran
-                // at least twice as slowly in the run is the machine's (docs/stack.md).
-                let check = crate::replay::check_misses(&rate_out)
-                    .with_context(|| format!("checking the compute misses of {} by replay", rate_out.display()))?;
+                // A compute miss whose work, replayed from this run's recording, fits its share and
+                // ran at least twice as slowly in the run is the machine's (docs/stack.md). Without a
+                // recording of this run (--no-record; a stale flight.mcap is not this run's) or when
+                // the replay fails, the compute misses stay compute.
+                let check = match report.recording {
+                    Some(_) => crate::replay::check_misses(&rate_out).unwrap_or_else(|e| {
+                        tracing::warn!(
+                            "the replay check of {} failed ({e:#}); its compute misses stay compute",
+                            rate_out.display()
+                        );
+                        None
+                    }),
+                    None => None,
+                };
                 bar.suspend(|| {
                     println!("{text}");
                     if let Some(c) = &check {
