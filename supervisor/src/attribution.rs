@@ -43,7 +43,8 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Cause {
-    /// The core did not run us (the plant woke late, a stage was not running, a hop's receiver's core was taken).
+    /// The core did not run us (the plant woke late, a stage was not running, a hop's receiver's core was taken;
+    /// after `bench`'s [`ReplayCheck`], also a stage's work run at least twice as slowly as it replays).
     Machine,
     /// A stage's own CPU time exceeded its share of the period.
     Compute,
@@ -731,10 +732,10 @@ const MAX_GAPS: usize = 1 << 16;
 
 /// A witness's gaps, written by its thread alone and read by the supervisor without a lock: each
 /// gap's two words are stored before the count that publishes them (release), and a reader reads
-/// only the gaps the count (acquire) covers. A lock here was a priority inversion: the witness of
-/// the stack's core, at the lowest SCHED_FIFO priority, could be preempted by the stack's
+/// only the gaps the count (acquire) covers. A lock here allowed a priority inversion: the witness
+/// of the stack's core, at the lowest SCHED_FIFO priority, could be preempted by the stack's
 /// processes while it held the lock to push a gap, and the supervisor, attributing a miss on the
-/// other core, blocked on it for as long: references late "with the supervisor's core free".
+/// other core, would block on it for as long (a reference late "with the supervisor's core free").
 struct GapStore {
     words: Box<[AtomicU64]>,
     len: AtomicUsize,
