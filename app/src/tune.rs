@@ -82,7 +82,9 @@ const MPC_HORIZON: [usize; 3] = [15, 25, 40];
 const MPC_R_DELTA: [f64; 4] = [0.0625, 0.25, 1.0, 4.0];
 /// `q_int` multipliers of step 2: the LQTI's integral weight, and the MPC's when it takes
 /// integral action (the same grid for both laws).
-const Q_INT: [f64; 8] = [0.015625, 0.03125, 0.0625, 0.125, 0.25, 1.0, 4.0, 16.0];
+/// Geometric by 2 throughout (until 2026-12-20 it went by 4 above ×0.25, and the MPC's position-loop
+/// integral chose ×0.25, next to the gap).
+const Q_INT: [f64; 11] = [0.015625, 0.03125, 0.0625, 0.125, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0];
 /// Step 3's candidates per class of operating point: (position-weight, input-weight) multipliers,
 /// the unchanged weights first.
 pub const POINT_GRID: [(f64, f64); 9] =
