@@ -27,6 +27,9 @@ fn check_status(r: &mut StageReplay, e: &Entry, replayed: &mut msg::Status) -> R
     if replayed.solved == 1 {
         r.solves.insert(recorded.header.cycle, (recorded.compute_ns, replayed.compute_ns));
     }
+    if recorded.cpu_ns > 0 {
+        r.windows.insert(recorded.header.cycle, (recorded.cpu_ns, recorded.window_ns, recorded.compute_ns));
+    }
     check(r, e, &recorded, replayed, &STATUS_TIMING);
     Ok(())
 }
@@ -69,6 +72,10 @@ pub struct StageReplay {
     /// [ns] per cycle the stage solved: (the recorded solve's wall time, the replayed one's).
     #[serde(skip)]
     pub solves: BTreeMap<u64, (u64, u64)>,
+    /// [ns] per cycle of a realtime recording: the window's thread CPU time, its wall time and the
+    /// solve's wall time, as the run recorded them.
+    #[serde(skip)]
+    pub windows: BTreeMap<u64, (u64, u64, u64)>,
 }
 
 /// Which stages `replay` runs.
@@ -143,6 +150,7 @@ pub fn replay(run_dir: &Path, stage: ReplayStage, config: Option<&Path>) -> Resu
             lost: 0,
             resumed: resume.is_some(),
             solves: BTreeMap::new(),
+            windows: BTreeMap::new(),
         };
         let entries = complete_prefix(&entries, &mut r);
         match process.as_str() {
@@ -441,5 +449,20 @@ fn solve_lines(r: &StageReplay) -> String {
         .map(|&(c, a, b)| format!("cycle {c}: {:.1} µs in the run, {:.1} µs replayed", us(a), us(b)))
         .collect();
     s += &format!("  longest over their replay: {}\n", worst.join("; "));
+    // A realtime recording: the windows whose CPU time went most outside their solve (the loop's
+    // drains, the recorder's copies, the status, or time the machine charged to the thread).
+    let mut outside: Vec<(u64, u64, u64, u64)> =
+        r.windows.iter().map(|(&c, &(cpu, w, solve))| (c, cpu, w, solve)).collect();
+    outside.sort_by_key(|&(_, cpu, _, solve)| std::cmp::Reverse(cpu.saturating_sub(solve)));
+    if !outside.is_empty() {
+        let worst: Vec<String> = outside
+            .iter()
+            .take(3)
+            .map(|&(c, cpu, w, solve)| {
+                format!("cycle {c}: CPU {:.1} µs of a {:.1} µs window, solve {:.1} µs", us(cpu), us(w), us(solve))
+            })
+            .collect();
+        s += &format!("  most CPU outside the solve in the run: {}\n", worst.join("; "));
+    }
     s
 }
