@@ -20,7 +20,9 @@
 //!     witness, below), else *transport*;
 //!   - a late reference (the estimator waited for it): the supervisor's, *machine* when its
 //!     core was taken or when the wake that sent it came at least half the lateness after the
-//!     input it was waiting for ([`SupervisorWake`]: the kernel did not run it), else *compute*;
+//!     input it was waiting for ([`SupervisorWake`]: the kernel did not run it), or when it was
+//!     busy since its previous wake with under half of that stretch on its CPU (it was not
+//!     running), else *compute*;
 //!   - "did not run": what the stage was doing — still busy with an earlier cycle's window (that
 //!     window's verdict), or nothing of it at all: *machine* (stopped, killed or starved from
 //!     outside the stack; the stage is named).
@@ -162,6 +164,11 @@ pub struct SupervisorWake {
     pub woke_ns: u64,
     /// [ns] publish time of the first measurement or truth the wake collected (`u64::MAX`: none).
     pub first_input_ns: u64,
+    /// [ns] when the busy stretch before this wait began (the previous wake; 0: not known).
+    pub busy_from_ns: u64,
+    /// [ns] the supervisor thread's CPU time over that stretch (`CLOCK_THREAD_CPUTIME_ID`;
+    /// realtime only, 0 in lockstep).
+    pub busy_cpu_ns: u64,
 }
 
 impl SupervisorWake {
@@ -171,6 +178,14 @@ impl SupervisorWake {
             return 0;
         }
         self.woke_ns.saturating_sub(self.first_input_ns.max(self.waited_from_ns))
+    }
+
+    /// [ns] the busy stretch before the wait: from the previous wake to the wait's start.
+    pub fn busy_ns(&self) -> u64 {
+        if self.busy_from_ns == 0 {
+            return 0;
+        }
+        self.waited_from_ns.saturating_sub(self.busy_from_ns)
     }
 }
 
@@ -318,8 +333,10 @@ enum Evidence {
     ReferenceTaken { d: u64, silent: u64 },
     /// A late reference, the supervisor's core free but the supervisor woken late.
     ReferenceWokenLate { d: u64, latency: u64, silent: u64 },
-    /// A late reference, the supervisor's core free.
-    ReferenceBehind { d: u64, silent: u64 },
+    /// A late reference, the supervisor's core free: busy (its own work) since its previous wake.
+    ReferenceBehind { d: u64, silent: u64, busy: u64, cpu: u64 },
+    /// A late reference, the supervisor busy since its previous wake but with little CPU time in it.
+    ReferenceOff { d: u64, busy: u64, cpu: u64 },
     /// A hop, its receiver's core taken.
     HopTaken { name: &'static str, d: u64, silent: u64 },
     /// A hop slow while its receiver's core ran.
@@ -455,10 +472,18 @@ impl Miss {
                 us(latency),
                 us(silent)
             ),
-            Evidence::ReferenceBehind { d, silent } => format!(
-                "the cycle's reference came {:.1} µs after the estimator's input although the supervisor's core was free (witness kept off {:.1} µs): the supervisor was behind",
+            Evidence::ReferenceBehind { d, silent, busy, cpu } => format!(
+                "the cycle's reference came {:.1} µs after the estimator's input although the supervisor's core was free (witness kept off {:.1} µs): the supervisor was behind (busy {:.1} µs since its previous wake, {:.1} µs of CPU)",
                 us(d),
-                us(silent)
+                us(silent),
+                us(busy),
+                us(cpu)
+            ),
+            Evidence::ReferenceOff { d, busy, cpu } => format!(
+                "the cycle's reference came {:.1} µs after the estimator's input; the supervisor had not come back to its wait for {:.1} µs since its previous wake and ran only {:.1} µs of CPU in them: it was not running",
+                us(d),
+                us(busy),
+                us(cpu)
             ),
             Evidence::HopTaken { name, d, silent } => {
                 format!("{name}: {:.1} µs, the receiver's core taken {:.1} µs of it (witness)", us(d), us(silent))
@@ -694,7 +719,15 @@ pub fn assess(
                 // Its input was there and it was waiting for it: the kernel did not run it.
                 done(Cause::Machine, "supervisor", Evidence::ReferenceWokenLate { d, latency, silent })
             } else {
-                done(Cause::Compute, "supervisor", Evidence::ReferenceBehind { d, silent })
+                // Behind: busy since its previous wake. Its CPU time over that stretch says
+                // whether the work was its own (as for a stage's window) or it was not running.
+                let w = t.reference_wake.unwrap_or_default();
+                let (busy, cpu) = (w.busy_ns(), w.busy_cpu_ns);
+                if cpu > 0 && busy.saturating_mul(2) >= d && cpu.saturating_mul(2) < busy {
+                    done(Cause::Machine, "supervisor", Evidence::ReferenceOff { d, busy, cpu })
+                } else {
+                    done(Cause::Compute, "supervisor", Evidence::ReferenceBehind { d, silent, busy, cpu })
+                }
             }
         }
         _ => {
@@ -937,7 +970,7 @@ pub struct MissReport {
 pub const MAX_LISTED: usize = 512;
 
 /// The rule, in one line for latency.json.
-pub const RULE: &str = "fault: an injection acted on the cycle; else the chain's longest segment (boundary → measurement, each hop, each stage's window, or a stage that published nothing): machine when the plant woke late or ran under half its step's wall time on its CPU, a stage's CPU time is under its share (period/3) of a long window, a hop's receiver core was taken (witness), a late reference's supervisor had its core taken or was woken late for the input it waited on, or a stage did not run; compute when a stage's CPU time exceeds its share; transport when a hop was slow while its receiver's core ran";
+pub const RULE: &str = "fault: an injection acted on the cycle; else the chain's longest segment (boundary → measurement, each hop, each stage's window, or a stage that published nothing): machine when the plant woke late or ran under half its step's wall time on its CPU, a stage's CPU time is under its share (period/3) of a long window, a hop's receiver core was taken (witness), a late reference's supervisor had its core taken, was woken late for the input it waited on, or ran under half of its busy stretch since its previous wake on its CPU, or a stage did not run; compute when a stage's CPU time exceeds its share; transport when a hop was slow while its receiver's core ran";
 
 /// Counts and keeps the misses of a run (preallocated, each fixed size: keeping one allocates and
 /// formats nothing; the words are written by [`Misses::report`] at the end of the run).
@@ -1240,7 +1273,12 @@ mod tests {
         assert_eq!((a.cause, a.at.as_str()), (Cause::Machine, "supervisor"), "{a:?}");
         // Its core free, the supervisor waited for the measurement it sends the reference on, and
         // the kernel woke it 1.5 ms after that came: the machine's.
-        let prompt = SupervisorWake { waited_from_ns: B - 600_000, woke_ns: B - 490_000, first_input_ns: B - 500_000 };
+        let prompt = SupervisorWake {
+            waited_from_ns: B - 600_000,
+            woke_ns: B - 490_000,
+            first_input_ns: B - 500_000,
+            ..Default::default()
+        };
         t.reference_wake = Some(prompt);
         assert_eq!(of(&t, &NoGaps, &[None; 3]).cause, Cause::Compute, "woken at once: it was behind");
         t.reference_wake = Some(SupervisorWake { woke_ns: B + 1_000_000, ..prompt });
@@ -1251,6 +1289,18 @@ mod tests {
         // wait): only the wait's own part is the kernel's, the rest is the supervisor's.
         t.reference_wake = Some(SupervisorWake { waited_from_ns: B + 900_000, woke_ns: B + 1_000_000, ..prompt });
         assert_eq!(of(&t, &NoGaps, &[None; 3]).cause, Cause::Compute);
+        // Behind, busy 1.5 ms since its previous wake with 1.4 ms of CPU: its own work, compute;
+        // with 0.2 ms of CPU it was not running: the machine's.
+        let behind = SupervisorWake { busy_from_ns: B - 600_000, busy_cpu_ns: 1_400_000, ..prompt };
+        t.reference_wake = Some(SupervisorWake { waited_from_ns: B + 900_000, woke_ns: B + 1_000_000, ..behind });
+        let a = of(&t, &NoGaps, &[None; 3]);
+        assert_eq!(a.cause, Cause::Compute, "{a:?}");
+        assert!(a.evidence.contains("busy 1500.0 µs since its previous wake, 1400.0 µs of CPU"), "{}", a.evidence);
+        let off = SupervisorWake { busy_cpu_ns: 200_000, ..behind };
+        t.reference_wake = Some(SupervisorWake { waited_from_ns: B + 900_000, woke_ns: B + 1_000_000, ..off });
+        let a = of(&t, &NoGaps, &[None; 3]);
+        assert_eq!((a.cause, a.at.as_str()), (Cause::Machine, "supervisor"), "{a:?}");
+        assert!(a.evidence.contains("ran only 200.0 µs of CPU"), "{}", a.evidence);
         // Present, it waited inside its window: the wait is the reference's, not the window's.
         let mut t = cycle();
         let e = t.stages[0].unwrap();

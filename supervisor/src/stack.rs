@@ -275,6 +275,10 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     let processes = live_nodes(&opts.run_id)?;
     let mut f = Flight::new(opts, cfg, mission, rec, recovery, children, logs, ready);
     f.begin(&mut pubs, &cores)?;
+    // (Realtime: the thread's CPU time at each wake and wait, a system call each, is the evidence
+    // of a late reference from a supervisor that was busy; lockstep leaves it 0.)
+    let cpu_now = |realtime: bool| if realtime { node::rt::thread_cpu_ns() } else { 0 };
+    let mut cpu_at_wake = cpu_now(f.realtime);
     'cycles: for k in 0..f.cycles {
         let mut last_progress = Instant::now();
         loop {
@@ -290,11 +294,19 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
                 Completion::Waiting => {}
             }
             let waited_from_ns = msg::monotonic_ns();
+            let busy_cpu_ns = cpu_now(f.realtime).saturating_sub(cpu_at_wake);
             match waiter.wait(f.idle)? {
                 Wake::Terminate => bail!("terminated at cycle {k}"),
                 Wake::Timeout | Wake::Notified => {}
             }
-            f.wake = SupervisorWake { waited_from_ns, woke_ns: msg::monotonic_ns(), first_input_ns: u64::MAX };
+            cpu_at_wake = cpu_now(f.realtime);
+            f.wake = SupervisorWake {
+                waited_from_ns,
+                woke_ns: msg::monotonic_ns(),
+                first_input_ns: u64::MAX,
+                busy_from_ns: f.wake.woke_ns,
+                busy_cpu_ns,
+            };
             let before = f.pending.get(k).map_or(0, Collect::have);
             let diverged = f.collect(k, &subs, &mut pubs)?;
             let c = f.pending.entry(k);
