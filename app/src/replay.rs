@@ -104,7 +104,12 @@ impl ReplayStage {
 
 /// Replays the stages `stage` of `run_dir` with the run's own run file, or `config` instead.
 pub fn replay(run_dir: &Path, stage: ReplayStage, config: Option<&Path>) -> Result<Vec<StageReplay>> {
-    let role = stage.role();
+    let (recording, cfg) = open(run_dir, config)?;
+    replay_recording(&recording, &cfg, stage)
+}
+
+/// A run directory's recording and run file (its own, or `config` instead).
+fn open(run_dir: &Path, config: Option<&Path>) -> Result<(Recording, SimConfig)> {
     let file = run_dir.join("flight.mcap");
     if !file.exists() {
         bail!(
@@ -114,8 +119,13 @@ pub fn replay(run_dir: &Path, stage: ReplayStage, config: Option<&Path>) -> Resu
     }
     let config = config.map(Path::to_path_buf).unwrap_or_else(|| run_dir.join("config.toml"));
     let cfg = SimConfig::from_toml_file(&config)?;
+    Ok((Recording::read(&file)?, cfg))
+}
+
+/// Replays the stages `stage` of a read recording with run file `cfg`.
+fn replay_recording(recording: &Recording, cfg: &SimConfig, stage: ReplayStage) -> Result<Vec<StageReplay>> {
+    let role = stage.role();
     let v = dfuav::Vehicle::new(cfg.vehicle.clone()).context("nominal vehicle")?;
-    let recording = Recording::read(&file)?;
     let resumes: BTreeMap<(String, u32), Resume> = recording
         .metadata
         .iter()
@@ -154,9 +164,9 @@ pub fn replay(run_dir: &Path, stage: ReplayStage, config: Option<&Path>) -> Resu
         };
         let entries = complete_prefix(&entries, &mut r);
         match process.as_str() {
-            "estimator" => replay_estimator(&cfg, &v, resume, entries, &mut r)?,
-            "mpc-outer" => replay_outer(&cfg, &v, entries, &mut r)?,
-            _ => replay_inner(&cfg, &v, entries, &mut r)?,
+            "estimator" => replay_estimator(cfg, &v, resume, entries, &mut r)?,
+            "mpc-outer" => replay_outer(cfg, &v, entries, &mut r)?,
+            _ => replay_inner(cfg, &v, entries, &mut r)?,
         }
         out.push(r);
     }
@@ -325,10 +335,11 @@ pub fn check_misses(run_dir: &Path) -> Result<Option<supervisor::attribution::Re
     }
     // Per stage and cycle: (the recorded solve, the least replayed solve) [ns].
     let mut solves: BTreeMap<(String, u64), (u64, u64)> = BTreeMap::new();
+    let (recording, cfg) = open(run_dir, None)?;
     for stage in &stages {
         let which = if stage == "mpc-outer" { ReplayStage::MpcOuter } else { ReplayStage::MpcInner };
         for _ in 0..CHECK_REPLAYS {
-            for r in replay(run_dir, which, None)? {
+            for r in replay_recording(&recording, &cfg, which)? {
                 if r.diverged > 0 {
                     bail!(
                         "{}#{} replays differently from its recording ({} of {} outputs): its replayed solves are not the recorded ones",
