@@ -12,9 +12,7 @@ use dfuav::{Vehicle, VehicleParams};
 
 use crate::models::{self, Format, ModeReport};
 use flight::sim;
-use node::role::Role;
 use runfile::{Disturbance, SimConfig};
-use supervisor::roles::RoleArgs;
 
 /// Real-time flight-control stack for a ducted-fan VTOL UAV (offset-free MPC, after Manzoor et al. 2020).
 #[derive(Debug, Parser)]
@@ -373,10 +371,10 @@ enum Command {
     #[command(hide = true)]
     Role {
         /// Which process.
-        #[arg(value_parser = roles())]
+        #[arg(value_parser = crate::role::names())]
         role: String,
         #[command(flatten)]
-        args: RoleCli,
+        args: crate::role::RoleCli,
     },
     /// MPC vs LQTI on every scenario under wind and wind+uncertainty: the paper's Tables 2-4 and claims.
     Compare {
@@ -563,7 +561,7 @@ fn run(cli: Cli) -> Result<()> {
             }
             let run_id = run_id.unwrap_or_else(|| format!("r{}", std::process::id()));
             bus::topic::check_run_id(&run_id).map_err(anyhow::Error::msg)?;
-            let exe = std::env::current_exe().context("locating the dfuav-stack executable")?;
+            let exe = crate::role::process_exe()?;
             supervisor::stack::check(&cfg)?;
             let opts = supervisor::stack::StackOptions {
                 cfg,
@@ -601,10 +599,7 @@ fn run(cli: Cli) -> Result<()> {
             );
             report_flight(&result, &out, wall)?;
         }
-        Command::Role { role, args } => match Role::from_name(&role) {
-            Some(role) => supervisor::roles::run_role(role, &args.into())?,
-            None => supervisor::bench::echo(&args.into()).context("the bench's echo process")?,
-        },
+        Command::Role { role, args } => crate::role::run(&role, args)?,
         Command::Faults { flight, cycles, at, rate, no_fifo } => {
             let (cfg, out) = flight.resolve(Scenario::Hover, "-faults")?;
             anyhow::ensure!(
@@ -620,7 +615,7 @@ fn run(cli: Cli) -> Result<()> {
                 at.is_finite() && at >= 0.0 && at + 1.5 <= flight_s,
                 "--at {at} s is invalid: a fault must start at least 1.5 s before the end of the {flight_s} s flight (--cycles {cycles})"
             );
-            let exe = std::env::current_exe().context("locating the dfuav-stack executable")?;
+            let exe = crate::role::process_exe()?;
             let o = supervisor::matrix::MatrixOptions {
                 cfg,
                 cycles,
@@ -667,7 +662,7 @@ results in {}",
             supervisor::stack::check(&cfg)?;
             let v = Vehicle::new(cfg.vehicle.clone())?;
             flight::mission::Mission::new(&cfg, &v)?.set_cycles(cycles)?;
-            let exe = std::env::current_exe().context("locating the dfuav-stack executable")?;
+            let exe = crate::role::process_exe()?;
             let rates: Vec<f64> = if sweep {
                 std::iter::successors(Some(250.0), |r| Some(r * 2.0)).take_while(|r| *r <= 16_000.0).collect()
             } else {
@@ -910,57 +905,10 @@ fn disturbances() -> impl clap::builder::TypedValueParser<Value = Disturbance> {
         .map(|s: String| s.parse::<Disturbance>().expect("a listed disturbance set"))
 }
 
-/// The processes `role` starts by name: the stack's, or the bench's echo.
-fn roles() -> clap::builder::PossibleValuesParser {
-    clap::builder::PossibleValuesParser::new(Role::ALL.map(Role::name).into_iter().chain([supervisor::bench::ECHO]))
-}
-
-/// What the supervisor passes to a role process (`role`'s options; `RoleArgs`).
-#[derive(Debug, Clone, clap::Args)]
-struct RoleCli {
-    /// Run id of the stack (isolates its topics).
-    #[arg(long)]
-    run_id: String,
-    /// The resolved run file.
-    #[arg(long)]
-    config: PathBuf,
-    /// Pid of the supervisor: the process exits when it is gone.
-    #[arg(long)]
-    parent: u32,
-    /// Realtime schedule at this rate [Hz] (the plant paces itself); lockstep when absent.
-    #[arg(long)]
-    realtime_hz: Option<f64>,
-    /// Ask for SCHED_FIFO (realtime schedule).
-    #[arg(long)]
-    fifo: bool,
-    /// A restart: resume the flight from this state (JSON written by the supervisor).
-    #[arg(long)]
-    resume: Option<PathBuf>,
-    /// The core to run on (`--pin` plan); every core when absent.
-    #[arg(long)]
-    core: Option<usize>,
-    /// Record what the process consumes and publishes into `<DIR>/<role>.<incarnation>.mcap`.
-    #[arg(long, value_name = "DIR")]
-    record: Option<PathBuf>,
-}
-
-impl From<RoleCli> for RoleArgs {
-    fn from(a: RoleCli) -> Self {
-        let RoleCli { run_id, config, parent, realtime_hz, fifo, resume, core, record } = a;
-        RoleArgs { run_id, config, parent, realtime_hz, fifo, resume, core, record }
-    }
-}
-
 /// Runs the command line; every command (and every process of the stack) starts here.
 pub fn main() -> ExitCode {
     flight::figures::install(&crate::figures::Plotters);
-    bus::init_logging();
-    // Diagnostics of the supervisor and of every process (a process's stderr is its
-    // logs/<role>.log): `tracing`, filtered by RUST_LOG (default `info`), never on the per-cycle path.
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let _ =
-        tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).try_init();
+    crate::role::init_diagnostics();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -66,6 +66,9 @@ pub struct StackReport {
     pub topics: BTreeMap<String, TopicReport>,
     /// Processes of the stack during the run, the supervisor included.
     pub processes: usize,
+    /// The executable the role processes ran from (`dfuav-node`, or `dfuav-stack` when that was
+    /// not built).
+    pub process_exe: String,
     /// Exit status of each role process.
     pub exits: BTreeMap<String, String>,
     /// `lockstep` or `realtime at <rate> Hz`.
@@ -216,7 +219,8 @@ pub struct StackOptions {
     pub out: PathBuf,
     /// Run id (topic isolation).
     pub run_id: String,
-    /// The executable of the roles (this binary).
+    /// The executable the processes start from (`dfuav-node role <ROLE> …`, or the same arguments
+    /// to `dfuav-stack` when `dfuav-node` is not built).
     pub exe: PathBuf,
     /// Core of each process; nothing pinned by default (the OS places them). With the pipelined
     /// supervisor one core for all and none measured the same in lockstep on 2 cores
@@ -1010,6 +1014,7 @@ impl<'a> Flight<'a> {
             memory_locked_processes: self.ready.locked + usize::from(self.ready.normal.1),
             topics,
             processes,
+            process_exe: opts.exe.display().to_string(),
             exits,
             kernel,
             recording,

@@ -116,7 +116,10 @@ fn bench_reports_the_stack_against_a_raw_ping_pong_of_the_same_run() {
     let stack = supervisor::stack::StackReport::read(&dir.join("stack.json")).unwrap();
     for p in ["supervisor", "plant", "estimator", "mpc-outer", "mpc-inner"] {
         assert!(stack.kernel.get(p).is_some_and(|k| k.voluntary_switches > 0), "{p}: {:?}", stack.kernel);
+        assert!(stack.kernel.get(p).is_some_and(|k| k.resident_kib > 0), "{p}: {:?}", stack.kernel);
     }
+    // The processes ran from the node executable beside the supervisor's (no CLI or plotting code).
+    assert!(stack.process_exe.ends_with("dfuav-node-it"), "{}", stack.process_exe);
     // bench pins the chain on the last core and the supervisor on the first by default.
     let chain = node::pin::PinPlan::parse("chain").unwrap();
     assert_eq!(stack.pin, chain);

@@ -27,6 +27,11 @@ pub struct ProcCounters {
     pub voluntary_switches: u64,
     /// Involuntary context switches (preemptions) of the main thread.
     pub involuntary_switches: u64,
+    /// [KiB] memory locked into RAM (VmLck) at the end of the cycles: with `mlockall`, every page
+    /// the process had mapped, its executable's included.
+    pub locked_kib: u64,
+    /// [KiB] resident memory (VmRSS) at the end of the cycles.
+    pub resident_kib: u64,
 }
 
 impl ProcCounters {
@@ -37,22 +42,31 @@ impl ProcCounters {
         let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
         let field = |n: usize| fields.get(n - 3).and_then(|v| v.parse().ok());
         let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-        let line = |key: &str| status.lines().find_map(|l| l.strip_prefix(key)).and_then(|v| v.trim().parse().ok());
+        let line = |key: &str| {
+            status
+                .lines()
+                .find_map(|l| l.strip_prefix(key))
+                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        };
         Some(Self {
             minor_faults: field(10)?,
             major_faults: field(12)?,
             voluntary_switches: line("voluntary_ctxt_switches:")?,
             involuntary_switches: line("nonvoluntary_ctxt_switches:")?,
+            locked_kib: line("VmLck:")?,
+            resident_kib: line("VmRSS:")?,
         })
     }
 
-    /// What happened since `before`.
+    /// What happened since `before` (the memory as it is now).
     pub fn since(&self, before: &Self) -> Self {
         Self {
             minor_faults: self.minor_faults.saturating_sub(before.minor_faults),
             major_faults: self.major_faults.saturating_sub(before.major_faults),
             voluntary_switches: self.voluntary_switches.saturating_sub(before.voluntary_switches),
             involuntary_switches: self.involuntary_switches.saturating_sub(before.involuntary_switches),
+            locked_kib: self.locked_kib,
+            resident_kib: self.resident_kib,
         }
     }
 }
