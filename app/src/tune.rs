@@ -13,8 +13,9 @@
 //!    `cascade.outer.q`'s position entries) is swept; each value is flown by the MPC and the LQTI
 //!    with their own knobs at their defaults, and the value with the smallest sum of both laws'
 //!    scores is kept for both: the laws share Q and R.
-//! 2. **Each law's own knobs**, by the same grid search at the shared weights: the MPC's horizon
-//!    and input-increment weight `r_delta`, then from the best of those its integral action
+//! 2. **Each law's own knobs**, by the same grid search at the shared weights: the MPC's horizon,
+//!    move blocking and input-increment weight `r_delta` (down to ×0, so that the grid holds the
+//!    LQR limit in which the MPC's unconstrained move is the LQTI's), then from the best of those its integral action
 //!    (`mpc_integral`, the LQTI's integrator in its prediction model) over the `q_int` grid, in
 //!    the position loop alone and in both loops; the LQTI's integral weights `q_int` over the
 //!    same grid (both loops). Candidates within 0.005 of the best score are ties: each is
@@ -78,8 +79,13 @@ const ROBUST_SCENARIOS: [Scenario; 3] = [Scenario::Htol, Scenario::Ltoh, Scenari
 const POSITION_WEIGHT: [f64; 6] = [0.5, 1.0, 2.0, 4.0, 8.0, 16.0];
 /// MPC horizons of step 2 [steps of the position loop].
 const MPC_HORIZON: [usize; 3] = [15, 25, 40];
-/// MPC `r_delta` multipliers of step 2.
-const MPC_R_DELTA: [f64; 4] = [0.0625, 0.25, 1.0, 4.0];
+/// MPC `r_delta` multipliers of step 2. ×0 is the LQR limit (increments unweighted): until
+/// 2026-12-21 the grid began at ×0.0625, the MPC chose that edge, and it could not reach the
+/// configuration in which its unconstrained move is the LQTI's.
+const MPC_R_DELTA: [f64; 5] = [0.0, 0.0625, 0.25, 1.0, 4.0];
+/// MPC move blocking of step 2 (`cascade.outer.move_block`: decisions held that many steps), the
+/// cheaper first. Fixed at 2 until 2026-12-21; 1 is the plan an LQR would choose.
+const MPC_MOVE_BLOCK: [usize; 2] = [2, 1];
 /// `q_int` multipliers of step 2: the LQTI's integral weight, and the MPC's when it takes
 /// integral action (the same grid for both laws).
 /// Geometric by 2 throughout (until 2026-12-20 it went by 4 above ×0.25, and the MPC's position-loop
@@ -391,13 +397,15 @@ pub fn tune(seeds: &[u64], tie_seeds: &[u64], jobs: usize) -> Result<Tuned> {
     )?;
     let mut mpc = Vec::new();
     for h in MPC_HORIZON {
-        for k in MPC_R_DELTA {
-            let mut c = chosen.clone();
-            c.outer.horizon = h;
-            for r in c.outer.r_delta.iter_mut().chain(c.inner.r_delta.iter_mut()) {
-                *r *= k;
+        for b in MPC_MOVE_BLOCK {
+            for k in MPC_R_DELTA {
+                let mut c = chosen.clone();
+                (c.outer.horizon, c.outer.move_block) = (h, b);
+                for r in c.outer.r_delta.iter_mut().chain(c.inner.r_delta.iter_mut()) {
+                    *r *= k;
+                }
+                mpc.push(evaluate(Law::Mpc, format!("horizon {h}, blocks of {b}, r_delta x{k}"), &c, seeds, jobs)?);
             }
-            mpc.push(evaluate(Law::Mpc, format!("horizon {h}, r_delta x{k}"), &c, seeds, jobs)?);
         }
     }
     // Then, from the best of those, integral action (the LQTI's integrator in the MPC's model,
@@ -640,7 +648,7 @@ pub fn write(out: &Path, t: &Tuned, seeds: &[u64]) -> Result<String> {
     crate::figures::pareto_figure(
         &out.join("pareto.png"),
         &format!("tracking error against input activity over each law's own knobs (seeds {})", seed_list.join(", ")),
-        &[("MPC: horizon x r_delta", pareto(&t.mpc)), ("LQTI: q_int", pareto(&t.lqti))],
+        &[("MPC: horizon x blocks x r_delta", pareto(&t.mpc)), ("LQTI: q_int", pareto(&t.lqti))],
     )?;
     let p = out.join("report.md");
     std::fs::write(&p, &md).with_context(|| format!("writing {}", p.display()))?;

@@ -65,13 +65,13 @@ fn the_mpc_never_violates_its_input_and_rate_bounds() {
 }
 
 #[test]
-fn the_committed_mpc_with_its_position_loop_integrator_keeps_its_bounds_across_the_switches() {
-    // The committed tuning's MPC carries an integrator in its position loop, handed over at every
-    // switch of operating point: the applied moves keep the box and rate bounds through htol's and
-    // ltoh's switches.
+fn the_committed_mpc_with_its_integrators_keeps_its_bounds_across_the_switches() {
+    // The committed tuning's MPC carries an integrator in both loops (since 2026-12-21; the position
+    // loop's alone before), handed over at every switch of operating point: the applied moves keep
+    // the box and rate bounds through htol's and ltoh's switches.
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/tuning/mpc.toml");
     let tuned = SimConfig::from_toml_file(&dir).unwrap();
-    assert!(tuned.cascade.outer.mpc_integral && !tuned.cascade.inner.mpc_integral);
+    assert!(tuned.cascade.outer.mpc_integral && tuned.cascade.inner.mpc_integral);
     for sc in [Scenario::Htol, Scenario::Ltoh] {
         let mut c = cfg(sc, ControllerKind::Mpc, Disturbance::Wind, 3);
         c.cascade = tuned.cascade.clone();
