@@ -86,13 +86,17 @@ impl AppliedByOthers {
 /// two slots a burst of more than two lost the ones the stage was about to step on).
 pub struct References(Box<[Option<msg::Reference>; REFERENCE_SLOTS]>);
 
-/// Slots of [`References`]: a burst after a supervisor held up for up to this many periods keeps
-/// every reference the stage has not stepped yet.
-pub const REFERENCE_SLOTS: usize = 8;
+/// Slots of [`References`]: the references the supervisor sends ahead under the realtime schedule
+/// (`supervisor::stack::reference_lookahead`: 4-29 cycles) with a burst after a supervisor held
+/// up, every one the stage has not stepped yet. (8 until 2026-12-21, when references went out one
+/// cycle ahead; a slot is 13.6 kB.)
+pub const REFERENCE_SLOTS: usize = 32;
 
 impl Default for References {
     fn default() -> Self {
-        Self(Box::new([None; REFERENCE_SLOTS]))
+        // (Built on the heap: 32 slots of 13.6 kB are too much for a thread's stack.)
+        let slots: Box<[Option<msg::Reference>]> = vec![None; REFERENCE_SLOTS].into_boxed_slice();
+        Self(slots.try_into().expect("REFERENCE_SLOTS slots"))
     }
 }
 
@@ -289,11 +293,12 @@ mod tests {
         for k in 4..=10 {
             assert_eq!(refs.get(k).map(|r| r.header.cycle), Some(k));
         }
-        // Cycle 12 takes 4's slot: 4 is gone, and a slot never answers for another cycle.
-        refs.insert(&reference(4 + REFERENCE_SLOTS as u64));
+        // Cycle 4 + REFERENCE_SLOTS takes 4's slot: 4 is gone, and a slot never answers for another cycle.
+        let next = 4 + REFERENCE_SLOTS as u64;
+        refs.insert(&reference(next));
         assert!(refs.get(4).is_none());
-        assert_eq!(refs.get(12).map(|r| r.header.cycle), Some(12));
-        assert!(refs.get(11).is_none() && refs.get(20).is_none());
+        assert_eq!(refs.get(next).map(|r| r.header.cycle), Some(next));
+        assert!(refs.get(11).is_none() && refs.get(next + REFERENCE_SLOTS as u64).is_none());
     }
 
     #[test]

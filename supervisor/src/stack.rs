@@ -38,6 +38,21 @@ use collect::{Collect, CycleWindow, Follow, Seen, placeholder};
 /// [s] longest a cycle may take before the stack is declared stalled.
 pub const STALL_TIMEOUT: Duration = Duration::from_secs(20);
 
+/// Realtime: references go out at least this many cycles ahead of the mission's decisions
+/// ([`Flight::issue_references`], [`reference_lookahead`]).
+pub const REFERENCE_LOOKAHEAD: u64 = 4;
+/// [s] Realtime: and at least this far ahead in time. The supervisor's late wakes the attribution
+/// has seen were 2.5-7.6 ms (docs/stack.md); longer stalls take the whole machine.
+pub const REFERENCE_LOOKAHEAD_S: f64 = 0.008;
+
+/// The cycles references go out ahead at `rate_hz` under the realtime schedule: the more of
+/// [`REFERENCE_LOOKAHEAD`] and [`REFERENCE_LOOKAHEAD_S`], within the stages'
+/// [`node::stage::REFERENCE_SLOTS`] (three kept for a stage one cycle behind and a burst).
+pub fn reference_lookahead(rate_hz: f64) -> u64 {
+    let cap = (node::stage::REFERENCE_SLOTS - 3) as u64;
+    ((REFERENCE_LOOKAHEAD_S * rate_hz).ceil() as u64).max(REFERENCE_LOOKAHEAD).min(cap)
+}
+
 /// What a stack run measured about itself (stack.json), written and read back by this type
 /// ([`StackReport::read`]: every key required).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -530,7 +545,10 @@ struct Flight<'a> {
     /// The wake that sent each reference (the evidence of a late one), and the latest wake.
     sent_by: CycleWindow<SupervisorWake>,
     wake: SupervisorWake,
+    /// The newest reference sent, and the newest the mission has decided (realtime: up to
+    /// [`reference_lookahead`] behind it; lockstep: the same).
     last_sent: u64,
+    decided: u64,
     /// The messages of the last recorded cycle (what a realtime stage skipped is held from it).
     held: CycleMsgs,
     kernel_start: Vec<(String, u32, ProcCounters)>,
@@ -589,6 +607,7 @@ impl<'a> Flight<'a> {
             sent_by: CycleWindow::new(),
             wake: SupervisorWake::default(),
             last_sent: 0,
+            decided: 0,
             held: placeholder(&Collect::default()),
             kernel_start: Vec::new(),
             t0: Instant::now(),
@@ -635,6 +654,14 @@ impl<'a> Flight<'a> {
     /// before the plant's next boundary, so it is issued as the measurements come, whatever the
     /// recording lags). It goes out on the newest measurement (one the plant dropped or lost must
     /// not stop the flight: realtime).
+    ///
+    /// Realtime, the references also go out [`reference_lookahead`] cycles ahead of the mission's
+    /// decisions: a reference is a function of its cycle and of whether the vehicle has landed, so
+    /// the stages hold the coming ones before the supervisor has seen the cycle before, and a
+    /// supervisor the kernel runs late no longer delays the chain. When a decision lands the
+    /// vehicle, the references already sent ahead go out again, disarmed, at the moment the
+    /// pipelined schedule would have sent the first of them (and a stage steps on the newest of
+    /// its cycle's references): the flight equals lockstep's up to the first miss.
     fn issue_references(&mut self, pubs: &mut Pubs) -> Result<()> {
         // (Realtime: a truth of cycle j means the plant has measured j + 1, valid or not. Not in
         // lockstep: there the plant measures j + 1 on its reference.)
@@ -648,20 +675,43 @@ impl<'a> Flight<'a> {
                 _ => None,
             })
             .max();
-        while newest.is_some_and(|j| self.last_sent <= j) && self.last_sent + 1 < self.cycles {
-            let last = self.last_sent;
+        while newest.is_some_and(|j| self.decided <= j) && self.decided + 1 < self.cycles {
+            let last = self.decided;
+            let landed = self.mission.landed();
             if let (Some(m), Some(r)) = (self.pending.get(last).and_then(|c| c.meas), self.sent.get(last)) {
                 self.mission.observe(&m, r);
             }
-            let n = self.mission.reference(last + 1)?;
-            node::inject::pause(self.cfg.inject.transport_delay(node::inject::Topic::Reference));
-            pubs.reference.send(n)?;
-            self.last_sent += 1;
-            // (The copy kept remembers when it went out: the evidence of a late reference.)
-            let n = msg::Reference { header: msg::Header { publish_ns: msg::monotonic_ns(), ..n.header }, ..n };
-            self.sent.insert(self.last_sent, n);
-            self.sent_by.insert(self.last_sent, self.wake);
+            self.decided += 1;
+            if self.mission.landed() != landed && self.last_sent >= self.decided {
+                // Sent ahead while armed: again, as decided now.
+                for j in self.decided..=self.last_sent {
+                    self.send_reference(pubs, j)?;
+                }
+            }
+            if self.last_sent < self.decided {
+                self.send_reference(pubs, self.decided)?;
+            }
         }
+        // One more ahead per wake: the lookahead fills over the first cycles (and after a stall)
+        // instead of in a burst that every stage would copy and record at once.
+        let ahead = self.opts.realtime_hz.map_or(0, reference_lookahead);
+        if newest.is_some() && self.last_sent < self.decided + ahead && self.last_sent + 1 < self.cycles {
+            self.send_reference(pubs, self.last_sent + 1)?;
+        }
+        Ok(())
+    }
+
+    /// Sends the reference of cycle `j` as the mission has it now, and keeps its copy with the
+    /// wake that sent it.
+    fn send_reference(&mut self, pubs: &mut Pubs, j: u64) -> Result<()> {
+        let n = self.mission.reference(j)?;
+        node::inject::pause(self.cfg.inject.transport_delay(node::inject::Topic::Reference));
+        pubs.reference.send(n)?;
+        self.last_sent = self.last_sent.max(j);
+        // (The copy kept remembers when it went out: the evidence of a late reference.)
+        let n = msg::Reference { header: msg::Header { publish_ns: msg::monotonic_ns(), ..n.header }, ..n };
+        self.sent.insert(j, n);
+        self.sent_by.insert(j, self.wake);
         Ok(())
     }
 
@@ -670,7 +720,8 @@ impl<'a> Flight<'a> {
     /// skipped to the newest data, so some messages of k never come), and lost when no truth of k
     /// came while one of k + 4 did. Never before the reference of k + 1 is out (or k is the last).
     fn completion(&mut self, k: u64) -> Completion {
-        let issued = self.last_sent > k || self.last_sent + 1 == self.cycles;
+        // (Decided, not only sent: a reference sent ahead may still change at a landing.)
+        let issued = self.decided > k || self.decided + 1 == self.cycles;
         if !issued {
             self.pending.entry(k);
             return Completion::Waiting;
@@ -740,11 +791,13 @@ impl<'a> Flight<'a> {
             }
         })?;
         // Status before truth: a stage's Status of cycle k is in before the plant's truth of k.
-        let mut resend = None;
+        let (mut resend, mut stage_up) = (None, false);
         subs.status.drain(k, |s| {
             if let Some(r) = recovery.as_mut() {
                 resend = resend.or(r.on_status(s));
             }
+            // (A stage announcing itself in flight is a restarted one.)
+            stage_up |= s.is_announcement() && s.header.source != Source::Plant as u32;
             let Some(c) = slot(&s.header).filter(|_| !s.is_announcement()) else { return };
             let c = pending.entry(c);
             match s.header.source {
@@ -792,6 +845,15 @@ impl<'a> Flight<'a> {
                 // (Its evidence is this wake now, not the one that first sent it.)
                 sent_by.insert(j, *wake);
                 *last_sent = (*last_sent).max(j);
+            }
+            // A restarted stage missed the references sent ahead before it was connected: they go
+            // out again (the others' copies are the same references).
+            if stage_up {
+                for j in k..=*last_sent {
+                    if let Some(rj) = sent.get(j).copied() {
+                        pubs.reference.send(rj)?;
+                    }
+                }
             }
             let outputs =
                 [subs.meas.sub.rejects(), subs.est.sub.rejects(), subs.sp.sub.rejects(), subs.cmd.sub.rejects()];
@@ -1069,5 +1131,21 @@ impl<'a> Flight<'a> {
         lat.write(&opts.out)?;
         self.lat.figures(&opts.out)?;
         Ok((result, report))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn references_go_out_at_least_four_cycles_and_eight_ms_ahead_within_the_stages_slots() {
+        assert_eq!(reference_lookahead(100.0), 4);
+        assert_eq!(reference_lookahead(500.0), 4);
+        assert_eq!(reference_lookahead(1000.0), 8);
+        assert_eq!(reference_lookahead(2000.0), 16);
+        let cap = (node::stage::REFERENCE_SLOTS - 3) as u64;
+        assert_eq!(reference_lookahead(16_000.0), cap);
+        assert!(cap >= REFERENCE_LOOKAHEAD);
     }
 }

@@ -118,3 +118,53 @@ fn each_miss_has_its_cause_compute_fault_or_machine_and_the_counts_add_up() {
     let w = lat.witness.flatten().expect("the witness ran");
     assert!(!w.cores.is_empty() && w.cores.iter().all(|c| c.wakes > 100), "{w:?}");
 }
+
+/// Realtime, references go out `REFERENCE_LOOKAHEAD` cycles ahead of the mission's decisions: a
+/// supervisor stopped from outside for 3.5 periods (SIGSTOP, five times) leaves the chain with the
+/// references it needs, and no command due then misses. (With the references sent one
+/// cycle ahead, as before 2026-12-21, a reference could be up to about two periods late without a
+/// miss, and each such stop cost one.)
+#[test]
+fn a_supervisor_stopped_for_three_and_a_half_periods_does_not_hold_up_the_chain() {
+    use nix::sys::signal::{Signal, kill};
+    let dir = scratch_in(Path::new(env!("CARGO_TARGET_TMPDIR")), "lookahead");
+    let run_id = "lookahead";
+    const { assert!(supervisor::stack::REFERENCE_LOOKAHEAD >= 3) };
+    let mut sup = std::process::Command::new(EXE)
+        .args(["run", "--schedule", "realtime", "--rate", "100", "--scenario", "hover", "--controller", "lqti"])
+        .args(["--cycles", "700", "--no-record", "--run-id", run_id, "--out"])
+        .arg(&dir)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let pid = nix::unistd::Pid::from_raw(sup.id() as i32);
+    // Once the plant flies (its truth published), five stops of 35 ms, 0.6 s apart.
+    let t0 = Instant::now();
+    while !bus::port::list_live().unwrap().iter().any(|t| t.run_id == run_id && t.topic == "ground_truth") {
+        assert!(t0.elapsed() < Duration::from_secs(60), "the stack did not start");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(1000));
+    let mut stops = Vec::new();
+    for _ in 0..5 {
+        let from = bus::msg::monotonic_ns();
+        kill(pid, Signal::SIGSTOP).unwrap();
+        std::thread::sleep(Duration::from_millis(35));
+        kill(pid, Signal::SIGCONT).unwrap();
+        stops.push((from, bus::msg::monotonic_ns()));
+        std::thread::sleep(Duration::from_millis(600));
+    }
+    let out = sup.wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let lat = LatencyReport::read(&dir.join("latency.json")).unwrap();
+    let m = lat.misses.as_ref().expect("a realtime run's misses");
+    // No command due during a stop or within two periods after it missed.
+    let in_stop: Vec<&Attribution> = m
+        .list
+        .iter()
+        .filter(|a| stops.iter().any(|&(from, to)| (from..=to + 20_000_000).contains(&a.deadline_ns)))
+        .collect();
+    assert!(in_stop.is_empty(), "stops {stops:?}; misses: {}", serde_json::to_string_pretty(&in_stop).unwrap());
+    println!("{} misses in all ({:?}), none at the supervisor's stops", m.count, m.by_cause);
+}
