@@ -130,7 +130,7 @@ fn a_supervisor_stopped_for_three_and_a_half_periods_does_not_hold_up_the_chain(
     let dir = scratch_in(Path::new(env!("CARGO_TARGET_TMPDIR")), "lookahead");
     let run_id = "lookahead";
     const { assert!(supervisor::stack::REFERENCE_LOOKAHEAD >= 3) };
-    let mut sup = std::process::Command::new(EXE)
+    let sup = std::process::Command::new(EXE)
         .args(["run", "--schedule", "realtime", "--rate", "100", "--scenario", "hover", "--controller", "lqti"])
         .args(["--cycles", "700", "--no-record", "--run-id", run_id, "--out"])
         .arg(&dir)
