@@ -41,8 +41,8 @@ pub const STALL_TIMEOUT: Duration = Duration::from_secs(20);
 /// Realtime: references go out at least this many cycles ahead of the mission's decisions
 /// ([`Flight::issue_references`], [`reference_lookahead`]).
 pub const REFERENCE_LOOKAHEAD: u64 = 4;
-/// [s] Realtime: and at least this far ahead in time. The supervisor's late wakes the attribution
-/// has seen were 2.5-7.6 ms (docs/stack.md); longer stalls take the whole machine.
+/// [s] Realtime: and at least this far ahead in time. The late supervisors the attribution has
+/// seen were about 2-7.6 ms behind (docs/stack.md); longer stalls take the whole machine.
 pub const REFERENCE_LOOKAHEAD_S: f64 = 0.008;
 
 /// The cycles references go out ahead at `rate_hz` under the realtime schedule: the more of
