@@ -271,13 +271,23 @@ pub struct ReplayCheck {
 }
 
 /// [`ReplayCheck::rule`].
-pub const REPLAY_RULE: &str = "a compute miss's stage window is replayed in-process from flight.mcap (the same inputs, the same solve, bit for bit); work = the replayed solve's wall time + the window's CPU time outside the solve in the run; machine when work <= share and the run's CPU time >= 2 x work (the core ran the same work at least twice as slowly), else compute";
+pub const REPLAY_RULE: &str = "a compute miss's stage window is replayed in-process from flight.mcap (the same inputs, the same solve, bit for bit); work = the replayed solve's wall time + the window's CPU time outside the solve in the run, divided by the window's slowdown (run solve / replayed solve) when that is at least 2; machine when work <= share and the run's CPU time >= 2 x work (the core ran the same work at least twice as slowly), else compute";
 
 /// The verdict of [`ReplayedWork::cause`] and the work [µs]: the stage's window in the run took
 /// `cpu_us` of CPU, its solve `solve_us` of wall time; the same solve replayed takes
 /// `replayed_us`; the stage's share is `share_us`.
+///
+/// The window's CPU time outside the solve (its drains, the recorder's copies, the Status) is not
+/// replayed. When the run took at least twice as long over the window's own solve as the replay,
+/// the core ran that window slowly, and the rest of it is counted at the same slowdown (since
+/// 2026-12-21: windows of 2.6-3.4 ms of CPU around solves of 46-134 µs that replay in 4.6-7.6 µs
+/// were compute by their CPU time outside the solve alone). A solve the run did not slow keeps the
+/// rest at its CPU time.
 pub fn judge_replayed(cpu_us: f64, solve_us: f64, replayed_us: f64, share_us: f64) -> (Cause, f64) {
-    let work = replayed_us + (cpu_us - solve_us).max(0.0);
+    let slowdown = solve_us / replayed_us;
+    let outside = (cpu_us - solve_us).max(0.0);
+    let outside = if slowdown >= 2.0 { outside / slowdown } else { outside };
+    let work = replayed_us + outside;
     let machine = work.is_finite() && work <= share_us && cpu_us >= 2.0 * work;
     (if machine { Cause::Machine } else { Cause::Compute }, work)
 }
@@ -1110,8 +1120,19 @@ mod tests {
     fn a_compute_miss_whose_work_replays_within_its_share_at_half_the_cost_is_the_machines() {
         let (c, work) = judge_replayed(1444.0, 1761.0, 380.0, 667.0);
         assert_eq!((c, work), (Cause::Machine, 380.0));
-        // The window's CPU outside the solve counts as work: 1444 − 1000 = 444 µs more.
-        assert_eq!(judge_replayed(1444.0, 1000.0, 380.0, 667.0), (Cause::Compute, 824.0));
+        // The window's CPU outside the solve counts as work: 1444 − 400 = 1044 µs more, at its CPU
+        // time when the run did not slow the solve (400 against 380 replayed).
+        assert_eq!(judge_replayed(1444.0, 400.0, 380.0, 667.0), (Cause::Compute, 1424.0));
+        // When it did (1000 against 380: 2.6 times), the rest of the window is counted at the
+        // same slowdown: 444 / 2.63 µs.
+        let (c, work) = judge_replayed(1444.0, 1000.0, 380.0, 667.0);
+        assert!(c == Cause::Machine && (work - (380.0 + 444.0 * 0.38)).abs() < 1e-9, "{c:?} {work}");
+        // The 2026-12-21 bench's mpc-inner window: 3288.1 µs of CPU around a solve of 57.4 µs that
+        // replays in 7.55 µs: 3230.7 / 7.6 + 7.55 = 432.6 µs of work, the machine's.
+        let (c, work) = judge_replayed(3288.1, 57.4, 7.55, 666.7);
+        assert!(c == Cause::Machine && (work - 432.4).abs() < 0.5, "{c:?} {work}");
+        // The same window with a solve the run slowed only twice: 1615 µs of work, compute.
+        assert_eq!(judge_replayed(3288.1, 57.4, 28.7, 666.7).0, Cause::Compute, "over the share even so");
         assert_eq!(judge_replayed(1444.0, 1400.0, 700.0, 667.0).0, Cause::Compute, "the work itself is over");
         assert_eq!(judge_replayed(700.0, 700.0, 400.0, 667.0).0, Cause::Compute, "under twice the replay");
         assert_eq!(judge_replayed(1444.0, 1761.0, f64::NAN, 667.0).0, Cause::Compute, "no replayed cost");
