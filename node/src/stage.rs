@@ -81,9 +81,10 @@ impl AppliedByOthers {
 }
 
 /// The references of the cycles a stage may still step: the current one, the next (the supervisor
-/// sends reference k + 1 while cycle k is still being computed) and, realtime, those a supervisor
-/// that was held up sends at once when it runs again (every reference it owes, in one burst: with
-/// two slots a burst of more than two lost the ones the stage was about to step on).
+/// sends reference k + 1 while cycle k is still being computed) and, realtime, those it sends ahead
+/// and those a supervisor that was held up sends at once when it runs again (every reference it
+/// owes, in one burst: with two slots a burst of more than two lost the ones the stage was about
+/// to step on).
 pub struct References(Box<[Option<msg::Reference>; REFERENCE_SLOTS]>);
 
 /// Slots of [`References`]: the references the supervisor sends ahead under the realtime schedule

@@ -247,7 +247,8 @@ pub struct ReplayedWork {
     /// [µs] the same solve replayed from the recording (the least of the replays).
     pub replayed_solve_us: f64,
     /// [µs] the work the window holds at the replayed cost: the replayed solve plus the window's
-    /// CPU time outside the solve in the run.
+    /// CPU time outside the solve in the run, at the window's slowdown when that is at least 2
+    /// ([`judge_replayed`]).
     pub work_us: f64,
     /// Compute when the work exceeds the share or the run's CPU time was under twice it, else
     /// machine: the core ran the same work at least twice as slowly as it runs.
@@ -280,9 +281,9 @@ pub const REPLAY_RULE: &str = "a compute miss's stage window is replayed in-proc
 /// The window's CPU time outside the solve (its drains, the recorder's copies, the Status) is not
 /// replayed. When the run took at least twice as long over the window's own solve as the replay,
 /// the core ran that window slowly, and the rest of it is counted at the same slowdown (since
-/// 2026-12-21: windows of 2.6-3.4 ms of CPU around solves of 46-134 µs that replay in 4.6-7.6 µs
-/// were compute by their CPU time outside the solve alone). A solve the run did not slow keeps the
-/// rest at its CPU time.
+/// 2026-12-21: windows of 2.6-3.4 ms of CPU around solves of 46-134 µs that replay in 4.6-8.3 µs,
+/// the solve itself run 7.6-16 times slower, were compute by their CPU time outside the solve
+/// alone). A solve the run did not slow keeps the rest at its CPU time.
 pub fn judge_replayed(cpu_us: f64, solve_us: f64, replayed_us: f64, share_us: f64) -> (Cause, f64) {
     let slowdown = solve_us / replayed_us;
     let outside = (cpu_us - solve_us).max(0.0);

@@ -718,7 +718,8 @@ impl<'a> Flight<'a> {
     /// The completion rule of the schedule for cycle k: lockstep, every message of the cycle is
     /// in; realtime, also the plant's truth of k with a truth of k + 2 (a stage that fell behind
     /// skipped to the newest data, so some messages of k never come), and lost when no truth of k
-    /// came while one of k + 4 did. Never before the reference of k + 1 is out (or k is the last).
+    /// came while one of k + 4 did. Never before the mission has decided the reference of k + 1 (or k
+    /// is the last).
     fn completion(&mut self, k: u64) -> Completion {
         // (Decided, not only sent: a reference sent ahead may still change at a landing.)
         let issued = self.decided > k || self.decided + 1 == self.cycles;
