@@ -366,6 +366,10 @@ enum Command {
         /// Do not ask for SCHED_FIFO.
         #[arg(long)]
         no_fifo: bool,
+        /// Cases flown at a time. 1 (the default) flies each stack alone on the machine, for the
+        /// detection and recovery times; more shortens the matrix (the test suite flies 2).
+        #[arg(long, default_value_t = 1)]
+        jobs: usize,
     },
     /// One process of the stack (started by `run`; not for direct use).
     #[command(hide = true)]
@@ -600,13 +604,14 @@ fn run(cli: Cli) -> Result<()> {
             report_flight(&result, &out, wall)?;
         }
         Command::Role { role, args } => crate::role::run(&role, args)?,
-        Command::Faults { flight, cycles, at, rate, no_fifo } => {
+        Command::Faults { flight, cycles, at, rate, no_fifo, jobs } => {
             let (cfg, out) = flight.resolve(Scenario::Hover, "-faults")?;
             anyhow::ensure!(
                 rate.is_finite() && (1.0..=20_000.0).contains(&rate),
                 "--rate {rate} is invalid: use 1 to 20000 Hz"
             );
             anyhow::ensure!(cfg.fault.is_empty(), "--fault is not for `faults`: it flies its own matrix of faults");
+            anyhow::ensure!((1..=20).contains(&jobs), "--jobs = {jobs} is invalid: fly 1 to 20 cases at a time");
             supervisor::stack::check(&cfg)?;
             let v = Vehicle::new(cfg.vehicle.clone())?;
             flight::mission::Mission::new(&cfg, &v)?.set_cycles(cycles)?;
@@ -624,6 +629,7 @@ fn run(cli: Cli) -> Result<()> {
                 out: out.clone(),
                 exe,
                 fifo: !no_fifo,
+                jobs,
             };
             let bar = indicatif::ProgressBar::new(0);
             bar.set_style(

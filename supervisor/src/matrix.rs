@@ -1,6 +1,6 @@
 //! `dfuav-stack faults`: the fault matrix {kill, stop 200 ms, drop 10 %, corrupt, delay spike
 //! 5 ms} × {plant, estimator, mpc-outer, mpc-inner}, each case one realtime stack flight with one
-//! fault; a table of detection and recovery times, tracking error, rejects and the verdict.
+//! fault (flown `jobs` at a time); a table of detection and recovery times, tracking error, rejects and the verdict.
 
 use std::path::PathBuf;
 
@@ -33,6 +33,8 @@ pub struct MatrixOptions {
     pub exe: PathBuf,
     /// Ask for SCHED_FIFO.
     pub fifo: bool,
+    /// Cases flown at a time (1: one after the other, each stack alone on the machine).
+    pub jobs: usize,
 }
 
 /// One case's outcome.
@@ -177,15 +179,32 @@ pub fn run_case(o: &MatrixOptions, f: &Fault, n: usize) -> Result<Case> {
     })
 }
 
-/// Flies every case; writes faults.json and faults.md into `o.out`. `progress(done, total, next)`
-/// is told before each case (the command line's progress bar).
-pub fn run(o: &MatrixOptions, progress: &dyn Fn(usize, usize, &str)) -> Result<(String, Vec<Case>)> {
+/// Flies every case, `o.jobs` at a time (in case order); writes faults.json and faults.md into
+/// `o.out`. `progress(done, total, next)` is told as each case starts (the command line's progress
+/// bar). The first case that cannot be flown (in case order) is the error.
+pub fn run(o: &MatrixOptions, progress: &(dyn Fn(usize, usize, &str) + Sync)) -> Result<(String, Vec<Case>)> {
+    anyhow::ensure!(o.jobs >= 1, "jobs = {} is invalid: fly at least 1 case at a time", o.jobs);
     std::fs::create_dir_all(&o.out).with_context(|| format!("creating {}", o.out.display()))?;
     let all = cases(o.at_s);
-    let mut out = Vec::new();
-    for (n, f) in all.iter().enumerate() {
-        progress(n, all.len(), &spec(f));
-        out.push(run_case(o, f, n)?);
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let slots: Vec<std::sync::Mutex<Option<Result<Case>>>> = all.iter().map(|_| std::sync::Mutex::new(None)).collect();
+    std::thread::scope(|s| {
+        for _ in 0..o.jobs.min(all.len()) {
+            s.spawn(|| {
+                loop {
+                    let n = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some(f) = all.get(n) else { break };
+                    progress(n, all.len(), &spec(f));
+                    let case = run_case(o, f, n);
+                    *slots[n].lock().unwrap_or_else(std::sync::PoisonError::into_inner) = Some(case);
+                }
+            });
+        }
+    });
+    let mut out = Vec::with_capacity(all.len());
+    for (slot, f) in slots.into_iter().zip(&all) {
+        let case = slot.into_inner().unwrap_or_else(std::sync::PoisonError::into_inner);
+        out.push(case.with_context(|| format!("the case {} was not flown", spec(f)))??);
     }
     let ms = |v: Option<f64>| v.map_or("—".to_owned(), |v| format!("{v:.1}"));
     let mut md = String::from(
@@ -211,11 +230,12 @@ pub fn run(o: &MatrixOptions, progress: &dyn Fn(usize, usize, &str)) -> Result<(
     }
     let passed = out.iter().filter(|c| c.pass).count();
     md += &format!(
-        "\n{passed} of {} cases pass ({} cycles at {} Hz each, fault at {} s; error < {MAX_POSITION_ERROR_M} m, no bad command applied, no box or rate bound broken, detected, recovered, a killed process back).\n",
+        "\n{passed} of {} cases pass ({} cycles at {} Hz each, fault at {} s, {} case(s) at a time; error < {MAX_POSITION_ERROR_M} m, no bad command applied, no box or rate bound broken, detected, recovered, a killed process back).\n",
         out.len(),
         o.cycles,
         o.rate_hz,
-        o.at_s
+        o.at_s,
+        o.jobs
     );
     std::fs::write(o.out.join("faults.md"), &md)?;
     std::fs::write(o.out.join("faults.json"), serde_json::to_string_pretty(&out)? + "\n")?;
