@@ -253,6 +253,149 @@ fn campaign_file(file: &Option<PathBuf>, o: &CampaignOverrides) -> Result<crate:
     Ok(c)
 }
 
+/// `run`'s options.
+#[derive(Debug, clap::Args)]
+struct RunArgs {
+    #[command(flatten)]
+    flight: FlightArgs,
+    /// Run id of the stack (isolates its topics from other stacks) [default: r<pid>].
+    #[arg(long)]
+    run_id: Option<String>,
+    /// Core plan: `none` (the OS places them), a core for every process, `chain` (plant and stages
+    /// on the last core, the supervisor on the first), `split` (plant and supervisor on the first core, the stages on the last),
+    /// or PROCESS=CORE,... [default: `chain` under `--schedule realtime` (the fewest misses and
+    /// the lowest overhead `bench` measured, docs/stack.md), `none` in lockstep].
+    #[arg(long)]
+    pin: Option<String>,
+    /// lockstep: each cycle waits for the last (reproduces sim bit for bit); realtime: the plant
+    /// paces itself at --rate and holds the last command when one misses its deadline.
+    #[arg(long, value_enum, default_value = "lockstep")]
+    schedule: Schedule,
+    /// Realtime cycle rate [Hz] (100 = the control period in wall time; higher runs faster than real time).
+    #[arg(long, default_value_t = 100.0)]
+    rate: f64,
+    /// Realtime: do not ask for SCHED_FIFO (by default every process asks, and warns when not permitted).
+    #[arg(long)]
+    no_fifo: bool,
+    /// Do not record the flight (by default every process records what it consumes and
+    /// publishes, and the run directory gets flight.mcap: docs/stack.md "Flight recorder").
+    #[arg(long)]
+    no_record: bool,
+    /// Fly only the first N cycles of the scenario [default: all].
+    #[arg(long)]
+    cycles: Option<u64>,
+}
+
+/// `bench`'s options.
+#[derive(Debug, clap::Args)]
+struct BenchArgs {
+    #[command(flatten)]
+    flight: FlightArgs,
+    /// [Hz] realtime cycle rate.
+    #[arg(long, default_value_t = 500.0)]
+    rate: f64,
+    /// Cycles to fly (and raw round trips); past the scenario's end its last reference is held.
+    #[arg(long, default_value_t = 3000)]
+    cycles: u64,
+    /// Core plan: `none`, a core for every process, `chain`, `split`, or PROCESS=CORE,... (as
+    /// for run) [default: chain: on 2 vCPUs it measured the fewest misses and a third of the
+    /// hop latency of `none` and `split`, docs/stack.md].
+    #[arg(long)]
+    pin: Option<String>,
+    /// Find the highest rate (250 Hz doubling up to 16 kHz) with zero stack-attributed deadline
+    /// misses (compute + transport: latency.json `misses`) in --cycles cycles; the raw miss count
+    /// and the machine's share are printed beside each.
+    #[arg(long)]
+    sweep: bool,
+    /// Do not ask for SCHED_FIFO.
+    #[arg(long)]
+    no_fifo: bool,
+    /// Fly without the flight recorder (pure latency; by default the stack records, as `run` does).
+    #[arg(long)]
+    no_record: bool,
+    /// Also fly the stack without the recorder in the same invocation and report the recorder's
+    /// cost (overhead ratio and e2e p99 with and without).
+    #[arg(long, conflicts_with = "no_record")]
+    record_cost: bool,
+    /// [s] the machine-noise probe on each core before and after the stack (a lone SCHED_FIFO
+    /// sleeper to the same deadlines: what the machine alone does); 0 skips it.
+    #[arg(long, default_value_t = 2.0)]
+    probe_s: f64,
+}
+
+/// `faults`'s options.
+#[derive(Debug, clap::Args)]
+struct FaultsArgs {
+    #[command(flatten)]
+    flight: FlightArgs,
+    /// Cycles of each flight.
+    #[arg(long, default_value_t = 500)]
+    cycles: u64,
+    /// [s] flight time the fault starts.
+    #[arg(long, default_value_t = 2.0)]
+    at: f64,
+    /// [Hz] realtime cycle rate.
+    #[arg(long, default_value_t = 100.0)]
+    rate: f64,
+    /// Do not ask for SCHED_FIFO.
+    #[arg(long)]
+    no_fifo: bool,
+    /// Cases flown at a time. 1 (the default) flies each stack alone on the machine, for the
+    /// detection and recovery times; more shortens the matrix (the test suite flies 2).
+    #[arg(long, default_value_t = 1)]
+    jobs: usize,
+}
+
+/// `compare`'s options.
+#[derive(Debug, clap::Args)]
+struct CompareArgs {
+    /// Output directory.
+    #[arg(long, default_value = "runs/compare")]
+    out: PathBuf,
+    /// One seed for every run (the same as `--seeds N`).
+    #[arg(long, conflicts_with = "seeds")]
+    seed: Option<u64>,
+    /// Seeds to fly every cell on (comma-separated); the tables are their means. The default
+    /// seeds were not used to choose the default tuning.
+    #[arg(long, value_delimiter = ',', default_values_t = crate::compare::DEFAULT_SEEDS)]
+    seeds: Vec<u64>,
+    /// Parallel runs (the machine has 2 cores).
+    #[arg(long, default_value_t = 2)]
+    jobs: usize,
+    /// Tuned run files of the laws (`DIR/mpc.toml`, `DIR/lqti.toml`, from `tune`); default tuning otherwise.
+    #[arg(long)]
+    tuning: Option<PathBuf>,
+    /// Instead of the tables: the equal-effort view, every law flown (wind set) with both loops'
+    /// input weights multiplied by each of `--input-weights`; writes pareto.md, pareto.csv, pareto.png.
+    #[arg(long)]
+    pareto: bool,
+    /// Input-weight multipliers of `--pareto` (comma-separated, each in (0, 1000]).
+    #[arg(long, value_delimiter = ',', default_values_t = crate::pareto::INPUT_WEIGHTS, requires = "pareto")]
+    input_weights: Vec<f64>,
+}
+
+/// `tune`'s options.
+#[derive(Debug, clap::Args)]
+struct TuneArgs {
+    /// Output directory (mpc.toml, lqti.toml, report.md, pareto.png).
+    #[arg(long, default_value = "runs/tuning")]
+    out: PathBuf,
+    /// Training seeds (comma-separated); keep them apart from compare's.
+    #[arg(long, value_delimiter = ',', default_values_t = crate::tune::TRAINING_SEEDS)]
+    seeds: Vec<u64>,
+    /// Seeds a tie of steps 2 and 3 is settled on (comma-separated; apart from --seeds and from
+    /// compare's): the candidates within 0.005 of the best are rescored on them.
+    #[arg(long, value_delimiter = ',', default_values_t = crate::tune::TIE_SEEDS)]
+    tie_seeds: Vec<u64>,
+    /// Parallel runs (the machine has 2 cores).
+    #[arg(long, default_value_t = 2)]
+    jobs: usize,
+    /// Run step 3 (the per-point multipliers) alone, from the laws' tunings of a previous run in
+    /// DIR (mpc.toml, lqti.toml, report.md); writes into --out.
+    #[arg(long, value_name = "DIR")]
+    points_from: Option<PathBuf>,
+}
+
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Trim state and input, continuous A and B, eigenvalues and controllability of a flight mode.
@@ -279,98 +422,17 @@ enum Command {
     /// Fly a scenario through the multi-process stack: the supervisor starts plant, estimator,
     /// mpc-outer and mpc-inner as processes over iceoryx2 shared memory and drives them in lockstep.
     /// The flight log equals `sim`'s bit for bit. Default: the autonomous mission, MPC, wind.
-    Run {
-        #[command(flatten)]
-        flight: FlightArgs,
-        /// Run id of the stack (isolates its topics from other stacks) [default: r<pid>].
-        #[arg(long)]
-        run_id: Option<String>,
-        /// Core plan: `none` (the OS places them), a core for every process, `chain` (plant and stages
-        /// on the last core, the supervisor on the first), `split` (plant and supervisor on the first core, the stages on the last),
-        /// or PROCESS=CORE,... [default: `chain` under `--schedule realtime` (the fewest misses and
-        /// the lowest overhead `bench` measured, docs/stack.md), `none` in lockstep].
-        #[arg(long)]
-        pin: Option<String>,
-        /// lockstep: each cycle waits for the last (reproduces sim bit for bit); realtime: the plant
-        /// paces itself at --rate and holds the last command when one misses its deadline.
-        #[arg(long, value_enum, default_value = "lockstep")]
-        schedule: Schedule,
-        /// Realtime cycle rate [Hz] (100 = the control period in wall time; higher runs faster than real time).
-        #[arg(long, default_value_t = 100.0)]
-        rate: f64,
-        /// Realtime: do not ask for SCHED_FIFO (by default every process asks, and warns when not permitted).
-        #[arg(long)]
-        no_fifo: bool,
-        /// Do not record the flight (by default every process records what it consumes and
-        /// publishes, and the run directory gets flight.mcap: docs/stack.md "Flight recorder").
-        #[arg(long)]
-        no_record: bool,
-        /// Fly only the first N cycles of the scenario [default: all].
-        #[arg(long)]
-        cycles: Option<u64>,
-    },
+    Run(RunArgs),
     /// Benchmark on this machine: the stack under the realtime schedule for --cycles cycles at
     /// --rate, and in the same invocation a raw iceoryx2 ping-pong (same payload, same pacing) and the
     /// same flight in-process. Prints e2e, hop, stage and lateness percentiles, deadline misses and
     /// the overhead ratio; writes latency.json, .hgrm files and stack.json. Default flight: adh, MPC.
-    Bench {
-        #[command(flatten)]
-        flight: FlightArgs,
-        /// [Hz] realtime cycle rate.
-        #[arg(long, default_value_t = 500.0)]
-        rate: f64,
-        /// Cycles to fly (and raw round trips); past the scenario's end its last reference is held.
-        #[arg(long, default_value_t = 3000)]
-        cycles: u64,
-        /// Core plan: `none`, a core for every process, `chain`, `split`, or PROCESS=CORE,... (as
-        /// for run) [default: chain: on 2 vCPUs it measured the fewest misses and a third of the
-        /// hop latency of `none` and `split`, docs/stack.md].
-        #[arg(long)]
-        pin: Option<String>,
-        /// Find the highest rate (250 Hz doubling up to 16 kHz) with zero stack-attributed deadline
-        /// misses (compute + transport: latency.json `misses`) in --cycles cycles; the raw miss count
-        /// and the machine's share are printed beside each.
-        #[arg(long)]
-        sweep: bool,
-        /// Do not ask for SCHED_FIFO.
-        #[arg(long)]
-        no_fifo: bool,
-        /// Fly without the flight recorder (pure latency; by default the stack records, as `run` does).
-        #[arg(long)]
-        no_record: bool,
-        /// Also fly the stack without the recorder in the same invocation and report the recorder's
-        /// cost (overhead ratio and e2e p99 with and without).
-        #[arg(long, conflicts_with = "no_record")]
-        record_cost: bool,
-        /// [s] the machine-noise probe on each core before and after the stack (a lone SCHED_FIFO
-        /// sleeper to the same deadlines: what the machine alone does); 0 skips it.
-        #[arg(long, default_value_t = 2.0)]
-        probe_s: f64,
-    },
+    Bench(BenchArgs),
     /// The fault matrix {kill, stop 200 ms, drop 10 %, corrupt 300 ms, delay spike 5 ms} × {plant,
     /// estimator, mpc-outer, mpc-inner}: one realtime stack flight per case (default: hover, MPC,
     /// wind); prints detection and recovery times, tracking error, rejects and a verdict per case;
     /// writes faults.md and faults.json. Exit 1 when a case fails.
-    Faults {
-        #[command(flatten)]
-        flight: FlightArgs,
-        /// Cycles of each flight.
-        #[arg(long, default_value_t = 500)]
-        cycles: u64,
-        /// [s] flight time the fault starts.
-        #[arg(long, default_value_t = 2.0)]
-        at: f64,
-        /// [Hz] realtime cycle rate.
-        #[arg(long, default_value_t = 100.0)]
-        rate: f64,
-        /// Do not ask for SCHED_FIFO.
-        #[arg(long)]
-        no_fifo: bool,
-        /// Cases flown at a time. 1 (the default) flies each stack alone on the machine, for the
-        /// detection and recovery times; more shortens the matrix (the test suite flies 2).
-        #[arg(long, default_value_t = 1)]
-        jobs: usize,
-    },
+    Faults(FaultsArgs),
     /// One process of the stack (started by `run`; not for direct use).
     #[command(hide = true)]
     Role {
@@ -381,52 +443,10 @@ enum Command {
         args: crate::role::RoleCli,
     },
     /// MPC vs LQTI on every scenario under wind and wind+uncertainty: the paper's Tables 2-4 and claims.
-    Compare {
-        /// Output directory.
-        #[arg(long, default_value = "runs/compare")]
-        out: PathBuf,
-        /// One seed for every run (the same as `--seeds N`).
-        #[arg(long, conflicts_with = "seeds")]
-        seed: Option<u64>,
-        /// Seeds to fly every cell on (comma-separated); the tables are their means. The default
-        /// seeds were not used to choose the default tuning.
-        #[arg(long, value_delimiter = ',', default_values_t = crate::compare::DEFAULT_SEEDS)]
-        seeds: Vec<u64>,
-        /// Parallel runs (the machine has 2 cores).
-        #[arg(long, default_value_t = 2)]
-        jobs: usize,
-        /// Tuned run files of the laws (`DIR/mpc.toml`, `DIR/lqti.toml`, from `tune`); default tuning otherwise.
-        #[arg(long)]
-        tuning: Option<PathBuf>,
-        /// Instead of the tables: the equal-effort view, every law flown (wind set) with both loops'
-        /// input weights multiplied by each of `--input-weights`; writes pareto.md, pareto.csv, pareto.png.
-        #[arg(long)]
-        pareto: bool,
-        /// Input-weight multipliers of `--pareto` (comma-separated, each in (0, 1000]).
-        #[arg(long, value_delimiter = ',', default_values_t = crate::pareto::INPUT_WEIGHTS, requires = "pareto")]
-        input_weights: Vec<f64>,
-    },
+    Compare(CompareArgs),
     /// Tune both laws by one automatic procedure on training seeds: the shared position weight,
     /// then each law's own knobs (MPC horizon and r_delta, then its integral action; LQTI integral weights); writes run files.
-    Tune {
-        /// Output directory (mpc.toml, lqti.toml, report.md, pareto.png).
-        #[arg(long, default_value = "runs/tuning")]
-        out: PathBuf,
-        /// Training seeds (comma-separated); keep them apart from compare's.
-        #[arg(long, value_delimiter = ',', default_values_t = crate::tune::TRAINING_SEEDS)]
-        seeds: Vec<u64>,
-        /// Seeds a tie of steps 2 and 3 is settled on (comma-separated; apart from --seeds and from
-        /// compare's): the candidates within 0.005 of the best are rescored on them.
-        #[arg(long, value_delimiter = ',', default_values_t = crate::tune::TIE_SEEDS)]
-        tie_seeds: Vec<u64>,
-        /// Parallel runs (the machine has 2 cores).
-        #[arg(long, default_value_t = 2)]
-        jobs: usize,
-        /// Run step 3 (the per-point multipliers) alone, from the laws' tunings of a previous run in
-        /// DIR (mpc.toml, lqti.toml, report.md); writes into --out.
-        #[arg(long, value_name = "DIR")]
-        points_from: Option<PathBuf>,
-    },
+    Tune(TuneArgs),
     /// Monte-Carlo campaign: every scenario × law of a campaign file flown on N sampled draws
     /// (vehicle factors, turbulence, delays, initial offset) on every core; writes samples.csv,
     /// report.md, report.json and figures. `campaign merge DIR... --out DIR` combines shards;
@@ -521,6 +541,270 @@ fn vehicle(path: &Option<PathBuf>) -> Result<Vehicle> {
     Ok(Vehicle::new(params)?)
 }
 
+/// The `run` command.
+fn run_stack(a: RunArgs) -> Result<()> {
+    let RunArgs { flight, run_id, pin, schedule, rate, no_fifo, no_record, cycles } = a;
+    anyhow::ensure!(
+        rate.is_finite() && (1.0..=20_000.0).contains(&rate),
+        "--rate {rate} is invalid: use 1 to 20000 Hz"
+    );
+    let realtime_hz = (schedule == Schedule::Realtime).then_some(rate);
+    let pin =
+        node::pin::PinPlan::parse(pin.as_deref().unwrap_or(node::pin::PinPlan::default_for(realtime_hz.is_some())))?;
+    let (cfg, out) = flight.resolve(Scenario::Autonomous, "-stack")?;
+    if !cfg.fault.is_empty() && realtime_hz.is_none() {
+        bail!(
+            "{} fault(s) planned under the lockstep schedule: faults need deadlines, use `--schedule realtime`",
+            cfg.fault.len()
+        );
+    }
+    let run_id = run_id.unwrap_or_else(|| format!("r{}", std::process::id()));
+    bus::topic::check_run_id(&run_id).map_err(anyhow::Error::msg)?;
+    let exe = crate::role::process_exe()?;
+    supervisor::stack::check(&cfg)?;
+    let opts = supervisor::stack::StackOptions {
+        cfg,
+        out: out.clone(),
+        run_id,
+        exe,
+        pin,
+        realtime_hz,
+        max_cycles: cycles,
+        fifo: !no_fifo,
+        record: !no_record,
+        witness: true,
+    };
+    let started = std::time::Instant::now();
+    let (result, report) = supervisor::stack::run(&opts).map_err(|e| e.context(StackFailed))?;
+    let wall = started.elapsed().as_secs_f64();
+    println!(
+        "stack {} ({}): {} processes, started in {:.2} s, {} cycles at {:.0} cycles/s, {} deadline misses{}; measurement → actuator_cmd p50 {:.1} µs, p99 {:.1} µs",
+        report.run_id,
+        report.schedule,
+        report.processes,
+        report.startup_s,
+        report.cycles,
+        report.cycles_per_s,
+        report.deadline_misses,
+        match report.deadline_misses {
+            0 => String::new(),
+            _ => format!(
+                " ({}; latency.json lists each)",
+                report.miss_causes.iter().map(|(c, n)| format!("{c} {n}")).collect::<Vec<_>>().join(", ")
+            ),
+        },
+        report.e2e.p50_us,
+        report.e2e.p99_us
+    );
+    report_flight(&result, &out, wall)?;
+    Ok(())
+}
+
+/// The `bench` command.
+fn bench(a: BenchArgs) -> Result<()> {
+    let BenchArgs { flight, rate, cycles, pin, sweep, no_fifo, no_record, record_cost, probe_s } = a;
+    anyhow::ensure!(
+        probe_s.is_finite() && (0.0..=600.0).contains(&probe_s),
+        "--probe-s {probe_s} is invalid: use 0 (no probe) to 600 s"
+    );
+    let (cfg, out) = flight.resolve(Scenario::Adh, "-bench")?;
+    anyhow::ensure!(
+        rate.is_finite() && (1.0..=20_000.0).contains(&rate),
+        "--rate {rate} is invalid: use 1 to 20000 Hz"
+    );
+    let pin = node::pin::PinPlan::parse(pin.as_deref().unwrap_or("chain"))?;
+    supervisor::stack::check(&cfg)?;
+    let v = Vehicle::new(cfg.vehicle.clone())?;
+    flight::mission::Mission::new(&cfg, &v)?.set_cycles(cycles)?;
+    let exe = crate::role::process_exe()?;
+    let rates: Vec<f64> = if sweep {
+        std::iter::successors(Some(250.0), |r| Some(r * 2.0)).take_while(|r| *r <= 16_000.0).collect()
+    } else {
+        vec![rate]
+    };
+    let bar = indicatif::ProgressBar::new(rates.len() as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} rates {msg}").expect("valid template"));
+    let (mut best, mut rows) = (None, Vec::new());
+    for r in rates {
+        bar.set_message(format!("{r} Hz"));
+        let rate_out = if sweep { out.join(format!("{r}hz")) } else { out.clone() };
+        let o = supervisor::bench::BenchOptions {
+            cfg: cfg.clone(),
+            rate_hz: r,
+            cycles,
+            pin,
+            out: rate_out.clone(),
+            exe: exe.clone(),
+            fifo: !no_fifo,
+            record: !no_record,
+            record_cost,
+            probe_s,
+        };
+        let (text, report) = supervisor::bench::run(&o).map_err(|e| e.context(StackFailed))?;
+        // A compute miss whose work, replayed from this run's recording, fits its share and
+        // ran at least twice as slowly in the run is the machine's (docs/stack.md). Without a
+        // recording of this run (--no-record; a stale flight.mcap is not this run's) or when
+        // the replay fails, the compute misses stay compute.
+        let check = match report.recording {
+            Some(_) => crate::replay::check_misses(&rate_out).unwrap_or_else(|e| {
+                tracing::warn!(
+                    "the replay check of {} failed ({e:#}); its compute misses stay compute",
+                    rate_out.display()
+                );
+                None
+            }),
+            None => None,
+        };
+        bar.suspend(|| {
+            println!("{text}");
+            if let Some(c) = &check {
+                println!("{}", crate::replay::render_check(c));
+            }
+        });
+        bar.inc(1);
+        let stack_attributed = check.as_ref().map_or(report.stack_attributed_misses, |c| c.stack_attributed);
+        let checked = match &check {
+            Some(_) => format!(", {} before the replay check", report.stack_attributed_misses),
+            None => String::new(),
+        };
+        rows.push(format!(
+            "{r:>7} Hz: {} misses, {stack_attributed} stack-attributed{checked} ({})",
+            report.deadline_misses,
+            report.miss_causes.iter().map(|(c, n)| format!("{c} {n}")).collect::<Vec<_>>().join(", ")
+        ));
+        if stack_attributed > 0 && sweep {
+            break;
+        }
+        best = Some(r);
+    }
+    bar.finish_and_clear();
+    if sweep {
+        println!("sweep, {cycles} cycles per rate ({:?}):\n{}", cfg.controller, rows.join("\n"));
+        match best {
+            Some(r) => println!("highest rate with zero stack-attributed misses in {cycles} cycles: {r} Hz"),
+            None => println!("no rate from 250 Hz up held {cycles} cycles without a stack-attributed miss"),
+        }
+    }
+    println!("results in {}", out.display());
+    Ok(())
+}
+
+/// The `faults` command.
+fn faults(a: FaultsArgs) -> Result<()> {
+    let FaultsArgs { flight, cycles, at, rate, no_fifo, jobs } = a;
+    let (cfg, out) = flight.resolve(Scenario::Hover, "-faults")?;
+    anyhow::ensure!(
+        rate.is_finite() && (1.0..=20_000.0).contains(&rate),
+        "--rate {rate} is invalid: use 1 to 20000 Hz"
+    );
+    anyhow::ensure!(cfg.fault.is_empty(), "--fault is not for `faults`: it flies its own matrix of faults");
+    anyhow::ensure!((1..=20).contains(&jobs), "--jobs = {jobs} is invalid: fly 1 to 20 cases at a time");
+    supervisor::stack::check(&cfg)?;
+    let v = Vehicle::new(cfg.vehicle.clone())?;
+    flight::mission::Mission::new(&cfg, &v)?.set_cycles(cycles)?;
+    let flight_s = cycles as f64 * cfg.cascade.inner.ts_s;
+    anyhow::ensure!(
+        at.is_finite() && at >= 0.0 && at + 1.5 <= flight_s,
+        "--at {at} s is invalid: a fault must start at least 1.5 s before the end of the {flight_s} s flight (--cycles {cycles})"
+    );
+    let exe = crate::role::process_exe()?;
+    let o = supervisor::matrix::MatrixOptions {
+        cfg,
+        cycles,
+        at_s: at,
+        rate_hz: rate,
+        out: out.clone(),
+        exe,
+        fifo: !no_fifo,
+        jobs,
+    };
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").expect("valid template"));
+    let progress = |done: usize, total: usize, next: &str| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+        bar.set_message(next.to_owned());
+    };
+    let cases = supervisor::matrix::run(&o, &progress);
+    bar.finish_and_clear();
+    let (md, cases) = cases.map_err(|e| e.context(StackFailed))?;
+    println!(
+        "{md}
+results in {}",
+        out.display()
+    );
+    let failed = cases.iter().filter(|c| !c.pass).count();
+    if failed > 0 {
+        return Err(
+            anyhow::Error::new(FlightFailed).context(format!("{failed} fault case(s) failed (see {})", out.display()))
+        );
+    }
+    Ok(())
+}
+
+/// The `compare` command.
+fn compare(a: CompareArgs) -> Result<()> {
+    let CompareArgs { out, seed, seeds, jobs, tuning, pareto, input_weights } = a;
+    anyhow::ensure!((1..=64).contains(&jobs), "--jobs = {jobs} is invalid: must be in [1, 64]");
+    let seeds = seed.map_or(seeds, |s| vec![s]);
+    anyhow::ensure!(!seeds.is_empty(), "--seeds is empty: give at least one seed, e.g. --seeds 11,12");
+    let tunings = match &tuning {
+        Some(dir) => crate::compare::Tunings::from_dir(dir).with_context(|| format!("--tuning {}", dir.display()))?,
+        None => crate::compare::Tunings::default(),
+    };
+    let started = std::time::Instant::now();
+    if pareto {
+        for &k in &input_weights {
+            anyhow::ensure!(
+                k > 0.0 && k <= 1000.0,
+                "--input-weights has {k}: every multiplier must be in (0, 1000], e.g. 0.5,1,2"
+            );
+        }
+        anyhow::ensure!(!input_weights.is_empty(), "--input-weights is empty: give e.g. 0.5,1,2");
+        let s = crate::pareto::sweep(&seeds, &input_weights, jobs, &tunings)?;
+        let md = crate::pareto::write(&out, &s)?;
+        println!("{md}");
+        println!(
+            "{} runs in {:.1} s; pareto.md, pareto.csv, pareto.png in {}",
+            s.curves.len() * input_weights.len() * seeds.len(),
+            started.elapsed().as_secs_f64(),
+            out.display()
+        );
+        return Ok(());
+    }
+    let cells = crate::compare::run_matrix(&out, &seeds, jobs, &tunings)?;
+    let md = crate::compare::write(&out, &cells)?;
+    println!("{md}");
+    println!("{} runs in {:.1} s; tables in {}", cells.len(), started.elapsed().as_secs_f64(), out.display());
+    Ok(())
+}
+
+/// The `tune` command.
+fn tune(a: TuneArgs) -> Result<()> {
+    let TuneArgs { out, seeds, tie_seeds, jobs, points_from } = a;
+    anyhow::ensure!((1..=64).contains(&jobs), "--jobs = {jobs} is invalid: must be in [1, 64]");
+    anyhow::ensure!(!seeds.is_empty(), "--seeds is empty: give at least one seed, e.g. --seeds 101,102");
+    anyhow::ensure!(
+        !tie_seeds.is_empty(),
+        "--tie-seeds is empty: give at least one seed apart from --seeds, e.g. --tie-seeds 104,105"
+    );
+    if let Some(s) = tie_seeds.iter().find(|s| seeds.contains(s)) {
+        anyhow::bail!(
+            "--tie-seeds contains {s}, which is also a training seed (--seeds): a tie must be settled on seeds the step did not score on"
+        );
+    }
+    let started = std::time::Instant::now();
+    let t = match &points_from {
+        Some(dir) => crate::tune::tune_points_from(dir, &seeds, &tie_seeds, jobs)
+            .with_context(|| format!("--points-from {}", dir.display()))?,
+        None => crate::tune::tune(&seeds, &tie_seeds, jobs)?,
+    };
+    let md = crate::tune::write(&out, &t, &seeds)?;
+    println!("{md}");
+    println!("tuned in {:.1} s; run files in {}", started.elapsed().as_secs_f64(), out.display());
+    Ok(())
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Models { mode, format, ts_s, vehicle: path } => {
@@ -547,257 +831,12 @@ fn run(cli: Cli) -> Result<()> {
             result.write(&dir)?;
             report_flight(&result, &dir, wall)?;
         }
-        Command::Run { flight, run_id, pin, schedule, rate, no_fifo, no_record, cycles } => {
-            anyhow::ensure!(
-                rate.is_finite() && (1.0..=20_000.0).contains(&rate),
-                "--rate {rate} is invalid: use 1 to 20000 Hz"
-            );
-            let realtime_hz = (schedule == Schedule::Realtime).then_some(rate);
-            let pin = node::pin::PinPlan::parse(
-                pin.as_deref().unwrap_or(node::pin::PinPlan::default_for(realtime_hz.is_some())),
-            )?;
-            let (cfg, out) = flight.resolve(Scenario::Autonomous, "-stack")?;
-            if !cfg.fault.is_empty() && realtime_hz.is_none() {
-                bail!(
-                    "{} fault(s) planned under the lockstep schedule: faults need deadlines, use `--schedule realtime`",
-                    cfg.fault.len()
-                );
-            }
-            let run_id = run_id.unwrap_or_else(|| format!("r{}", std::process::id()));
-            bus::topic::check_run_id(&run_id).map_err(anyhow::Error::msg)?;
-            let exe = crate::role::process_exe()?;
-            supervisor::stack::check(&cfg)?;
-            let opts = supervisor::stack::StackOptions {
-                cfg,
-                out: out.clone(),
-                run_id,
-                exe,
-                pin,
-                realtime_hz,
-                max_cycles: cycles,
-                fifo: !no_fifo,
-                record: !no_record,
-                witness: true,
-            };
-            let started = std::time::Instant::now();
-            let (result, report) = supervisor::stack::run(&opts).map_err(|e| e.context(StackFailed))?;
-            let wall = started.elapsed().as_secs_f64();
-            println!(
-                "stack {} ({}): {} processes, started in {:.2} s, {} cycles at {:.0} cycles/s, {} deadline misses{}; measurement → actuator_cmd p50 {:.1} µs, p99 {:.1} µs",
-                report.run_id,
-                report.schedule,
-                report.processes,
-                report.startup_s,
-                report.cycles,
-                report.cycles_per_s,
-                report.deadline_misses,
-                match report.deadline_misses {
-                    0 => String::new(),
-                    _ => format!(
-                        " ({}; latency.json lists each)",
-                        report.miss_causes.iter().map(|(c, n)| format!("{c} {n}")).collect::<Vec<_>>().join(", ")
-                    ),
-                },
-                report.e2e.p50_us,
-                report.e2e.p99_us
-            );
-            report_flight(&result, &out, wall)?;
-        }
+        Command::Run(a) => run_stack(a)?,
         Command::Role { role, args } => crate::role::run(&role, args)?,
-        Command::Faults { flight, cycles, at, rate, no_fifo, jobs } => {
-            let (cfg, out) = flight.resolve(Scenario::Hover, "-faults")?;
-            anyhow::ensure!(
-                rate.is_finite() && (1.0..=20_000.0).contains(&rate),
-                "--rate {rate} is invalid: use 1 to 20000 Hz"
-            );
-            anyhow::ensure!(cfg.fault.is_empty(), "--fault is not for `faults`: it flies its own matrix of faults");
-            anyhow::ensure!((1..=20).contains(&jobs), "--jobs = {jobs} is invalid: fly 1 to 20 cases at a time");
-            supervisor::stack::check(&cfg)?;
-            let v = Vehicle::new(cfg.vehicle.clone())?;
-            flight::mission::Mission::new(&cfg, &v)?.set_cycles(cycles)?;
-            let flight_s = cycles as f64 * cfg.cascade.inner.ts_s;
-            anyhow::ensure!(
-                at.is_finite() && at >= 0.0 && at + 1.5 <= flight_s,
-                "--at {at} s is invalid: a fault must start at least 1.5 s before the end of the {flight_s} s flight (--cycles {cycles})"
-            );
-            let exe = crate::role::process_exe()?;
-            let o = supervisor::matrix::MatrixOptions {
-                cfg,
-                cycles,
-                at_s: at,
-                rate_hz: rate,
-                out: out.clone(),
-                exe,
-                fifo: !no_fifo,
-                jobs,
-            };
-            let bar = indicatif::ProgressBar::new(0);
-            bar.set_style(
-                indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").expect("valid template"),
-            );
-            let progress = |done: usize, total: usize, next: &str| {
-                bar.set_length(total as u64);
-                bar.set_position(done as u64);
-                bar.set_message(next.to_owned());
-            };
-            let cases = supervisor::matrix::run(&o, &progress);
-            bar.finish_and_clear();
-            let (md, cases) = cases.map_err(|e| e.context(StackFailed))?;
-            println!(
-                "{md}
-results in {}",
-                out.display()
-            );
-            let failed = cases.iter().filter(|c| !c.pass).count();
-            if failed > 0 {
-                return Err(anyhow::Error::new(FlightFailed)
-                    .context(format!("{failed} fault case(s) failed (see {})", out.display())));
-            }
-        }
-        Command::Bench { flight, rate, cycles, pin, sweep, no_fifo, no_record, record_cost, probe_s } => {
-            anyhow::ensure!(
-                probe_s.is_finite() && (0.0..=600.0).contains(&probe_s),
-                "--probe-s {probe_s} is invalid: use 0 (no probe) to 600 s"
-            );
-            let (cfg, out) = flight.resolve(Scenario::Adh, "-bench")?;
-            anyhow::ensure!(
-                rate.is_finite() && (1.0..=20_000.0).contains(&rate),
-                "--rate {rate} is invalid: use 1 to 20000 Hz"
-            );
-            let pin = node::pin::PinPlan::parse(pin.as_deref().unwrap_or("chain"))?;
-            supervisor::stack::check(&cfg)?;
-            let v = Vehicle::new(cfg.vehicle.clone())?;
-            flight::mission::Mission::new(&cfg, &v)?.set_cycles(cycles)?;
-            let exe = crate::role::process_exe()?;
-            let rates: Vec<f64> = if sweep {
-                std::iter::successors(Some(250.0), |r| Some(r * 2.0)).take_while(|r| *r <= 16_000.0).collect()
-            } else {
-                vec![rate]
-            };
-            let bar = indicatif::ProgressBar::new(rates.len() as u64);
-            bar.set_style(
-                indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} rates {msg}").expect("valid template"),
-            );
-            let (mut best, mut rows) = (None, Vec::new());
-            for r in rates {
-                bar.set_message(format!("{r} Hz"));
-                let rate_out = if sweep { out.join(format!("{r}hz")) } else { out.clone() };
-                let o = supervisor::bench::BenchOptions {
-                    cfg: cfg.clone(),
-                    rate_hz: r,
-                    cycles,
-                    pin,
-                    out: rate_out.clone(),
-                    exe: exe.clone(),
-                    fifo: !no_fifo,
-                    record: !no_record,
-                    record_cost,
-                    probe_s,
-                };
-                let (text, report) = supervisor::bench::run(&o).map_err(|e| e.context(StackFailed))?;
-                // A compute miss whose work, replayed from this run's recording, fits its share and
-                // ran at least twice as slowly in the run is the machine's (docs/stack.md). Without a
-                // recording of this run (--no-record; a stale flight.mcap is not this run's) or when
-                // the replay fails, the compute misses stay compute.
-                let check = match report.recording {
-                    Some(_) => crate::replay::check_misses(&rate_out).unwrap_or_else(|e| {
-                        tracing::warn!(
-                            "the replay check of {} failed ({e:#}); its compute misses stay compute",
-                            rate_out.display()
-                        );
-                        None
-                    }),
-                    None => None,
-                };
-                bar.suspend(|| {
-                    println!("{text}");
-                    if let Some(c) = &check {
-                        println!("{}", crate::replay::render_check(c));
-                    }
-                });
-                bar.inc(1);
-                let stack_attributed = check.as_ref().map_or(report.stack_attributed_misses, |c| c.stack_attributed);
-                let checked = match &check {
-                    Some(_) => format!(", {} before the replay check", report.stack_attributed_misses),
-                    None => String::new(),
-                };
-                rows.push(format!(
-                    "{r:>7} Hz: {} misses, {stack_attributed} stack-attributed{checked} ({})",
-                    report.deadline_misses,
-                    report.miss_causes.iter().map(|(c, n)| format!("{c} {n}")).collect::<Vec<_>>().join(", ")
-                ));
-                if stack_attributed > 0 && sweep {
-                    break;
-                }
-                best = Some(r);
-            }
-            bar.finish_and_clear();
-            if sweep {
-                println!("sweep, {cycles} cycles per rate ({:?}):\n{}", cfg.controller, rows.join("\n"));
-                match best {
-                    Some(r) => println!("highest rate with zero stack-attributed misses in {cycles} cycles: {r} Hz"),
-                    None => println!("no rate from 250 Hz up held {cycles} cycles without a stack-attributed miss"),
-                }
-            }
-            println!("results in {}", out.display());
-        }
-        Command::Compare { out, seed, seeds, jobs, tuning, pareto, input_weights } => {
-            anyhow::ensure!((1..=64).contains(&jobs), "--jobs = {jobs} is invalid: must be in [1, 64]");
-            let seeds = seed.map_or(seeds, |s| vec![s]);
-            anyhow::ensure!(!seeds.is_empty(), "--seeds is empty: give at least one seed, e.g. --seeds 11,12");
-            let tunings = match &tuning {
-                Some(dir) => {
-                    crate::compare::Tunings::from_dir(dir).with_context(|| format!("--tuning {}", dir.display()))?
-                }
-                None => crate::compare::Tunings::default(),
-            };
-            let started = std::time::Instant::now();
-            if pareto {
-                for &k in &input_weights {
-                    anyhow::ensure!(
-                        k > 0.0 && k <= 1000.0,
-                        "--input-weights has {k}: every multiplier must be in (0, 1000], e.g. 0.5,1,2"
-                    );
-                }
-                anyhow::ensure!(!input_weights.is_empty(), "--input-weights is empty: give e.g. 0.5,1,2");
-                let s = crate::pareto::sweep(&seeds, &input_weights, jobs, &tunings)?;
-                let md = crate::pareto::write(&out, &s)?;
-                println!("{md}");
-                println!(
-                    "{} runs in {:.1} s; pareto.md, pareto.csv, pareto.png in {}",
-                    s.curves.len() * input_weights.len() * seeds.len(),
-                    started.elapsed().as_secs_f64(),
-                    out.display()
-                );
-                return Ok(());
-            }
-            let cells = crate::compare::run_matrix(&out, &seeds, jobs, &tunings)?;
-            let md = crate::compare::write(&out, &cells)?;
-            println!("{md}");
-            println!("{} runs in {:.1} s; tables in {}", cells.len(), started.elapsed().as_secs_f64(), out.display());
-        }
-        Command::Tune { out, seeds, tie_seeds, jobs, points_from } => {
-            anyhow::ensure!((1..=64).contains(&jobs), "--jobs = {jobs} is invalid: must be in [1, 64]");
-            anyhow::ensure!(!seeds.is_empty(), "--seeds is empty: give at least one seed, e.g. --seeds 101,102");
-            anyhow::ensure!(
-                !tie_seeds.is_empty(),
-                "--tie-seeds is empty: give at least one seed apart from --seeds, e.g. --tie-seeds 104,105"
-            );
-            if let Some(s) = tie_seeds.iter().find(|s| seeds.contains(s)) {
-                anyhow::bail!(
-                    "--tie-seeds contains {s}, which is also a training seed (--seeds): a tie must be settled on seeds the step did not score on"
-                );
-            }
-            let started = std::time::Instant::now();
-            let t = match &points_from {
-                Some(dir) => crate::tune::tune_points_from(dir, &seeds, &tie_seeds, jobs)
-                    .with_context(|| format!("--points-from {}", dir.display()))?,
-                None => crate::tune::tune(&seeds, &tie_seeds, jobs)?,
-            };
-            let md = crate::tune::write(&out, &t, &seeds)?;
-            println!("{md}");
-            println!("tuned in {:.1} s; run files in {}", started.elapsed().as_secs_f64(), out.display());
-        }
+        Command::Faults(a) => faults(a)?,
+        Command::Bench(a) => bench(a)?,
+        Command::Compare(a) => compare(a)?,
+        Command::Tune(a) => tune(a)?,
         Command::Campaign { action: None, args } => {
             let c = campaign_file(&args.file, &args.overrides)?;
             let shard = match &args.shard {
