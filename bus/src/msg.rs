@@ -561,6 +561,28 @@ pub enum Reject {
     },
 }
 
+/// A stage's input with a value that is not finite (the bus refuses such a message; a caller
+/// in-process may not have): the stage does not step on it, and its state is untouched.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+#[error("the {input}'s `{field}` is not finite ({value}): the stage does not step on it")]
+pub struct NotFiniteInput {
+    /// The message.
+    pub input: &'static str,
+    /// Its field.
+    pub field: &'static str,
+    /// The first value that is not finite.
+    pub value: f64,
+}
+
+/// The first value of `v` (field `field` of message `input`) that is not finite, as a
+/// [`NotFiniteInput`].
+pub fn check_finite(input: &'static str, field: &'static str, v: &[f64]) -> Result<(), NotFiniteInput> {
+    match v.iter().find(|x| !x.is_finite()) {
+        Some(value) => Err(NotFiniteInput { input, field, value: *value }),
+        None => Ok(()),
+    }
+}
+
 /// Receive-side checks of a payload (the header's sequence is checked by the port).
 pub trait Validate {
     /// The header.

@@ -52,7 +52,7 @@ impl Stage for Inner {
     }
 
     fn refuses(&self, err: &anyhow::Error) -> bool {
-        matches!(err.downcast_ref::<StageError>(), Some(StageError::NotFinite { .. }))
+        matches!(err.downcast_ref::<StageError>(), Some(StageError::NotFinite(_)))
     }
 
     fn step(&mut self, sp: &msg::AttitudeSetpoint, r: &msg::Reference) -> Result<(msg::ActuatorCmd, msg::Status)> {

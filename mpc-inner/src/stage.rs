@@ -22,25 +22,9 @@ pub enum StageError {
     /// A loop design or solve failed.
     #[error(transparent)]
     Loop(#[from] TrackerError),
-    /// An input that is not finite (the bus refuses such a message; a caller in-process may not
-    /// have): the stage does not step on it, and its state is untouched.
-    #[error("the {input}'s `{field}` is not finite ({value}): the stage does not step on it")]
-    NotFinite {
-        /// The message.
-        input: &'static str,
-        /// Its field.
-        field: &'static str,
-        /// The first value that is not finite.
-        value: f64,
-    },
-}
-
-/// The first value of `v` that is not finite, as a [`StageError::NotFinite`].
-fn finite(input: &'static str, field: &'static str, v: &[f64]) -> Result<(), StageError> {
-    match v.iter().find(|x| !x.is_finite()) {
-        Some(value) => Err(StageError::NotFinite { input, field, value: *value }),
-        None => Ok(()),
-    }
+    /// An input that is not finite: the stage does not step on it, and its state is untouched.
+    #[error(transparent)]
+    NotFinite(#[from] msg::NotFiniteInput),
 }
 
 /// The scheduled attitude loop.
@@ -135,10 +119,10 @@ impl InnerStage {
         if !r.header.armed() {
             return Ok((msg::ActuatorCmd { header, ..Default::default() }, status));
         }
-        finite("estimate", "x", &est.x)?;
-        finite("estimate", "d", &est.d)?;
-        finite("setpoint", "throttle_dev", &[sp.throttle_dev])?;
-        finite("setpoint", "att_err_cmd_rad", &sp.att_err_cmd_rad)?;
+        msg::check_finite("estimate", "x", &est.x)?;
+        msg::check_finite("estimate", "d", &est.d)?;
+        msg::check_finite("setpoint", "throttle_dev", &[sp.throttle_dev])?;
+        msg::check_finite("setpoint", "att_err_cmd_rad", &sp.att_err_cmd_rad)?;
         let (level, switch) = self.schedule.select(&r.now.reference());
         let trim = r.now.trim(&level);
         if let Some(sw) = switch.filter(|_| self.stepped) {
@@ -296,11 +280,20 @@ mod tests {
             est.d[4] = f64::INFINITY;
             let sp = msg::AttitudeSetpoint { header: header(0), ..Default::default() };
             let e = s.step(&est, &sp, &hover(0)).expect_err("refused");
-            assert!(matches!(e, StageError::NotFinite { input: "estimate", field: "d", .. }), "{kind:?}: {e}");
+            assert!(
+                matches!(e, StageError::NotFinite(msg::NotFiniteInput { input: "estimate", field: "d", .. })),
+                "{kind:?}: {e}"
+            );
             let est = msg::StateEstimate { header: header(0), ..Default::default() };
             let bad = msg::AttitudeSetpoint { header: header(0), throttle_dev: f64::NAN, ..Default::default() };
             let e = s.step(&est, &bad, &hover(0)).expect_err("refused");
-            assert!(matches!(e, StageError::NotFinite { input: "setpoint", field: "throttle_dev", .. }), "{e}");
+            assert!(
+                matches!(
+                    e,
+                    StageError::NotFinite(msg::NotFiniteInput { input: "setpoint", field: "throttle_dev", .. })
+                ),
+                "{e}"
+            );
             let (cmd, st) = s.step(&est, &sp, &hover(1)).unwrap();
             assert_eq!(st.solved, 1);
             use bus::msg::Validate;

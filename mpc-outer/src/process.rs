@@ -44,7 +44,7 @@ impl Stage for Outer {
     }
 
     fn refuses(&self, err: &anyhow::Error) -> bool {
-        matches!(err.downcast_ref::<StageError>(), Some(StageError::NotFinite { .. }))
+        matches!(err.downcast_ref::<StageError>(), Some(StageError::NotFinite(_)))
     }
 
     fn step(&mut self, e: &msg::StateEstimate, r: &msg::Reference) -> Result<(msg::AttitudeSetpoint, msg::Status)> {

@@ -22,17 +22,9 @@ pub enum StageError {
     /// A loop design or solve failed.
     #[error(transparent)]
     Loop(#[from] TrackerError),
-    /// An input that is not finite (the bus refuses such a message; a caller in-process may not
-    /// have): the stage does not step on it, and its state is untouched.
-    #[error("the {input}'s `{field}` is not finite ({value}): the stage does not step on it")]
-    NotFinite {
-        /// The message.
-        input: &'static str,
-        /// Its field.
-        field: &'static str,
-        /// The first value that is not finite.
-        value: f64,
-    },
+    /// An input that is not finite: the stage does not step on it, and its state is untouched.
+    #[error(transparent)]
+    NotFinite(#[from] msg::NotFiniteInput),
     /// A setting does not fit.
     #[error("`{field}` = {value} is invalid: {fix}")]
     Setting {
@@ -67,14 +59,6 @@ impl AttitudeLoopDesign<'_> {
         let q = control::tracker::diag(self.q);
         let r = control::tracker::diag(self.r);
         Ok(control::tracker::step_response_lag(&m.A, &m.B, &h, &q, &r, self.ts_s, (3.0 / self.ts_s) as usize)?)
-    }
-}
-
-/// The first value of `v` that is not finite, as a [`StageError::NotFinite`].
-fn finite(input: &'static str, field: &'static str, v: &[f64]) -> Result<(), StageError> {
-    match v.iter().find(|x| !x.is_finite()) {
-        Some(value) => Err(StageError::NotFinite { input, field, value: *value }),
-        None => Ok(()),
     }
 }
 
@@ -217,8 +201,8 @@ impl OuterStage {
         if !r.header.armed() {
             return Ok((msg::AttitudeSetpoint { header, ..Default::default() }, status));
         }
-        finite("estimate", "x", &est.x)?;
-        finite("estimate", "d", &est.d)?;
+        msg::check_finite("estimate", "x", &est.x)?;
+        msg::check_finite("estimate", "d", &est.d)?;
         let reference = r.now.reference();
         let (level, switch) = self.schedule.select(&reference);
         let trim = r.now.trim(&level);
@@ -408,7 +392,10 @@ mod tests {
             let mut x = [0.0; 12];
             x[4] = f64::NAN;
             let e = s.step(&estimate(0, x), &hover(0, cfg.horizon)).expect_err("refused");
-            assert!(matches!(e, StageError::NotFinite { input: "estimate", field: "x", .. }), "{kind:?}: {e}");
+            assert!(
+                matches!(e, StageError::NotFinite(msg::NotFiniteInput { input: "estimate", field: "x", .. })),
+                "{kind:?}: {e}"
+            );
             assert!(e.to_string().contains("`x` is not finite"), "{e}");
             for k in 0..=every {
                 let (sp, st) = s.step(&estimate(k, [0.0; 12]), &hover(k, cfg.horizon)).unwrap();
