@@ -21,7 +21,7 @@ fn scratch(name: &str) -> std::path::PathBuf {
 fn every_fault_of_the_matrix_is_detected_and_recovered_with_no_bad_command_applied_and_the_hover_held() {
     let dir = scratch("fault-matrix");
     let out = std::process::Command::new(EXE)
-        .args(["faults", "--cycles", "300", "--at", "1", "--jobs", "2", "--out"])
+        .args(["faults", "--cycles", "350", "--at", "1", "--jobs", "2", "--out"])
         .arg(&dir)
         .output()
         .unwrap();
