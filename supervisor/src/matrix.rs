@@ -1,6 +1,7 @@
 //! `dfuav-stack faults`: the fault matrix {kill, stop 200 ms, drop 10 %, corrupt, delay spike
 //! 5 ms} × {plant, estimator, mpc-outer, mpc-inner}, each case one realtime stack flight with one
-//! fault (flown `jobs` at a time); a table of detection and recovery times, tracking error, rejects and the verdict.
+//! fault (flown `jobs` at a time); a table of detection and recovery times, tracking error, rejects
+//! and the verdict.
 
 use std::path::PathBuf;
 
@@ -179,31 +180,36 @@ pub fn run_case(o: &MatrixOptions, f: &Fault, n: usize) -> Result<Case> {
     })
 }
 
-/// Flies every case, `o.jobs` at a time (in case order); writes faults.json and faults.md into
-/// `o.out`. `progress(done, total, next)` is told as each case starts (the command line's progress
-/// bar). The first case that cannot be flown (in case order) is the error.
+/// Flies every case, `o.jobs` at a time (taken in case order); writes faults.json and faults.md
+/// into `o.out`. `progress(done, total, next)` is told as each case starts (the command line's
+/// progress bar). A case that cannot be flown stops the taking of new ones, and the first such
+/// case in case order is the error.
 pub fn run(o: &MatrixOptions, progress: &(dyn Fn(usize, usize, &str) + Sync)) -> Result<(String, Vec<Case>)> {
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    use std::sync::{Mutex, PoisonError};
     anyhow::ensure!(o.jobs >= 1, "jobs = {} is invalid: fly at least 1 case at a time", o.jobs);
     std::fs::create_dir_all(&o.out).with_context(|| format!("creating {}", o.out.display()))?;
     let all = cases(o.at_s);
-    let next = std::sync::atomic::AtomicUsize::new(0);
-    let slots: Vec<std::sync::Mutex<Option<Result<Case>>>> = all.iter().map(|_| std::sync::Mutex::new(None)).collect();
+    let (next, done, failed) = (AtomicUsize::new(0), AtomicUsize::new(0), AtomicBool::new(false));
+    let slots: Vec<Mutex<Option<Result<Case>>>> = all.iter().map(|_| Mutex::new(None)).collect();
     std::thread::scope(|s| {
         for _ in 0..o.jobs.min(all.len()) {
             s.spawn(|| {
-                loop {
-                    let n = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                while !failed.load(Ordering::Relaxed) {
+                    let n = next.fetch_add(1, Ordering::Relaxed);
                     let Some(f) = all.get(n) else { break };
-                    progress(n, all.len(), &spec(f));
+                    progress(done.load(Ordering::Relaxed), all.len(), &spec(f));
                     let case = run_case(o, f, n);
-                    *slots[n].lock().unwrap_or_else(std::sync::PoisonError::into_inner) = Some(case);
+                    failed.fetch_or(case.is_err(), Ordering::Relaxed);
+                    *slots[n].lock().unwrap_or_else(PoisonError::into_inner) = Some(case);
+                    done.fetch_add(1, Ordering::Relaxed);
                 }
             });
         }
     });
     let mut out = Vec::with_capacity(all.len());
     for (slot, f) in slots.into_iter().zip(&all) {
-        let case = slot.into_inner().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let case = slot.into_inner().unwrap_or_else(PoisonError::into_inner);
         out.push(case.with_context(|| format!("the case {} was not flown", spec(f)))??);
     }
     let ms = |v: Option<f64>| v.map_or("—".to_owned(), |v| format!("{v:.1}"));

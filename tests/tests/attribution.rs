@@ -61,7 +61,11 @@ fn each_miss_has_its_cause_compute_fault_or_machine_and_the_counts_add_up() {
         witness: true,
     };
     // From outside the stack: SIGSTOP mpc-outer for 150 ms once it has waited for 400 inputs
-    // (about 4 s of flight, one wait per cycle: the earlier stalls are over, 5 s of flight left).
+    // since it announced itself ready (about 4 s of flight, one wait per cycle: the earlier stalls
+    // are over, 5 s of flight left). Counted from its ready line, not from its start: waiting for
+    // the other processes' ports at start-up takes voluntary switches too, and on a loaded machine
+    // enough of them to stop it before the flight.
+    let log = dir.join("logs/mpc-outer.log");
     let stopper = std::thread::spawn(move || {
         let pid = child_pid("mpc-outer", run_id, Duration::from_secs(30)).expect("mpc-outer started");
         let waits = || {
@@ -72,7 +76,13 @@ fn each_miss_has_its_cause_compute_fault_or_machine_and_the_counts_add_up() {
                 .unwrap_or(0)
         };
         let t0 = Instant::now();
-        while waits() < 400 && t0.elapsed() < Duration::from_secs(60) {
+        let ready = || std::fs::read_to_string(&log).is_ok_and(|l| l.contains("ready"));
+        while !ready() && t0.elapsed() < Duration::from_secs(60) {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        assert!(ready(), "mpc-outer did not announce itself ready in 60 s");
+        let base = waits();
+        while waits() < base + 400 && t0.elapsed() < Duration::from_secs(60) {
             std::thread::sleep(Duration::from_millis(10));
         }
         let p = nix::unistd::Pid::from_raw(pid);
