@@ -87,6 +87,16 @@ pub mod flags {
     /// (Status) the process slept an injected delay or stall in this cycle (`[inject]` or a fault
     /// of the plan): a deadline miss of the cycle is the injection's.
     pub const INJECTED: u32 = 1 << 8;
+    /// A publisher's warm-up: the message's default with only its stamps, its source and this
+    /// flag (`Publisher::warm_up`), sent once when its subscribers are connected, before the
+    /// flight. Subscribers absorb it unread: the first delivery on a connection maps the
+    /// publisher's data segment (measured: 100-500 µs in a stage's cycle 0 at 2 kHz), and this
+    /// pays it before the flight. A publisher's later message flagged so is refused.
+    pub const WARMUP: u32 = 1 << 9;
+    /// (Status, state Starting) the process has drained every subscriber it flies with after the
+    /// supervisor's warm-up tick, so every warm-up sent to it is absorbed: the supervisor starts
+    /// the flight once every process has said so.
+    pub const WARMED: u32 = 1 << 10;
 }
 
 /// Who published a message.

@@ -21,7 +21,7 @@ type PubSubFactory<T> = iceoryx2::service::port_factory::publish_subscribe::Port
 type EventFactory = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
 
 /// A payload that can travel on the bus.
-pub trait Message: Validate + Copy + Debug + ZeroCopySend + 'static {
+pub trait Message: Validate + Copy + Debug + Default + PartialEq + ZeroCopySend + 'static {
     /// The header, for the port to stamp.
     fn header_mut(&mut self) -> &mut Header;
 }
@@ -187,6 +187,17 @@ impl<T: Message> Publisher<T> {
         self.send_as_is(msg)
     }
 
+    /// Sends the warm-up ([`flags::WARMUP`](crate::msg::flags::WARMUP)): the default message
+    /// with only `source` and the flag, stamped like any other. Once, after the subscribers are
+    /// connected and before the first real message: they absorb it unread, and the first delivery
+    /// on each connection (the subscriber maps the publisher's data segment then) is paid before
+    /// the flight.
+    pub fn warm_up(&mut self, source: u32) -> Result<usize, BusError> {
+        let mut m = T::default();
+        *m.header_mut() = Header { source, flags: crate::msg::flags::WARMUP, ..Header::default() };
+        self.send(m)
+    }
+
     /// Sends `msg` with its header as it is (sequence number and publish time not stamped) and
     /// notifies: what a misbehaving publisher does, for the tests of every subscriber's checks.
     pub fn send_as_is(&mut self, msg: T) -> Result<usize, BusError> {
@@ -211,6 +222,21 @@ pub struct Rejects {
     /// New publisher ports of a source already seen (a restarted process; or anybody else
     /// publishing under its source): its sequence is checked from its first message on.
     pub restarts: u64,
+    /// Warm-ups absorbed (not refusals: a publisher's first message, [`Publisher::warm_up`]).
+    pub warmups: u64,
+}
+
+/// `msg` is a warm-up ([`Publisher::warm_up`]): the default message with only the publisher's
+/// stamps, a source and [`flags::WARMUP`](crate::msg::flags::WARMUP).
+fn is_warm_up<T: Message>(msg: &T) -> bool {
+    let h = *msg.header();
+    if h.flags != crate::msg::flags::WARMUP {
+        return false;
+    }
+    let mut w = T::default();
+    *w.header_mut() =
+        Header { seq: h.seq, publish_ns: h.publish_ns, source: h.source, flags: h.flags, ..Header::default() };
+    w == *msg
 }
 
 /// Receives `T`, validates it and counts what it refuses.
@@ -318,10 +344,23 @@ impl<T: Message> Subscriber<T> {
             drop(sample); // return the chunk to the publisher at once
             received += 1;
             let h = msg.header();
+            // A publisher's first message may be its warm-up: it starts the publisher's sequence
+            // and is absorbed unread. Flagged so later, or not the plain default, it is refused.
+            let first = !seqs.iter().any(|s| s.seen > 0 && s.id == id);
+            if first && is_warm_up(&msg) {
+                if let Ok((_, restarted)) = sequence(&mut seqs, received, id, h.source, h.seq) {
+                    rejects.restarts += u64::from(restarted);
+                }
+                rejects.warmups += 1;
+                continue;
+            }
             // The sequence first (a payload refused still uses up its number), then the payload.
             let verdict = sequence(&mut seqs, received, id, h.source, h.seq).and_then(|(gap, restarted)| {
                 rejects.gaps = rejects.gaps.saturating_add(gap);
                 rejects.restarts += u64::from(restarted);
+                if h.flags & crate::msg::flags::WARMUP != 0 {
+                    return Err(Reject::OutOfRange("header.flags (a warm-up after the publisher's first message)"));
+                }
                 msg.check()
             });
             match verdict {

@@ -74,3 +74,40 @@ fn a_bad_run_id_is_refused_by_name() {
     let e = Node::new("x", "a/b").err().expect("refused").to_string();
     assert!(e.contains("a/b") && e.contains("A-Za-z0-9"), "{e}");
 }
+
+#[test]
+fn a_publishers_warm_up_is_absorbed_unread_and_anything_else_flagged_so_is_refused() {
+    use bus::msg::flags::WARMUP;
+    let id = run_id("warmup");
+    let n = Node::new("both", &id).unwrap();
+    let sub = n.subscriber(&ACTUATOR_CMD).unwrap();
+    let mut publ = n.publisher(&ACTUATOR_CMD).unwrap();
+    let mut got = Vec::new();
+    // The warm-up starts the publisher's sequence unread: no gap before its first message.
+    assert_eq!(publ.warm_up(5).unwrap(), 1);
+    assert_eq!(sub.drain(|m| got.push(m.header.cycle)).unwrap(), 0);
+    publ.send(cmd(0, 0.5)).unwrap();
+    sub.drain(|m| got.push(m.header.cycle)).unwrap();
+    assert_eq!(got, vec![0]);
+    let r = sub.rejects();
+    assert_eq!((r.warmups, r.gaps, r.out_of_range, r.restarts), (1, 0, 0, 0));
+    // A second warm-up from the same publisher is refused, and so is a message of the stream
+    // with the flag.
+    publ.warm_up(5).unwrap();
+    let mut flagged = cmd(1, 0.5);
+    flagged.header.flags = WARMUP;
+    publ.send(flagged).unwrap();
+    publ.send(cmd(2, 0.5)).unwrap();
+    sub.drain(|m| got.push(m.header.cycle)).unwrap();
+    assert_eq!(got, vec![0, 2]);
+    let r = sub.rejects();
+    assert_eq!((r.warmups, r.out_of_range, r.gaps), (1, 2, 0));
+    // A new publisher's first message flagged so but not the plain default (a payload) is refused.
+    let mut other = n.publisher(&ACTUATOR_CMD).unwrap();
+    let mut forged = cmd(3, 0.7);
+    forged.header.flags = WARMUP;
+    other.send(forged).unwrap();
+    sub.drain(|m| got.push(m.header.cycle)).unwrap();
+    assert_eq!(got, vec![0, 2]);
+    assert_eq!((sub.rejects().warmups, sub.rejects().out_of_range), (1, 3));
+}

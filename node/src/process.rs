@@ -49,6 +49,36 @@ pub fn connect<T: Message>(node: &Node, p: &Publisher<T>, t: &Topic<T>) -> Resul
     Ok(())
 }
 
+/// Waits until `p` has every subscriber of a complete stack ([`connect`]), then sends its
+/// warm-up under `source` ([`Publisher::warm_up`]): the subscribers absorb it before the flight
+/// (the supervisor's warm-up tick, [`say_warmed`]), so the first delivery on each
+/// connection is not paid in cycle 0.
+pub fn connect_and_warm_up<T: Message>(node: &Node, p: &mut Publisher<T>, t: &Topic<T>, source: Source) -> Result<()> {
+    connect(node, p, t)?;
+    p.warm_up(source as u32)?;
+    Ok(())
+}
+
+/// After a wake that drained every subscriber the process flies with: once the supervisor's
+/// warm-up tick has been absorbed from `ticks` (so every warm-up sent to the process before it
+/// was, too), says so on `status` once (Status state Starting, flag WARMED; `said` remembers).
+/// A restarted process never gets the tick (the tick's publisher warmed up before it existed)
+/// and never says it.
+pub fn say_warmed(
+    ticks: &Subscriber<msg::Tick>,
+    status: &mut Publisher<msg::Status>,
+    role: Role,
+    said: &mut bool,
+) -> Result<()> {
+    if *said || ticks.rejects().warmups == 0 {
+        return Ok(());
+    }
+    *said = true;
+    let header = msg::Header { source: role.source() as u32, flags: msg::flags::WARMED, ..Default::default() };
+    status.send(msg::Status::announcement(header))?;
+    Ok(())
+}
+
 /// The supervisor of pid `parent` is still this process's parent.
 pub fn parent_alive(parent: u32) -> bool {
     nix::unistd::getppid().as_raw() as u32 == parent

@@ -11,7 +11,7 @@ use bus::topic::{self, Topic};
 
 use crate::faults::Corrupt;
 use crate::inject::pause;
-use crate::process::{Process, connect, event_loop, is_fallback};
+use crate::process::{Process, connect_and_warm_up, event_loop, is_fallback, say_warmed};
 use crate::record::Rec;
 
 /// A stage of the chain as its process runs it.
@@ -182,7 +182,7 @@ pub fn run<S: Stage>(p: &mut Process, make: impl FnOnce(&Node) -> Result<S>) -> 
     let rec_truth = if S::TAKES_APPLIED { p.rec.channel("in", &topic::GROUND_TRUTH)? } else { None };
     let mut others = AppliedByOthers::default();
     p.rec.start()?;
-    connect(p.node, &out, &S::OUTPUT)?;
+    connect_and_warm_up(p.node, &mut out, &S::OUTPUT, p.role.source())?;
     p.announce()?;
     let waiter = Waiter::new()?;
     let _attached = (
@@ -196,6 +196,7 @@ pub fn run<S: Stage>(p: &mut Process, make: impl FnOnce(&Node) -> Result<S>) -> 
     let hold = crate::inject::Topic::of(&S::OUTPUT).and_then(|t| p.inject.transport_delay(t));
     let (realtime, ts_s, inject) = (p.realtime, p.ts_s, p.inject);
     let (ticks, status, faults, rec) = (&p.ticks, &mut p.status, &mut p.faults, &mut p.rec);
+    let mut warmed = false;
     event_loop(&waiter, p.parent, || {
         let stop = crate::process::shutdown_requested(ticks)?;
         stage.drain_side(rec)?;
@@ -207,6 +208,7 @@ pub fn run<S: Stage>(p: &mut Process, make: impl FnOnce(&Node) -> Result<S>) -> 
         // lockstep has no deadline to miss and leaves `cpu_ns` 0.)
         let cpu_now = || if realtime { crate::rt::thread_cpu_ns() } else { 0 };
         inputs.drain(|i| pending = Some((*i, msg::monotonic_ns(), cpu_now())))?;
+        say_warmed(ticks, status, role, &mut warmed)?;
         if let Some((input, received, cpu0)) = pending {
             let k = input.header().cycle;
             if let Some(r) = refs_k.get(k).filter(|_| stage.ready(&input, realtime)) {

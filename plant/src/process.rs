@@ -10,7 +10,9 @@ use bus::port::{Waiter, Wake};
 use bus::topic;
 use node::clock::sim_time_ns;
 use node::inject::{Topic, pause};
-use node::process::{FirstError, Process, connect, event_loop, is_fallback, parent_alive, shutdown_requested};
+use node::process::{
+    FirstError, Process, connect_and_warm_up, event_loop, is_fallback, parent_alive, say_warmed, shutdown_requested,
+};
 use node::record::Rec;
 use node::resume::Resume;
 use node::rt::sleep_until;
@@ -60,14 +62,15 @@ pub fn lockstep(p: &mut Process, mut plant: Plant) -> Result<()> {
     let mut meas = node.publisher(&topic::MEASUREMENT)?;
     let mut truth = node.publisher(&topic::GROUND_TRUTH)?;
     let (rec_cmd, rec_meas, rec_truth) = channels(p)?;
-    connect(node, &meas, &topic::MEASUREMENT)?;
-    connect(node, &truth, &topic::GROUND_TRUTH)?;
+    connect_and_warm_up(node, &mut meas, &topic::MEASUREMENT, Source::Plant)?;
+    connect_and_warm_up(node, &mut truth, &topic::GROUND_TRUTH, Source::Plant)?;
     p.announce()?;
     let waiter = Waiter::new()?;
     let _attached = (waiter.attach(&p.ticks)?, waiter.attach(&refs)?, waiter.attach(&cmds)?);
     let mut err = FirstError::default();
     let (mut pending, mut applied) = (None::<msg::Reference>, None::<u64>);
-    let (ticks, inject, rec) = (&p.ticks, p.inject, &mut p.rec);
+    let (ticks, inject, rec, status, role) = (&p.ticks, p.inject, &mut p.rec, &mut p.status, p.role);
+    let mut warmed = false;
     event_loop(&waiter, p.parent, || {
         let stop = shutdown_requested(ticks)?;
         // The command of cycle k ends it: step. The reference of cycle k + 1 (it may come early,
@@ -94,6 +97,7 @@ pub fn lockstep(p: &mut Process, mut plant: Plant) -> Result<()> {
             }
         }
         err.check()?;
+        say_warmed(ticks, status, role, &mut warmed)?;
         Ok(stop)
     })
 }
@@ -142,14 +146,18 @@ pub fn realtime(
         plant = Plant::new(cfg, gt.state(), u).context("resuming the plant")?;
         plant.resume_at(k0 as f64 * ts_s);
     }
-    connect(node, &meas, &topic::MEASUREMENT)?;
-    connect(node, &truth, &topic::GROUND_TRUTH)?;
+    connect_and_warm_up(node, &mut meas, &topic::MEASUREMENT, Source::Plant)?;
+    connect_and_warm_up(node, &mut truth, &topic::GROUND_TRUTH, Source::Plant)?;
     p.announce()?;
     let waiter = Waiter::new()?;
     let _attached = (waiter.attach(&p.ticks)?, waiter.attach(&refs)?, waiter.attach(&cmds)?);
     let (ticks, inject, parent) = (&p.ticks, p.inject, p.parent);
-    // The flight starts (or goes on) with the first reference.
-    let mut first = None;
+    // The flight starts (or goes on) with the first reference. Every subscriber the waiter
+    // wakes on is drained each wake (one left with a notification would make the wait return at
+    // once: the plant would spin at the top SCHED_FIFO priority and starve its core). Before the
+    // first reference the commands are the warm-ups, absorbed, or (a restart) commands of cycles
+    // before the plant's, which it counts as late as the flight would.
+    let (mut first, mut warmed, mut late) = (None, false, 0u64);
     while first.is_none() {
         if waiter.wait(Duration::from_millis(50))? == Wake::Terminate || shutdown_requested(ticks)? {
             return Ok(());
@@ -157,7 +165,9 @@ pub fn realtime(
         if !parent_alive(parent) {
             bail!("the supervisor (pid {parent}) is gone");
         }
+        cmds.drain(|_| late += 1)?;
         refs.drain(|r| first = first.or(Some(r.header)))?;
+        say_warmed(ticks, &mut p.status, p.role, &mut warmed)?;
     }
     let header = |k: u64| msg::Header {
         cycle: k,
@@ -175,7 +185,7 @@ pub fn realtime(
         rudder_rad: u0.rudder_rad,
         ..Default::default()
     };
-    let (mut misses, mut late, mut fallback) = (0u64, 0u64, false);
+    let (mut misses, mut fallback) = (0u64, false);
     let measure = |plant: &mut Plant,
                    faults: &mut node::faults::Injector,
                    k: u64,

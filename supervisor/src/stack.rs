@@ -162,6 +162,10 @@ pub struct TopicReport {
     pub out_of_sequence: u64,
     /// New publisher ports of a source already seen (a restarted process).
     pub publisher_restarts: u64,
+    /// Publishers' warm-ups absorbed unread (one per publisher at the start, one per restarted
+    /// publisher: `bus::port::Publisher::warm_up`).
+    #[serde(default)]
+    pub warm_ups: u64,
     /// Refused: a header implausible for the cycle recorded.
     pub implausible_header: u64,
     /// Refused, every reason.
@@ -282,14 +286,13 @@ pub fn run(opts: &StackOptions) -> Result<(SimResult, StackReport)> {
     let cores: Vec<usize> = core_affinity::get_core_ids().unwrap_or_default().iter().map(|c| c.id).collect();
     let mut stack = Stack::start(opts)?;
     let ready = stack.await_ready()?;
-    let Stack { opts, cfg, mission, rec, recovery, children, logs, node, mut pubs, subs, started } = stack;
+    stack.warm_up()?;
+    let Stack { opts, cfg, mission, rec, recovery, children, logs, node: _node, mut pubs, subs, started } = stack;
     // Per cycle the supervisor wakes on the measurement (to issue the next reference) and on the
     // ground truth: every other message of the cycle was sent before it (each stage publishes its
     // status before its result), so it is queued by then.
     let waiter = Waiter::new()?;
     let attached = (waiter.attach(&subs.meas.sub)?, waiter.attach(&subs.truth.sub)?);
-    connect(&node, &pubs.tick, &topic::TICK)?;
-    connect(&node, &pubs.reference, &topic::REFERENCE)?;
     let startup_s = started.elapsed().as_secs_f64();
     let processes = live_nodes(&opts.run_id)?;
     let mut f = Flight::new(opts, cfg, mission, rec, recovery, children, logs, ready);
@@ -504,11 +507,58 @@ impl<'a> Stack<'a> {
             }
         }
         drop(on_status);
+        Ok(Ready { fifo, locked, supervisor_fifo, normal })
+    }
+
+    /// The warm-up round, once every process has announced (so every process's publishers have
+    /// sent their warm-ups): the supervisor's own publishers send theirs, the tick's last, and
+    /// the supervisor waits until every process has drained its subscribers on that tick (Status
+    /// flag WARMED), draining its own. Every subscriber has then taken a first delivery from
+    /// every publisher it flies with, and maps no data segment in cycle 0 (measured before: a
+    /// stage's first drains took 100-500 µs there, a missed cycle 0 at 2 kHz).
+    fn warm_up(&mut self) -> Result<()> {
+        connect(&self.node, &self.pubs.tick, &topic::TICK)?;
+        connect(&self.node, &self.pubs.reference, &topic::REFERENCE)?;
+        let supervisor = Source::Supervisor as u32;
+        self.pubs.reference.warm_up(supervisor)?;
+        self.pubs.fallback.warm_up(supervisor)?;
+        self.pubs.tick.warm_up(supervisor)?;
+        let startup = Waiter::new()?;
+        let on_status = startup.attach(&self.subs.status.sub)?;
+        let mut warmed = Vec::new();
+        let since = Instant::now();
+        while warmed.len() < Role::ALL.len() {
+            match startup.wait(Duration::from_millis(200))? {
+                Wake::Terminate => bail!("terminated during start-up"),
+                Wake::Timeout | Wake::Notified => {}
+            }
+            let subs = &self.subs;
+            subs.status.drain(0, |s| {
+                if s.is_announcement() && s.header.flags & msg::flags::WARMED != 0 && !warmed.contains(&s.header.source)
+                {
+                    warmed.push(s.header.source);
+                }
+            })?;
+            subs.meas.drain(0, |_| {})?;
+            subs.est.drain(0, |_| {})?;
+            subs.sp.drain(0, |_| {})?;
+            subs.cmd.drain(0, |_| {})?;
+            subs.truth.drain(0, |_| {})?;
+            self.children.check_alive(&self.logs).context("a process of the stack failed in its warm-up")?;
+            if since.elapsed() > node::process::CONNECT_TIMEOUT {
+                bail!(
+                    "{} of the 4 processes drained their warm-ups within {} s of the warm-up tick",
+                    warmed.len(),
+                    node::process::CONNECT_TIMEOUT.as_secs()
+                );
+            }
+        }
+        drop(on_status);
         // From here on the statuses are drained when the supervisor wakes on the cycle's
         // measurement or truth: a listener would cost every stage a notification (a sendto and
         // the supervisor's recvfrom) per cycle for a wake nobody waits on.
         self.subs.status.sub.silence();
-        Ok(Ready { fifo, locked, supervisor_fifo, normal })
+        Ok(())
     }
 }
 

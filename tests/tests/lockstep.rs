@@ -75,9 +75,17 @@ fn a_whole_mission_has_no_sequence_gap_on_any_topic_and_five_live_processes() {
         ] {
             assert_eq!(v, 0, "{topic}: {k} = {v}");
         }
-        // Three statuses per cycle (estimator, both loops) plus the four start-up announcements.
-        let want = if topic == "status" { 3 * cycles + 4 } else { cycles };
+        // Three statuses per cycle (estimator, both loops) plus the four start-up announcements
+        // and the four processes' word that they absorbed their warm-ups.
+        let want = if topic == "status" { 3 * cycles + 8 } else { cycles };
         assert_eq!(t.received, want, "{topic}: received");
+        // One warm-up per publisher: two on actuator_cmd (the attitude loop, the fallback).
+        let warm_ups = match topic.as_str() {
+            "status" => 0,
+            "actuator_cmd" => 2,
+            _ => 1,
+        };
+        assert_eq!(t.warm_ups, warm_ups, "{topic}: warm-ups absorbed");
     }
     for (role, exit) in &report.exits {
         assert_eq!(exit, "exit status: 0", "{role}");

@@ -65,7 +65,11 @@ fn a_lockstep_run_is_recorded_per_topic_and_process_and_replays_bit_for_bit_for_
             assert_eq!(counts[&(channel.to_owned(), 0)], received(topic), "{law}: {channel}");
         }
         let statuses: u64 = counts.iter().filter(|((c, _), _)| c.ends_with("/out/status")).map(|(_, n)| n).sum();
-        assert_eq!(statuses + 4, received("status"), "{law}: every status but the 4 start-up announcements");
+        assert_eq!(
+            statuses + 8,
+            received("status"),
+            "{law}: every status but the 4 start-up announcements and warm-up words"
+        );
         assert_eq!(counts.len(), 18, "{law}: {counts:?}");
         assert_eq!(stack.recording.as_ref().unwrap().messages, rec.entries.len() as u64);
         assert_eq!(stack.recording.as_ref().unwrap().lost, 0);

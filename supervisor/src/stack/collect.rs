@@ -91,6 +91,7 @@ impl<T: Message + OfACycle> Follow<T> {
             out_of_range: r.out_of_range,
             out_of_sequence: r.sequence,
             publisher_restarts: r.restarts,
+            warm_ups: r.warmups,
             implausible_header: self.implausible.get(),
             rejected: self.refused(),
         }
