@@ -546,10 +546,14 @@ impl<'a> Stack<'a> {
             subs.truth.drain(0, |_| {})?;
             self.children.check_alive(&self.logs).context("a process of the stack failed in its warm-up")?;
             if since.elapsed() > node::process::CONNECT_TIMEOUT {
+                let silent: Vec<&str> =
+                    Role::ALL.iter().filter(|r| !warmed.contains(&(r.source() as u32))).map(|r| r.name()).collect();
                 bail!(
-                    "{} of the 4 processes drained their warm-ups within {} s of the warm-up tick",
-                    warmed.len(),
-                    node::process::CONNECT_TIMEOUT.as_secs()
+                    "the stack did not start: {} did not drain its warm-ups within {} s of the warm-up tick \
+                     (its log in {} says where it waits)",
+                    silent.join(", "),
+                    node::process::CONNECT_TIMEOUT.as_secs(),
+                    self.logs.display()
                 );
             }
         }
