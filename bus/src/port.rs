@@ -346,8 +346,7 @@ impl<T: Message> Subscriber<T> {
             let h = msg.header();
             // A publisher's first message may be its warm-up: it starts the publisher's sequence
             // and is absorbed unread. Flagged so later, or not the plain default, it is refused.
-            let first = !seqs.iter().any(|s| s.seen > 0 && s.id == id);
-            if first && is_warm_up(&msg) {
+            if is_warm_up(&msg) && !seqs.iter().any(|s| s.seen > 0 && s.id == id) {
                 if let Ok((_, restarted)) = sequence(&mut seqs, received, id, h.source, h.seq) {
                     rejects.restarts += u64::from(restarted);
                 }
