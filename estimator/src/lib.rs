@@ -42,6 +42,10 @@ pub struct EstimatorConfig {
     pub meas_att_deg: f64,
     /// [deg/s] of rates.
     pub meas_rate_deg_s: f64,
+    /// Estimate the vehicle's mass in hover and filter with the design of the nearest of
+    /// [`stage::MASS_FACTORS`] (the hover-thrust estimate of a flight stack, `stage`); false keeps
+    /// the nominal mass's design throughout.
+    pub mass_adaptation: bool,
 }
 
 impl Default for EstimatorConfig {
@@ -57,6 +61,7 @@ impl Default for EstimatorConfig {
             meas_vel_m_s: 0.05,
             meas_att_deg: 0.2,
             meas_rate_deg_s: 0.5,
+            mass_adaptation: true,
         }
     }
 }

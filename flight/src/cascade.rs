@@ -75,8 +75,13 @@ mod tests {
     /// Hovers at 40 m for `cycles`; returns the worst errors over the last second.
     fn hover_hold(kind: ControllerKind, cfg: PlantConfig, cycles: usize) -> Hold {
         let v = Vehicle::nominal();
-        let trim = trim_mode(&v, FlightMode::Hover).unwrap();
         let mut c = Cascade::new(kind, &v, FlightMode::Hover, &CascadeConfig::default()).unwrap();
+        hover_hold_with(&mut c, cfg, cycles)
+    }
+
+    /// [`hover_hold`] with a cascade of the nominal vehicle already built.
+    fn hover_hold_with(c: &mut Cascade, cfg: PlantConfig, cycles: usize) -> Hold {
+        let trim = trim_mode(&Vehicle::nominal(), FlightMode::Hover).unwrap();
         let mut s0 = trim.state;
         s0.pos_ned_m = Vector3::new(0.0, 0.0, -40.0);
         let mut p = Plant::new(&cfg, s0, trim.inputs).unwrap();
@@ -134,6 +139,39 @@ mod tests {
             let h = hover_hold(kind, cfg, 3000);
             println!("{kind:?}: max position error {:.4} m over the last second, with sensor noise", h.pos_err_m);
             assert!(h.pos_err_m < 0.1, "{kind:?}: position error {}", h.pos_err_m);
+        }
+    }
+
+    #[test]
+    fn the_estimator_finds_the_mass_in_hover_and_filters_with_the_nearest_design() {
+        use estimator::stage::MASS_FACTORS;
+        let m0 = Vehicle::nominal().params().mass_kg;
+        for (factor, design) in [(1.0, 1.0), (0.72, 0.7), (1.18, 1.2), (0.86, 0.9)] {
+            for adapt in [true, false] {
+                let mut tuning = CascadeConfig::default();
+                tuning.estimator.mass_adaptation = adapt;
+                let v = Vehicle::nominal();
+                let mut c = Cascade::new(ControllerKind::Lqti, &v, FlightMode::Hover, &tuning).unwrap();
+                let cfg = PlantConfig {
+                    vehicle_factors: Some(dfuav::uncertainty::VehicleFactors { mass: factor, ..Default::default() }),
+                    seed: 5,
+                    ..Default::default()
+                };
+                let h = hover_hold_with(&mut c, cfg, 1500);
+                let (m, md) = (c.estimator.mass_kg(), c.estimator.design_mass_kg());
+                println!(
+                    "mass ×{factor}, adaptation {adapt}: estimate {m:.4} kg, design {md:.3} kg, hold {:.3} m",
+                    h.pos_err_m
+                );
+                assert!(h.pos_err_m < 0.1, "×{factor}: position error {} m", h.pos_err_m);
+                if adapt {
+                    assert!((m / (factor * m0) - 1.0).abs() < 0.01, "×{factor}: estimate {m} kg");
+                    assert!(MASS_FACTORS.contains(&design));
+                    assert!((md - design * m0).abs() < 1e-9, "×{factor}: design {md} kg, want {}", design * m0);
+                } else {
+                    assert_eq!((m, md), (m0, m0), "without adaptation the nominal mass throughout");
+                }
+            }
         }
     }
 
