@@ -43,8 +43,10 @@ pub struct EstimatorConfig {
     /// [deg/s] of rates.
     pub meas_rate_deg_s: f64,
     /// Estimate the vehicle's mass in hover and filter with the design of the nearest of
-    /// [`stage::MASS_FACTORS`] (the hover-thrust estimate of a flight stack, `stage`); false keeps
-    /// the nominal mass's design throughout.
+    /// [`stage::MASS_FACTORS`] (the hover-thrust estimate of a flight stack, `stage`); false (the
+    /// default) keeps the nominal mass's design throughout. The loops keep the nominal model, so
+    /// a steady state under another mass's design is offset-free only with integral action in
+    /// the loops (the LQTI's, or the MPC's `mpc_integral`; the run file refuses it otherwise).
     pub mass_adaptation: bool,
 }
 
@@ -61,7 +63,7 @@ impl Default for EstimatorConfig {
             meas_vel_m_s: 0.05,
             meas_att_deg: 0.2,
             meas_rate_deg_s: 0.5,
-            mass_adaptation: true,
+            mass_adaptation: false,
         }
     }
 }

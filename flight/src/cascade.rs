@@ -184,13 +184,35 @@ mod tests {
                 external_moment_body_n_m: [0.2, -0.15, 0.05],
                 ..Default::default()
             };
-            let h = hover_hold(kind, cfg, 6000);
+            let h = hover_hold(kind, cfg.clone(), 6000);
             println!(
                 "{kind:?}: steady position error {:.2e} m, attitude tracking error {:.2e} rad",
                 h.pos_err_m, h.att_track_err_rad
             );
             assert!(h.pos_err_m < 1e-3, "{kind:?}: position error {} m", h.pos_err_m);
             assert!(h.att_track_err_rad < 1e-4, "{kind:?}: attitude error {} rad", h.att_track_err_rad);
+            // With the mass adaptation the 4 N down reads as 0.41 kg more and the estimator flies
+            // the 1.1 design, while the loops keep the nominal model: their integrators (the
+            // LQTI's, the MPC's `mpc_integral`) remove the offset that leaves.
+            let mut tuning = CascadeConfig::default();
+            tuning.estimator.mass_adaptation = true;
+            tuning.outer.mpc_integral = true;
+            tuning.inner.mpc_integral = true;
+            let v = Vehicle::nominal();
+            let mut c = Cascade::new(kind, &v, FlightMode::Hover, &tuning).unwrap();
+            let h = hover_hold_with(&mut c, cfg, 6000);
+            let md = c.estimator.design_mass_kg();
+            println!(
+                "{kind:?}, mass adaptation (design {md:.2} kg): steady position error {:.2e} m, attitude tracking error {:.2e} rad",
+                h.pos_err_m, h.att_track_err_rad
+            );
+            assert!((md / v.params().mass_kg - 1.1).abs() < 1e-9, "{kind:?}: design {md} kg");
+            assert!(h.pos_err_m < 1e-3, "{kind:?}, mass adaptation: position error {} m", h.pos_err_m);
+            assert!(
+                h.att_track_err_rad < 1e-3,
+                "{kind:?}, mass adaptation: attitude error {} rad",
+                h.att_track_err_rad
+            );
         }
     }
 

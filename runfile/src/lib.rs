@@ -212,6 +212,16 @@ impl RunConfig {
         }
         errs.extend(self.outcome.problems());
         errs.extend(self.run_problems());
+        let c = &self.cascade;
+        if c.estimator.mass_adaptation
+            && self.controller == ControllerKind::Mpc
+            && !(c.outer.mpc_integral && c.inner.mpc_integral)
+        {
+            errs.push(format!(
+                "`cascade.estimator.mass_adaptation` = true needs integral action in both loops of the MPC, and `cascade.outer.mpc_integral` = {}, `cascade.inner.mpc_integral` = {}: the loops fly the nominal mass's model, and only their integrators remove the steady offset a mass design leaves; set both to true, or mass_adaptation to false",
+                c.outer.mpc_integral, c.inner.mpc_integral
+            ));
+        }
         errs
     }
 

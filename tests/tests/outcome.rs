@@ -127,6 +127,8 @@ fn every_tuning_that_no_design_can_use_is_refused_naming_its_key() {
         ("mpc", "[cascade.estimator]\nmeas_pos_m = 0.0", "cascade.estimator.meas_pos_m"),
         ("mpc", "[cascade.estimator]\nvel_var_m2_s2 = nan", "cascade.estimator.vel_var_m2_s2"),
         ("mpc", "[cascade.estimator]\npos_var_m2 = -1.0", "cascade.estimator.pos_var_m2"),
+        // The mass adaptation with an MPC without integral action (the default's) in a loop.
+        ("mpc", "[cascade.estimator]\nmass_adaptation = true", "cascade.estimator.mass_adaptation"),
         ("mpc", "[cascade.outer]\nthrottle_max = 0.1", "cascade.outer.throttle_max"),
         ("mpc", "[cascade.outer]\ntilt_rate_max_deg_s = 0.0", "cascade.outer.tilt_rate_max_deg_s"),
         ("mpc", "[cascade.outer]\ntilt_max_deg = 0.0", "cascade.outer.tilt_max_deg"),
