@@ -58,6 +58,17 @@ fn lockstep_reproduces_sim_with_delays_and_uncertainty() {
 }
 
 #[test]
+fn lockstep_reproduces_sim_with_the_estimator_adapting_its_mass() {
+    // Seed 2 of the uncertainty set draws a vehicle of 1.23 × the nominal mass: in hover the
+    // estimator moves to its 1.2 design (the test of `flight::cascade`), in every process as in sim.
+    let mut cfg = config(Scenario::Hover, ControllerKind::Lqti, Disturbance::WindUncertainty, 2);
+    cfg.cascade.estimator.mass_adaptation = true;
+    let (truth, _) = cfg.plant_config().true_vehicle().unwrap();
+    assert!(truth.params().mass_kg > 1.15 * cfg.vehicle.mass_kg, "the draw is heavy enough to switch design");
+    assert_equivalent(&cfg, "eq-mass");
+}
+
+#[test]
 fn a_whole_mission_has_no_sequence_gap_on_any_topic_and_five_live_processes() {
     let run_id = "mission-gaps";
     let cfg = config(Scenario::Autonomous, ControllerKind::Mpc, Disturbance::Wind, 1);
