@@ -7,7 +7,7 @@ use iceoryx2::prelude::*;
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 /// Layout version of every message; part of every topic name and type name.
-pub const LAYOUT_VERSION: u32 = 6;
+pub const LAYOUT_VERSION: u32 = 7;
 
 /// Preview points a [`Reference`] carries (the position loop's horizon must not exceed it).
 pub const MAX_PREVIEW: usize = 64;
@@ -117,7 +117,7 @@ pub enum Source {
 
 /// Schedule and shutdown (supervisor → all). Not sent per cycle: the Reference starts a lockstep cycle.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Tick.v6")]
+#[type_name("dfuav.Tick.v7")]
 #[repr(C)]
 pub struct Tick {
     /// Common header.
@@ -164,7 +164,7 @@ const _: () = assert!(core::mem::size_of::<PreviewPoint>() == 208);
 /// [`flags::ARMED`] tells the controllers to fly; without it the vehicle has landed (idle
 /// actuators, no steps).
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("dfuav.Reference.v6")]
+#[type_name("dfuav.Reference.v7")]
 #[repr(C)]
 pub struct Reference {
     /// Common header.
@@ -194,7 +194,7 @@ impl Default for Reference {
 
 /// Sensor data (plant → estimator, supervisor).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Measurement.v6")]
+#[type_name("dfuav.Measurement.v7")]
 #[repr(C)]
 pub struct Measurement {
     /// Common header.
@@ -215,7 +215,7 @@ const _: () = assert!(core::mem::size_of::<Measurement>() == 152);
 /// command and flags, the actuator feedback they start from after a fallback or a hold, never the
 /// state).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.GroundTruth.v6")]
+#[type_name("dfuav.GroundTruth.v7")]
 #[repr(C)]
 pub struct GroundTruth {
     /// Common header.
@@ -252,7 +252,7 @@ const _: () = assert!(core::mem::size_of::<GroundTruth>() == 256);
 
 /// The estimate (estimator → mpc-outer, mpc-inner).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.StateEstimate.v6")]
+#[type_name("dfuav.StateEstimate.v7")]
 #[repr(C)]
 pub struct StateEstimate {
     /// Common header.
@@ -263,12 +263,17 @@ pub struct StateEstimate {
     pub d: [f64; 6],
     /// Trace of the filter's prior covariance.
     pub cov_trace: f64,
+    /// [kg] [0, 1000] the estimate of the vehicle's mass (the nominal mass without
+    /// `cascade.estimator.mass_adaptation`; 0 while disarmed).
+    pub mass_kg: f64,
+    /// [kg] [0, 1000] the mass the observer in force was designed for (0 while disarmed).
+    pub design_mass_kg: f64,
 }
-const _: () = assert!(core::mem::size_of::<StateEstimate>() == 200);
+const _: () = assert!(core::mem::size_of::<StateEstimate>() == 216);
 
 /// What the position loop asks of the attitude loop (mpc-outer → mpc-inner).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.AttitudeSetpoint.v6")]
+#[type_name("dfuav.AttitudeSetpoint.v7")]
 #[repr(C)]
 pub struct AttitudeSetpoint {
     /// Common header.
@@ -284,7 +289,7 @@ const _: () = assert!(core::mem::size_of::<AttitudeSetpoint>() == 88);
 
 /// Actuator command (mpc-inner → plant).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.ActuatorCmd.v6")]
+#[type_name("dfuav.ActuatorCmd.v7")]
 #[repr(C)]
 pub struct ActuatorCmd {
     /// Common header.
@@ -308,7 +313,7 @@ const _: () = assert!(core::mem::size_of::<ActuatorCmd>() == 136);
 
 /// Health and cost of one process's last cycle (every process → supervisor).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("dfuav.Status.v6")]
+#[type_name("dfuav.Status.v7")]
 #[repr(C)]
 pub struct Status {
     /// Common header (`source` names the process).
@@ -710,7 +715,10 @@ impl Validate for StateEstimate {
         for v in self.d {
             within("d", v, -MAX_ESTIMATE, MAX_ESTIMATE)?;
         }
-        within("cov_trace", self.cov_trace, 0.0, f64::MAX)
+        within("cov_trace", self.cov_trace, 0.0, f64::MAX)?;
+        finite("mass_kg", &[self.mass_kg, self.design_mass_kg])?;
+        within("mass_kg", self.mass_kg, 0.0, 1000.0)?;
+        within("design_mass_kg", self.design_mass_kg, 0.0, 1000.0)
     }
 }
 
@@ -846,6 +854,17 @@ mod tests {
         e.x[3] = 0.0;
         e.d[5] = -1e300;
         assert_eq!(e.check(), Err(Reject::OutOfRange("d")));
+        e.d[5] = 0.0;
+        e.mass_kg = 4.8;
+        e.design_mass_kg = 5.28;
+        assert_eq!(e.check(), Ok(()));
+        e.mass_kg = -1.0;
+        assert_eq!(e.check(), Err(Reject::OutOfRange("mass_kg")));
+        e.mass_kg = f64::NAN;
+        assert_eq!(e.check(), Err(Reject::NotFinite("mass_kg")));
+        e.mass_kg = 4.8;
+        e.design_mass_kg = 2e3;
+        assert_eq!(e.check(), Err(Reject::OutOfRange("design_mass_kg")));
     }
 
     #[test]

@@ -226,6 +226,8 @@ recordable!(
 float64[12] x     # estimate about the operating point: position [m], velocity [m/s], attitude error [rad], rates [rad/s]
 float64[6] d      # disturbance estimate: body force [N], body torque [N m]
 float64 cov_trace # trace of the prior covariance
+float64 mass_kg   # [kg] the estimate of the vehicle's mass (0 while disarmed)
+float64 design_mass_kg # [kg] the mass the observer in force was designed for (0 while disarmed)
 "
 );
 recordable!(
@@ -526,7 +528,7 @@ mod tests {
                 applied, lateness_ns, deadline_misses, effective, deadline_ns, step_cpu_ns),
             true,
         );
-        check::<StateEstimate>(&fields!(StateEstimate: x, d, cov_trace), true);
+        check::<StateEstimate>(&fields!(StateEstimate: x, d, cov_trace, mass_kg, design_mass_kg), true);
         check::<AttitudeSetpoint>(&fields!(AttitudeSetpoint: throttle_dev, att_err_cmd_rad, throttle_floor), true);
         check::<ActuatorCmd>(
             &fields!(ActuatorCmd: throttle, aileron_rad, elevator_rad, rudder_rad, dev, vanes_target_dev_rad),

@@ -292,6 +292,13 @@ impl EstimatorStage {
             self.adapt_mass(meas, r, &est);
         }
         self.last = Some(est);
-        msg::StateEstimate { header, x: x_pred.into(), d: est.d.into(), cov_trace: est.cov_trace }
+        msg::StateEstimate {
+            header,
+            x: x_pred.into(),
+            d: est.d.into(),
+            cov_trace: est.cov_trace,
+            mass_kg: self.mass_kg,
+            design_mass_kg: self.design_mass_kg(),
+        }
     }
 }

@@ -70,6 +70,8 @@ mod tests {
     struct Hold {
         pos_err_m: f64,
         att_track_err_rad: f64,
+        /// The last estimate's (mass, design mass) [kg], as published.
+        mass_kg: (f64, f64),
     }
 
     /// Hovers at 40 m for `cycles`; returns the worst errors over the last second.
@@ -88,12 +90,13 @@ mod tests {
         let r = Reference { pos_ned_m: s0.pos_ned_m, ..Reference::default() };
         let mut r_msg = msg::Reference { now: msg::PreviewPoint::from_reference(&r), ..Default::default() };
         r_msg.header.flags = msg::flags::ARMED;
-        let mut h = Hold { pos_err_m: 0.0, att_track_err_rad: 0.0 };
+        let mut h = Hold { pos_err_m: 0.0, att_track_err_rad: 0.0, mass_kg: (0.0, 0.0) };
         for k in 0..cycles {
             r_msg.header.cycle = k as u64;
             let m = p.measure_msg(&r_msg.header);
             let out = c.step(&m, &r_msg).unwrap();
             p.apply(&out.cmd);
+            h.mass_kg = (out.estimate.mass_kg, out.estimate.design_mass_kg);
             if k + 100 >= cycles {
                 let b = &p.state().body;
                 h.pos_err_m = h.pos_err_m.max((b.pos_ned_m - r.pos_ned_m).norm());
@@ -159,6 +162,7 @@ mod tests {
                 };
                 let h = hover_hold_with(&mut c, cfg, 1500);
                 let (m, md) = (c.estimator.mass_kg(), c.estimator.design_mass_kg());
+                assert_eq!(h.mass_kg, (m, md), "the estimate publishes both");
                 println!(
                     "mass ×{factor}, adaptation {adapt}: estimate {m:.4} kg, design {md:.3} kg, hold {:.3} m",
                     h.pos_err_m

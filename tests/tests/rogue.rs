@@ -94,7 +94,14 @@ impl Forge for msg::Measurement {
 
 impl Forge for msg::StateEstimate {
     fn random(r: &mut Rng) -> Self {
-        Self { header: r.header(), x: r.fill(), d: r.fill(), cov_trace: r.f64() }
+        Self {
+            header: r.header(),
+            x: r.fill(),
+            d: r.fill(),
+            cov_trace: r.f64(),
+            mass_kg: r.f64(),
+            design_mass_kg: r.f64(),
+        }
     }
     fn nan(_: &mut Rng) -> Self {
         let mut e = Self::default();
