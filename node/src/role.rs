@@ -46,11 +46,16 @@ impl Role {
 }
 
 /// SCHED_FIFO priority of each role under the realtime schedule: the plant (the clock) highest,
-/// the stages in the order of the chain; the supervisor (off the critical path) takes [`SUPERVISOR_FIFO`].
+/// then the stages rising along the chain (estimator 70, mpc-outer 71, mpc-inner 72), so that on
+/// a shared core a stage's output runs its consumer at once, ahead of what the producer still does
+/// after publishing (its status, its records); the supervisor (off the critical path) takes
+/// [`SUPERVISOR_FIFO`].
 pub fn fifo_priority(role: Role) -> u8 {
     match role {
         Role::Plant => 80,
-        Role::Estimator | Role::MpcOuter | Role::MpcInner => 70,
+        Role::Estimator => 70,
+        Role::MpcOuter => 71,
+        Role::MpcInner => 72,
     }
 }
 
