@@ -223,6 +223,9 @@ fn replay_estimator(
     if let Some(d) = resume.and_then(|x| x.disturbance) {
         stage.resume(&d);
     }
+    if let Some([m, design]) = resume.and_then(|x| x.mass_kg) {
+        stage.resume_mass(m, design);
+    }
     let (mut m, mut rf) = (None::<msg::Measurement>, None::<msg::Reference>);
     for e in entries {
         match direction_topic(e) {

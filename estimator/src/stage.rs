@@ -192,6 +192,25 @@ impl EstimatorStage {
         self.seed = Some(SVector::from(*d));
     }
 
+    /// A restarted estimator with `mass_adaptation`: it goes on from the mass estimate `mass_kg`
+    /// and the mass design `design_mass_kg` [kg] the estimator had before, instead of starting
+    /// again at the nominal mass (which it could only leave in the next hover). Ignored without
+    /// the adaptation, or when a value is not finite; the design is the one nearest
+    /// `design_mass_kg`, the estimate clamped to the range the update keeps. A value that is not
+    /// positive (a disarmed estimate carries none) is ignored too.
+    pub fn resume_mass(&mut self, mass_kg: f64, design_mass_kg: f64) {
+        let usable = |m: f64| m > 0.0 && m.is_finite();
+        if !(self.adapt_mass && usable(mass_kg) && usable(design_mass_kg)) {
+            return;
+        }
+        let m0 = self.mass_nominal_kg;
+        self.mass_kg = mass_kg.clamp(0.6 * m0, 1.4 * m0);
+        let x = design_mass_kg / m0;
+        self.mass_active = (0..MASS_FACTORS.len())
+            .min_by(|&i, &j| (MASS_FACTORS[i] - x).abs().total_cmp(&(MASS_FACTORS[j] - x).abs()))
+            .unwrap_or(NOMINAL_MASS);
+    }
+
     /// Updates the mass estimate from the disturbance estimate `d` when the vehicle hovers clear
     /// of the ground, and moves to the nearest mass design (with the hysteresis). In a steady
     /// hover the loops have moved the throttle to what the true weight needs, and the force the

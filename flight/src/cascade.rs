@@ -180,6 +180,42 @@ mod tests {
     }
 
     #[test]
+    fn a_restarted_estimator_goes_on_with_the_mass_design_it_had() {
+        let m0 = Vehicle::nominal().params().mass_kg;
+        let mut tuning = CascadeConfig::default();
+        tuning.estimator.mass_adaptation = true;
+        let v = Vehicle::nominal();
+        let cfg = PlantConfig {
+            vehicle_factors: Some(dfuav::uncertainty::VehicleFactors { mass: 1.18, ..Default::default() }),
+            seed: 5,
+            ..Default::default()
+        };
+        let mut c = Cascade::new(ControllerKind::Lqti, &v, FlightMode::Hover, &tuning).unwrap();
+        let (m, md) = hover_hold_with(&mut c, cfg.clone(), 1500).mass_kg;
+        assert!((md - 1.2 * m0).abs() < 1e-9, "the 1.2 design before the restart: {md} kg");
+        // The restarted process: its first estimate flies the same design, the mass estimate
+        // goes on from the old one (one low-pass step), and the hover holds.
+        let mut again = Cascade::new(ControllerKind::Lqti, &v, FlightMode::Hover, &tuning).unwrap();
+        again.estimator.resume_mass(m, md);
+        assert_eq!((again.estimator.mass_kg(), again.estimator.design_mass_kg()), (m, md));
+        let (m1, md1) = hover_hold_with(&mut again, cfg.clone(), 1).mass_kg;
+        assert_eq!(md1, md);
+        assert!((m1 - m).abs() < 0.01 * m, "{m1} kg after one step from {m} kg");
+        let h = hover_hold_with(&mut again, cfg, 1500);
+        assert!(h.pos_err_m < 0.1, "position error {} m after the restart", h.pos_err_m);
+        assert_eq!(h.mass_kg.1, md);
+        // What a disarmed estimate carries (zeros), a non-finite value, or a stage without the
+        // adaptation: ignored, the nominal design kept.
+        for (adapt, m, md) in [(true, 0.0, 0.0), (true, f64::NAN, md), (true, m, f64::INFINITY), (false, m, md)] {
+            let mut t = tuning.clone();
+            t.estimator.mass_adaptation = adapt;
+            let mut c = Cascade::new(ControllerKind::Lqti, &v, FlightMode::Hover, &t).unwrap();
+            c.estimator.resume_mass(m, md);
+            assert_eq!((c.estimator.mass_kg(), c.estimator.design_mass_kg()), (m0, m0), "{adapt} {m} {md}");
+        }
+    }
+
+    #[test]
     fn a_constant_unknown_force_and_torque_leave_no_steady_offset() {
         for kind in [ControllerKind::Mpc, ControllerKind::Lqti] {
             let cfg = PlantConfig {

@@ -11,6 +11,10 @@ pub struct Resume {
     pub cycle: u64,
     /// (estimator) the latest disturbance estimate d̂ [N, N·m].
     pub disturbance: Option<[f64; 6]>,
+    /// (estimator) [kg] the latest mass estimate and the mass of the observer design then in
+    /// force (`cascade.estimator.mass_adaptation`); absent in files written before they were kept.
+    #[serde(default)]
+    pub mass_kg: Option<[f64; 2]>,
     /// (plant) the last true state: position [m] NED, velocity [m/s] body, attitude (w, x, y, z), rates [rad/s] body.
     pub state: Option<[f64; 13]>,
     /// (plant) the actuators' last command (throttle, aileron, elevator, rudder [rad]).

@@ -10,7 +10,8 @@
 //!   stalled), is killed (when alive) and started again after a backoff (`backoff_ms` doubled per
 //!   restart of that process, at most `max_restarts`). Misses alone restart nothing: a live stage
 //!   whose output was lost, refused or late is flown around by the fallback. A restarted
-//!   estimator resumes with the latest disturbance estimate, a restarted plant from the last
+//!   estimator resumes with the latest disturbance estimate (and mass estimate and mass design,
+//!   `cascade.estimator.mass_adaptation`), a restarted plant from the last
 //!   ground truth at the next cycle; the loops start from the next estimate they receive.
 //! - Release: once nothing is restarting and the attitude loop's own command has been there in
 //!   time for `release_after_cycles` cycles in a row, the supervisor stops sending the fallback.
@@ -158,6 +159,8 @@ pub struct Recovery<C: Clock = SystemClock> {
     /// (cycle, origin) of the latest measurements, by cycle modulo 8.
     origins: [(u64, u64); 8],
     last_d: Option<[f64; 6]>,
+    /// [kg] the latest estimate's mass and design mass.
+    last_mass: Option<[f64; 2]>,
     /// [-] the throttle floor of the latest valid setpoint (the position loop's box, which the
     /// fallback keeps to).
     throttle_floor: f64,
@@ -230,6 +233,7 @@ impl<C: Clock> Recovery<C> {
             last_truth: None,
             origins: [(u64::MAX, 0); 8],
             last_d: None,
+            last_mass: None,
             throttle_floor: 0.0,
             cycle: 0,
             resume_dir: out.join("restarts"),
@@ -429,6 +433,10 @@ impl<C: Clock> Recovery<C> {
     /// The latest estimate (what a restarted estimator resumes from).
     pub fn on_estimate(&mut self, e: &msg::StateEstimate) {
         self.last_d = Some(e.d);
+        if e.header.armed() {
+            // A disarmed estimate carries no mass (zeros).
+            self.last_mass = Some([e.mass_kg, e.design_mass_kg]);
+        }
         self.input(1, e.header.cycle, e.header.publish_ns);
     }
 
@@ -641,6 +649,7 @@ impl<C: Clock> Recovery<C> {
         let resume = Resume {
             cycle: self.last_truth.map_or(0, |t| t.header.cycle + 1),
             disturbance: (role == Role::Estimator).then_some(self.last_d).flatten(),
+            mass_kg: (role == Role::Estimator).then_some(self.last_mass).flatten(),
             state: (role == Role::Plant).then(|| self.last_truth.map(truth_state)).flatten(),
             actuators: (role == Role::Plant).then(|| self.last_truth.map(|t| t.applied)).flatten(),
         };
@@ -989,6 +998,12 @@ mod tests {
     fn a_dead_process_engages_the_fallback_and_is_restarted_after_backoff_ms() {
         let mut f = flight("dead", 100.0, vec![]);
         f.good(5);
+        // The last armed estimate's mass goes into the resume file; a disarmed one after it
+        // (zeros) does not replace it.
+        let mut armed = msg::StateEstimate { mass_kg: 5.7, design_mass_kg: 5.76, ..Default::default() };
+        armed.header.flags = msg::flags::ARMED;
+        f.r.on_estimate(&armed);
+        f.r.on_estimate(&msg::StateEstimate::default());
         f.procs.kill(Role::Estimator);
         f.poll().unwrap();
         assert!(f.r.in_fallback(), "a dead process engages the fallback");
@@ -1011,6 +1026,7 @@ mod tests {
         let resume = Resume::read(&f.procs.respawns[0].1).expect("resume file");
         assert_eq!(resume.cycle, f.k);
         assert_eq!(resume.disturbance, Some([0.0; 6]));
+        assert_eq!(resume.mass_kg, Some([5.7, 5.76]));
         assert_eq!(resume.state, None);
         assert!(f.r.events.last().is_some_and(|e| e.detail.starts_with("restart 1 started")));
         assert_eq!(f.up(Role::Estimator), None, "only the plant asks for a reference again");
