@@ -35,6 +35,12 @@
 //!    at their step-2 knobs and the one with the smallest sum of both laws' scores is kept for both
 //!    (ties within [`TIE`] per law-sum are settled on the tie seeds in the same way).
 //!
+//! The estimator's mass adaptation (`cascade.estimator.mass_adaptation`) is set by rule, not
+//! scored: every candidate of every step flies with it on where the candidate's law integrates in
+//! both loops (the LQTI always, the MPC with `mpc_integral` in both; [`mass_adaptation_for`]), and
+//! off otherwise, and the run files are written so. (Until 2026-12-21 every candidate flew with
+//! it off and the tuned files got it by hand.)
+//!
 //! A score is the mean over every compared scenario × training seed × disturbance set of
 //! [`SETS`] (wind, and wind + ±30 % uncertainty: the vehicle drawn per seed) of ln(position MSE
 //! [m²]), a flight that fails its outcome criteria (diverged, crashed, tipped over, left its
@@ -152,6 +158,7 @@ fn evaluate_on(
         .map(|(sc, seed, set)| {
             let mut c = SimConfig::new(sc, ControllerKind::Mpc, set, seed);
             c.cascade = cascade.clone();
+            c.cascade.estimator.mass_adaptation = mass_adaptation_for(law, cascade);
             (law.config(&c), None)
         })
         .collect();
@@ -195,7 +202,9 @@ fn evaluate_robust(law: Law, what: String, cascade: &CascadeConfig, seed: u64, j
     c.samples = ROBUST_SAMPLES;
     c.scenarios = ROBUST_SCENARIOS.to_vec();
     let draws = crate::campaign::Draws::new(&c);
-    let tunings = crate::compare::Tunings { mpc: cascade.clone(), lqti: cascade.clone() };
+    let mut flown = cascade.clone();
+    flown.estimator.mass_adaptation = mass_adaptation_for(law, cascade);
+    let tunings = crate::compare::Tunings { mpc: flown.clone(), lqti: flown };
     let runs: Vec<(SimConfig, Option<std::path::PathBuf>)> = ROBUST_SCENARIOS
         .iter()
         .flat_map(|&sc| (0..ROBUST_SAMPLES).map(move |i| (sc, i)))
@@ -708,13 +717,26 @@ fn tie_report(md: &mut String, t: &Tuned, step: &str) {
     }
 }
 
-/// Writes each law's run file: its tuning with step 3's multipliers.
+/// The estimator's mass adaptation of a law's run file (the procedure's rule, not a scored
+/// step): on wherever the law integrates in both loops (the LQTI always; the MPC with
+/// `mpc_integral` in both), because the loops keep the nominal model and only integral action
+/// removes the offset a mass design leaves (`RunConfig::problems` refuses it otherwise).
+pub fn mass_adaptation_for(law: Law, c: &CascadeConfig) -> bool {
+    match law {
+        Law::Mpc => c.outer.mpc_integral && c.inner.mpc_integral,
+        Law::Lqti | Law::LqtiPaper => true,
+    }
+}
+
+/// Writes each law's run file: its tuning with step 3's multipliers and the mass adaptation's
+/// rule ([`mass_adaptation_for`]), as its candidates were flown.
 fn write_run_files(out: &Path, t: &Tuned, seeds: &[u64], files: [(&str, Law, &CascadeConfig, &str); 2]) -> Result<()> {
     let seed_list: Vec<String> = seeds.iter().map(u64::to_string).collect();
     for (file, law, cascade, what) in files {
         let mut c = law.config(&SimConfig::new(Scenario::Autonomous, ControllerKind::Mpc, Disturbance::Wind, seeds[0]));
         c.cascade = cascade.clone();
         c.cascade.points = t.chosen_points;
+        c.cascade.estimator.mass_adaptation = mass_adaptation_for(law, cascade);
         let text = format!(
             "# Written by `dfuav-stack tune` (training seeds {}): {}, per-point multipliers of step 3.\n# Fly any scenario with it: sim --config {} --scenario fb\n{}",
             seed_list.join(", "),
@@ -774,6 +796,25 @@ mod tests {
         let mut crashed = flown.clone();
         crashed.outcome.passed = false;
         assert!(failed_outcome(&crashed), "not diverged, but failed its outcome");
+    }
+
+    /// The mass adaptation's rule: on where the law integrates in both loops, and the committed
+    /// run files are what the rule writes for their knobs (so `tune` reproduces them).
+    #[test]
+    fn the_mass_adaptation_is_on_where_the_law_integrates_in_both_loops() {
+        let mut c = CascadeConfig::default();
+        assert!(!c.outer.mpc_integral && !c.inner.mpc_integral, "the default MPC has no integral action");
+        assert!(!mass_adaptation_for(Law::Mpc, &c));
+        assert!(mass_adaptation_for(Law::Lqti, &c));
+        c.outer.mpc_integral = true;
+        assert!(!mass_adaptation_for(Law::Mpc, &c), "the position loop alone is not enough");
+        c.inner.mpc_integral = true;
+        assert!(mass_adaptation_for(Law::Mpc, &c));
+        let t = Tunings::from_dir(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/tuning")).unwrap();
+        for law in [Law::Mpc, Law::Lqti] {
+            let committed = t.of(law);
+            assert_eq!(committed.estimator.mass_adaptation, mass_adaptation_for(law, committed), "{}", law.name());
+        }
     }
 
     /// Issue 12's LQTI climb loss: with the integral weight step 2 chose while only a diverged
