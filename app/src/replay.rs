@@ -220,11 +220,8 @@ fn replay_estimator(
     r: &mut StageReplay,
 ) -> Result<()> {
     let mut stage = cfg.tuning().estimator_stage(v, cfg.schedule_mode())?;
-    if let Some(d) = resume.and_then(|x| x.disturbance) {
-        stage.resume(&d);
-    }
-    if let Some([m, design]) = resume.and_then(|x| x.mass_kg) {
-        stage.resume_mass(m, design);
+    if let Some((d, mass)) = resume.and_then(|x| x.disturbance.map(|d| (d, x.mass_kg))) {
+        stage.resume(&d, mass);
     }
     let (mut m, mut rf) = (None::<msg::Measurement>, None::<msg::Reference>);
     for e in entries {

@@ -187,9 +187,13 @@ impl EstimatorStage {
     }
 
     /// A restarted estimator: the next step starts the filter at that measurement, with the
-    /// disturbance estimate `d` [N, N·m] the estimator had before (the slow state of the filter).
-    pub fn resume(&mut self, d: &[f64; 6]) {
+    /// disturbance estimate `d` [N, N·m] the estimator had before (the slow state of the filter),
+    /// and with `mass` = [estimate, design mass] [kg] the mass it had ([`Self::resume_mass`]).
+    pub fn resume(&mut self, d: &[f64; 6], mass: Option<[f64; 2]>) {
         self.seed = Some(SVector::from(*d));
+        if let Some([m, design]) = mass {
+            self.resume_mass(m, design);
+        }
     }
 
     /// A restarted estimator with `mass_adaptation`: it goes on from the mass estimate `mass_kg`

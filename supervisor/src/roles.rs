@@ -101,11 +101,8 @@ pub fn run_role(role: Role, args: &RoleArgs) -> Result<()> {
         (Role::Plant, Some(hz)) => plant::process::realtime(&mut p, cfg.plant(&v)?, &cfg.plant_config(), hz, resume),
         (Role::Estimator, _) => {
             let mut stage = tuning.estimator_stage(&v, mode)?;
-            if let Some(d) = resume.as_ref().and_then(|r| r.disturbance) {
-                stage.resume(&d);
-            }
-            if let Some([m, design]) = resume.and_then(|r| r.mass_kg) {
-                stage.resume_mass(m, design);
+            if let Some((d, mass)) = resume.and_then(|r| r.disturbance.map(|d| (d, r.mass_kg))) {
+                stage.resume(&d, mass);
             }
             estimator::process::run(&mut p, stage)
         }
