@@ -61,7 +61,7 @@ use control::tracker::ControllerKind;
 use dfuav::trajectory::Scenario;
 
 use crate::compare::{Law, fly_all, pos_mse};
-use dfuav::schedule::{PointClass, ScheduleWeights, WeightScale};
+use dfuav::schedule::{PointClass, PointsConfig, WeightScale};
 use flight::summary::Summary;
 use runfile::cascade::CascadeConfig;
 use runfile::{Disturbance, SimConfig};
@@ -357,7 +357,7 @@ pub struct Tuned {
     /// MPC score, LQTI score).
     pub points: Vec<PointRows>,
     /// Step 3's choice, in both laws' run files.
-    pub chosen_points: ScheduleWeights,
+    pub chosen_points: PointsConfig,
     /// Steps 0-2 taken from a previous run (`--points-from`).
     pub previous: Option<Previous>,
 }
@@ -471,7 +471,7 @@ pub fn tune_points_from(dir: &Path, seeds: &[u64], tie_seeds: &[u64], jobs: usiz
     let read = |name: &str| -> Result<(CascadeConfig, String)> {
         let p = dir.join(name);
         let mut c = SimConfig::from_toml_file(&p)?.cascade;
-        c.points = ScheduleWeights::default();
+        c.points = PointsConfig::default();
         let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
         let what = text
             .lines()
@@ -511,8 +511,8 @@ fn tune_points(
     tie_seeds: &[u64],
     jobs: usize,
     ties: &mut Vec<TieBreak>,
-) -> Result<(Vec<PointRows>, ScheduleWeights)> {
-    let mut chosen_points = ScheduleWeights::default();
+) -> Result<(Vec<PointRows>, PointsConfig)> {
+    let mut chosen_points = PointsConfig::default();
     let mut points = Vec::new();
     for class in PointClass::ALL {
         let mut rows = Vec::new();

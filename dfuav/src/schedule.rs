@@ -10,10 +10,14 @@ use crate::feedforward::steady_trim;
 use crate::loops::Reference;
 use crate::trim::{FlightMode, Trim, TrimBranch, TrimError, trim_mode};
 
-/// [m/s] speeds of the operating points on the hover branch `[A]` (docs/control.md, "Corrections the
-/// prototype forced", asks for at least 0, 3, 5, 8, 10, 15 m/s; this grid is finer and stays below the
-/// branch's fold at 19.75 m/s: docs/model.md, "The level-flight branch folds in speed").
-pub const HOVER_BRANCH_SPEEDS_M_S: [f64; 8] = [0.0, 2.5, 5.0, 7.5, 10.0, 12.5, 15.0, 17.5];
+/// [m/s] the default spacing of the operating points on the hover branch `[A]`: 0, 2.5, …, 17.5 m/s
+/// (docs/control.md, "Corrections the prototype forced", asks for at least 0, 3, 5, 8, 10, 15 m/s;
+/// this grid is finer and stays below the branch's fold at 19.75 m/s: docs/model.md, "The
+/// level-flight branch folds in speed"). [`PointsConfig::level_spacing_m_s`] changes it per run.
+pub const DEFAULT_LEVEL_SPACING_M_S: f64 = 2.5;
+
+/// [m/s] the fastest level operating point on the hover branch (below its fold at 19.75 m/s).
+pub const MAX_LEVEL_SPEED_M_S: f64 = 17.5;
 
 /// [m/s] hysteresis of a switch: the active point is left only for one nearer by this much.
 pub const SWITCH_HYSTERESIS_M_S: f64 = 0.25;
@@ -51,13 +55,18 @@ impl WeightScale {
     }
 }
 
-/// The shared weights' multipliers per class of operating point: `hover` is the hover branch's
-/// first point (0 m/s), `transition` every other point of the hover branch (2.5-17.5 m/s), `cruise`
-/// the cruise point (slf). Each stage applies them when it designs a point's loop, so the points of
-/// a run differ only by these factors; the switch between them hands over as with one tuning.
-#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+/// The operating points of a run (`[cascade.points]`): the grid of level points, every
+/// `level_spacing_m_s` from 0 up to [`MAX_LEVEL_SPEED_M_S`], and the shared weights' multipliers per
+/// class of point: `hover` is the hover branch's first point (0 m/s), `transition` every other point
+/// of the hover branch, `cruise` the cruise point (slf). Each stage (and the supervisor's fallback)
+/// builds its points on the run's grid, so they agree on the operating point, and applies the
+/// multipliers when it designs a point's loop; the switch between points hands over as with one
+/// tuning. Plain data; [`PointsConfig::check_grid`] validates the grid.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
-pub struct ScheduleWeights {
+pub struct PointsConfig {
+    /// [m/s] spacing of the level operating points in scheduling speed.
+    pub level_spacing_m_s: f64,
     /// The hover point.
     pub hover: WeightScale,
     /// The transition points of the hover branch.
@@ -66,7 +75,18 @@ pub struct ScheduleWeights {
     pub cruise: WeightScale,
 }
 
-/// A class of operating points, as [`ScheduleWeights`] tunes them.
+impl Default for PointsConfig {
+    fn default() -> Self {
+        Self {
+            level_spacing_m_s: DEFAULT_LEVEL_SPACING_M_S,
+            hover: WeightScale::default(),
+            transition: WeightScale::default(),
+            cruise: WeightScale::default(),
+        }
+    }
+}
+
+/// A class of operating points, as [`PointsConfig`] tunes them.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PointClass {
     /// The hover branch's first point.
@@ -101,7 +121,30 @@ impl PointClass {
     }
 }
 
-impl ScheduleWeights {
+impl PointsConfig {
+    /// True when nothing differs from the default (the section is not written into run files).
+    pub fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
+
+    /// Why the grid cannot be flown, if it cannot: the spacing must exceed twice the switch
+    /// hysteresis (or a point could never be left for its neighbour) and leave at least two points.
+    pub fn check_grid(&self) -> Result<(), String> {
+        let s = self.level_spacing_m_s;
+        let lo = 2.0 * SWITCH_HYSTERESIS_M_S;
+        if s.is_finite() && s > lo && s <= MAX_LEVEL_SPEED_M_S {
+            Ok(())
+        } else {
+            Err(format!("use a spacing in ({lo}, {MAX_LEVEL_SPEED_M_S}] m/s (more than twice the switch hysteresis)"))
+        }
+    }
+
+    /// [m/s] the level points' speeds: 0, s, 2 s, … up to [`MAX_LEVEL_SPEED_M_S`].
+    pub fn level_speeds(&self) -> impl Iterator<Item = f64> + use<> {
+        let s = self.level_spacing_m_s;
+        (0..).map(move |i| i as f64 * s).take_while(|v| *v <= MAX_LEVEL_SPEED_M_S + 1e-9)
+    }
+
     /// The multipliers of a class.
     pub fn of(&self, class: PointClass) -> &WeightScale {
         match class {
@@ -153,8 +196,15 @@ pub struct Switch {
 }
 
 impl Schedule {
-    /// The hover branch (hover and transition scenarios) or the single cruise point (`mode` cruise).
+    /// The hover branch (hover and transition scenarios) or the single cruise point (`mode` cruise),
+    /// on the default grid.
     pub fn new(v: &Vehicle, mode: FlightMode) -> Result<Self, TrimError> {
+        Self::on_grid(v, mode, &PointsConfig::default())
+    }
+
+    /// [`Schedule::new`] with the level points on `grid` (checked by [`PointsConfig::check_grid`] first:
+    /// an invalid grid builds the points its speeds give, and is for the caller to refuse).
+    pub fn on_grid(v: &Vehicle, mode: FlightMode, grid: &PointsConfig) -> Result<Self, TrimError> {
         if mode == FlightMode::Cruise {
             let t = trim_mode(v, FlightMode::Cruise)?;
             return Ok(Self {
@@ -170,8 +220,8 @@ impl Schedule {
         }
         let branch = TrimBranch::hover_branch(v, 0.5f64.to_radians())?;
         let hover = trim_mode(v, FlightMode::Hover)?;
-        let mut points: Vec<Trim> = HOVER_BRANCH_SPEEDS_M_S
-            .into_iter()
+        let mut points: Vec<Trim> = grid
+            .level_speeds()
             .filter(|s| *s <= branch.max_speed_m_s())
             .map(|s| if s == 0.0 { hover } else { *branch.point_at(s) })
             .collect();
@@ -273,8 +323,10 @@ mod tests {
     fn the_point_follows_the_speed_with_hysteresis() {
         let v = Vehicle::nominal();
         let mut s = Schedule::new(&v, FlightMode::Hover).unwrap();
-        assert_eq!(s.level_points().len(), HOVER_BRANCH_SPEEDS_M_S.len());
-        assert_eq!(s.points().len(), HOVER_BRANCH_SPEEDS_M_S.len() + VERTICAL_SPEEDS_M_S.len());
+        let level: Vec<f64> = PointsConfig::default().level_speeds().collect();
+        assert_eq!(level, [0.0, 2.5, 5.0, 7.5, 10.0, 12.5, 15.0, 17.5]);
+        assert_eq!(s.level_points().len(), level.len());
+        assert_eq!(s.points().len(), level.len() + VERTICAL_SPEEDS_M_S.len());
         let at = |speed: f64| Reference { speed_m_s: speed, ..Reference::default() };
         assert_eq!(s.select(&at(1.2)).1, None, "1.2 m/s is nearer 0 than 2.5 by less than the hysteresis");
         assert_eq!(s.select(&at(1.6)).1, Some(Switch { from: 0, to: 1 }));
@@ -286,10 +338,34 @@ mod tests {
     }
 
     #[test]
+    fn the_level_points_lie_on_the_runs_grid() {
+        let v = Vehicle::nominal();
+        let fine = PointsConfig { level_spacing_m_s: 1.25, ..PointsConfig::default() };
+        assert_eq!(fine.check_grid(), Ok(()));
+        let mut s = Schedule::on_grid(&v, FlightMode::Hover, &fine).unwrap();
+        let speeds: Vec<f64> = s.level_points().iter().map(|t| t.speed_m_s).collect();
+        assert_eq!(speeds.len(), 15, "0 to 17.5 m/s every 1.25: {speeds:?}");
+        for (k, w) in speeds.windows(2).enumerate() {
+            // Each point is the branch's first trim at or above its grid speed (a 0.5° α table).
+            assert!(w[0] >= k as f64 * 1.25 - 1e-9 && w[0] < w[1], "{speeds:?}");
+        }
+        assert_eq!(s.points().len(), 15 + VERTICAL_SPEEDS_M_S.len());
+        let at = |speed: f64| Reference { speed_m_s: speed, ..Reference::default() };
+        assert_eq!(s.select(&at(1.0)).1, Some(Switch { from: 0, to: 1 }), "1 m/s is nearer 1.25 than 0");
+        assert_eq!(s.class(1), PointClass::Transition);
+        for bad in [0.5, 0.25, 17.6, f64::NAN, f64::INFINITY, -2.5] {
+            let g = PointsConfig { level_spacing_m_s: bad, ..PointsConfig::default() };
+            assert!(g.check_grid().is_err(), "{bad}");
+        }
+        assert!(PointsConfig::default().is_default());
+        assert!(!fine.is_default());
+    }
+
+    #[test]
     fn on_the_hover_point_the_climb_rate_picks_a_vertical_point_with_hysteresis() {
         let v = Vehicle::nominal();
         let mut s = Schedule::new(&v, FlightMode::Hover).unwrap();
-        let n = HOVER_BRANCH_SPEEDS_M_S.len();
+        let n = PointsConfig::default().level_speeds().count();
         let at = |speed: f64, climb: f64| Reference {
             speed_m_s: speed,
             vel_ned_m_s: Vector3::new(0.0, 0.0, -climb),

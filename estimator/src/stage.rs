@@ -7,7 +7,7 @@ use dfuav::DelayLine;
 use dfuav::Vehicle;
 use dfuav::linear::linearise;
 use dfuav::loops::{LoopModels, deviation, known_rate};
-use dfuav::schedule::Schedule;
+use dfuav::schedule::{PointsConfig, Schedule};
 use dfuav::trim::{FlightMode, Trim, TrimError};
 use nalgebra::{SMatrix, SVector, Vector3};
 
@@ -96,16 +96,17 @@ pub struct EstimatorStage {
 }
 
 impl EstimatorStage {
-    /// One observer per operating point of the nominal vehicle `v` for a `mode` run;
-    /// `input_delay_cycles` is the input delay h_s the stage compensates.
+    /// One observer per operating point of the nominal vehicle `v` for a `mode` run, the points
+    /// on the grid of `grid` (its multipliers are the loops'); `input_delay_cycles` is the input delay h_s the stage compensates.
     pub fn new(
         v: &Vehicle,
         mode: FlightMode,
         cfg: &EstimatorConfig,
         rates: Rates,
         input_delay_cycles: usize,
+        grid: &PointsConfig,
     ) -> Result<Self, StageError> {
-        let schedule = Schedule::new(v, mode)?;
+        let schedule = Schedule::on_grid(v, mode, grid)?;
         let design = |v: &Vehicle, t: &Trim| -> Result<Point, StageError> {
             let models = LoopModels::new(v, &linearise(v, t), rates.inner_ts_s, rates.outer_ts_s);
             let what = format!("{} m/s operating point, mass {} kg", t.speed_m_s, v.params().mass_kg);
@@ -132,7 +133,7 @@ impl EstimatorStage {
                 let mut p = v.params().clone();
                 p.mass_kg *= f;
                 let vm = Vehicle::new(p).map_err(|source| StageError::MassDesign { factor: *f, source })?;
-                let sm = Schedule::new(&vm, mode)?;
+                let sm = Schedule::on_grid(&vm, mode, grid)?;
                 for (j, t) in schedule.points().iter().enumerate() {
                     let twin = (0..sm.points().len()).find(|&i| {
                         (sm.points()[i].speed_m_s - t.speed_m_s).abs() < 1e-9

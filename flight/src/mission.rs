@@ -181,7 +181,8 @@ pub struct Recorder {
 impl Recorder {
     /// A recorder for a run.
     pub fn new(cfg: &SimConfig, v: &Vehicle) -> Result<Self> {
-        let schedule = Schedule::new(v, cfg.schedule_mode()).context("the operating points of the run")?;
+        let schedule = Schedule::on_grid(v, cfg.schedule_mode(), &cfg.cascade.points)
+            .context("the operating points of the run")?;
         let cycles = (cfg.scenario.duration_s() / cfg.cascade.inner.ts_s).round() as usize;
         Ok(Self {
             cfg: cfg.clone(),

@@ -381,6 +381,23 @@ fn per_point_multipliers_change_only_the_points_of_their_class() {
     }
 }
 
+/// `cascade.points.level_spacing_m_s`: the estimator, both loops and the recorder build their
+/// points on the run's grid; a finer grid switches more often, stays bumpless and flies htol.
+#[test]
+fn the_operating_points_lie_on_the_runs_grid() {
+    for c in [ControllerKind::Mpc, ControllerKind::Lqti] {
+        let default = run(&cfg(Scenario::Htol, c, Disturbance::Wind, 2)).unwrap().summary;
+        assert_eq!(default.schedule.operating_points_m_s.len(), 8, "{c:?}: {:?}", default.schedule);
+        let mut k = cfg(Scenario::Htol, c, Disturbance::Wind, 2);
+        k.cascade.points.level_spacing_m_s = 1.25;
+        let fine = run(&k).unwrap().summary;
+        assert_eq!(fine.schedule.operating_points_m_s.len(), 15, "{c:?}: {:?}", fine.schedule);
+        assert!(fine.schedule.switches > default.schedule.switches, "{c:?}: {:?}", fine.schedule);
+        assert!(fine.outcome.passed, "{c:?}: {:?}", fine.outcome.failures);
+        assert!(fine.max_constraint_violation <= 1e-9, "{c:?}: {}", fine.max_constraint_violation);
+    }
+}
+
 /// ltoh's level deceleration asks more of the elevator than the nominal airframe has between 13
 /// and 9 m/s: in still air both laws fail it (elevator on its bound, attitude error past the
 /// criterion). Climbing 10 m over the same deceleration (`ltoh-climb`) turns the relative wind up

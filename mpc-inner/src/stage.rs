@@ -7,7 +7,7 @@ use control::tracker::{ControllerKind, TrackerError};
 use dfuav::Vehicle;
 use dfuav::linear::linearise;
 use dfuav::loops::LoopModels;
-use dfuav::schedule::{Schedule, ScheduleWeights};
+use dfuav::schedule::{PointsConfig, Schedule};
 use dfuav::trim::{FlightMode, Trim, TrimError};
 use nalgebra::Vector3;
 
@@ -52,11 +52,11 @@ impl InnerStage {
         outer_ts_s: f64,
         settings: &MpcSettings,
     ) -> Result<Self, StageError> {
-        Self::scheduled(kind, v, mode, cfg, outer_ts_s, settings, &ScheduleWeights::default())
+        Self::scheduled(kind, v, mode, cfg, outer_ts_s, settings, &PointsConfig::default())
     }
 
-    /// As [`InnerStage::new`], each point's loop designed with `cfg.r` scaled by the point's
-    /// input-weight multiplier in `weights`.
+    /// As [`InnerStage::new`], the points on the grid of `points_cfg`, each point's loop designed
+    /// with `cfg.r` scaled by the point's input-weight multiplier in `points_cfg`.
     pub fn scheduled(
         kind: ControllerKind,
         v: &Vehicle,
@@ -64,14 +64,14 @@ impl InnerStage {
         cfg: &InnerConfig,
         outer_ts_s: f64,
         settings: &MpcSettings,
-        weights: &ScheduleWeights,
+        points_cfg: &PointsConfig,
     ) -> Result<Self, StageError> {
-        let schedule = Schedule::new(v, mode)?;
+        let schedule = Schedule::on_grid(v, mode, points_cfg)?;
         let mut points = Vec::with_capacity(schedule.points().len());
         for (i, t) in schedule.points().iter().enumerate() {
             let mut point_cfg = cfg.clone();
             for r in &mut point_cfg.r {
-                *r *= weights.of(schedule.class(i)).input_weight;
+                *r *= points_cfg.of(schedule.class(i)).input_weight;
             }
             let models = LoopModels::new(v, &linearise(v, t), cfg.ts_s, outer_ts_s);
             points.push(InnerLoop::new(kind, v, t, &models, &point_cfg, settings)?);

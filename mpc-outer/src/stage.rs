@@ -7,7 +7,7 @@ use control::tracker::{ControllerKind, TrackerError};
 use dfuav::Vehicle;
 use dfuav::linear::linearise;
 use dfuav::loops::{LoopModels, known_rate, outer_with_lag};
-use dfuav::schedule::{Schedule, ScheduleWeights};
+use dfuav::schedule::{PointsConfig, Schedule};
 use dfuav::trim::{FlightMode, Trim, TrimError};
 use nalgebra::Vector3;
 
@@ -94,11 +94,11 @@ impl OuterStage {
         inner: &AttitudeLoopDesign,
         settings: &MpcSettings,
     ) -> Result<Self, StageError> {
-        Self::scheduled(kind, v, mode, cfg, inner, settings, &ScheduleWeights::default())
+        Self::scheduled(kind, v, mode, cfg, inner, settings, &PointsConfig::default())
     }
 
-    /// As [`OuterStage::new`], each point's loop designed with the weights of `cfg` scaled by the
-    /// point's multipliers in `weights` (position weight on `q`'s position entries, input weight on
+    /// As [`OuterStage::new`], the points on the grid of `points_cfg`, each point's loop designed
+    /// with the weights of `cfg` scaled by the point's multipliers in `points_cfg` (position weight on `q`'s position entries, input weight on
     /// `r` and, for the attitude loop's response, on its `r`).
     pub fn scheduled(
         kind: ControllerKind,
@@ -107,7 +107,7 @@ impl OuterStage {
         cfg: &OuterConfig,
         inner: &AttitudeLoopDesign,
         settings: &MpcSettings,
-        weights: &ScheduleWeights,
+        points_cfg: &PointsConfig,
     ) -> Result<Self, StageError> {
         let inner_ts_s = inner.ts_s;
         let ratio = cfg.ts_s / inner_ts_s;
@@ -125,10 +125,10 @@ impl OuterStage {
                 fix: format!("the reference message previews {MAX_PREVIEW} points: use at most {MAX_PREVIEW}"),
             });
         }
-        let schedule = Schedule::new(v, mode)?;
+        let schedule = Schedule::on_grid(v, mode, points_cfg)?;
         let mut points = Vec::with_capacity(schedule.points().len());
         for (i, t) in schedule.points().iter().enumerate() {
-            let scale = weights.of(schedule.class(i));
+            let scale = points_cfg.of(schedule.class(i));
             let mut point_cfg = cfg.clone();
             for q in &mut point_cfg.q[0..3] {
                 *q *= scale.position_weight;

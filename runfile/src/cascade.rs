@@ -4,7 +4,7 @@
 use control::mpc::MpcSettings;
 use control::tracker::ControllerKind;
 use dfuav::Vehicle;
-use dfuav::schedule::{PointClass, ScheduleWeights};
+use dfuav::schedule::{PointClass, PointsConfig};
 use dfuav::trim::FlightMode;
 use estimator::EstimatorConfig;
 use estimator::stage::{EstimatorStage, Rates};
@@ -29,11 +29,12 @@ pub struct CascadeConfig {
     pub inner: InnerConfig,
     /// QP solver settings of both MPCs.
     pub solver: MpcSettings,
-    /// Per class of operating point (hover, transition, cruise), multipliers of the shared
-    /// position and input weights, applied when each point's loops are designed (`tune`'s step 3;
-    /// absent: 1, every point with the same weights).
-    #[serde(skip_serializing_if = "ScheduleWeights::is_unit")]
-    pub points: ScheduleWeights,
+    /// The operating points: the spacing of the level points (absent: 2.5 m/s) and, per class of
+    /// point (hover, transition, cruise), multipliers of the shared position and input weights,
+    /// applied when each point's loops are designed (`tune`'s step 3; absent: 1, every point with
+    /// the same weights).
+    #[serde(skip_serializing_if = "PointsConfig::is_default")]
+    pub points: PointsConfig,
     /// Input delay h_s the controllers know of, in cycles: the estimator predicts with the input
     /// actually applied, and the loops act on the state predicted over the commands in flight.
     /// Set by the run from its disturbance set (not a tuning key).
@@ -49,7 +50,7 @@ impl Default for CascadeConfig {
             outer: OuterConfig::default(),
             inner: InnerConfig::default(),
             solver: MpcSettings::default(),
-            points: ScheduleWeights::default(),
+            points: PointsConfig::default(),
             input_delay_cycles: 0,
         }
     }
@@ -201,6 +202,9 @@ impl CascadeConfig {
             &format!("use a throttle above `cascade.outer.throttle_min` = {} and at most 1", o.throttle_min),
         );
         c.positive("cascade.outer.throttle_rate_max_per_s", o.throttle_rate_max_per_s, 1e4);
+        if let Err(rule) = self.points.check_grid() {
+            c.scalar("cascade.points.level_spacing_m_s", self.points.level_spacing_m_s, false, &rule);
+        }
         for class in PointClass::ALL {
             let w = self.points.of(class);
             for (k, v) in [("position_weight", w.position_weight), ("input_weight", w.input_weight)] {
@@ -250,7 +254,8 @@ impl CascadeConfig {
     /// The estimator stage of this tuning.
     pub fn estimator_stage(&self, v: &Vehicle, mode: FlightMode) -> Result<EstimatorStage, CascadeError> {
         let rates = Rates { inner_ts_s: self.inner.ts_s, outer_ts_s: self.outer.ts_s };
-        EstimatorStage::new(v, mode, &self.estimator, rates, self.input_delay_cycles).map_err(|e| match e {
+        EstimatorStage::new(v, mode, &self.estimator, rates, self.input_delay_cycles, &self.points).map_err(|e| match e
+        {
             estimator::stage::StageError::Observer(e) => CascadeError::Design {
                 stage: "estimator",
                 cause: e.to_string(),

@@ -200,7 +200,7 @@ impl Recovery<SystemClock> {
 impl<C: Clock> Recovery<C> {
     /// [`Recovery::new`] on `clock`.
     pub fn with_clock(cfg: &SimConfig, v: &Vehicle, rate_hz: f64, out: &Path, clock: C) -> Result<Self> {
-        let schedule = dfuav::schedule::Schedule::new(v, cfg.schedule_mode())?;
+        let schedule = dfuav::schedule::Schedule::on_grid(v, cfg.schedule_mode(), &cfg.cascade.points)?;
         let ts_s = cfg.cascade.inner.ts_s;
         let bounds = crate::fallback::CommandBounds::of(v, &cfg.cascade.outer, ts_s);
         let hold = LqrHold::design(v, schedule.level_points(), ts_s, bounds)?;

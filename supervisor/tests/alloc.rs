@@ -43,7 +43,7 @@ fn no_step_allocates_in_steady_state_but_the_mpc_loops_clarabel_solves() {
         let mut plant = cfg.plant(&v).unwrap();
         let mut mission = Mission::new(&cfg, &v).unwrap();
         let mut rec = Recorder::new(&cfg, &v).unwrap();
-        let schedule = dfuav::schedule::Schedule::new(&v, cfg.schedule_mode()).unwrap();
+        let schedule = dfuav::schedule::Schedule::on_grid(&v, cfg.schedule_mode(), &cfg.cascade.points).unwrap();
         let ts_s = cfg.cascade.inner.ts_s;
         let bounds = supervisor::fallback::CommandBounds::of(&v, &cfg.cascade.outer, ts_s);
         let mut hold = LqrHold::design(&v, schedule.level_points(), ts_s, bounds).unwrap();

@@ -140,6 +140,10 @@ fn every_tuning_that_no_design_can_use_is_refused_naming_its_key() {
         ("lqti", "[cascade.points.transition]\ninput_weight = nan", "cascade.points.transition.input_weight"),
         ("mpc", "[cascade.points.cruise]\ninput_weight = 1e9", "cascade.points.cruise.input_weight"),
         ("mpc", "[cascade.points.hover]\ninput_wieght = 2.0", "input_wieght"),
+        // The grid of level points: a spacing within the switch hysteresis, or beyond the branch.
+        ("mpc", "[cascade.points]\nlevel_spacing_m_s = 0.5", "cascade.points.level_spacing_m_s"),
+        ("lqti", "[cascade.points]\nlevel_spacing_m_s = 20.0", "cascade.points.level_spacing_m_s"),
+        ("mpc", "[cascade.points]\nlevel_spacing_m_s = nan", "cascade.points.level_spacing_m_s"),
     ];
     for (i, (law, body, key)) in cases.iter().enumerate() {
         let cfg =
