@@ -8,7 +8,10 @@
 //! with P and $A_c$ fixed (built once per operating point) and q, b affine in the parameters
 //! $(x_0, W, \bar X, \bar U, u_{prev}, u_{min}, u_{max})$, so a tick is a few matrix-vector products,
 //! `update_q`, `update_b` and `solve`; and a tick whose unconstrained optimum $-P^{-1} q$ meets every
-//! bound (most of them in flight) is that optimum, without `solve`.
+//! bound (most of them in flight) is that optimum, without `solve`; a tick whose optimum has bounds
+//! active is first tried by a few passes of a primal-dual active-set method on the same QP, warm
+//! from the last tick's active rows, accepted only when the KKT conditions hold (then it, too, is
+//! the optimum), and only otherwise handed to clarabel.
 //! P (terminal) is the DARE solution of (A, B, Q, R).
 #![allow(non_snake_case)]
 
@@ -95,6 +98,10 @@ pub struct MpcQp {
     fup: DMatrix<f64>,
     /// Constraint matrix A_c (rows × ⌈N / block⌉ m).
     pub a_con: DMatrix<f64>,
+    /// A_c P⁻¹ (rows × ⌈N / block⌉ m): a row's pull on the optimum (active-set shortcut).
+    con_hinv: DMatrix<f64>,
+    /// A_c P⁻¹ A_cᵀ (rows × rows): the rows' coupling through P (active-set shortcut).
+    con_gram: DMatrix<f64>,
     phi: DMatrix<f64>,
     lam: DMatrix<f64>,
     du_max: DVector<f64>,
@@ -224,6 +231,8 @@ impl MpcQp {
             a_con.view_mut((4 * nv, 0), (nh * n, nv)).copy_from(&gt);
             a_con.view_mut((4 * nv + nh * n, 0), (nh * n, nv)).copy_from(&(-&gt));
         }
+        let con_hinv = &a_con * &hessian_inv;
+        let con_gram = &con_hinv * a_con.transpose();
         Ok(Self {
             n,
             m,
@@ -238,6 +247,8 @@ impl MpcQp {
             fubar,
             fup,
             a_con,
+            con_hinv,
+            con_gram,
             phi,
             lam,
             du_max: p.du_max.clone(),
@@ -333,6 +344,12 @@ pub struct MpcSettings {
     /// it *is* the QP's optimum, to rounding: a convex QP whose unconstrained minimiser is feasible);
     /// clarabel solves only the ticks where a bound is active. Off: clarabel solves every tick.
     pub unconstrained_first: bool,
+    /// On a tick whose unconstrained optimum breaks a bound, try a few passes of an active-set
+    /// method first (warm from the last tick's active rows; each pass solves the QP with its working
+    /// rows as equalities, drops a row whose multiplier is negative or adds the rows it breaks), and
+    /// take its answer when the KKT conditions hold: then it is the QP's optimum, to rounding.
+    /// clarabel solves only the ticks it does not settle. Needs `unconstrained_first`.
+    pub active_set_first: bool,
 }
 
 impl Default for MpcSettings {
@@ -346,6 +363,7 @@ impl Default for MpcSettings {
             tol_feas: 1e-8,
             iterative_refinement: false,
             unconstrained_first: true,
+            active_set_first: true,
         }
     }
 }
@@ -358,6 +376,9 @@ pub struct MpcCounters {
     /// Ticks answered by the unconstrained optimum, which met every bound (clarabel not called; see
     /// [`MpcSettings::unconstrained_first`]).
     pub unconstrained: u64,
+    /// Ticks with bounds active answered by the active-set shortcut (clarabel not called; see
+    /// [`MpcSettings::active_set_first`]).
+    pub active_set: u64,
     /// Solves that ended `AlmostSolved`.
     pub almost_solved: u64,
     /// Solves that failed (any other status).
@@ -376,8 +397,11 @@ pub struct MpcOutput {
     pub source: PlanSource,
     /// clarabel's status.
     pub status: SolverStatus,
-    /// Interior-point iterations (0: the unconstrained optimum met every bound, clarabel not called).
+    /// clarabel's interior-point iterations (0: clarabel not called, the unconstrained optimum or
+    /// the active-set shortcut answered).
     pub iterations: u32,
+    /// Rows of A_c active at the answer of the active-set shortcut (0 otherwise).
+    pub active_rows: u32,
     /// QP objective ½UᵀPU + qᵀU (without the constant).
     pub objective: f64,
 }
@@ -400,6 +424,51 @@ pub struct MpcSolver {
     unconstrained_first: bool,
     u_free: DVector<f64>,
     slack: DVector<f64>,
+    active_set_first: bool,
+    /// The active-set shortcut's working rows, a mask of them, the last answer's active rows, and
+    /// its buffers (Cholesky factor, multipliers, A_c U of the pass): all preallocated.
+    work: Vec<usize>,
+    in_work: Vec<bool>,
+    last_active: Vec<usize>,
+    chol: Vec<f64>,
+    mult: Vec<f64>,
+    act: DVector<f64>,
+}
+
+/// Most passes of the active-set shortcut before clarabel takes the tick.
+const ACTIVE_SET_PASSES: usize = 12;
+
+/// In-place Cholesky factor L (S = L Lᵀ) of the k × k symmetric matrix in `a` (row-major; the lower
+/// triangle is read and overwritten). False when a pivot is not clearly positive: S is singular,
+/// the working rows are dependent. (Hand-written because nalgebra's factorisations own their
+/// storage, and this runs on the loops' tick, which allocates nothing.)
+fn cholesky_in_place(a: &mut [f64], k: usize) -> bool {
+    for j in 0..k {
+        let orig = a[j * k + j];
+        let d = orig - (0..j).map(|p| a[j * k + p] * a[j * k + p]).sum::<f64>();
+        if !d.is_finite() || d <= 1e-10 * orig.abs() {
+            return false;
+        }
+        let l = d.sqrt();
+        a[j * k + j] = l;
+        for i in j + 1..k {
+            let s = a[i * k + j] - (0..j).map(|p| a[i * k + p] * a[j * k + p]).sum::<f64>();
+            a[i * k + j] = s / l;
+        }
+    }
+    true
+}
+
+/// Solves L Lᵀ x = x in place with the factor of [`cholesky_in_place`].
+fn cholesky_solve(l: &[f64], k: usize, x: &mut [f64]) {
+    for i in 0..k {
+        let s = x[i] - (0..i).map(|p| l[i * k + p] * x[p]).sum::<f64>();
+        x[i] = s / l[i * k + i];
+    }
+    for i in (0..k).rev() {
+        let s = x[i] - (i + 1..k).map(|p| l[p * k + i] * x[p]).sum::<f64>();
+        x[i] = s / l[i * k + i];
+    }
 }
 
 /// The plan over the horizon (`plan`, N m) from the held decisions `v` (one per block of `block` steps).
@@ -478,6 +547,13 @@ impl MpcSolver {
             unconstrained_first: settings.unconstrained_first,
             u_free: DVector::zeros(nv),
             slack: DVector::zeros(n_rows),
+            active_set_first: settings.active_set_first && settings.unconstrained_first,
+            work: Vec::with_capacity(nv),
+            in_work: vec![false; n_rows],
+            last_active: Vec::with_capacity(nv),
+            chol: vec![0.0; nv * nv],
+            mult: vec![0.0; nv],
+            act: DVector::zeros(n_rows),
             qp,
         })
     }
@@ -579,6 +655,87 @@ impl MpcSolver {
         true
     }
 
+    /// After [`Self::try_unconstrained`] failed on a finite `u_free` (its `slack` = A_c u_free): a
+    /// primal-dual active-set method on the same QP, from the last answer's active rows. Each pass
+    /// solves the QP with the working rows W as equalities, U = u_free − (A_W P⁻¹)ᵀ λ with
+    /// (A_W P⁻¹ A_Wᵀ) λ = A_W u_free − b_W; a negative multiplier drops its row, broken rows join W.
+    /// A pass that does neither has λ ≥ 0 and A_c U ≤ b: the KKT conditions of the convex QP hold
+    /// and U is its optimum (true). Dependent rows, more rows than decisions, or no settlement within
+    /// [`ACTIVE_SET_PASSES`]: nothing changes (false), clarabel solves. Allocates nothing.
+    fn try_active_set(&mut self, p: &MpcParams) -> bool {
+        if !self.u_free.iter().all(|v| v.is_finite()) {
+            return false;
+        }
+        let qp = &self.qp;
+        let (rows, nv) = (qp.rows(), self.u_free.len());
+        let tol = |b: f64| 1e-9 * (1.0 + b.abs());
+        self.in_work.fill(false);
+        self.work.clear();
+        for &r in &self.last_active {
+            self.in_work[r] = true;
+            self.work.push(r);
+        }
+        for _ in 0..ACTIVE_SET_PASSES {
+            let k = self.work.len();
+            for (i, &ri) in self.work.iter().enumerate() {
+                for (j, &rj) in self.work.iter().enumerate().take(i + 1) {
+                    self.chol[i * k + j] = qp.con_gram[(ri, rj)];
+                }
+                self.mult[i] = self.slack[ri] - self.b[ri];
+            }
+            if !cholesky_in_place(&mut self.chol[..k * k], k) {
+                return false;
+            }
+            cholesky_solve(&self.chol[..k * k], k, &mut self.mult[..k]);
+            let most_negative =
+                (0..k).filter(|&i| self.mult[i] < -1e-12).min_by(|&a, &b| self.mult[a].total_cmp(&self.mult[b]));
+            if let Some(i) = most_negative {
+                self.in_work[self.work[i]] = false;
+                self.work.remove(i);
+                continue;
+            }
+            // A_c U for every row.
+            for r in 0..rows {
+                self.act[r] = self.slack[r]
+                    - self.work.iter().zip(&self.mult).map(|(&ri, l)| qp.con_gram[(r, ri)] * l).sum::<f64>();
+            }
+            let mut added = false;
+            for r in 0..rows {
+                if self.in_work[r] || self.act[r] - self.b[r] <= tol(self.b[r]) {
+                    continue;
+                }
+                if self.work.len() == nv {
+                    return false;
+                }
+                self.in_work[r] = true;
+                self.work.push(r);
+                added = true;
+            }
+            if added {
+                continue;
+            }
+            // Settled: U = u_free − Σ λ_i (A_c P⁻¹)_{w_i}.
+            self.f.copy_from(&self.u_free);
+            for (&ri, l) in self.work.iter().zip(&self.mult) {
+                for j in 0..nv {
+                    self.f[j] -= l * qp.con_hinv[(ri, j)];
+                }
+            }
+            if !self.f.iter().all(|v| v.is_finite()) {
+                return false;
+            }
+            expand_plan(&mut self.plan, self.f.as_slice(), qp.m, qp.block);
+            self.plan_age = 0;
+            self.has_plan = true;
+            self.u0.copy_from_slice(&self.plan[..qp.m]);
+            Self::clip(&self.qp, &mut self.u0, p);
+            self.last_active.clear();
+            self.last_active.extend_from_slice(&self.work);
+            return true;
+        }
+        false
+    }
+
     /// One tick: updates q and b, solves, and falls back when the solve fails. Allocates nothing
     /// itself; clarabel's solve allocates once (its timers, see `control/tests/alloc.rs`).
     pub fn solve(&mut self, p: &MpcParams) -> Result<MpcOutput, MpcError> {
@@ -586,8 +743,21 @@ impl MpcSolver {
         if self.unconstrained_first && self.try_unconstrained(p) {
             self.counters.solves += 1;
             self.counters.unconstrained += 1;
+            self.last_active.clear();
             let objective = 0.5 * self.u_free.iter().zip(&self.q).map(|(u, q)| u * q).sum::<f64>();
-            return Ok(MpcOutput { source: PlanSource::Qp, status: SolverStatus::Solved, iterations: 0, objective });
+            let (source, status) = (PlanSource::Qp, SolverStatus::Solved);
+            return Ok(MpcOutput { source, status, iterations: 0, active_rows: 0, objective });
+        }
+        if self.active_set_first && self.try_active_set(p) {
+            self.counters.solves += 1;
+            self.counters.active_set += 1;
+            // ½UᵀPU + qᵀU of the plan's decisions (in `f`).
+            self.u_free.gemv(1.0, &self.qp.hessian, &self.f, 0.0);
+            let objective =
+                self.f.iter().zip(self.u_free.iter().zip(&self.q)).map(|(u, (pu, q))| u * (0.5 * pu + q)).sum();
+            let active_rows = self.work.len() as u32;
+            let (source, status) = (PlanSource::Qp, SolverStatus::Solved);
+            return Ok(MpcOutput { source, status, iterations: 0, active_rows, objective });
         }
         self.solver.update_q(&self.q).map_err(|e| MpcError::Solver(format!("update_q: {e:?}")))?;
         self.solver.update_b(&self.b).map_err(|e| MpcError::Solver(format!("update_b: {e:?}")))?;
@@ -626,6 +796,14 @@ impl MpcSolver {
             // project the applied move onto them so the actuators never see a violation.
             Self::clip(&self.qp, u0, p);
             source = PlanSource::Qp;
+            // Its rows with a clearly positive multiplier start the next tick's active-set passes.
+            self.last_active.clear();
+            let cap = self.last_active.capacity();
+            for (r, z) in sol.z.iter().enumerate() {
+                if *z > 1e-6 && self.last_active.len() < cap {
+                    self.last_active.push(r);
+                }
+            }
         } else {
             self.counters.failures += 1;
             if self.has_plan && self.plan_age + 1 < nh {
@@ -650,7 +828,7 @@ impl MpcSolver {
             }
             Self::clip(&self.qp, u0, p);
         }
-        Ok(MpcOutput { source, status, iterations, objective: self.solver.solution.obj_val })
+        Ok(MpcOutput { source, status, iterations, active_rows: 0, objective: self.solver.solution.obj_val })
     }
 }
 
@@ -701,7 +879,8 @@ mod tests {
         prob.move_block = 2;
         let qp = MpcQp::condense(&prob).unwrap();
         let off = MpcSettings { unconstrained_first: false, ..Default::default() };
-        let mut fast = MpcSolver::new(qp.clone(), &MpcSettings::default()).unwrap();
+        let unconstrained_only = MpcSettings { active_set_first: false, ..Default::default() };
+        let mut fast = MpcSolver::new(qp.clone(), &unconstrained_only).unwrap();
         let mut slow = MpcSolver::new(qp, &off).unwrap();
         let mut p = MpcParams::zeros(2, 1, 12, DVector::from_element(1, -1.0), DVector::from_element(1, 1.0));
         let (mut taken, mut solved) = (0, 0);
@@ -736,6 +915,73 @@ mod tests {
         assert!(taken > 5 && solved > 5, "both paths ran: {taken} shortcuts, {solved} clarabel solves");
         assert_eq!(fast.counters().unconstrained, taken);
         assert_eq!((fast.counters().solves, slow.counters().unconstrained), (60, 0));
+    }
+
+    #[test]
+    fn the_active_set_shortcut_settles_the_ticks_with_bounds_active_at_clarabels_optimum() {
+        // The same QPs, with input, rate and state bounds active on many ticks and held for runs of
+        // ticks (as a loop on an actuator's limit): one solver with both shortcuts, one calling
+        // clarabel every tick. Where the shortcut answers, its plan is clarabel's optimum to
+        // clarabel's tolerance and meets every bound; it answers most of the ticks with bounds active.
+        for (horizon, block, state_bounds) in [(12, 1, false), (12, 2, true), (20, 1, true)] {
+            let mut prob = MpcProblem::double_integrator(horizon);
+            prob.move_block = block;
+            if state_bounds {
+                prob.state_bounds = Some((DVector::from_vec(vec![-3.0, -2.0]), DVector::from_vec(vec![3.0, 2.0])));
+            }
+            let qp = MpcQp::condense(&prob).unwrap();
+            let off = MpcSettings { unconstrained_first: false, ..Default::default() };
+            let mut fast = MpcSolver::new(qp.clone(), &MpcSettings::default()).unwrap();
+            let mut slow = MpcSolver::new(qp, &off).unwrap();
+            let mut p = MpcParams::zeros(2, 1, horizon, DVector::from_element(1, -1.0), DVector::from_element(1, 1.0));
+            let (mut shortcut, mut active_ticks) = (0, 0);
+            for k in 0..90 {
+                let t = k as f64;
+                // Runs of ten ticks far out (bounds active), then ten near the target.
+                let amp = if (k / 10) % 2 == 0 { 1.0 } else { 0.05 };
+                p.x0 = DVector::from_vec(vec![2.0 * amp * (0.07 * t).sin() + amp, 0.5 * amp * (0.05 * t).cos()]);
+                p.u_prev[0] = fast.u0()[0];
+                p.x_target.fill(0.2 * (0.11 * t).cos());
+                let a = fast.solve(&p).unwrap();
+                let b = slow.solve(&p).unwrap();
+                assert_eq!(a.source, b.source, "tick {k}");
+                if b.source != PlanSource::Qp {
+                    continue;
+                }
+                let gap = fast.plan().iter().zip(slow.plan()).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+                // (clarabel stops at its gap tolerance, 1e-8: where the objective is flat in some
+                // direction its plan may sit 1e-5 from the exact optimum the shortcut computes.)
+                assert!(gap < 1e-4, "N {horizon} tick {k}: plans differ by {gap:.2e} ({a:?})");
+                assert!((a.objective - b.objective).abs() < 1e-6 * (1.0 + b.objective.abs()), "tick {k}: {a:?} {b:?}");
+                let u = DVector::from_column_slice(&slow.solver.solution.x);
+                let slack = DVector::from_column_slice(&slow.b) - &slow.qp.a_con * &u;
+                if slack.iter().any(|v| *v < 1e-6) {
+                    active_ticks += 1;
+                    if a.active_rows > 0 {
+                        shortcut += 1;
+                        assert_eq!(a.iterations, 0, "tick {k}: the shortcut answered, clarabel was not called");
+                        // The plan (not only the applied move) meets every bound.
+                        let v = DVector::from_fn(fast.qp.blocks, |i, _| fast.plan()[i * block]);
+                        let viol = (&fast.qp.a_con * &v - DVector::from_column_slice(&fast.b)).max();
+                        assert!(viol < 1e-8, "tick {k}: the shortcut's plan breaks a bound by {viol:.2e}");
+                    }
+                }
+            }
+            let c = fast.counters();
+            assert_eq!(c.active_set, shortcut, "N {horizon}");
+            assert!(
+                active_ticks > 20 && shortcut * 10 >= active_ticks * 7,
+                "N {horizon}: {shortcut} of {active_ticks}"
+            );
+        }
+        // A factor of dependent rows is refused: the shortcut leaves such a tick to clarabel.
+        let mut s = vec![1.0, 1.0, 1.0, 1.0];
+        assert!(!cholesky_in_place(&mut s, 2));
+        let mut s = vec![4.0, 0.0, 2.0, 3.0];
+        assert!(cholesky_in_place(&mut s, 2));
+        let mut x = vec![2.0, 1.0];
+        cholesky_solve(&s, 2, &mut x);
+        assert!((4.0 * x[0] + 2.0 * x[1] - 2.0).abs() < 1e-12 && (2.0 * x[0] + 3.0 * x[1] - 1.0).abs() < 1e-12);
     }
 
     #[test]

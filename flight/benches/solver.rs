@@ -24,12 +24,12 @@ fn main() {
     if let Some(core) = core_affinity_first() {
         println!("pinned to core {core}");
     }
-    // Every variant but the last calls clarabel on every tick; the last is the shipped setting.
+    // Every variant but the last two calls clarabel on every tick; the last is the shipped setting.
     let off = MpcSettings { iterative_refinement: false, unconstrained_first: false, ..Default::default() };
     let on = MpcSettings { iterative_refinement: true, ..off.clone() };
     let loose = |r: bool| MpcSettings { tol_gap: 1e-6, tol_feas: 1e-6, iterative_refinement: r, ..off.clone() };
     // (name, settings, inner N, outer N, outer move block)
-    let variants: [(&str, MpcSettings, usize, usize, usize); 10] = [
+    let variants: [(&str, MpcSettings, usize, usize, usize); 11] = [
         ("clarabel default (1e-8, refinement)", on, 20, 25, 1),
         ("tol 1e-8, refinement off", off.clone(), 20, 25, 1),
         ("tol 1e-6, refinement on", loose(true), 20, 25, 1),
@@ -39,7 +39,8 @@ fn main() {
         ("inner N 10, outer N 25 in blocks of 2", off.clone(), 10, 25, 2),
         ("inner N 10, outer N 25 in blocks of 3", off.clone(), 10, 25, 3),
         ("inner N 10, outer N 15 in blocks of 2", off.clone(), 10, 15, 2),
-        ("same, unconstrained optimum first", MpcSettings::default(), 10, 15, 2),
+        ("same, unconstrained optimum first", MpcSettings { active_set_first: false, ..Default::default() }, 10, 15, 2),
+        ("same, then the active-set passes", MpcSettings::default(), 10, 15, 2),
     ];
     println!("scenario {}, MPC, wind, seed 1", scenario.name());
     println!(

@@ -19,10 +19,10 @@ fn count<R>(f: impl FnOnce() -> R) -> (R, u64) {
     (r.expect("ran"), info.count_total)
 }
 
-/// Solves so far of every operating point's MPC of a stage.
+/// (clarabel solves, ticks) so far of every operating point's MPC of a stage.
 fn solves<'a>(trackers: impl Iterator<Item = &'a control::tracker::Tracker>) -> (u64, u64) {
     trackers
-        .map(|t| t.mpc_counters().map_or((0, 0), |c| (c.solves - c.unconstrained, c.solves)))
+        .map(|t| t.mpc_counters().map_or((0, 0), |c| (c.solves - c.unconstrained - c.active_set, c.solves)))
         .fold((0, 0), |a, b| (a.0 + b.0, a.1 + b.1))
 }
 
@@ -83,7 +83,8 @@ fn no_step_allocates_in_steady_state_but_the_mpc_loops_clarabel_solves() {
                 (sup, fb) = (sup + cr + cm, fb + cf);
             }
         }
-        // (clarabel solves, ticks): a tick whose unconstrained optimum met the bounds calls no clarabel.
+        // (clarabel solves, ticks): a tick whose unconstrained optimum met the bounds, or that the
+        // active-set passes settled, calls no clarabel.
         let (end_o, end_i) = (
             solves(c.outer.points().iter().map(|l| l.tracker())),
             solves(c.inner.points().iter().map(|l| l.tracker())),
@@ -99,6 +100,13 @@ fn no_step_allocates_in_steady_state_but_the_mpc_loops_clarabel_solves() {
         assert_eq!(i, solves_i * CLARABEL_ALLOCATIONS_PER_SOLVE, "{scenario:?} {kind:?}: attitude loop");
         if kind == ControllerKind::Mpc {
             assert!(ticks_o >= (to - from) / 2 && ticks_i == to - from, "the MPCs solved");
+        }
+        if (scenario, kind) == (Scenario::Fb, ControllerKind::Mpc) {
+            // The window has bounds active (its attitude loop called clarabel 21 times before the
+            // active-set passes): their ticks are among those counted above, which allocate nothing.
+            let settled: u64 =
+                c.inner.points().iter().filter_map(|l| l.tracker().mpc_counters()).map(|c| c.active_set).sum();
+            assert!(settled > 0, "{scenario:?} {kind:?}: no tick was settled by the active-set passes");
         }
     }
 }
