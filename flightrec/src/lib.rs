@@ -10,8 +10,9 @@
 //!   bytes into it and hands it to the writer thread. No allocation and no blocking (waking a
 //!   sleeping writer may cost one futex call); when
 //!   every slot is in flight the record is dropped and counted, never waited for.
-//! - The writer thread (normal priority) encodes, compresses (zstd chunks) and writes, then returns
-//!   the slot. [`Recorder::finish`] drains it and closes the file.
+//! - The writer thread (normal priority; under the realtime schedule the process moves it to the
+//!   lowest SCHED_FIFO priority, `node::record::Rec::writer_fifo`) encodes, compresses (zstd chunks)
+//!   and writes, then returns the slot. [`Recorder::finish`] drains it and closes the file.
 //! - [`merge`] joins the processes' files of a run into one; [`Recording::read`] reads one back for a
 //!   replay.
 //!
@@ -284,6 +285,12 @@ pub struct Recorder {
 }
 
 impl Recorder {
+    /// The writer thread's native handle (to give it a scheduling policy; see `node::rt`), while it runs.
+    pub fn writer_thread(&self) -> Option<std::os::unix::thread::RawPthread> {
+        use std::os::unix::thread::JoinHandleExt;
+        self.thread.as_ref().map(|t| t.as_pthread_t())
+    }
+
     /// Records `m` on `ch`: its bytes are copied and queued for the writer (no allocation). The log
     /// time is the message's simulated time, the publish time the monotonic clock now; the
     /// sequence numbers every record of this process in order (a replay's order), dropped ones

@@ -192,6 +192,9 @@ impl<'a> Process<'a> {
         connect(self.node, &self.status, &topic::STATUS)?;
         if self.fifo {
             FIFO_GRANTED.store(request_fifo(self.role.name(), fifo_priority(self.role)), Ordering::Relaxed);
+            if FIFO_GRANTED.load(Ordering::Relaxed) {
+                self.rec.writer_fifo(&format!("{} recorder", self.role.name()));
+            }
         }
         let fifo = if FIFO_GRANTED.load(Ordering::Relaxed) { msg::flags::FIFO } else { 0 };
         // Realtime: every page mapped by now (code, heap, the ports' shared memory) stays in RAM.

@@ -38,6 +38,20 @@ impl Rec {
         Ok(self.builder.as_mut().map(|b| b.channel::<T>(direction, t.name)).transpose()?)
     }
 
+    /// Under SCHED_FIFO: moves the writer thread (created SCHED_OTHER) to SCHED_FIFO at
+    /// [`crate::role::RECORDER_FIFO`], below every stage. A SCHED_OTHER thread on a core the chain
+    /// keeps busy is starved, and the kernel's fair server (a deadline server that gives starved
+    /// SCHED_OTHER threads their share) then runs it ahead of every SCHED_FIFO thread of the core for
+    /// tens of ms: the stages went silent for 100 ms at 4 kHz (docs/stack.md, "The collapse at 4 kHz").
+    /// As the lowest SCHED_FIFO thread it writes in the chain's idle time and never preempts a
+    /// stage; when it falls behind, records are dropped and counted, the flight goes on.
+    pub fn writer_fifo(&self, what: &str) -> bool {
+        match self.rec.as_ref().and_then(|r| r.writer_thread()) {
+            Some(t) => crate::rt::request_fifo_for(what, t, crate::role::RECORDER_FIFO),
+            None => false,
+        }
+    }
+
     /// Writes what a restarted process resumed from.
     pub fn resumed(&mut self, resume: &Resume) -> Result<()> {
         if let Some(b) = self.builder.as_mut() {

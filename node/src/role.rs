@@ -61,3 +61,7 @@ pub fn fifo_priority(role: Role) -> u8 {
 
 /// SCHED_FIFO priority of the supervisor under the realtime schedule.
 pub const SUPERVISOR_FIFO: u8 = 50;
+
+/// SCHED_FIFO priority of a process's flight-recorder writer under the realtime schedule: the
+/// lowest, with the attribution's witness (`node::record::Rec::writer_fifo`).
+pub const RECORDER_FIFO: u8 = 1;

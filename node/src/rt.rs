@@ -4,9 +4,13 @@
 /// permitted (no CAP_SYS_NICE, a container) is a warning in the process's log, not a failure:
 /// returns whether it was granted.
 pub fn request_fifo(what: &str, priority: u8) -> bool {
-    use thread_priority::unix::{
-        RealtimeThreadSchedulePolicy, ThreadSchedulePolicy, set_thread_priority_and_policy, thread_native_id,
-    };
+    request_fifo_for(what, thread_priority::unix::thread_native_id(), priority)
+}
+
+/// As [`request_fifo`], for the thread `native` of this process (a helper thread, from its
+/// `JoinHandle`'s pthread handle).
+pub fn request_fifo_for(what: &str, native: std::os::unix::thread::RawPthread, priority: u8) -> bool {
+    use thread_priority::unix::{RealtimeThreadSchedulePolicy, ThreadSchedulePolicy, set_thread_priority_and_policy};
     let value = match thread_priority::ThreadPriorityValue::try_from(priority) {
         Ok(v) => v,
         Err(e) => {
@@ -15,7 +19,7 @@ pub fn request_fifo(what: &str, priority: u8) -> bool {
         }
     };
     match set_thread_priority_and_policy(
-        thread_native_id(),
+        native,
         thread_priority::ThreadPriority::Crossplatform(value),
         ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo),
     ) {
