@@ -92,3 +92,43 @@ impl Rec {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// (policy, rt priority) of this process's thread named `name` (`/proc/self/task/*/stat`, fields
+    /// 41 and 40; policy 1 is SCHED_FIFO, 0 SCHED_OTHER).
+    fn policy_of(name: &str) -> Option<(u32, u32)> {
+        for t in std::fs::read_dir("/proc/self/task").ok()?.flatten() {
+            let comm = std::fs::read_to_string(t.path().join("comm")).unwrap_or_default();
+            if comm.trim() != name {
+                continue;
+            }
+            let stat = std::fs::read_to_string(t.path().join("stat")).ok()?;
+            // Fields after the command's closing parenthesis, the state (field 3) first.
+            let rest: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+            return Some((rest[41 - 3].parse().ok()?, rest[40 - 3].parse().ok()?));
+        }
+        None
+    }
+
+    #[test]
+    fn the_writer_thread_takes_the_recorders_fifo_priority_when_asked() {
+        let dir = std::env::temp_dir().join(format!("dfuav-rec-fifo-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        assert!(!Rec::open(None, Role::MpcOuter).unwrap().writer_fifo("off"), "no recorder, no writer");
+        let mut rec = Rec::open(Some(&dir), Role::MpcOuter).unwrap();
+        let ch = rec.channel("out", &bus::topic::STATUS).unwrap();
+        rec.start().unwrap();
+        let name = format!("rec-{}", Role::MpcOuter.name());
+        assert_eq!(policy_of(&name), Some((0, 0)), "the writer starts SCHED_OTHER");
+        // Granted where the process may use SCHED_FIFO (root, CAP_SYS_NICE), refused elsewhere.
+        let granted = rec.writer_fifo("test recorder");
+        let want = if granted { (1, u32::from(crate::role::RECORDER_FIFO)) } else { (0, 0) };
+        assert_eq!(policy_of(&name), Some(want), "granted: {granted}");
+        rec.put(ch, &bus::msg::Status::default());
+        rec.finish();
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
