@@ -671,7 +671,8 @@ impl MpcSolver {
         let tol = |b: f64| 1e-9 * (1.0 + b.abs());
         self.in_work.fill(false);
         self.work.clear();
-        for &r in &self.last_active {
+        // (At most nv rows: more cannot be independent, and the factor's buffer holds nv × nv.)
+        for &r in self.last_active.iter().take(nv) {
             self.in_work[r] = true;
             self.work.push(r);
         }
@@ -798,9 +799,9 @@ impl MpcSolver {
             source = PlanSource::Qp;
             // Its rows with a clearly positive multiplier start the next tick's active-set passes.
             self.last_active.clear();
-            let cap = self.last_active.capacity();
+            let most = self.u_free.len();
             for (r, z) in sol.z.iter().enumerate() {
-                if *z > 1e-6 && self.last_active.len() < cap {
+                if *z > 1e-6 && self.last_active.len() < most {
                     self.last_active.push(r);
                 }
             }
