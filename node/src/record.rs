@@ -39,10 +39,11 @@ impl Rec {
     }
 
     /// Under SCHED_FIFO: moves the writer thread (created SCHED_OTHER) to SCHED_FIFO at
-    /// [`crate::role::RECORDER_FIFO`], below every stage. A SCHED_OTHER thread on a core the chain
-    /// keeps busy is starved, and the kernel's fair server (a deadline server that gives starved
-    /// SCHED_OTHER threads their share) then runs it ahead of every SCHED_FIFO thread of the core for
-    /// tens of ms: the stages went silent for 100 ms at 4 kHz (docs/stack.md, "The collapse at 4 kHz").
+    /// [`crate::role::RECORDER_FIFO`], below every stage. A SCHED_OTHER writer on a core the chain
+    /// keeps busy is starved; with it the stages went silent for 100 ms at 4 kHz, something running
+    /// ahead of every SCHED_FIFO thread of their core, most likely the kernel's fair server (a
+    /// deadline server that gives starved SCHED_OTHER threads their share), and never with the
+    /// writers SCHED_FIFO or the recorder off (docs/stack.md, "The collapse at 4 kHz, found").
     /// As the lowest SCHED_FIFO thread it writes in the chain's idle time and never preempts a
     /// stage; when it falls behind, records are dropped and counted, the flight goes on.
     pub fn writer_fifo(&self, what: &str) -> bool {
