@@ -138,15 +138,23 @@ fn curve(points: &[Point]) -> Vec<(f64, f64)> {
     c
 }
 
-/// Piecewise-linear interpolation of a sorted curve at `x` (inside its range).
+/// Piecewise-linear interpolation of a sorted curve at `x`, held at its ends outside its range
+/// (an overlap's end computed a rounding past a curve's last point takes that point's value).
 fn interpolate(c: &[(f64, f64)], x: f64) -> f64 {
+    let (Some(first), Some(last)) = (c.first(), c.last()) else { return f64::NAN };
+    if x <= first.0 {
+        return first.1;
+    }
+    if x >= last.0 {
+        return last.1;
+    }
     for w in c.windows(2) {
         let ((x0, y0), (x1, y1)) = (w[0], w[1]);
         if x >= x0 && x <= x1 {
             return if x1 > x0 { y0 + (y1 - y0) * (x - x0) / (x1 - x0) } else { y0.min(y1) };
         }
     }
-    c.first().map_or(f64::NAN, |p| p.1)
+    last.1
 }
 
 /// Two laws at equal effort.
@@ -184,7 +192,13 @@ pub fn at_equal_effort(a: &[Point], b: &[Point]) -> Verdict {
     let n = if hi > lo { OVERLAP_SAMPLES } else { 1 };
     let (mut a_lower, mut log_ratio) = (0, 0.0);
     for i in 0..n {
-        let x = if n == 1 { lo } else { lo + (hi - lo) * i as f64 / (n - 1) as f64 };
+        let x = if n == 1 || i == 0 {
+            lo
+        } else if i == n - 1 {
+            hi
+        } else {
+            lo + (hi - lo) * i as f64 / (n - 1) as f64
+        };
         let d = interpolate(&ca, x) - interpolate(&cb, x);
         a_lower += usize::from(d < 0.0);
         log_ratio += d;
@@ -348,6 +362,34 @@ mod tests {
         a[2].failed = 1;
         let b = pts(&[(40.0, 0.2), (60.0, 0.1)]);
         assert_eq!(at_equal_effort(&a, &b), Verdict::NoOverlap, "a's curve ends at TV 30");
+    }
+
+    #[test]
+    fn two_laws_on_one_curve_are_even_at_equal_effort() {
+        // fb's MPC and LQTI curves of a sweep (2026-12-21), alike to four digits: the last effort
+        // sampled fell a rounding past the MPC curve's end, and the interpolation then took the
+        // curve's other end (ratio 1.16 reported for curves that are one).
+        let a = pts(&[
+            (117.21602303670578, 0.1369501845016523),
+            (83.57361644145085, 0.18334776687610987),
+            (61.227517225693475, 0.25550243818557977),
+            (46.55350113951255, 0.3656056240229767),
+            (36.65394040017804, 0.5372252869273322),
+        ]);
+        let b = pts(&[
+            (117.23619573857873, 0.13696795405814344),
+            (83.57215752105894, 0.183348403847644),
+            (61.22615220769854, 0.2555026898887569),
+            (46.55270038868053, 0.36560552221024084),
+            (36.65337890146091, 0.537225313384031),
+        ]);
+        for (x, y) in [(&a, &b), (&b, &a)] {
+            let Verdict::Overlap { ratio, .. } = at_equal_effort(x, y) else { panic!("they overlap") };
+            assert!((ratio - 1.0).abs() < 1e-3, "{ratio}");
+        }
+        let c = curve(&a);
+        assert_eq!(interpolate(&c, 1e9), c[c.len() - 1].1, "held at the last point");
+        assert_eq!(interpolate(&c, -1.0), c[0].1, "held at the first point");
     }
 
     #[test]
