@@ -1,7 +1,9 @@
 //! Typed, event-driven ports: publisher + notifier, subscriber + listener.
 
-use std::cell::Cell;
+use std::cell::{Cell, RefCell};
 use std::fmt::Debug;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use iceoryx2::port::listener::Listener;
@@ -140,18 +142,21 @@ impl Node {
 
     fn subscriber_with<T: Message>(&self, topic: &Topic<T>, listen: bool) -> Result<Subscriber<T>, BusError> {
         let (ps, ev, name) = self.services(topic)?;
-        let subscriber = ps.subscriber_builder().create().map_err(|e| bus_err("create subscriber", &name, e))?;
+        // The listener first: every message the subscriber can ever receive is then notified to it
+        // (what lets a drain skip a subscriber its waiter did not report, [`Watch`]).
         let listener = if listen {
             Some(ev.listener_builder().create().map_err(|e| bus_err("create listener", &name, e))?)
         } else {
             None
         };
+        let subscriber = ps.subscriber_builder().create().map_err(|e| bus_err("create subscriber", &name, e))?;
         Ok(Subscriber {
             subscriber,
             listener,
             last_seq: Cell::new([SeqSlot::default(); SEQ_SLOTS]),
             received: Cell::new(0),
             rejects: Cell::new(Rejects::default()),
+            watch: Arc::new(Watch::default()),
             name,
         })
     }
@@ -248,7 +253,23 @@ pub struct Subscriber<T: Message> {
     /// Messages received so far (the age of a slot).
     received: Cell<u64>,
     rejects: Cell<Rejects>,
+    /// What the [`Waiter`]s it is attached to saw of its listener.
+    watch: Arc<Watch>,
     name: String,
+}
+
+/// What the waits of a [`Waiter`] saw of one attached subscriber's listener since its last drain:
+/// whether a wait returned notified, and whether it reported this listener. A drain after a wake
+/// that did not report it has nothing to take: every message is sent before its notification, the
+/// listener exists before the subscriber, and a notification not yet taken keeps the listener
+/// ready for the next wait. So it skips the listener's two system calls and the empty receive
+/// (about 3 µs per subscriber on these VMs, on every wake of every process of the chain). A wait
+/// that times out reports nobody and marks nothing: the drains after it take everything there
+/// (the safety net for a message whose notification went astray).
+#[derive(Debug, Default)]
+struct Watch {
+    waited: AtomicBool,
+    fired: AtomicBool,
 }
 
 /// The sequence of one publisher port: each is checked against its own numbers, so that a
@@ -330,8 +351,16 @@ impl<T: Message> Subscriber<T> {
     /// Drains pending notifications and samples; calls `f` with each valid message, in order.
     /// Returns the number accepted. (Takes `&self` so that the subscriber can stay attached to a
     /// [`Waiter`] while it is drained.)
+    /// A subscriber attached to a [`Waiter`] whose wake since the last drain did not report its
+    /// listener has nothing new and returns 0 at once; after no wake, or a wait that timed out,
+    /// a drain takes everything there, as an unattached subscriber's always does.
     pub fn drain(&self, mut f: impl FnMut(&T)) -> Result<usize, BusError> {
         if let Some(l) = &self.listener {
+            let (waited, fired) =
+                (self.watch.waited.swap(false, Ordering::Relaxed), self.watch.fired.swap(false, Ordering::Relaxed));
+            if waited && !fired {
+                return Ok(0);
+            }
             l.try_wait(|_| {}).map_err(|e| bus_err("drain listener", &self.name, e))?;
         }
         let mut accepted = 0;
@@ -391,18 +420,36 @@ pub enum Wake {
 }
 
 /// Event-driven waiting on several subscribers at once (an iceoryx2 WaitSet: epoll, no polling).
+/// Each wait tells the attached subscribers whether it reported them (see [`Subscriber::drain`]).
 pub struct Waiter {
     ws: WaitSet<ipc::Service>,
+    watched: RefCell<Vec<(WaitSetAttachmentId<ipc::Service>, Arc<Watch>)>>,
 }
 
 /// Keeps a subscriber attached to a [`Waiter`]; detaches on drop.
-pub type Attachment<'w, 'a> = iceoryx2::waitset::WaitSetGuard<'w, 'a, ipc::Service>;
+pub struct Attachment<'w, 'a> {
+    guard: iceoryx2::waitset::WaitSetGuard<'w, 'a, ipc::Service>,
+    waiter: &'w Waiter,
+    watch: Arc<Watch>,
+}
+
+impl Drop for Attachment<'_, '_> {
+    fn drop(&mut self) {
+        let id = WaitSetAttachmentId::from_guard(&self.guard);
+        self.waiter.watched.borrow_mut().retain(|(a, _)| *a != id);
+        // Detached, its next drain takes everything again.
+        self.watch.waited.store(false, Ordering::Relaxed);
+    }
+}
+
+/// Attachments a [`Waiter`] holds without allocating (a process attaches three or four).
+const WATCHED: usize = 8;
 
 impl Waiter {
     /// An empty waiter.
     pub fn new() -> Result<Self, BusError> {
         let ws = WaitSetBuilder::new().create::<ipc::Service>().map_err(|e| bus_err("create waitset", "-", e))?;
-        Ok(Self { ws })
+        Ok(Self { ws, watched: RefCell::new(Vec::with_capacity(WATCHED)) })
     }
 
     /// Wakes this waiter when `sub` is notified.
@@ -414,23 +461,34 @@ impl Waiter {
                 reason: "a quiet subscriber has no listener: create it with Node::subscriber".into(),
             });
         };
-        self.ws.attach_notification(l).map_err(|e| bus_err("attach to waitset", &sub.name, e))
+        let guard = self.ws.attach_notification(l).map_err(|e| bus_err("attach to waitset", &sub.name, e))?;
+        self.watched.borrow_mut().push((WaitSetAttachmentId::from_guard(&guard), sub.watch.clone()));
+        Ok(Attachment { guard, waiter: self, watch: sub.watch.clone() })
     }
 
     /// Blocks until a notification, `timeout`, or a termination signal. The caller then drains its
     /// subscribers (which also clears their notifications: the WaitSet is level-triggered).
     pub fn wait(&self, timeout: Duration) -> Result<Wake, BusError> {
         let mut notified = false;
+        let watched = self.watched.borrow();
         let r = self
             .ws
             .wait_and_process_once_with_timeout(
-                |_| {
+                |id| {
                     notified = true;
+                    if let Some((_, w)) = watched.iter().find(|(a, _)| *a == id) {
+                        w.fired.store(true, Ordering::Relaxed);
+                    }
                     CallbackProgression::Continue
                 },
                 timeout,
             )
             .map_err(|e| bus_err("wait on waitset", "-", e))?;
+        if notified {
+            for (_, w) in watched.iter() {
+                w.waited.store(true, Ordering::Relaxed);
+            }
+        }
         // A signal interrupts the wait (`Interrupt`); the next wait reports the termination request.
         Ok(match r {
             iceoryx2::waitset::WaitSetRunResult::TerminationRequest => Wake::Terminate,

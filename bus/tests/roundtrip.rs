@@ -111,3 +111,54 @@ fn a_publishers_warm_up_is_absorbed_unread_and_anything_else_flagged_so_is_refus
     assert_eq!(got, vec![0, 2]);
     assert_eq!((sub.rejects().warmups, sub.rejects().out_of_range), (1, 3));
 }
+
+#[test]
+fn a_waiter_tells_each_attached_subscriber_whether_it_was_woken() {
+    use bus::port::{Waiter, Wake};
+    use bus::topic::GROUND_TRUTH;
+    let id = run_id("watch");
+    let n = Node::new("both", &id).unwrap();
+    let (sub, other) = (n.subscriber(&ACTUATOR_CMD).unwrap(), n.subscriber(&GROUND_TRUTH).unwrap());
+    let (mut publ, mut poke) = (n.publisher(&ACTUATOR_CMD).unwrap(), n.publisher(&GROUND_TRUTH).unwrap());
+    let waiter = Waiter::new().unwrap();
+    let attached = (waiter.attach(&sub).unwrap(), waiter.attach(&other).unwrap());
+    let (short, long) = (Duration::from_millis(5), Duration::from_secs(1));
+    let mut got = Vec::new();
+    let take = |got: &mut Vec<u64>| sub.drain(|m| got.push(m.header.cycle)).unwrap();
+    // A wake for the other subscriber, then one for this one: each drain takes what woke it.
+    poke.send(Default::default()).unwrap();
+    assert_eq!(waiter.wait(long).unwrap(), Wake::Notified);
+    assert_eq!(take(&mut got), 0);
+    other.drain(|_| {}).unwrap();
+    publ.send(cmd(0, 0.5)).unwrap();
+    assert_eq!(waiter.wait(long).unwrap(), Wake::Notified);
+    assert_eq!(take(&mut got), 1);
+    other.drain(|_| {}).unwrap();
+    // Sent with no wait since the last drain: the next drain takes them.
+    publ.send(cmd(1, 0.5)).unwrap();
+    publ.send(cmd(2, 0.5)).unwrap();
+    assert_eq!(take(&mut got), 2);
+    // Their notification went with them: the next wait times out.
+    assert_eq!(waiter.wait(short).unwrap(), Wake::Timeout);
+    // Sent after a wake that did not report it (its notification came after the wait): the
+    // drain skips it, the next wait reports it, nothing is lost.
+    poke.send(Default::default()).unwrap();
+    assert_eq!(waiter.wait(long).unwrap(), Wake::Notified);
+    publ.send(cmd(3, 0.5)).unwrap();
+    assert_eq!(take(&mut got), 0);
+    other.drain(|_| {}).unwrap();
+    assert_eq!(waiter.wait(long).unwrap(), Wake::Notified);
+    assert_eq!(take(&mut got), 1);
+    // After a wait that timed out a drain takes everything there (the safety net).
+    assert_eq!(waiter.wait(short).unwrap(), Wake::Timeout);
+    publ.send(cmd(4, 0.5)).unwrap();
+    assert_eq!(take(&mut got), 1);
+    // Detached, a drain takes everything there whatever the waits saw.
+    poke.send(Default::default()).unwrap();
+    assert_eq!(waiter.wait(long).unwrap(), Wake::Notified);
+    drop(attached);
+    publ.send(cmd(5, 0.5)).unwrap();
+    assert_eq!(take(&mut got), 1);
+    assert_eq!(got, [0, 1, 2, 3, 4, 5]);
+    assert_eq!(sub.rejects(), Default::default());
+}
