@@ -199,6 +199,8 @@ pub fn run<S: Stage>(p: &mut Process, make: impl FnOnce(&Node) -> Result<S>) -> 
     let mut warmed = false;
     event_loop(&waiter, p.parent, || {
         let stop = crate::process::shutdown_requested(ticks)?;
+        // (Usually nothing: the side inputs and the references of the coming cycles were taken
+        // after the last output, off the critical path; see below.)
         stage.drain_side(rec)?;
         refs.drain(|r| refs_k.insert(r))?;
         if let Some(truths) = &truths {
@@ -223,13 +225,13 @@ pub fn run<S: Stage>(p: &mut Process, make: impl FnOnce(&Node) -> Result<S>) -> 
                 pause(faults.stall(t_s));
                 crate::inject::burn(inject.busy_stall(role, k));
                 stage.record_side(rec);
-                rec.put(rec_in, &input);
-                rec.put(rec_ref, r);
                 let (output, mut st) = match stage.step(&input, r) {
                     Ok(out) => out,
                     // (The bus refuses non-finite inputs before they get here.)
                     Err(err) if stage.refuses(&err) => {
                         tracing::warn!("cycle {k}: {err}");
+                        rec.put(rec_in, &input);
+                        rec.put(rec_ref, r);
                         pending = None;
                         stage.consumed();
                         return Ok(stop);
@@ -240,21 +242,29 @@ pub fn run<S: Stage>(p: &mut Process, make: impl FnOnce(&Node) -> Result<S>) -> 
                 if injected {
                     st.header.flags |= msg::flags::INJECTED;
                 }
-                rec.put(rec_out, &output);
                 // The output's fate is decided before the status, which says how long the
                 // output is held back after it.
                 let fate = if faults.is_empty() { Default::default() } else { faults.output(t_s) };
                 st.held_back_ns = (hold.unwrap_or_default() + fate.delay.unwrap_or_default()).as_nanos() as u64;
-                // The window closes before the recording of the status itself.
                 st.window_ns = msg::monotonic_ns().saturating_sub(received);
                 st.cpu_ns = cpu_now().saturating_sub(cpu0);
-                rec.put(rec_status, &st);
                 // Status first: the supervisor wakes on the cycle's last message only.
                 status.send(st)?;
                 pause(hold);
                 crate::faults::Injector::deliver(fate, output, &mut out)?;
+                // Off the critical path from here: on a shared core the output's consumer, of a
+                // higher priority, has run the rest of the chain before this goes on. The records
+                // of the cycle in the order the stage consumed and produced them (a replay's
+                // order), then the side inputs and the references that came meanwhile (the
+                // command of this cycle is among them: the next step starts from it).
+                rec.put(rec_in, &input);
+                rec.put(rec_ref, r);
+                rec.put(rec_out, &output);
+                rec.put(rec_status, &st);
                 pending = None;
                 stage.consumed();
+                stage.drain_side(rec)?;
+                refs.drain(|r| refs_k.insert(r))?;
             }
         }
         Ok(stop)
