@@ -30,7 +30,8 @@ pub trait Stage {
     /// Drains the inputs it takes besides its own and the references (the fed-back command, the
     /// estimate), each wake before the cycle's input; records what it applies at once.
     fn drain_side(&mut self, rec: &mut Rec) -> Result<(), BusError>;
-    /// Records the side inputs a step consumes, just before it (after the stalls).
+    /// Records the side inputs a step consumed: after its output, before the loop's records of the
+    /// cycle (a replay's order: side inputs, input, reference, output, status).
     fn record_side(&self, _rec: &mut Rec) {}
     /// Whether cycle k of `input` may be computed now, its reference k being there.
     fn ready(&self, input: &Self::Input, realtime: bool) -> bool;
@@ -199,17 +200,25 @@ pub fn run<S: Stage>(p: &mut Process, make: impl FnOnce(&Node) -> Result<S>) -> 
     let mut warmed = false;
     event_loop(&waiter, p.parent, || {
         let stop = crate::process::shutdown_requested(ticks)?;
-        // (Usually nothing: the side inputs and the references of the coming cycles were taken
-        // after the last output, off the critical path; see below.)
-        stage.drain_side(rec)?;
-        refs.drain(|r| refs_k.insert(r))?;
-        if let Some(truths) = &truths {
-            truths.drain(|t| others.offer(t))?;
-        }
         // (The thread's CPU time, a system call each read, is the realtime attribution's evidence:
         // lockstep has no deadline to miss and leaves `cpu_ns` 0.)
         let cpu_now = || if realtime { crate::rt::thread_cpu_ns() } else { 0 };
         inputs.drain(|i| pending = Some((*i, msg::monotonic_ns(), cpu_now())))?;
+        // (Usually nothing new: the side inputs were taken after the last output, off the
+        // critical path; see below.)
+        stage.drain_side(rec)?;
+        if let Some(truths) = &truths {
+            truths.drain(|t| others.offer(t))?;
+        }
+        // The references come ahead (the supervisor sends them at the boundary, while the chain
+        // runs): with the cycle's own there and the stage about to step, the rest wait until
+        // after the output. Otherwise they are taken now (a stage that waited on them must not
+        // be woken again by the same notification).
+        let steps_now =
+            pending.as_ref().is_some_and(|(i, ..)| refs_k.get(i.header().cycle).is_some() && stage.ready(i, realtime));
+        if !steps_now {
+            refs.drain(|r| refs_k.insert(r))?;
+        }
         say_warmed(ticks, status, role, &mut warmed)?;
         if let Some((input, received, cpu0)) = pending {
             let k = input.header().cycle;
@@ -224,12 +233,12 @@ pub fn run<S: Stage>(p: &mut Process, make: impl FnOnce(&Node) -> Result<S>) -> 
                 pause(stall);
                 pause(faults.stall(t_s));
                 crate::inject::burn(inject.busy_stall(role, k));
-                stage.record_side(rec);
                 let (output, mut st) = match stage.step(&input, r) {
                     Ok(out) => out,
                     // (The bus refuses non-finite inputs before they get here.)
                     Err(err) if stage.refuses(&err) => {
                         tracing::warn!("cycle {k}: {err}");
+                        stage.record_side(rec);
                         rec.put(rec_in, &input);
                         rec.put(rec_ref, r);
                         pending = None;
@@ -257,6 +266,7 @@ pub fn run<S: Stage>(p: &mut Process, make: impl FnOnce(&Node) -> Result<S>) -> 
                 // of the cycle in the order the stage consumed and produced them (a replay's
                 // order), then the side inputs and the references that came meanwhile (the
                 // command of this cycle is among them: the next step starts from it).
+                stage.record_side(rec);
                 rec.put(rec_in, &input);
                 rec.put(rec_ref, r);
                 rec.put(rec_out, &output);

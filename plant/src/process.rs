@@ -189,8 +189,7 @@ pub fn realtime(
     let measure = |plant: &mut Plant,
                    faults: &mut node::faults::Injector,
                    k: u64,
-                   meas: &mut bus::port::Publisher<msg::Measurement>,
-                   rec: &mut Rec| {
+                   meas: &mut bus::port::Publisher<msg::Measurement>| {
         let t_s = k as f64 * ts_s;
         let injected = faults.acts_at(t_s) || inject.transport_delay(Topic::Measurement).is_some();
         if let Some(d) = faults.stall(t_s) {
@@ -200,12 +199,23 @@ pub fn realtime(
         if injected {
             m.header.flags |= msg::flags::INJECTED;
         }
-        rec.put(rec_meas, &m);
         pause(inject.transport_delay(Topic::Measurement));
-        faults.send(t_s, m, meas)
+        faults.send(t_s, m, meas)?;
+        Ok::<_, bus::port::BusError>(m)
     };
     let (faults, rec) = (&mut p.faults, &mut p.rec);
-    measure(&mut plant, faults, k0, &mut meas, rec)?;
+    // The ground truth and the measurement of a boundary are recorded once the next command is
+    // in (or its deadline passed): off the path from the boundary to the estimator's step, which
+    // on a shared core waits for the plant to block.
+    let mut unrecorded = (None, Some(measure(&mut plant, faults, k0, &mut meas)?));
+    let flush = |rec: &mut Rec, unrecorded: &mut (Option<msg::GroundTruth>, Option<msg::Measurement>)| {
+        if let Some(t) = unrecorded.0.take() {
+            rec.put(rec_truth, &t);
+        }
+        if let Some(m) = unrecorded.1.take() {
+            rec.put(rec_meas, &m);
+        }
+    };
     for k in k0.. {
         let deadline = t0 + (k - k0 + 1) * period_ns;
         let (mut stage_cmd, mut fallback_cmd) = (None, None);
@@ -217,6 +227,7 @@ pub fn realtime(
                 break;
             }
             if waiter.wait(Duration::from_nanos(deadline - now))? == Wake::Terminate || shutdown_requested(ticks)? {
+                flush(rec, &mut unrecorded);
                 return Ok(());
             }
             refs.drain(|_| {})?;
@@ -230,6 +241,7 @@ pub fn realtime(
             })?;
         }
         let got = fallback_cmd.or(stage_cmd);
+        flush(rec, &mut unrecorded);
         if got.is_some() {
             sleep_until(deadline);
         }
@@ -265,12 +277,12 @@ pub fn realtime(
         t.deadline_misses = misses;
         t.deadline_ns = deadline;
         t.step_cpu_ns = node::rt::thread_cpu_ns().saturating_sub(cpu_at_wake);
-        rec.put(rec_truth, &t);
         pause(inject.transport_delay(Topic::GroundTruth));
         truth.send(flag_divergence(t))?;
         last = cmd;
-        measure(&mut plant, faults, k + 1, &mut meas, rec)?;
+        unrecorded = (Some(t), Some(measure(&mut plant, faults, k + 1, &mut meas)?));
         if !parent_alive(parent) {
+            flush(rec, &mut unrecorded);
             bail!("the supervisor (pid {parent}) is gone ({late} late commands dropped)");
         }
     }
