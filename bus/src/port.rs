@@ -142,8 +142,7 @@ impl Node {
 
     fn subscriber_with<T: Message>(&self, topic: &Topic<T>, listen: bool) -> Result<Subscriber<T>, BusError> {
         let (ps, ev, name) = self.services(topic)?;
-        // The listener first: every message the subscriber can ever receive is then notified to it
-        // (what lets a drain skip a subscriber its waiter did not report, [`Watch`]).
+        // The listener first: every message the subscriber can ever receive is then notified to it.
         let listener = if listen {
             Some(ev.listener_builder().create().map_err(|e| bus_err("create listener", &name, e))?)
         } else {
@@ -260,12 +259,10 @@ pub struct Subscriber<T: Message> {
 
 /// What the waits of a [`Waiter`] saw of one attached subscriber's listener since its last drain:
 /// whether a wait returned notified, and whether it reported this listener. A drain after a wake
-/// that did not report it has nothing to take: every message is sent before its notification, the
-/// listener exists before the subscriber, and a notification not yet taken keeps the listener
-/// ready for the next wait. So it skips the listener's two system calls and the empty receive
-/// (about 3 µs per subscriber on these VMs, on every wake of every process of the chain). A wait
-/// that times out reports nobody and marks nothing: the drains after it take everything there
-/// (the safety net for a message whose notification went astray).
+/// that did not report it skips the listener's notifications, two system calls even when there
+/// are none (iceoryx2 0.10's `Listener::try_wait`; about 3 µs per subscriber on these VMs, on every
+/// wake of every process of the chain), unless it finds a message (see [`Subscriber::drain`]). A
+/// wait that times out marks nothing: the drains after it take everything.
 #[derive(Debug, Default)]
 struct Watch {
     waited: AtomicBool,
@@ -351,18 +348,24 @@ impl<T: Message> Subscriber<T> {
     /// Drains pending notifications and samples; calls `f` with each valid message, in order.
     /// Returns the number accepted. (Takes `&self` so that the subscriber can stay attached to a
     /// [`Waiter`] while it is drained.)
+    ///
     /// A subscriber attached to a [`Waiter`] whose wake since the last drain did not report its
-    /// listener has nothing new and returns 0 at once; after no wake, or a wait that timed out,
-    /// a drain takes everything there, as an unattached subscriber's always does.
+    /// listener skips the listener's notifications and only receives (usually nothing); when it
+    /// finds a message all the same, it takes the notifications after it. So a message whose
+    /// notification is still on its way costs no spurious wake, and a listener iceoryx2 left
+    /// marked notified with nothing to wake it (a notification that raced its last drain) is
+    /// reset at the next wake of the process for anything, as when every wake took them all.
     pub fn drain(&self, mut f: impl FnMut(&T)) -> Result<usize, BusError> {
+        let mut skipped = false;
         if let Some(l) = &self.listener {
             let (waited, fired) =
                 (self.watch.waited.swap(false, Ordering::Relaxed), self.watch.fired.swap(false, Ordering::Relaxed));
-            if waited && !fired {
-                return Ok(0);
+            skipped = waited && !fired;
+            if !skipped {
+                l.try_wait(|_| {}).map_err(|e| bus_err("drain listener", &self.name, e))?;
             }
-            l.try_wait(|_| {}).map_err(|e| bus_err("drain listener", &self.name, e))?;
         }
+        let before = self.received.get();
         let mut accepted = 0;
         let mut rejects = self.rejects.get();
         let mut seqs = self.last_seq.get();
@@ -404,6 +407,9 @@ impl<T: Message> Subscriber<T> {
         self.rejects.set(rejects);
         self.last_seq.set(seqs);
         self.received.set(received);
+        if let (true, Some(l)) = (skipped && received > before, &self.listener) {
+            l.try_wait(|_| {}).map_err(|e| bus_err("drain listener", &self.name, e))?;
+        }
         Ok(accepted)
     }
 }

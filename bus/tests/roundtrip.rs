@@ -141,14 +141,13 @@ fn a_waiter_tells_each_attached_subscriber_whether_it_was_woken() {
     // Their notification went with them: the next wait times out.
     assert_eq!(waiter.wait(short).unwrap(), Wake::Timeout);
     // Sent after a wake that did not report it (its notification came after the wait): the
-    // drain skips it, the next wait reports it, nothing is lost.
+    // drain takes it and its notification with it, so it wakes nobody again.
     poke.send(Default::default()).unwrap();
     assert_eq!(waiter.wait(long).unwrap(), Wake::Notified);
     publ.send(cmd(3, 0.5)).unwrap();
-    assert_eq!(take(&mut got), 0);
-    other.drain(|_| {}).unwrap();
-    assert_eq!(waiter.wait(long).unwrap(), Wake::Notified);
     assert_eq!(take(&mut got), 1);
+    other.drain(|_| {}).unwrap();
+    assert_eq!(waiter.wait(short).unwrap(), Wake::Timeout);
     // After a wait that timed out a drain takes everything there (the safety net).
     assert_eq!(waiter.wait(short).unwrap(), Wake::Timeout);
     publ.send(cmd(4, 0.5)).unwrap();
