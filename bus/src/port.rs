@@ -352,9 +352,10 @@ impl<T: Message> Subscriber<T> {
     /// A subscriber attached to a [`Waiter`] whose wake since the last drain did not report its
     /// listener skips the listener's notifications and only receives (usually nothing); when it
     /// finds a message all the same, it takes the notifications after it. So a message whose
-    /// notification is still on its way costs no spurious wake, and a listener iceoryx2 left
-    /// marked notified with nothing to wake it (a notification that raced its last drain) is
-    /// reset at the next wake of the process for anything, as when every wake took them all.
+    /// notification is still on its way costs no spurious wake. A listener iceoryx2 left marked
+    /// notified with nothing to wake it (a notification that raced its last drain) wakes nobody
+    /// for later messages; they are taken, and the listener reset, at the process's next wake
+    /// for anything (or its next timeout), as when every wake took every listener's.
     pub fn drain(&self, mut f: impl FnMut(&T)) -> Result<usize, BusError> {
         let mut skipped = false;
         if let Some(l) = &self.listener {
