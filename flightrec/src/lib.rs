@@ -7,12 +7,13 @@
 //!
 //! - [`RecorderBuilder`] opens the file and declares the channels (allocates; before the flight).
 //! - [`Recorder::record`] is the realtime path: it takes a preallocated slot, copies the message's
-//!   bytes into it and hands it to the writer thread. No allocation and no blocking (waking a
-//!   sleeping writer may cost one futex call); when
-//!   every slot is in flight the record is dropped and counted, never waited for.
+//!   bytes into it and hands it to the writer thread through a wait-free ring ([`WRITER_POLL`]).
+//!   No allocation, no system call and no waiting on the writer; when every slot is in flight the
+//!   record is dropped and counted.
 //! - The writer thread (normal priority; under the realtime schedule the process moves it to the
 //!   lowest SCHED_FIFO priority, `node::record::Rec::writer_fifo`) encodes, compresses (zstd chunks)
-//!   and writes, then returns the slot. [`Recorder::finish`] drains it and closes the file.
+//!   and writes, then returns the slot; it sleeps [`WRITER_POLL`] when it finds nothing to write.
+//!   [`Recorder::finish`] drains it and closes the file.
 //! - [`merge`] joins the processes' files of a run into one; [`Recording::read`] reads one back for a
 //!   replay.
 //!
@@ -24,8 +25,9 @@ use std::fs::File;
 use std::io::BufWriter;
 use std::marker::PhantomData;
 use std::path::{Path, PathBuf};
-use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
 use std::thread::JoinHandle;
+
+use rtrb::{Consumer, Producer, RingBuffer};
 
 use bus::schema::{MAX_RAW, Recordable};
 
@@ -208,12 +210,13 @@ impl RecorderBuilder {
 
     /// Preallocates the slots and starts the writer thread.
     pub fn start(self) -> Result<Recorder> {
-        let (tx, rx) = sync_channel::<Box<Slot>>(self.slots);
-        let (free_tx, free_rx) = sync_channel::<Box<Slot>>(self.slots);
+        // Both rings hold every slot: a slot taken from the free list always fits the queue.
+        let (tx, rx) = RingBuffer::<Box<Slot>>::new(self.slots);
+        let (mut free_tx, free_rx) = RingBuffer::<Box<Slot>>::new(self.slots);
         for _ in 0..self.slots {
             let slot =
                 Box::new(Slot { channel: 0, sequence: 0, log_time: 0, publish_time: 0, len: 0, bytes: [0; MAX_RAW] });
-            free_tx.try_send(slot).expect("the free list holds every slot");
+            assert!(free_tx.push(slot).is_ok(), "the free list holds every slot");
         }
         let (path, writer, encoders) = (self.path.clone(), self.writer, self.encoders);
         let thread = std::thread::Builder::new()
@@ -228,17 +231,36 @@ impl RecorderBuilder {
     }
 }
 
+/// How long the writer sleeps when it finds its queue empty. The queues are wait-free rings
+/// (`rtrb`): neither side can ever wait on the other. (They were `std::sync::mpsc` channels, whose
+/// array flavour spins, without yielding, on a slot the other side has claimed but not yet
+/// stamped: a stage or the plant that preempted its own writer, SCHED_FIFO 1 on the same core,
+/// inside that window would have spun until a thread that could not run had run. A channel's
+/// blocking receive also made a record a system call whenever the writer was parked.)
+pub const WRITER_POLL: std::time::Duration = std::time::Duration::from_millis(1);
+
 fn write_loop(
     path: PathBuf,
     mut writer: mcap::Writer<BufWriter<File>>,
     encoders: BTreeMap<u16, Encoder>,
-    rx: Receiver<Box<Slot>>,
-    free: SyncSender<Box<Slot>>,
+    mut rx: Consumer<Box<Slot>>,
+    mut free: Producer<Box<Slot>>,
 ) -> Result<WriterStats> {
     let mut buf = Vec::with_capacity(MAX_RAW + 16);
     let mut stats = WriterStats::default();
     let mcap = |what, source| RecordError::Mcap { what, path: path.clone(), source };
-    for slot in rx {
+    loop {
+        let Ok(slot) = rx.pop() else {
+            // The recorder gone (finish, or the process ending), what it queued before is all
+            // there: take it, then close.
+            if rx.is_abandoned() && rx.slots() == 0 {
+                break;
+            }
+            if !rx.is_abandoned() {
+                std::thread::sleep(WRITER_POLL);
+            }
+            continue;
+        };
         buf.clear();
         (encoders[&slot.channel])(&slot.bytes[..slot.len], &mut buf);
         let header = mcap::records::MessageHeader {
@@ -249,8 +271,8 @@ fn write_loop(
         };
         writer.write_to_known_channel(&header, &buf).map_err(|e| mcap("writing a message", e))?;
         stats.messages += 1;
-        // The realtime side may be gone (finish): then the slot is simply freed.
-        let _ = free.try_send(slot);
+        // (Always room: the free list holds every slot.)
+        let _ = free.push(slot);
     }
     writer.finish().map_err(|e| mcap("finishing", e))?;
     Ok(stats)
@@ -276,8 +298,8 @@ pub struct RecordStats {
 
 /// A running recording (see the crate's documentation).
 pub struct Recorder {
-    tx: Option<SyncSender<Box<Slot>>>,
-    free: Receiver<Box<Slot>>,
+    tx: Option<Producer<Box<Slot>>>,
+    free: Consumer<Box<Slot>>,
     thread: Option<JoinHandle<Result<WriterStats>>>,
     path: PathBuf,
     sequence: u32,
@@ -298,7 +320,7 @@ impl Recorder {
     pub fn record<T: Recordable>(&mut self, ch: Channel<T>, m: &T) {
         let sequence = self.sequence;
         self.sequence = self.sequence.wrapping_add(1);
-        let (Some(tx), Ok(mut slot)) = (self.tx.as_ref(), self.free.try_recv()) else {
+        let (Some(tx), Ok(mut slot)) = (self.tx.as_mut(), self.free.pop()) else {
             self.dropped += 1;
             return;
         };
@@ -309,9 +331,9 @@ impl Recorder {
         slot.sequence = sequence;
         slot.log_time = m.header().sim_time_ns;
         slot.publish_time = bus::msg::monotonic_ns();
-        match tx.try_send(slot) {
-            Ok(()) => {}
-            Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => self.dropped += 1,
+        // (Never full: the slot came from the free list, and both rings hold every slot.)
+        if tx.push(slot).is_err() {
+            self.dropped += 1;
         }
     }
 

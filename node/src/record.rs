@@ -123,6 +123,12 @@ mod tests {
         let ch = rec.channel("out", &bus::topic::STATUS).unwrap();
         rec.start().unwrap();
         let name = format!("rec-{}", Role::MpcOuter.name());
+        // (The new thread names itself when it first runs: on a loaded machine, a while after
+        // the spawn.)
+        let start = std::time::Instant::now();
+        while policy_of(&name).is_none() && start.elapsed() < std::time::Duration::from_secs(5) {
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
         assert_eq!(policy_of(&name), Some((0, 0)), "the writer starts SCHED_OTHER");
         // Granted where the process may use SCHED_FIFO (root, CAP_SYS_NICE), refused elsewhere.
         let granted = rec.writer_fifo("test recorder");
