@@ -253,11 +253,10 @@ fn write_loop(
         let Ok(slot) = rx.pop() else {
             // The recorder gone (finish, or the process ending), what it queued before is all
             // there: take it, then close.
-            if rx.is_abandoned() && rx.slots() == 0 {
-                break;
-            }
-            if !rx.is_abandoned() {
-                std::thread::sleep(WRITER_POLL);
+            match rx.is_abandoned() {
+                true if rx.is_empty() => break,
+                true => {}
+                false => std::thread::sleep(WRITER_POLL),
             }
             continue;
         };
