@@ -2,7 +2,9 @@
 //!
 //! $$\min_U \sum_{k=0}^{N-1} \|x_k - \bar x\|^2_Q + \|u_k - \bar u\|^2_R + \|\Delta u_k\|^2_{R_\Delta} + \|x_N - \bar x\|^2_P$$
 //! s.t. $x_{k+1} = A x_k + B u_k + w_k$ ($w_k = B_d \hat d$ plus known terms, which may vary along the
-//! horizon: reference preview), $x_0 = \hat x$, box and rate bounds on u, optional box bounds on x.
+//! horizon: reference preview), $x_0 = \hat x$, box and rate bounds on u, optional box bounds on x,
+//! optional soft bounds on outputs $y_k = C x_k + D u_k$ whose limits may vary along the horizon
+//! (one slack $s \ge 0$ for all of them, $\rho s^2$ in the cost: [`OutputBounds`]).
 //! The targets $(\bar x_k, \bar u_k)$ may vary along the horizon too. States are eliminated,
 //! $X = \Phi x_0 + \Gamma U + \Lambda W$, and the QP is $\min \tfrac12 U^T P U + q^T U$ s.t. $A_c U \le b$
 //! with P and $A_c$ fixed (built once per operating point) and q, b affine in the parameters
@@ -43,6 +45,28 @@ pub struct MpcProblem {
     /// Move blocking: each decision is held for this many steps (1 = none). The horizon (and so the
     /// preview and the terminal cost) stays N; the QP has ⌈N / block⌉ m variables.
     pub move_block: usize,
+    /// Optional soft bounds on outputs of every step (their limits are parameters of each tick:
+    /// [`MpcParams::y_min`], [`MpcParams::y_max`]).
+    pub output_bounds: Option<OutputBounds>,
+}
+
+/// Soft bounds on the outputs y_k = C x_k + D u_k of the listed steps k of 0..N−1 (x_0 the current
+/// state, x_k the predicted ones, u_k the planned inputs): y_min,k − s ≤ y_k ≤ y_max,k + s with one slack
+/// s ≥ 0 for every row, weighed `penalty` s² in the cost. A bound that holds the plan back is
+/// broken by λ / (2 `penalty`), λ its multiplier (a quadratic penalty has no slope at 0): little
+/// for a large penalty (1e-4 in the test below); out of reach, the QP stays feasible and breaks
+/// the bounds by about the least it must, where hard rows would send the tick to the fallback.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OutputBounds {
+    /// Output map of the state (r × n).
+    pub C: DMatrix<f64>,
+    /// Output map of the input (r × m).
+    pub D: DMatrix<f64>,
+    /// Weight of the slack's square, finite and positive (output units⁻²).
+    pub penalty: f64,
+    /// The steps that carry the bounds, increasing, each below N (outputs of neighbouring steps
+    /// are near-dependent rows; a few spread steps bound a slowly varying output as well).
+    pub steps: Vec<usize>,
 }
 
 impl MpcProblem {
@@ -61,6 +85,7 @@ impl MpcProblem {
             du_max: DVector::from_element(1, 0.5),
             state_bounds: None,
             move_block: 1,
+            output_bounds: None,
         }
     }
 }
@@ -106,6 +131,12 @@ pub struct MpcQp {
     lam: DMatrix<f64>,
     du_max: DVector<f64>,
     state_bounds: Option<(DVector<f64>, DVector<f64>)>,
+    /// Outputs per step (r, 0 without output bounds), their maps of x0 (N r × n) and of W (N r × N n)
+    /// for the free response, and the first of their rows in A_c.
+    outputs: usize,
+    psi_x: DMatrix<f64>,
+    psi_w: DMatrix<f64>,
+    output_row: usize,
     /// Terminal cost (DARE solution).
     pub terminal: DMatrix<f64>,
     /// LQR gain of (A, B, Q, R) (u = -K x), the last fallback.
@@ -148,6 +179,25 @@ impl MpcQp {
             }
             if let Some(i) = (0..n).find(|&i| !(lo[i].is_finite() && hi[i].is_finite() && lo[i] < hi[i])) {
                 return bad(format!("state bound {i}: [{}, {}] must be finite with lower < upper", lo[i], hi[i]));
+            }
+        }
+        if let Some(o) = &p.output_bounds {
+            let r = o.C.nrows();
+            if r == 0 || o.C.shape() != (r, n) || o.D.shape() != (r, m) {
+                return bad(format!(
+                    "output bounds: C is {:?} and D is {:?}, need r × {n} and r × {m} with r ≥ 1",
+                    o.C.shape(),
+                    o.D.shape()
+                ));
+            }
+            if !o.C.iter().chain(o.D.iter()).all(|v| v.is_finite()) {
+                return bad("output bounds: C and D must be finite".into());
+            }
+            if !(o.penalty.is_finite() && o.penalty > 0.0) {
+                return bad(format!("output bounds: penalty = {} is invalid: must be finite and > 0", o.penalty));
+            }
+            if o.steps.is_empty() || o.steps.windows(2).any(|w| w[0] >= w[1]) || o.steps.iter().any(|&k| k >= nh) {
+                return bad(format!("output bounds: steps {:?} must be increasing and below N = {nh}", o.steps));
             }
         }
         let lqr = dare(&p.A, &p.B, &p.Q, &p.R)?;
@@ -199,37 +249,83 @@ impl MpcQp {
         let fubar = -rbar.clone();
         let fup = -(d.transpose() * &rdbar * &e);
 
-        // Move blocking: U = T V, V the held decisions (nb blocks of m).
+        // Move blocking: U = T V, V the held decisions (nb blocks of m); with output bounds V ends
+        // with their slack s.
         let block = p.move_block;
         let nb = nh.div_ceil(block);
-        let nv = nb * m;
-        let mut t = DMatrix::<f64>::zeros(nh * m, nv);
+        let nvu = nb * m;
+        let slack = usize::from(p.output_bounds.is_some());
+        let nv = nvu + slack;
+        let mut t = DMatrix::<f64>::zeros(nh * m, nvu);
         for k in 0..nh {
             t.view_mut((k * m, (k / block) * m), (m, m)).fill_with_identity();
         }
         let tt = t.transpose();
-        let hessian = &tt * hessian * &t;
+        let mut h_v = DMatrix::<f64>::zeros(nv, nv);
+        h_v.view_mut((0, 0), (nvu, nvu)).copy_from(&(&tt * hessian * &t));
+        if let Some(o) = &p.output_bounds {
+            // ½ sᵀ (2ρ) s = ρ s².
+            h_v[(nvu, nvu)] = 2.0 * o.penalty;
+        }
+        let hessian = h_v;
         let Some(chol) = hessian.clone().cholesky() else {
             return bad("the condensed Hessian is not positive definite: R must be positive definite".into());
         };
         let hessian_inv = chol.inverse();
-        let (fx, fw, fxbar, fubar, fup) = (&tt * fx, &tt * fw, &tt * fxbar, &tt * fubar, &tt * fup);
+        // The slack has no linear term: its rows of F are zero.
+        let pad = |f: DMatrix<f64>| {
+            let mut g = DMatrix::<f64>::zeros(nv, f.ncols());
+            g.view_mut((0, 0), (nvu, f.ncols())).copy_from(&(&tt * f));
+            g
+        };
+        let (fx, fw, fxbar, fubar, fup) = (pad(fx), pad(fw), pad(fxbar), pad(fubar), pad(fup));
         // Constraints on V: V ≤ u_max, -V ≤ -u_min, D V ≤ du + E u_p, -D V ≤ du - E u_p (changes only
-        // happen at block starts), [Γ T V ≤ …, -Γ T V ≤ …].
-        let mut db = DMatrix::<f64>::identity(nv, nv);
+        // happen at block starts), [Γ T V ≤ …, -Γ T V ≤ …], [Ψ T V − s ≤ y_max − y_free,
+        // −Ψ T V − s ≤ −y_min + y_free, −s ≤ 0].
+        let mut db = DMatrix::<f64>::identity(nvu, nvu);
         for k in 1..nb {
             db.view_mut((k * m, (k - 1) * m), (m, m)).copy_from(&(-DMatrix::<f64>::identity(m, m)));
         }
-        let rows = 4 * nv + if p.state_bounds.is_some() { 2 * nh * n } else { 0 };
+        let state_rows = if p.state_bounds.is_some() { 2 * nh * n } else { 0 };
+        let outputs = p.output_bounds.as_ref().map_or(0, |o| o.C.nrows());
+        let output_row = 4 * nvu + state_rows;
+        let output_rows = p.output_bounds.as_ref().map_or(0, |o| o.steps.len() * outputs);
+        let rows = output_row + if outputs > 0 { 2 * output_rows + 1 } else { 0 };
         let mut a_con = DMatrix::<f64>::zeros(rows, nv);
-        a_con.view_mut((0, 0), (nv, nv)).fill_with_identity();
-        a_con.view_mut((nv, 0), (nv, nv)).copy_from(&(-DMatrix::<f64>::identity(nv, nv)));
-        a_con.view_mut((2 * nv, 0), (nv, nv)).copy_from(&db);
-        a_con.view_mut((3 * nv, 0), (nv, nv)).copy_from(&(-&db));
+        a_con.view_mut((0, 0), (nvu, nvu)).fill_with_identity();
+        a_con.view_mut((nvu, 0), (nvu, nvu)).copy_from(&(-DMatrix::<f64>::identity(nvu, nvu)));
+        a_con.view_mut((2 * nvu, 0), (nvu, nvu)).copy_from(&db);
+        a_con.view_mut((3 * nvu, 0), (nvu, nvu)).copy_from(&(-&db));
         if p.state_bounds.is_some() {
             let gt = &gamma * &t;
-            a_con.view_mut((4 * nv, 0), (nh * n, nv)).copy_from(&gt);
-            a_con.view_mut((4 * nv + nh * n, 0), (nh * n, nv)).copy_from(&(-&gt));
+            a_con.view_mut((4 * nvu, 0), (nh * n, nvu)).copy_from(&gt);
+            a_con.view_mut((4 * nvu + nh * n, 0), (nh * n, nvu)).copy_from(&(-&gt));
+        }
+        let bounded = p.output_bounds.as_ref().map_or(0, |o| o.steps.len());
+        let mut psi_x = DMatrix::<f64>::zeros(bounded * outputs, n);
+        let mut psi_w = DMatrix::<f64>::zeros(bounded * outputs, nh * n);
+        if let Some(o) = &p.output_bounds {
+            // y_k = C x_k + D u_k: x_0 itself at k = 0, row block k − 1 of Φ x0 + Γ U + Λ W after.
+            let r = outputs;
+            let mut psi_u = DMatrix::<f64>::zeros(bounded * r, nh * m);
+            for (j, &k) in o.steps.iter().enumerate() {
+                psi_u.view_mut((j * r, k * m), (r, m)).copy_from(&o.D);
+                if k == 0 {
+                    psi_x.view_mut((0, 0), (r, n)).copy_from(&o.C);
+                } else {
+                    let rows_k = (k - 1) * n;
+                    let cg = &o.C * gamma.view((rows_k, 0), (n, nh * m));
+                    let mut blk = psi_u.view_mut((j * r, 0), (r, nh * m));
+                    blk += cg;
+                    psi_x.view_mut((j * r, 0), (r, n)).copy_from(&(&o.C * phi.view((rows_k, 0), (n, n))));
+                    psi_w.view_mut((j * r, 0), (r, nh * n)).copy_from(&(&o.C * lam.view((rows_k, 0), (n, nh * n))));
+                }
+            }
+            let pt = &psi_u * &t;
+            let y = bounded * r;
+            a_con.view_mut((output_row, 0), (y, nvu)).copy_from(&pt);
+            a_con.view_mut((output_row + y, 0), (y, nvu)).copy_from(&(-&pt));
+            a_con.view_mut((output_row, nvu), (2 * y + 1, 1)).fill(-1.0);
         }
         let con_hinv = &a_con * &hessian_inv;
         let con_gram = &con_hinv * a_con.transpose();
@@ -253,6 +349,10 @@ impl MpcQp {
             lam,
             du_max: p.du_max.clone(),
             state_bounds: p.state_bounds.clone(),
+            outputs,
+            psi_x,
+            psi_w,
+            output_row,
             terminal,
             lqr_gain: lqr.k,
             lqr_spectral_radius: lqr.closed_loop_spectral_radius,
@@ -267,6 +367,21 @@ impl MpcQp {
     /// Number of constraint rows.
     pub fn rows(&self) -> usize {
         self.a_con.nrows()
+    }
+
+    /// Outputs per bounded step (0: no output bounds).
+    pub fn outputs(&self) -> usize {
+        self.outputs
+    }
+
+    /// Output limits per tick: outputs × bounded steps (the length of [`MpcParams::y_min`]).
+    pub fn output_limits(&self) -> usize {
+        self.psi_x.nrows()
+    }
+
+    /// Decisions of the QP that are inputs (⌈N / block⌉ m; a slack may follow them).
+    fn input_decisions(&self) -> usize {
+        self.blocks * self.m
     }
 }
 
@@ -288,6 +403,11 @@ pub struct MpcParams {
     pub u_min: DVector<f64>,
     /// Upper input bound (m), finite.
     pub u_max: DVector<f64>,
+    /// Lower output bounds of the bounded steps, in their order (r each, finite; empty without
+    /// output bounds).
+    pub y_min: DVector<f64>,
+    /// Upper output bounds (as `y_min`; finite, each above its lower bound).
+    pub y_max: DVector<f64>,
 }
 
 impl MpcParams {
@@ -301,7 +421,16 @@ impl MpcParams {
             u_prev: DVector::zeros(m),
             u_min,
             u_max,
+            y_min: DVector::zeros(0),
+            y_max: DVector::zeros(0),
         }
+    }
+
+    /// With `rows` output limits ([`MpcQp::output_limits`]), every bound ±`wide` to start with.
+    pub fn with_outputs(mut self, rows: usize, wide: f64) -> Self {
+        self.y_min = DVector::from_element(rows, -wide);
+        self.y_max = DVector::from_element(rows, wide);
+        self
     }
 
     /// Sets the same affine term and targets at every step of the horizon.
@@ -387,6 +516,10 @@ pub struct MpcCounters {
     pub shifted: u64,
     /// Times the clipped LQR law was used.
     pub lqr: u64,
+    /// Ticks whose answer had an output bound active (with output bounds).
+    pub output_bound_ticks: u64,
+    /// Ticks whose answer broke an output bound (slack above 1e-9): out of reach.
+    pub output_relaxed: u64,
 }
 
 /// Result of one tick; the input itself is [`MpcSolver::u0`] (kept in the solver, so that a tick
@@ -433,10 +566,32 @@ pub struct MpcSolver {
     chol: Vec<f64>,
     mult: Vec<f64>,
     act: DVector<f64>,
+    /// The dual active-set method's direction r (one entry per working row).
+    dir: Vec<f64>,
+    /// The outputs' free response (N r), and the slack of the last answer (0 without outputs).
+    y_free: DVector<f64>,
+    output_slack: f64,
+    output_active: bool,
+}
+
+/// Whether the answer `v` (the QP's decisions) has an output row on its bound, and its slack
+/// (false, 0 without output bounds). Uses `act`'s first rows; allocates nothing.
+fn output_state(qp: &MpcQp, b: &[f64], v: &[f64], act: &mut DVector<f64>) -> (bool, f64) {
+    if qp.outputs == 0 {
+        return (false, 0.0);
+    }
+    let rows = 2 * qp.psi_x.nrows();
+    let o = qp.output_row;
+    let v = nalgebra::DVectorView::from_slice(v, v.len());
+    act.rows_mut(0, rows).gemv(1.0, &qp.a_con.rows(o, rows), &v, 0.0);
+    let active = (0..rows).any(|i| act[i] >= b[o + i] - 1e-9 * (1.0 + b[o + i].abs()));
+    (active, v[v.len() - 1].max(0.0))
 }
 
 /// Most passes of the active-set shortcut before clarabel takes the tick.
 const ACTIVE_SET_PASSES: usize = 12;
+/// Most steps of the dual active-set method (output bounds only) before clarabel takes the tick.
+const DUAL_ACTIVE_SET_STEPS: usize = 200;
 
 /// In-place Cholesky factor L (S = L Lᵀ) of the k × k symmetric matrix in `a` (row-major; the lower
 /// triangle is read and overwritten). False when a pivot is not clearly positive: S is singular,
@@ -513,12 +668,12 @@ impl MpcSolver {
         };
         let p = dense_to_csc(&qp.hessian, true);
         let a = dense_to_csc(&qp.a_con, false);
-        let nv = qp.blocks * qp.m;
+        let nv = qp.hessian.nrows();
         let nu = qp.horizon * qp.m;
         let q = vec![0.0; nv];
         // A feasible placeholder b: unit input and rate bounds, wide state bounds.
         let mut b = vec![1.0; qp.rows()];
-        for v in b.iter_mut().skip(4 * nv) {
+        for v in b.iter_mut().skip(4 * qp.input_decisions()) {
             *v = 1e6;
         }
         let cones = [SupportedConeT::NonnegativeConeT(qp.rows())];
@@ -554,6 +709,10 @@ impl MpcSolver {
             chol: vec![0.0; nv * nv],
             mult: vec![0.0; nv],
             act: DVector::zeros(n_rows),
+            dir: vec![0.0; nv],
+            y_free: DVector::zeros(qp.psi_x.nrows()),
+            output_slack: 0.0,
+            output_active: false,
             qp,
         })
     }
@@ -583,6 +742,19 @@ impl MpcSolver {
         &self.plan
     }
 
+    /// Whether the last tick's answer had an output bound active, and its slack (how far it broke
+    /// them; 0 when they held). False and 0 without output bounds.
+    pub fn output_bounds_state(&self) -> (bool, f64) {
+        (self.output_active, self.output_slack)
+    }
+
+    fn note_outputs(&mut self, active: bool, slack: f64) {
+        self.output_active = active;
+        self.output_slack = slack;
+        self.counters.output_bound_ticks += u64::from(active);
+        self.counters.output_relaxed += u64::from(slack > 1e-9);
+    }
+
     /// Forgets the plan (after a mode switch or re-initialisation).
     pub fn reset(&mut self) {
         self.has_plan = false;
@@ -610,6 +782,19 @@ impl MpcSolver {
                 self.b[2 * nu + r] = qp.du_max[i] + up;
                 self.b[3 * nu + r] = qp.du_max[i] - up;
             }
+        }
+        if qp.outputs > 0 {
+            // The free response of the outputs, then their rows and the slack's.
+            let y = qp.psi_x.nrows();
+            let rows = &mut self.y_free;
+            rows.gemv(1.0, &qp.psi_x, &p.x0, 0.0);
+            rows.gemv(1.0, &qp.psi_w, &p.w, 1.0);
+            let o = qp.output_row;
+            for i in 0..y {
+                self.b[o + i] = p.y_max[i] - rows[i];
+                self.b[o + y + i] = -p.y_min[i] + rows[i];
+            }
+            self.b[o + 2 * y] = 0.0;
         }
         if let Some((lo, hi)) = &qp.state_bounds {
             let n = qp.n;
@@ -737,6 +922,120 @@ impl MpcSolver {
         false
     }
 
+    /// With output bounds, in place of [`Self::try_active_set`] (whose passes cycle on the
+    /// near-dependent rows the slack joins): the dual active-set method of Goldfarb and
+    /// Idnani (1983) from the unconstrained optimum `u_free` (`slack` = A_c u_free). Each step
+    /// takes the most broken row p and raises its multiplier t, keeping the working rows W
+    /// equalities: U −= t P⁻¹(a_pᵀ − A_Wᵀ r), λ_W −= t r, r = (A_W P⁻¹ A_Wᵀ)⁻¹ A_W P⁻¹ a_pᵀ,
+    /// up to the full step that meets row p (p joins W) or the partial step at which a working
+    /// multiplier reaches 0 (that row leaves). The multipliers stay ≥ 0 throughout, so when no
+    /// row is broken the KKT conditions hold and U is the optimum (true). A broken row that no
+    /// step can meet (infeasible), dependent rows, or no settlement within
+    /// [`DUAL_ACTIVE_SET_STEPS`]: false, clarabel solves. Allocates nothing.
+    fn try_dual_active_set(&mut self, p: &MpcParams) -> bool {
+        if self.qp.outputs == 0 || !self.u_free.iter().all(|v| v.is_finite()) {
+            return false;
+        }
+        let qp = &self.qp;
+        let (rows, nv) = (qp.rows(), self.u_free.len());
+        let tol = |b: f64| 1e-9 * (1.0 + b.abs());
+        self.f.copy_from(&self.u_free);
+        self.act.copy_from(&self.slack);
+        self.in_work.fill(false);
+        self.work.clear();
+        let mut entering: Option<(usize, f64)> = None;
+        for _ in 0..DUAL_ACTIVE_SET_STEPS {
+            let (pr, lam_p) = match entering {
+                Some(e) => e,
+                None => {
+                    let worst = (0..rows)
+                        .filter(|&r| !self.in_work[r] && self.act[r] - self.b[r] > tol(self.b[r]))
+                        .max_by(|&a, &b| (self.act[a] - self.b[a]).total_cmp(&(self.act[b] - self.b[b])));
+                    match worst {
+                        Some(r) => (r, 0.0),
+                        None => {
+                            // Settled: check A_c U ≤ b afresh, then U is the plan.
+                            self.act.gemv(1.0, &qp.a_con, &self.f, 0.0);
+                            if (0..rows).any(|r| self.act[r] - self.b[r] > tol(self.b[r]))
+                                || !self.f.iter().all(|v| v.is_finite())
+                            {
+                                return false;
+                            }
+                            expand_plan(&mut self.plan, self.f.as_slice(), qp.m, qp.block);
+                            self.plan_age = 0;
+                            self.has_plan = true;
+                            self.u0.copy_from_slice(&self.plan[..qp.m]);
+                            Self::clip(&self.qp, &mut self.u0, p);
+                            self.last_active.clear();
+                            self.last_active.extend_from_slice(&self.work);
+                            return true;
+                        }
+                    }
+                }
+            };
+            // r = G_W⁻¹ g_Wp (in `dir`), with G_W = A_W P⁻¹ A_Wᵀ factored afresh.
+            let k = self.work.len();
+            for (i, &ri) in self.work.iter().enumerate() {
+                for (j, &rj) in self.work.iter().enumerate().take(i + 1) {
+                    self.chol[i * k + j] = qp.con_gram[(ri, rj)];
+                }
+                self.dir[i] = qp.con_gram[(ri, pr)];
+            }
+            if k > 0 {
+                if !cholesky_in_place(&mut self.chol[..k * k], k) {
+                    return false;
+                }
+                cholesky_solve(&self.chol[..k * k], k, &mut self.dir[..k]);
+            }
+            let gpp = qp.con_gram[(pr, pr)];
+            let apz = gpp - (0..k).map(|i| self.dir[i] * qp.con_gram[(self.work[i], pr)]).sum::<f64>();
+            let violation = self.act[pr] - self.b[pr];
+            let t_full = if apz > 1e-12 * gpp.max(1e-300) { violation / apz } else { f64::INFINITY };
+            let blocking = (0..k)
+                .filter(|&i| self.dir[i] > 1e-14)
+                .map(|i| (i, self.mult[i] / self.dir[i]))
+                .min_by(|a, b| a.1.total_cmp(&b.1));
+            let t_part = blocking.map_or(f64::INFINITY, |(_, t)| t);
+            let t = t_full.min(t_part);
+            if !t.is_finite() {
+                return false;
+            }
+            for r in 0..rows {
+                let d =
+                    qp.con_gram[(r, pr)] - (0..k).map(|i| self.dir[i] * qp.con_gram[(r, self.work[i])]).sum::<f64>();
+                self.act[r] -= t * d;
+            }
+            for j in 0..nv {
+                let d =
+                    qp.con_hinv[(pr, j)] - (0..k).map(|i| self.dir[i] * qp.con_hinv[(self.work[i], j)]).sum::<f64>();
+                self.f[j] -= t * d;
+            }
+            for i in 0..k {
+                self.mult[i] -= t * self.dir[i];
+            }
+            let lam_p = lam_p + t;
+            if t_full <= t_part {
+                if k == nv {
+                    return false;
+                }
+                self.in_work[pr] = true;
+                self.work.push(pr);
+                self.mult[k] = lam_p;
+                entering = None;
+            } else {
+                let (i, _) = blocking.expect("a partial step has a blocking row");
+                self.in_work[self.work[i]] = false;
+                self.work.remove(i);
+                // Keep the multipliers aligned with the working rows.
+                for j in i..k - 1 {
+                    self.mult[j] = self.mult[j + 1];
+                }
+                entering = Some((pr, lam_p));
+            }
+        }
+        false
+    }
+
     /// One tick: updates q and b, solves, and falls back when the solve fails. Allocates nothing
     /// itself; clarabel's solve allocates once (its timers, see `control/tests/alloc.rs`).
     pub fn solve(&mut self, p: &MpcParams) -> Result<MpcOutput, MpcError> {
@@ -745,13 +1044,21 @@ impl MpcSolver {
             self.counters.solves += 1;
             self.counters.unconstrained += 1;
             self.last_active.clear();
+            let (active, slack) = output_state(&self.qp, &self.b, self.u_free.as_slice(), &mut self.act);
+            self.note_outputs(active, slack);
             let objective = 0.5 * self.u_free.iter().zip(&self.q).map(|(u, q)| u * q).sum::<f64>();
             let (source, status) = (PlanSource::Qp, SolverStatus::Solved);
             return Ok(MpcOutput { source, status, iterations: 0, active_rows: 0, objective });
         }
-        if self.active_set_first && self.try_active_set(p) {
+        // With output bounds the primal-dual passes cycle on the rows the slack joins (measured on
+        // ltoh: 20 of 1000 ticks unsettled after 60 passes); the dual method settles them all.
+        let settled = self.active_set_first
+            && if self.qp.outputs == 0 { self.try_active_set(p) } else { self.try_dual_active_set(p) };
+        if settled {
             self.counters.solves += 1;
             self.counters.active_set += 1;
+            let (active, slack) = output_state(&self.qp, &self.b, self.f.as_slice(), &mut self.act);
+            self.note_outputs(active, slack);
             // ½UᵀPU + qᵀU of the plan's decisions (in `f`).
             self.u_free.gemv(1.0, &self.qp.hessian, &self.f, 0.0);
             let objective =
@@ -797,6 +1104,11 @@ impl MpcSolver {
             // project the applied move onto them so the actuators never see a violation.
             Self::clip(&self.qp, u0, p);
             source = PlanSource::Qp;
+            let (active, slack) = output_state(&self.qp, &self.b, &sol.x, &mut self.act);
+            self.output_active = active;
+            self.output_slack = slack;
+            self.counters.output_bound_ticks += u64::from(active);
+            self.counters.output_relaxed += u64::from(slack > 1e-9);
             // Its rows with a clearly positive multiplier start the next tick's active-set passes.
             self.last_active.clear();
             let most = self.u_free.len();
@@ -807,6 +1119,8 @@ impl MpcSolver {
             }
         } else {
             self.counters.failures += 1;
+            self.output_active = false;
+            self.output_slack = 0.0;
             if self.has_plan && self.plan_age + 1 < nh {
                 self.plan_age += 1;
                 let k = self.plan_age;
@@ -1071,6 +1385,60 @@ mod tests {
         }
         let (stat, primal, comp) = kkt_residuals(&s);
         assert!(stat < 1e-6 && primal < 1e-9 && comp < 1e-6, "KKT {stat:.2e} {primal:.2e} {comp:.2e}");
+    }
+
+    #[test]
+    fn output_bounds_hold_where_they_can_and_bend_by_the_least_where_they_cannot() {
+        // Position 5 m out: the unconstrained plan comes back faster than the 0.3 m/s the
+        // velocity output y = [0 1] x is bounded to at every step.
+        let nh = 20;
+        let mut prob = MpcProblem::double_integrator(nh);
+        prob.output_bounds = Some(OutputBounds {
+            C: DMatrix::from_row_slice(1, 2, &[0.0, 1.0]),
+            D: DMatrix::zeros(1, 1),
+            penalty: 1e6,
+            steps: (0..nh).collect(),
+        });
+        let qp = MpcQp::condense(&prob).unwrap();
+        assert_eq!(qp.output_limits(), nh);
+        let mut fast = MpcSolver::new(qp.clone(), &MpcSettings::default()).unwrap();
+        let off = MpcSettings { unconstrained_first: false, ..Default::default() };
+        let mut slow = MpcSolver::new(qp, &off).unwrap();
+        let bounds = (DVector::from_element(1, -1.0), DVector::from_element(1, 1.0));
+        let mut p = MpcParams::zeros(2, 1, nh, bounds.0, bounds.1).with_outputs(nh, 0.3);
+        p.x0 = DVector::from_vec(vec![5.0, 0.0]);
+        let out = fast.solve(&p).unwrap();
+        assert_eq!((out.source, out.iterations), (PlanSource::Qp, 0), "the dual active set answers");
+        let (active, slack) = fast.output_bounds_state();
+        assert!(active && slack < 1e-3, "active {active}, slack {slack}");
+        assert!(slow.solve(&p).unwrap().iterations > 0);
+        // x_1..x_{N−1} (the rows bound y_0..y_{N−1}; x_N is the terminal cost's).
+        let velocities = |plan: &[f64], x0: &DVector<f64>| {
+            let (mut x, mut v) = (x0.clone(), vec![]);
+            for u in &plan[..plan.len() - 1] {
+                x = &prob.A * &x + &prob.B * *u;
+                v.push(x[1]);
+            }
+            v
+        };
+        for (k, v) in velocities(fast.plan(), &p.x0).iter().enumerate() {
+            assert!(v.abs() <= 0.3 + slack + 1e-9, "step {k}: velocity {v}");
+        }
+        for (a, b) in fast.plan().iter().zip(slow.plan()) {
+            assert!((a - b).abs() < 1e-5, "dual active set {a} vs clarabel {b}");
+        }
+        // Already at 2 m/s: step 0's output is x0's own velocity, out of reach of any input. The
+        // QP stays feasible, breaks the bound by about that much and by no more later on.
+        p.x0 = DVector::from_vec(vec![5.0, 2.0]);
+        let out = fast.solve(&p).unwrap();
+        assert_eq!(out.source, PlanSource::Qp);
+        let (_, slack) = fast.output_bounds_state();
+        assert!((slack - 1.7).abs() < 1e-3, "slack {slack}");
+        for v in velocities(fast.plan(), &p.x0) {
+            assert!(v.abs() <= 0.3 + slack + 1e-9, "velocity {v}");
+        }
+        let c = fast.counters();
+        assert_eq!((c.failures, c.output_bound_ticks, c.output_relaxed), (0, 2, 2));
     }
 
     #[test]

@@ -10,7 +10,7 @@ use nalgebra::{DMatrix, DVector};
 
 use crate::dare::DareError;
 use crate::lqti::{Lqti, LqtiProblem};
-use crate::mpc::{MpcError, MpcParams, MpcProblem, MpcQp, MpcSettings, MpcSolver, PlanSource};
+use crate::mpc::{MpcError, MpcParams, MpcProblem, MpcQp, MpcSettings, MpcSolver, OutputBounds, PlanSource};
 use crate::target::TargetCalculator;
 
 /// Which law runs in the loop.
@@ -65,6 +65,9 @@ pub struct TrackerDesign {
     /// `Q_int`, as states of the MPC's prediction model (see [`Integral`]). Off: the MPC's only
     /// offset-free mechanism is the estimator's disturbance.
     pub mpc_integral: bool,
+    /// Soft bounds on outputs y = C x + D u of every step (MPC; C on this design's n states),
+    /// their limits set each tick through [`Tracker::output_limits_mut`]. The LQTI has no such rows.
+    pub output_bounds: Option<OutputBounds>,
 }
 
 /// Diagonal weights of a loop, one entry per state or input.
@@ -115,6 +118,7 @@ impl TrackerDesign {
             ts_s,
             settings: settings.clone(),
             mpc_integral: false,
+            output_bounds: None,
         }
     }
 }
@@ -275,6 +279,9 @@ impl Integral {
     }
 }
 
+/// The output limits a tracker starts with (no bound in effect until they are set).
+const OUTPUT_WIDE: f64 = 1e6;
+
 /// A designed loop, built once.
 pub struct Tracker {
     n: usize,
@@ -337,6 +344,12 @@ impl Tracker {
                     du_max: d.du_max.clone(),
                     state_bounds: None,
                     move_block: d.move_block,
+                    // The integrator's states do not enter the outputs.
+                    output_bounds: d.output_bounds.as_ref().map(|o| {
+                        let mut c = DMatrix::<f64>::zeros(o.C.nrows(), nz);
+                        c.view_mut((0, 0), (o.C.nrows(), n)).copy_from(&o.C);
+                        OutputBounds { C: c, ..o.clone() }
+                    }),
                 })?;
                 Law::Mpc(MpcSolver::new(qp, &d.settings)?)
             }
@@ -354,6 +367,10 @@ impl Tracker {
                 Law::Lqti(l)
             }
         };
+        let outputs = match &law {
+            Law::Mpc(s) => s.qp().output_limits(),
+            Law::Lqti(_) => 0,
+        };
         let closed_loop_spectral_radius = match &law {
             Law::Mpc(s) => s.qp().lqr_spectral_radius,
             Law::Lqti(l) => l.closed_loop_spectral_radius,
@@ -365,7 +382,8 @@ impl Tracker {
             horizon: d.horizon,
             target,
             law,
-            params: MpcParams::zeros(nz, m, d.horizon, DVector::from_element(m, -1.0), DVector::from_element(m, 1.0)),
+            params: MpcParams::zeros(nz, m, d.horizon, DVector::from_element(m, -1.0), DVector::from_element(m, 1.0))
+                .with_outputs(outputs, OUTPUT_WIDE),
             u: DVector::zeros(m),
             u_target: DVector::zeros(m),
             x_target: DVector::zeros(n),
@@ -449,6 +467,13 @@ impl Tracker {
         }
     }
 
+    /// The output bounds' limits of the bounded steps, (y_min, y_max), r per step in the order of
+    /// [`OutputBounds::steps`] (empty without output bounds or for the LQTI): set them before
+    /// [`Tracker::step`]. They start at ±1e6.
+    pub fn output_limits_mut(&mut self) -> (&mut DVector<f64>, &mut DVector<f64>) {
+        (&mut self.params.y_min, &mut self.params.y_max)
+    }
+
     /// The horizon (number of affine terms `step` uses).
     pub fn horizon(&self) -> usize {
         self.horizon
@@ -516,8 +541,14 @@ impl Tracker {
                 p.u_max.copy_from(u_max);
                 let out = mpc.solve(p)?;
                 self.u.copy_from(mpc.u0());
+                // An output bound that holds the plan back holds the integrator too (anti-windup).
+                let held = mpc.output_bounds_state().0;
                 if let Some(int) = &mut self.integral {
-                    int.advance(x0, r, &self.u, u_prev, u_min, u_max);
+                    if held {
+                        int.windup_holds += 1;
+                    } else {
+                        int.advance(x0, r, &self.u, u_prev, u_min, u_max);
+                    }
                 }
                 Ok(TrackerOutput { source: out.source, status: Some(out.status), iterations: out.iterations })
             }

@@ -111,6 +111,7 @@ fn qp_case() -> (MpcSolver, MpcParams) {
         du_max: DVector::from_vec(vec![0.02, 0.05, 0.05, 0.05]),
         state_bounds: None,
         move_block: 1,
+        output_bounds: None,
     };
     let qp = MpcQp::condense(&prob).unwrap();
     let solver = MpcSolver::new(qp, &MpcSettings::default()).unwrap();

@@ -403,6 +403,26 @@ fn the_operating_points_lie_on_the_runs_grid() {
 /// criterion). Climbing 10 m over the same deceleration (`ltoh-climb`) turns the relative wind up
 /// at the duct, as the wind set's downdraft does, and both laws fly it (docs/control.md, Scenarios).
 #[test]
+fn the_mpc_keeps_its_attitude_through_the_level_deceleration_by_its_vane_authority() {
+    // ltoh in still air asks more elevator than the vanes hold (docs/control.md, Scenarios). With
+    // the attitude loop's steady vane need bounded along its horizon the MPC trades position for
+    // authority (it climbs a few metres) and keeps its attitude; without the bounds it loses it,
+    // and so does the LQTI, which has no such rows.
+    let level = |c: ControllerKind, vane_authority: f64| {
+        let mut k = cfg(Scenario::Ltoh, c, Disturbance::None, 1);
+        k.cascade.outer.vane_authority = vane_authority;
+        run(&k).unwrap().summary
+    };
+    let with = level(ControllerKind::Mpc, 0.95);
+    assert!(with.outcome.max_attitude_error_deg < 30.0, "{}", with.outcome.max_attitude_error_deg);
+    assert!(with.max_constraint_violation <= 1e-9, "violation {}", with.max_constraint_violation);
+    for (c, va) in [(ControllerKind::Mpc, 0.0), (ControllerKind::Lqti, 0.95)] {
+        let s = level(c, va);
+        assert!(s.outcome.max_attitude_error_deg > 30.0, "{c:?} at {va}: {}", s.outcome.max_attitude_error_deg);
+    }
+}
+
+#[test]
 fn a_climbing_deceleration_is_flown_in_still_air_where_the_level_one_is_not() {
     for c in [ControllerKind::Mpc, ControllerKind::Lqti] {
         let level = run(&cfg(Scenario::Ltoh, c, Disturbance::None, 1)).unwrap().summary;

@@ -12,7 +12,8 @@
 pub mod process;
 pub mod stage;
 
-use control::mpc::MpcSettings;
+use control::mpc::{MpcSettings, OutputBounds};
+use control::target::TargetCalculator;
 use control::tracker::{ControllerKind, LoopWeights, Tracker, TrackerDesign, TrackerError, TrackerOutput};
 use dfuav::loops::DiscreteLoop;
 use dfuav::trim::Trim;
@@ -58,7 +59,23 @@ pub struct OuterConfig {
     /// [-] weight of the tilt states (e_x, e_y) when `inner_lag` is on (the tilt is also weighed
     /// through its command in `r`).
     pub q_tilt: f64,
+    /// [-] the MPC's vane authority: over its horizon it keeps the attitude loop's steady vane
+    /// need (that loop's target vanes, affine in this loop's velocity, throttle and tilt and in
+    /// d̂_M) within this fraction of the vane limit, as soft bounds (one slack, weighed
+    /// [`VANE_BOUND_PENALTY`]); 0 = none. What only a constrained law can do: the LQTI has no
+    /// such rows and flies the same loop without them.
+    pub vane_authority: f64,
 }
+
+/// [rad⁻²] weight of the square of the vane bounds' slack in the position loop's cost: a vane
+/// need 1° beyond its bound costs as much as 3 m of position error held over the 0.3 s horizon
+/// (q = 2 m⁻²), so the loop breaks it only when it cannot be kept.
+pub const VANE_BOUND_PENALTY: f64 = 1e6;
+
+/// The vane authority bounds every this many steps of the horizon (and its last step): the
+/// steady vane need varies slowly along it, and the bounds of neighbouring steps are
+/// near-dependent rows that slow the QP.
+pub const VANE_BOUND_STRIDE: usize = 3;
 
 impl Default for OuterConfig {
     fn default() -> Self {
@@ -82,6 +99,8 @@ impl Default for OuterConfig {
             // ltoh and the autonomous mission in wind; an option until a tuning earns it.
             inner_lag: false,
             q_tilt: 0.0,
+            // What the feedforward may use of the vanes: the loop plans within the same margin.
+            vane_authority: dfuav::feedforward::FEEDFORWARD_VANE_MARGIN,
         }
     }
 }
@@ -118,6 +137,58 @@ pub struct OuterLoop {
     d_f: DVector<f64>,
     c: DVector<f64>,
     k3: DVector<f64>,
+    vanes: Option<VaneMap>,
+}
+
+/// The attitude loop's steady vane need as this loop sees it: ū = C x + D u + G d̂_M (deviations
+/// from the trim vanes), and the bound on the absolute vanes.
+struct VaneMap {
+    steps: Vec<usize>,
+    g_d: DMatrix<f64>,
+    limit_rad: f64,
+    d_m: DVector<f64>,
+    offset: DVector<f64>,
+}
+
+impl VaneMap {
+    /// The attitude loop's target map at one operating point: its target calculator (tracking
+    /// the attitude, as `mpc-inner` builds it) probed with each coupling, disturbance and
+    /// reference input. Returns the map and the output bounds' (C, D) on this loop's `n` states.
+    fn of_attitude_loop(
+        inner: &DiscreteLoop,
+        n: usize,
+        horizon: usize,
+        limit_rad: f64,
+    ) -> Result<(Self, OutputBounds), TrackerError> {
+        let mut h = DMatrix::<f64>::zeros(3, inner.A.nrows());
+        h.view_mut((0, 0), (3, 3)).fill_with_identity();
+        let mut tc = TargetCalculator::new(&inner.A, &inner.B, &h)?;
+        let ni = inner.A.nrows();
+        let mut target = |w: &DVector<f64>, r: &[f64; 3]| DVector::from_column_slice(tc.targets(w.as_slice(), r).1);
+        let column = |b: &DMatrix<f64>, j: usize| b.column(j).into_owned();
+        let mut c = DMatrix::<f64>::zeros(3, n);
+        let mut d = DMatrix::<f64>::zeros(3, 3);
+        let mut g_d = DMatrix::<f64>::zeros(3, 3);
+        // Coupling (δV x, y, z, δ_t) into the velocity states 3..6 and the throttle input.
+        for j in 0..3 {
+            c.set_column(3 + j, &target(&column(&inner.Bc, j), &[0.0; 3]));
+            g_d.set_column(j, &target(&column(&inner.Bd, j), &[0.0; 3]));
+        }
+        d.set_column(0, &target(&column(&inner.Bc, 3), &[0.0; 3]));
+        // The tilt command is the attitude loop's reference (e_x, e_y; e_z = 0).
+        for j in 0..2 {
+            let mut r = [0.0; 3];
+            r[j] = 1.0;
+            d.set_column(1 + j, &target(&DVector::zeros(ni), &r));
+        }
+        // Every VANE_BOUND_STRIDE-th step and the last.
+        let mut steps: Vec<usize> = (0..horizon).step_by(VANE_BOUND_STRIDE).collect();
+        if steps.last() != Some(&(horizon - 1)) {
+            steps.push(horizon - 1);
+        }
+        let map = Self { steps: steps.clone(), g_d, limit_rad, d_m: DVector::zeros(3), offset: DVector::zeros(3) };
+        Ok((map, OutputBounds { C: c, D: d, penalty: VANE_BOUND_PENALTY, steps }))
+    }
 }
 
 impl OuterLoop {
@@ -126,6 +197,32 @@ impl OuterLoop {
         kind: ControllerKind,
         trim: &Trim,
         m: &DiscreteLoop,
+        cfg: &OuterConfig,
+        settings: &MpcSettings,
+    ) -> Result<Self, TrackerError> {
+        Self::design(kind, trim, m, None, cfg, settings)
+    }
+
+    /// As [`OuterLoop::new`], with the MPC's vane authority (`cfg.vane_authority` > 0) taken from
+    /// the attitude loop's model `inner` at the same operating point and the vane limit
+    /// `vane_limit_rad`; the LQTI is the same loop as [`OuterLoop::new`]'s.
+    pub fn with_vane_authority(
+        kind: ControllerKind,
+        trim: &Trim,
+        m: &DiscreteLoop,
+        inner: &DiscreteLoop,
+        vane_limit_rad: f64,
+        cfg: &OuterConfig,
+        settings: &MpcSettings,
+    ) -> Result<Self, TrackerError> {
+        Self::design(kind, trim, m, Some((inner, vane_limit_rad)), cfg, settings)
+    }
+
+    fn design(
+        kind: ControllerKind,
+        trim: &Trim,
+        m: &DiscreteLoop,
+        vanes: Option<(&DiscreteLoop, f64)>,
         cfg: &OuterConfig,
         settings: &MpcSettings,
     ) -> Result<Self, TrackerError> {
@@ -146,6 +243,14 @@ impl OuterLoop {
             settings,
         );
         design.mpc_integral = cfg.mpc_integral;
+        let vanes = match vanes {
+            Some((inner, limit)) if kind == ControllerKind::Mpc && cfg.vane_authority > 0.0 => {
+                let (map, bounds) = VaneMap::of_attitude_loop(inner, n, cfg.horizon, limit * cfg.vane_authority)?;
+                design.output_bounds = Some(bounds);
+                Some(map)
+            }
+            _ => None,
+        };
         let tilt = cfg.tilt_max_deg.to_radians();
         let mut me = Self {
             tracker: Tracker::new(kind, &design)?,
@@ -168,6 +273,7 @@ impl OuterLoop {
             d_f: DVector::zeros(3),
             c: DVector::zeros(4),
             k3: DVector::zeros(3),
+            vanes,
         };
         me.set_trim(trim);
         Ok(me)
@@ -238,17 +344,38 @@ impl OuterLoop {
         self.tracker.horizon()
     }
 
+    /// Whether the MPC keeps the attitude loop's steady vane need within its authority.
+    pub fn has_vane_authority(&self) -> bool {
+        self.vanes.is_some()
+    }
+
     /// One tick from the estimate (x̂ 12, d̂ 6), the known terms k of the coming steps (reference
-    /// preview; `known[0]` is now, the last one is held to the end of the horizon) and the inner
-    /// loop's target vanes.
+    /// preview; `known[0]` is now, the last one is held to the end of the horizon), the inner
+    /// loop's target vanes and the trim vanes [rad] of the coming steps (absolute; the last one
+    /// held; used by the vane authority only).
     pub fn step(
         &mut self,
         x_hat: &[f64; 12],
         d_hat: &[f64; 6],
         known: &[Vector3<f64>],
         vanes_target_dev: &Vector3<f64>,
+        trim_vanes: &[Vector3<f64>],
     ) -> Result<(AttitudeSetpoint, TrackerOutput), TrackerError> {
         assert!(!known.is_empty(), "at least the current known term");
+        if let Some(v) = &mut self.vanes {
+            assert!(!trim_vanes.is_empty(), "at least the current trim vanes");
+            // |trim_k + ū_k| ≤ L with ū_k = C x_k + D u_k + G d̂_M: bounds on C x_k + D u_k.
+            v.d_m.copy_from_slice(&d_hat[3..6]);
+            v.offset.gemv(1.0, &v.g_d, &v.d_m, 0.0);
+            let (lo, hi) = self.tracker.output_limits_mut();
+            for (j, &k) in v.steps.iter().enumerate() {
+                let t = trim_vanes[k.min(trim_vanes.len() - 1)];
+                for i in 0..3 {
+                    lo[3 * j + i] = -v.limit_rad - t[i] - v.offset[i];
+                    hi[3 * j + i] = v.limit_rad - t[i] - v.offset[i];
+                }
+            }
+        }
         // (δξ, δV) and, with the attitude loop's lag modelled, the tilt (e_x, e_y): x̂'s first n.
         let n = self.n;
         self.x0.copy_from_slice(&x_hat[0..n]);
@@ -305,7 +432,7 @@ mod tests {
         for lag in [false, true] {
             for kind in [ControllerKind::Mpc, ControllerKind::Lqti] {
                 let mut lp = hover_loop(kind, lag);
-                let (sp, _) = lp.step(&[0.0; 12], &[0.0; 6], &known, &Vector3::zeros()).unwrap();
+                let (sp, _) = lp.step(&[0.0; 12], &[0.0; 6], &known, &Vector3::zeros(), &[Vector3::zeros()]).unwrap();
                 let tilt = sp.att_err_cmd_rad.norm();
                 match kind {
                     // The MPC tilts now to be moving when the reference does.
@@ -323,14 +450,14 @@ mod tests {
         // Well above the reference: the loop wants less thrust than the floor allows in flight.
         let mut x = [0.0; 12];
         x[2] = -5.0;
-        lp.step(&x, &[0.0; 6], &[Vector3::zeros()], &Vector3::zeros()).unwrap();
+        lp.step(&x, &[0.0; 6], &[Vector3::zeros()], &Vector3::zeros(), &[Vector3::zeros()]).unwrap();
         let floor = lp.enforced_throttle_floor();
         assert!(floor > 0.2, "floor in flight {floor}");
         lp.set_landing(true);
-        lp.step(&x, &[0.0; 6], &[Vector3::zeros()], &Vector3::zeros()).unwrap();
+        lp.step(&x, &[0.0; 6], &[Vector3::zeros()], &Vector3::zeros(), &[Vector3::zeros()]).unwrap();
         assert_eq!(lp.enforced_throttle_floor(), 0.0);
         lp.set_landing(false);
-        lp.step(&x, &[0.0; 6], &[Vector3::zeros()], &Vector3::zeros()).unwrap();
+        lp.step(&x, &[0.0; 6], &[Vector3::zeros()], &Vector3::zeros(), &[Vector3::zeros()]).unwrap();
         assert_eq!(lp.enforced_throttle_floor(), floor);
     }
 }

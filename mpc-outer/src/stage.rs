@@ -72,6 +72,8 @@ pub struct OuterStage {
     cycle: u64,
     every: u64,
     known_seq: Vec<Vector3<f64>>,
+    /// [rad] the trim vanes of the coming steps (the vane authority's bounds; preallocated).
+    trim_vanes_seq: Vec<Vector3<f64>>,
     vanes_target: Vector3<f64>,
     failures: u64,
     /// The previous command handed from one operating point's loop to the next (preallocated).
@@ -146,7 +148,15 @@ impl OuterStage {
             } else {
                 models.outer.clone()
             };
-            points.push(OuterLoop::new(kind, t, &outer, &point_cfg, settings)?);
+            points.push(OuterLoop::with_vane_authority(
+                kind,
+                t,
+                &outer,
+                &models.inner,
+                v.vane_limit_rad,
+                &point_cfg,
+                settings,
+            )?);
         }
         let trim = schedule.points()[0];
         Ok(Self {
@@ -158,6 +168,7 @@ impl OuterStage {
             cycle: 0,
             every: ratio.round() as u64,
             known_seq: Vec::with_capacity(cfg.horizon + 1),
+            trim_vanes_seq: Vec::with_capacity(cfg.horizon + 1),
             vanes_target: Vector3::zeros(),
             failures: 0,
             handover: nalgebra::DVector::zeros(3),
@@ -251,9 +262,16 @@ impl OuterStage {
                     Vector3::new(p.speed_m_s, 0.0, 0.0) - (path_from_ned * p.vel_ned_m_s)
                 }
             }));
+            let vanes_of = |t: &Trim| Vector3::new(t.inputs.aileron_rad, t.inputs.elevator_rad, t.inputs.rudder_rad);
+            self.trim_vanes_seq.clear();
+            self.trim_vanes_seq.push(vanes_of(&self.trim));
+            if self.points[active].has_vane_authority() {
+                self.trim_vanes_seq
+                    .extend(r.preview[..r.preview_len as usize].iter().skip(1).map(|p| vanes_of(&p.trim(&level))));
+            }
             let lp = &mut self.points[active];
             lp.set_landing(r.header.landing());
-            let (sp, out) = lp.step(&est.x, &est.d, &self.known_seq, &self.vanes_target)?;
+            let (sp, out) = lp.step(&est.x, &est.d, &self.known_seq, &self.vanes_target, &self.trim_vanes_seq)?;
             status.compute_ns = msg::monotonic_ns().saturating_sub(t0);
             self.setpoint = sp;
             self.throttle_floor = lp.enforced_throttle_floor();

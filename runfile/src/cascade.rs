@@ -176,6 +176,12 @@ impl CascadeConfig {
             o.q_tilt.is_finite() && (0.0..=1e6).contains(&o.q_tilt),
             "use a finite tilt-state weight in [0, 1e6] (used with inner_lag)",
         );
+        c.scalar(
+            "cascade.outer.vane_authority",
+            o.vane_authority,
+            (0.0..=1.0).contains(&o.vane_authority),
+            "use a fraction of the vane limit in (0, 1], or 0 for none",
+        );
         c.weights(
             "cascade.outer.q_int",
             &o.q_int,
