@@ -924,7 +924,8 @@ impl MpcSolver {
 
     /// With output bounds, in place of [`Self::try_active_set`] (whose passes cycle on the
     /// near-dependent rows the slack joins): the dual active-set method of Goldfarb and
-    /// Idnani (1983) from the unconstrained optimum `u_free` (`slack` = A_c u_free). Each step
+    /// Idnani (1983) from the unconstrained optimum `u_free` (`slack` = A_c u_free), warm from
+    /// the last answer's active rows (those whose multipliers stay ≥ 0 on this tick). Each step
     /// takes the most broken row p and raises its multiplier t, keeping the working rows W
     /// equalities: U −= t P⁻¹(a_pᵀ − A_Wᵀ r), λ_W −= t r, r = (A_W P⁻¹ A_Wᵀ)⁻¹ A_W P⁻¹ a_pᵀ,
     /// up to the full step that meets row p (p joins W) or the partial step at which a working
@@ -939,10 +940,55 @@ impl MpcSolver {
         let qp = &self.qp;
         let (rows, nv) = (qp.rows(), self.u_free.len());
         let tol = |b: f64| 1e-9 * (1.0 + b.abs());
-        self.f.copy_from(&self.u_free);
-        self.act.copy_from(&self.slack);
         self.in_work.fill(false);
         self.work.clear();
+        // Warm start: the last answer's active rows, each with its multiplier of the QP with them
+        // as equalities, λ_W = (A_W P⁻¹ A_Wᵀ)⁻¹ (A_W u_free − b_W); a negative one leaves, until all
+        // are ≥ 0 (a start the method may take: U the optimum on W, its multipliers feasible).
+        for &r in self.last_active.iter().take(nv) {
+            self.in_work[r] = true;
+            self.work.push(r);
+        }
+        loop {
+            let k = self.work.len();
+            if k == 0 {
+                break;
+            }
+            for (i, &ri) in self.work.iter().enumerate() {
+                for (j, &rj) in self.work.iter().enumerate().take(i + 1) {
+                    self.chol[i * k + j] = qp.con_gram[(ri, rj)];
+                }
+                self.mult[i] = self.slack[ri] - self.b[ri];
+            }
+            if !cholesky_in_place(&mut self.chol[..k * k], k) {
+                // Dependent rows: start cold.
+                for &r in &self.work {
+                    self.in_work[r] = false;
+                }
+                self.work.clear();
+                break;
+            }
+            cholesky_solve(&self.chol[..k * k], k, &mut self.mult[..k]);
+            match (0..k).filter(|&i| self.mult[i] < 0.0).min_by(|&a, &b| self.mult[a].total_cmp(&self.mult[b])) {
+                Some(i) => {
+                    self.in_work[self.work[i]] = false;
+                    self.work.remove(i);
+                }
+                None => break,
+            }
+        }
+        // U = u_free − Σ λ_i (A_c P⁻¹)_{w_i}, and A_c U for every row.
+        self.f.copy_from(&self.u_free);
+        self.act.copy_from(&self.slack);
+        for (i, &ri) in self.work.iter().enumerate() {
+            let l = self.mult[i];
+            for j in 0..nv {
+                self.f[j] -= l * qp.con_hinv[(ri, j)];
+            }
+            for r in 0..rows {
+                self.act[r] -= l * qp.con_gram[(r, ri)];
+            }
+        }
         let mut entering: Option<(usize, f64)> = None;
         for _ in 0..DUAL_ACTIVE_SET_STEPS {
             let (pr, lam_p) = match entering {
