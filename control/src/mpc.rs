@@ -45,7 +45,7 @@ pub struct MpcProblem {
     /// Move blocking: each decision is held for this many steps (1 = none). The horizon (and so the
     /// preview and the terminal cost) stays N; the QP has ⌈N / block⌉ m variables.
     pub move_block: usize,
-    /// Optional soft bounds on outputs of every step (their limits are parameters of each tick:
+    /// Optional soft bounds on outputs of some steps (their limits are parameters of each tick:
     /// [`MpcParams::y_min`], [`MpcParams::y_max`]).
     pub output_bounds: Option<OutputBounds>,
 }
@@ -131,7 +131,7 @@ pub struct MpcQp {
     lam: DMatrix<f64>,
     du_max: DVector<f64>,
     state_bounds: Option<(DVector<f64>, DVector<f64>)>,
-    /// Outputs per step (r, 0 without output bounds), their maps of x0 (N r × n) and of W (N r × N n)
+    /// Outputs per bounded step (r, 0 without output bounds), their maps of x0 (steps r × n) and of W (steps r × N n)
     /// for the free response, and the first of their rows in A_c.
     outputs: usize,
     psi_x: DMatrix<f64>,
@@ -840,6 +840,47 @@ impl MpcSolver {
         true
     }
 
+    /// An active-set answer (decisions in `f`, working rows in `work`) becomes the plan, its first
+    /// move (clipped) the input, and its rows the next tick's start.
+    fn accept_settled(&mut self, p: &MpcParams) {
+        expand_plan(&mut self.plan, self.f.as_slice(), self.qp.m, self.qp.block);
+        self.plan_age = 0;
+        self.has_plan = true;
+        self.u0.copy_from_slice(&self.plan[..self.qp.m]);
+        Self::clip(&self.qp, &mut self.u0, p);
+        self.last_active.clear();
+        self.last_active.extend_from_slice(&self.work);
+    }
+
+    /// The working rows start as the last answer's active rows (at most nv: more cannot be
+    /// independent, and the factor's buffer holds nv × nv).
+    fn start_from_last_active(&mut self, nv: usize) {
+        self.in_work.fill(false);
+        self.work.clear();
+        for &r in self.last_active.iter().take(nv) {
+            self.in_work[r] = true;
+            self.work.push(r);
+        }
+    }
+
+    /// The multipliers of the QP with the working rows W as equalities, from the unconstrained
+    /// optimum: λ_W = (A_W P⁻¹ A_Wᵀ)⁻¹ (A_W u_free − b_W), in `mult` (and the factor in `chol`).
+    /// False when the rows are dependent.
+    fn working_multipliers(&mut self) -> bool {
+        let k = self.work.len();
+        for (i, &ri) in self.work.iter().enumerate() {
+            for (j, &rj) in self.work.iter().enumerate().take(i + 1) {
+                self.chol[i * k + j] = self.qp.con_gram[(ri, rj)];
+            }
+            self.mult[i] = self.slack[ri] - self.b[ri];
+        }
+        if !cholesky_in_place(&mut self.chol[..k * k], k) {
+            return false;
+        }
+        cholesky_solve(&self.chol[..k * k], k, &mut self.mult[..k]);
+        true
+    }
+
     /// After [`Self::try_unconstrained`] failed on a finite `u_free` (its `slack` = A_c u_free): a
     /// primal-dual active-set method on the same QP, from the last answer's active rows. Each pass
     /// solves the QP with the working rows W as equalities, U = u_free − (A_W P⁻¹)ᵀ λ with
@@ -851,28 +892,15 @@ impl MpcSolver {
         if !self.u_free.iter().all(|v| v.is_finite()) {
             return false;
         }
-        let qp = &self.qp;
-        let (rows, nv) = (qp.rows(), self.u_free.len());
+        let (rows, nv) = (self.qp.rows(), self.u_free.len());
         let tol = |b: f64| 1e-9 * (1.0 + b.abs());
-        self.in_work.fill(false);
-        self.work.clear();
-        // (At most nv rows: more cannot be independent, and the factor's buffer holds nv × nv.)
-        for &r in self.last_active.iter().take(nv) {
-            self.in_work[r] = true;
-            self.work.push(r);
-        }
+        self.start_from_last_active(nv);
         for _ in 0..ACTIVE_SET_PASSES {
-            let k = self.work.len();
-            for (i, &ri) in self.work.iter().enumerate() {
-                for (j, &rj) in self.work.iter().enumerate().take(i + 1) {
-                    self.chol[i * k + j] = qp.con_gram[(ri, rj)];
-                }
-                self.mult[i] = self.slack[ri] - self.b[ri];
-            }
-            if !cholesky_in_place(&mut self.chol[..k * k], k) {
+            if !self.working_multipliers() {
                 return false;
             }
-            cholesky_solve(&self.chol[..k * k], k, &mut self.mult[..k]);
+            let qp = &self.qp;
+            let k = self.work.len();
             let most_negative =
                 (0..k).filter(|&i| self.mult[i] < -1e-12).min_by(|&a, &b| self.mult[a].total_cmp(&self.mult[b]));
             if let Some(i) = most_negative {
@@ -910,13 +938,7 @@ impl MpcSolver {
             if !self.f.iter().all(|v| v.is_finite()) {
                 return false;
             }
-            expand_plan(&mut self.plan, self.f.as_slice(), qp.m, qp.block);
-            self.plan_age = 0;
-            self.has_plan = true;
-            self.u0.copy_from_slice(&self.plan[..qp.m]);
-            Self::clip(&self.qp, &mut self.u0, p);
-            self.last_active.clear();
-            self.last_active.extend_from_slice(&self.work);
+            self.accept_settled(p);
             return true;
         }
         false
@@ -937,30 +959,18 @@ impl MpcSolver {
         if self.qp.outputs == 0 || !self.u_free.iter().all(|v| v.is_finite()) {
             return false;
         }
-        let qp = &self.qp;
-        let (rows, nv) = (qp.rows(), self.u_free.len());
+        let (rows, nv) = (self.qp.rows(), self.u_free.len());
         let tol = |b: f64| 1e-9 * (1.0 + b.abs());
-        self.in_work.fill(false);
-        self.work.clear();
-        // Warm start: the last answer's active rows, each with its multiplier of the QP with them
-        // as equalities, λ_W = (A_W P⁻¹ A_Wᵀ)⁻¹ (A_W u_free − b_W); a negative one leaves, until all
-        // are ≥ 0 (a start the method may take: U the optimum on W, its multipliers feasible).
-        for &r in self.last_active.iter().take(nv) {
-            self.in_work[r] = true;
-            self.work.push(r);
-        }
+        // Warm start: the last answer's active rows with their multipliers on this tick; a
+        // negative one leaves, until all are ≥ 0 (a start the method may take: U the optimum on W,
+        // its multipliers feasible).
+        self.start_from_last_active(nv);
         loop {
             let k = self.work.len();
             if k == 0 {
                 break;
             }
-            for (i, &ri) in self.work.iter().enumerate() {
-                for (j, &rj) in self.work.iter().enumerate().take(i + 1) {
-                    self.chol[i * k + j] = qp.con_gram[(ri, rj)];
-                }
-                self.mult[i] = self.slack[ri] - self.b[ri];
-            }
-            if !cholesky_in_place(&mut self.chol[..k * k], k) {
+            if !self.working_multipliers() {
                 // Dependent rows: start cold.
                 for &r in &self.work {
                     self.in_work[r] = false;
@@ -968,7 +978,6 @@ impl MpcSolver {
                 self.work.clear();
                 break;
             }
-            cholesky_solve(&self.chol[..k * k], k, &mut self.mult[..k]);
             match (0..k).filter(|&i| self.mult[i] < 0.0).min_by(|&a, &b| self.mult[a].total_cmp(&self.mult[b])) {
                 Some(i) => {
                     self.in_work[self.work[i]] = false;
@@ -977,6 +986,7 @@ impl MpcSolver {
                 None => break,
             }
         }
+        let qp = &self.qp;
         // U = u_free − Σ λ_i (A_c P⁻¹)_{w_i}, and A_c U for every row.
         self.f.copy_from(&self.u_free);
         self.act.copy_from(&self.slack);
@@ -1007,13 +1017,7 @@ impl MpcSolver {
                             {
                                 return false;
                             }
-                            expand_plan(&mut self.plan, self.f.as_slice(), qp.m, qp.block);
-                            self.plan_age = 0;
-                            self.has_plan = true;
-                            self.u0.copy_from_slice(&self.plan[..qp.m]);
-                            Self::clip(&self.qp, &mut self.u0, p);
-                            self.last_active.clear();
-                            self.last_active.extend_from_slice(&self.work);
+                            self.accept_settled(p);
                             return true;
                         }
                     }
