@@ -318,7 +318,8 @@ struct BenchArgs {
     #[arg(long, conflicts_with = "no_record")]
     record_cost: bool,
     /// [s] the machine-noise probe on each core before and after the stack (a lone SCHED_FIFO
-    /// sleeper to the same deadlines: what the machine alone does); 0 skips it.
+    /// sleeper to the same deadlines, then a fixed workload busy as long: what the machine alone
+    /// does to a wake and to a thread's CPU clock); 0 skips it.
     #[arg(long, default_value_t = 2.0)]
     probe_s: f64,
 }

@@ -198,7 +198,8 @@ pub fn raw_ping_pong(
 }
 
 /// Sleeps to absolute deadlines `period_ns` apart on `core` for `duration` and records how late
-/// each wake is (a short cyclictest).
+/// each wake is (a short cyclictest); then runs a fixed workload back to back as long and records
+/// each run's thread CPU time (what the machine adds to a thread's CPU clock).
 fn probe_core(
     core: usize,
     when: &'static str,
@@ -213,6 +214,7 @@ fn probe_core(
                 fifo && node::rt::request_fifo("noise probe", node::role::fifo_priority(node::role::Role::Plant));
             let _ = nix::sys::prctl::set_timerslack(1);
             let mut h = histogram_ns();
+            let mut work = histogram_ns();
             let n = (duration.as_nanos() as u64 / period_ns).max(1);
             let t0 = msg::monotonic_ns();
             let mut late_wakes = 0;
@@ -223,6 +225,16 @@ fn probe_core(
                 h.saturating_record(late.max(1));
                 late_wakes += u64::from(late > period_ns);
             }
+            // Then the same time busy: the fixed workload back to back, each run's CPU time.
+            let busy_until = msg::monotonic_ns() + duration.as_nanos() as u64;
+            let cpu_start = node::rt::thread_cpu_ns();
+            while msg::monotonic_ns() < busy_until {
+                let c0 = node::rt::thread_cpu_ns();
+                fixed_workload();
+                work.saturating_record(node::rt::thread_cpu_ns().saturating_sub(c0).max(1));
+            }
+            let workload_cpu_s = node::rt::thread_cpu_ns().saturating_sub(cpu_start) as f64 / 1e9;
+            let over = work.value_at_quantile(0.5) + WORKLOAD_INFLATED_NS;
             let p = Probe {
                 core,
                 when: when.to_owned(),
@@ -230,12 +242,27 @@ fn probe_core(
                 fifo,
                 lateness: Percentiles::of(&h),
                 late_wakes,
+                workload_cpu: Some(Percentiles::of(&work)),
+                workload_inflated: if over <= work.max() { work.count_between(over, work.max()) } else { 0 },
+                workload_cpu_s,
             };
             Ok((p, h))
         })
         .join()
         .map_err(|_| anyhow::anyhow!("the noise probe's thread panicked"))?
     })
+}
+
+/// [ns] how far above its median a run of the probe's fixed workload counts as inflated.
+const WORKLOAD_INFLATED_NS: u64 = 100_000;
+
+/// A fixed few microseconds of arithmetic, the same instructions on every call.
+fn fixed_workload() {
+    let mut acc = 0.0f64;
+    for i in 0..4000 {
+        acc = std::hint::black_box(acc + f64::from(i) * 1e-9);
+    }
+    std::hint::black_box(acc);
 }
 
 /// Sleeps until `deadline_ns` on CLOCK_MONOTONIC.
@@ -483,6 +510,17 @@ pub fn run(opts: &BenchOptions) -> Result<(String, StackReport)> {
                 p.late_wakes,
                 p.lateness.count
             ));
+            if let Some(w) = &p.workload_cpu {
+                s.push_str(&format!(
+                    "    then busy as long, a fixed workload back to back: thread CPU time p50 {:.1} µs, p99.9 {:.1} µs, max {:.1} µs; {} of {} runs more than 100 µs over the median ({:.1} per CPU-second)\n",
+                    w.p50_us,
+                    w.p999_us,
+                    w.max_us,
+                    p.workload_inflated,
+                    w.count,
+                    p.workload_inflated as f64 / p.workload_cpu_s.max(1e-9)
+                ));
+            }
             wakes += p.lateness.count;
             late += p.late_wakes;
         }

@@ -293,6 +293,20 @@ pub struct Probe {
     pub lateness: Percentiles,
     /// Wakes later than a whole period: where a plant would have missed its deadline.
     pub late_wakes: u64,
+    /// Thread CPU time (`CLOCK_THREAD_CPUTIME_ID`) of each run of a fixed workload, run back to
+    /// back for as long as the sleeper slept, the same instructions every time: its spread is what the machine adds to a thread's CPU clock
+    /// (a kernel without `CONFIG_IRQ_TIME_ACCOUNTING`, as here, charges interrupt work to the
+    /// thread it interrupted), the scale up to which a stage's own CPU time is weak evidence of
+    /// compute.
+    #[serde(default)]
+    pub workload_cpu: Option<Percentiles>,
+    /// Workload runs whose CPU time exceeded the workload's median by more than 100 µs.
+    #[serde(default)]
+    pub workload_inflated: u64,
+    /// [s] the thread CPU time of all the workload's runs (`workload_inflated` per CPU-second is
+    /// the rate at which a running stage's step is charged 100 µs or more that is not its own).
+    #[serde(default)]
+    pub workload_cpu_s: f64,
 }
 
 #[cfg(test)]
