@@ -3,7 +3,9 @@
 //! States (δξ, δV) of the operating point; inputs (δ_t, e_x, e_y): a throttle change and the tilt of
 //! the attitude about the trim's body x and y axes. Tracks δξ = 0 (the position on its reference).
 //! Its affine term per step is the force disturbance d̂_F, the known reference-velocity term and the
-//! coupling of the inner loop's target vanes (their side force) and the heading error.
+//! coupling of the inner loop's target vanes (their side force) and the heading error. The MPC also
+//! keeps the attitude loop's steady vane need within its authority along the horizon
+//! ([`OuterConfig::vane_authority`]; soft output bounds of its QP).
 //!
 //! `stage`: the gain-scheduled stage `sim` and the stack run; `process`: the mpc-outer process
 //! (the stage in `node`'s stage loop). Used by `runfile` (the design), `flight` and the dispatcher.
