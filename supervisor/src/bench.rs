@@ -531,6 +531,16 @@ pub fn run(opts: &BenchOptions) -> Result<(String, StackReport)> {
             report.cycles,
             report.deadline_misses
         ));
+        let (inflated, cpu_s) =
+            probes.iter().fold((0u64, 0.0), |(n, c), p| (n + p.workload_inflated, c + p.workload_cpu_s));
+        if cpu_s > 0.0 {
+            let compute = lat.misses.as_ref().and_then(|m| m.by_cause.get("compute").copied()).unwrap_or(0);
+            s.push_str(&format!(
+                "  and it charged a running thread 100 µs or more it did not spend {:.2} times per CPU-second: a compute miss of that size may be the machine's (this run: {} compute misses)\n",
+                inflated as f64 / cpu_s,
+                compute
+            ));
+        }
     }
     if let Some(st) = &steal {
         let per: Vec<String> = st.per_cpu_ms.iter().map(|ms| format!("{ms:.0}")).collect();
