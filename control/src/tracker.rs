@@ -65,7 +65,7 @@ pub struct TrackerDesign {
     /// `Q_int`, as states of the MPC's prediction model (see [`Integral`]). Off: the MPC's only
     /// offset-free mechanism is the estimator's disturbance.
     pub mpc_integral: bool,
-    /// Soft bounds on outputs y = C x + D u of every step (MPC; C on this design's n states),
+    /// Soft bounds on outputs y = C x + D u of the steps they list (MPC; C on this design's n states),
     /// their limits set each tick through [`Tracker::output_limits_mut`]. The LQTI has no such rows.
     pub output_bounds: Option<OutputBounds>,
 }

@@ -398,10 +398,6 @@ fn the_operating_points_lie_on_the_runs_grid() {
     }
 }
 
-/// ltoh's level deceleration asks more of the elevator than the nominal airframe has between 13
-/// and 9 m/s: in still air both laws fail it (elevator on its bound, attitude error past the
-/// criterion). Climbing 10 m over the same deceleration (`ltoh-climb`) turns the relative wind up
-/// at the duct, as the wind set's downdraft does, and both laws fly it (docs/control.md, Scenarios).
 #[test]
 fn the_mpc_keeps_its_attitude_through_the_level_deceleration_by_its_vane_authority() {
     // ltoh in still air asks more elevator than the vanes hold (docs/control.md, Scenarios). With
@@ -422,6 +418,10 @@ fn the_mpc_keeps_its_attitude_through_the_level_deceleration_by_its_vane_authori
     }
 }
 
+/// ltoh's level deceleration asks more of the elevator than the nominal airframe has between 13
+/// and 9 m/s: in still air both laws fail it (the elevator on its bound; the LQTI's attitude error past the
+/// criterion). Climbing 10 m over the same deceleration (`ltoh-climb`) turns the relative wind up
+/// at the duct, as the wind set's downdraft does, and both laws fly it (docs/control.md, Scenarios).
 #[test]
 fn a_climbing_deceleration_is_flown_in_still_air_where_the_level_one_is_not() {
     for c in [ControllerKind::Mpc, ControllerKind::Lqti] {
