@@ -16,6 +16,7 @@ use dfuav::trajectory::Scenario;
 use dfuav::trim::FlightMode;
 use flight::summary::Summary;
 use indicatif::{ProgressBar, ProgressStyle};
+use statrs::distribution::{ContinuousCDF, StudentsT};
 
 use flight::sim::{SimResult, run};
 use runfile::{Disturbance, SimConfig};
@@ -291,8 +292,65 @@ fn wins(cells: &[Cell], sc: Scenario, d: Disturbance, a: Law, b: Law, f: impl Fn
     (won, n)
 }
 
+/// The paired ratio of `f` between two laws over the seeds both flew: the mean of ln(f(a)/f(b))
+/// and its 95 % confidence half-width (Student's t, n − 1 degrees of freedom). Seeds on which
+/// either value is not finite and positive are left out.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct PairedRatio {
+    /// Pairs used.
+    n: usize,
+    /// Mean of the log ratios.
+    mean: f64,
+    /// 95 % half-width of the mean (infinite with fewer than two pairs).
+    half: f64,
+}
+
+impl PairedRatio {
+    fn of(pairs: impl IntoIterator<Item = (f64, f64)>) -> Self {
+        let logs: Vec<f64> = pairs
+            .into_iter()
+            .filter(|(a, b)| a.is_finite() && b.is_finite() && *a > 0.0 && *b > 0.0)
+            .map(|(a, b)| (a / b).ln())
+            .collect();
+        let n = logs.len();
+        let mean = if n == 0 { f64::NAN } else { logs.iter().sum::<f64>() / n as f64 };
+        let half = if n < 2 {
+            f64::INFINITY
+        } else {
+            let var = logs.iter().map(|l| (l - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+            let t = StudentsT::new(0.0, 1.0, (n - 1) as f64).expect("n - 1 >= 1 degrees of freedom");
+            t.inverse_cdf(0.975) * (var / n as f64).sqrt()
+        };
+        Self { n, mean, half }
+    }
+
+    /// Whether the seeds tell the two laws apart: the interval excludes a ratio of 1.
+    fn resolved(&self) -> bool {
+        self.mean.abs() > self.half
+    }
+
+    fn shown(&self) -> String {
+        format!(
+            "ratio {:.3}, 95 % CI {:.3}-{:.3} over {} seeds",
+            self.mean.exp(),
+            (self.mean - self.half).exp(),
+            (self.mean + self.half).exp(),
+            self.n
+        )
+    }
+}
+
+fn paired(cells: &[Cell], sc: Scenario, d: Disturbance, a: Law, b: Law, f: impl Fn(&Summary) -> f64) -> PairedRatio {
+    PairedRatio::of(cells_of(cells, sc, a, d).filter_map(|ca| {
+        cells_of(cells, sc, b, d).find(|c| c.seed == ca.seed).map(|cb| (f(&ca.summary), f(&cb.summary)))
+    }))
+}
+
 /// The paper's claims (docs/control.md, Results), each decided from the numbers: the MPC against
-/// the LQTI in the same structure, and against the paper's LQTI baseline.
+/// the LQTI in the same structure, and against the paper's LQTI baseline. A position claim's
+/// verdict is taken on the means; beside it, whether the seeds resolve it: per scenario the
+/// paired MSE ratio's 95 % interval, and the scenarios on which it spans 1 (the laws are not told
+/// apart by these seeds; more seeds, `--seeds`, may).
 fn claims(cells: &[Cell]) -> String {
     // The autonomous mission mixes phases: it is in the tables, not in the per-phase claims.
     let of_mode = |m: FlightMode| -> Vec<Scenario> {
@@ -300,26 +358,39 @@ fn claims(cells: &[Cell]) -> String {
     };
     let (hover, transition, cruise) =
         (of_mode(FlightMode::Hover), of_mode(FlightMode::Transition), of_mode(FlightMode::Cruise));
-    let mut s = String::from("| claim | verdict | evidence |\n|---|---|---|\n");
-    let mut row = |claim: &str, holds: bool, evidence: String| {
+    let mut s = String::from("| claim | verdict | resolved by the seeds | evidence |\n|---|---|---|---|\n");
+    let mut row = |claim: &str, holds: bool, resolved: String, evidence: String| {
         let verdict = if holds { "holds" } else { "does not hold" };
-        let _ = writeln!(s, "| {claim} | {verdict} | {evidence} |");
+        let _ = writeln!(s, "| {claim} | {verdict} | {resolved} | {evidence} |");
+    };
+    let resolution = |unresolved: &[&str]| -> String {
+        if unresolved.is_empty() {
+            "yes".to_owned()
+        } else {
+            format!("no: {} (95 % CI of the paired ratio spans 1)", unresolved.join(", "))
+        }
     };
     for baseline in [Law::Lqti, Law::LqtiPaper] {
         for d in SETS {
             for (phase, list) in [("hover", &hover), ("transition", &transition)] {
                 let mut ev = Vec::new();
                 let mut all = true;
+                let mut unresolved = Vec::new();
                 for &sc in list {
                     let m = mean(cells, sc, Law::Mpc, d, pos_mse);
                     let l = mean(cells, sc, baseline, d, pos_mse);
                     let (w, n) = wins(cells, sc, d, Law::Mpc, baseline, pos_mse);
+                    let pr = paired(cells, sc, d, Law::Mpc, baseline, pos_mse);
                     all &= m <= l;
-                    ev.push(format!("{}: {m:.3} vs {l:.3} (MPC ahead on {w}/{n} seeds)", sc.name()));
+                    if !pr.resolved() {
+                        unresolved.push(sc.name());
+                    }
+                    ev.push(format!("{}: {m:.3} vs {l:.3} (MPC ahead on {w}/{n} seeds; {})", sc.name(), pr.shown()));
                 }
                 row(
                     &format!("MPC position MSE <= {} in {phase}, {}", baseline.name().to_uppercase(), d.name()),
                     all,
+                    resolution(&unresolved),
                     ev.join("; ") + " (m², mean over seeds)",
                 );
             }
@@ -330,7 +401,8 @@ fn claims(cells: &[Cell]) -> String {
                 let l = mean(cells, sc, baseline, d, pos_mse);
                 let ratio = m / l;
                 all &= (0.8..=1.25).contains(&ratio);
-                ev.push(format!("{}: {m:.4} vs {l:.4} (ratio {ratio:.2})", sc.name()));
+                let pr = paired(cells, sc, d, Law::Mpc, baseline, pos_mse);
+                ev.push(format!("{}: {m:.4} vs {l:.4} (ratio of means {ratio:.2}; paired {})", sc.name(), pr.shown()));
             }
             row(
                 &format!(
@@ -339,6 +411,7 @@ fn claims(cells: &[Cell]) -> String {
                     d.name()
                 ),
                 all,
+                "-".to_owned(),
                 ev.join("; "),
             );
         }
@@ -355,6 +428,7 @@ fn claims(cells: &[Cell]) -> String {
         row(
             &format!("MPC inputs smoother than {} (total variation of the commands)", baseline.name().to_uppercase()),
             all,
+            "-".to_owned(),
             ev.join("; "),
         );
         let mut ev = Vec::new();
@@ -370,6 +444,7 @@ fn claims(cells: &[Cell]) -> String {
         row(
             &format!("{} slower in ADH and SLF (altitude MAE: larger = slower)", baseline.name().to_uppercase()),
             all,
+            "-".to_owned(),
             ev.join("; "),
         );
     }
@@ -486,6 +561,24 @@ pub fn write(out: &Path, cells: &[Cell]) -> Result<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_paired_ratio_is_students_interval_on_the_log_ratios() {
+        // ln ratios 0.1, 0.2, 0.3, 0.4: mean 0.25, s = 0.1291, t(0.975, 3) = 3.1824 (tables).
+        let pr = PairedRatio::of([0.1f64, 0.2, 0.3, 0.4].map(|l| (l.exp(), 1.0)));
+        assert_eq!(pr.n, 4);
+        assert!((pr.mean - 0.25).abs() < 1e-12);
+        let expected = 3.182_446 * (0.05f64 / 3.0).sqrt() / 2.0;
+        assert!((pr.half - expected).abs() < 1e-5, "{} vs {expected}", pr.half);
+        assert!(pr.resolved(), "0.25 ± 0.205 excludes 0");
+        // Signs that disagree are not resolved; non-positive and non-finite pairs are left out.
+        let pr = PairedRatio::of([(1.01, 1.0), (0.99, 1.0), (1.02, 1.0), (0.0, 1.0), (f64::NAN, 1.0)]);
+        assert_eq!(pr.n, 3);
+        assert!(!pr.resolved());
+        // One pair: no interval.
+        let pr = PairedRatio::of([(2.0, 1.0)]);
+        assert!(pr.half.is_infinite() && !pr.resolved());
+    }
 
     #[test]
     fn the_laws_differ_only_in_controller_and_feedforward_and_read_the_committed_tunings() {
