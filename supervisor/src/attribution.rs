@@ -316,6 +316,8 @@ pub enum FaultNote {
 enum Evidence {
     /// An injection the caller knows of.
     Noted(FaultNote),
+    /// An injection known only once its stage's status came, after the cycle had been judged `was`.
+    Later { note: FaultNote, was: Cause },
     /// Messages of the cycle flagged injected: bit 0 the plant, 1-3 the estimator, mpc-outer, mpc-inner.
     Flagged(u8),
     /// The stage was still busy with an earlier cycle's window.
@@ -407,6 +409,14 @@ impl Miss {
                 into_ns as f64 / 1e3
             ),
             Evidence::Noted(FaultNote::Plan(i)) => plan(i),
+            Evidence::Later { note: FaultNote::Span { process, cycle, into_ns }, was } => format!(
+                "{process}'s injected delay or stall of cycle {cycle} ran until {:.1} µs into this cycle (known when its status came, after the cycle had been judged {})",
+                into_ns as f64 / 1e3,
+                was.name()
+            ),
+            Evidence::Later { note: FaultNote::Plan(i), was } => {
+                format!("{} (known after the cycle had been judged {})", plan(i), was.name())
+            }
             Evidence::Flagged(bits) => {
                 let names: Vec<&str> = (0..4).filter(|i| bits & (1 << i) != 0).map(|i| FLAGGED[i]).collect();
                 format!("{} slept an injected delay or stall in this cycle", names.join(", "))
@@ -983,26 +993,83 @@ pub const MAX_LISTED: usize = 512;
 /// The rule, in one line for latency.json.
 pub const RULE: &str = "fault: an injection acted on the cycle; else the chain's longest segment (boundary → measurement, each hop, each stage's window, or a stage that published nothing): machine when the plant woke late or ran under half its step's wall time on its CPU, a stage's CPU time is under its share (period/3) of a long window, a hop's receiver core was taken (witness), a late reference's supervisor had its core taken, was woken late for the input it waited on, or ran under half of its busy stretch since its previous wake on its CPU, or a stage did not run; compute when a stage's CPU time exceeds its share; transport when a hop was slow while its receiver's core ran";
 
+/// The latest misses [`Misses::rejudge_injected`] can still re-judge, listed or not.
+pub const REJUDGED_WINDOW: usize = 1024;
+
 /// Counts and keeps the misses of a run (preallocated, each fixed size: keeping one allocates and
 /// formats nothing; the words are written by [`Misses::report`] at the end of the run).
 pub struct Misses {
     counts: [u64; 4],
     list: Vec<Miss>,
+    /// (cycle, deadline, cause) of the latest [`REJUDGED_WINDOW`] misses, oldest first.
+    recent: std::collections::VecDeque<(u64, u64, Cause)>,
 }
 
 impl Default for Misses {
     fn default() -> Self {
-        Self { counts: [0; 4], list: Vec::with_capacity(MAX_LISTED) }
+        Self {
+            counts: [0; 4],
+            list: Vec::with_capacity(MAX_LISTED),
+            recent: std::collections::VecDeque::with_capacity(REJUDGED_WINDOW),
+        }
     }
+}
+
+fn cause_index(c: Cause) -> usize {
+    Cause::ALL.iter().position(|x| *x == c).expect("a cause")
 }
 
 impl Misses {
     /// Adds one.
     pub fn push(&mut self, m: Miss) {
-        self.counts[Cause::ALL.iter().position(|c| *c == m.cause).expect("a cause")] += 1;
+        self.counts[cause_index(m.cause)] += 1;
+        if self.recent.len() == REJUDGED_WINDOW {
+            self.recent.pop_front();
+        }
+        self.recent.push_back((m.cycle, m.deadline_ns, m.cause));
         if self.list.len() < MAX_LISTED {
             self.list.push(m);
         }
+    }
+
+    /// An injection of `process` on cycle `cycle`, slept over [`from_ns`, `to_ns`], became known
+    /// (its stage's status, flagged injected, came after the cycles it delayed had been judged:
+    /// a stage asleep publishes nothing until it wakes). Every miss among the latest
+    /// [`REJUDGED_WINDOW`] whose period (`period_ns` before its deadline) overlaps the span and that
+    /// is not already *fault* becomes *fault*, as [`assess`] would have judged it had the span been
+    /// known; its evidence keeps the earlier verdict. Returns how many changed.
+    pub fn rejudge_injected(
+        &mut self,
+        process: &'static str,
+        cycle: u64,
+        from_ns: u64,
+        to_ns: u64,
+        period_ns: u64,
+    ) -> usize {
+        let mut changed = 0;
+        for (k, deadline, cause) in self.recent.iter_mut().rev() {
+            let start = deadline.saturating_sub(period_ns);
+            if *deadline <= from_ns {
+                // Older misses end before the span (deadlines only grow).
+                break;
+            }
+            if start >= to_ns || *cause == Cause::Fault {
+                continue;
+            }
+            let was = *cause;
+            self.counts[cause_index(was)] -= 1;
+            self.counts[cause_index(Cause::Fault)] += 1;
+            *cause = Cause::Fault;
+            changed += 1;
+            if let Ok(i) = self.list.binary_search_by_key(k, |m| m.cycle) {
+                let m = &mut self.list[i];
+                let note = FaultNote::Span { process, cycle, into_ns: to_ns.saturating_sub(start).min(period_ns) };
+                m.cause = Cause::Fault;
+                m.at = "injection";
+                m.evidence = Evidence::Later { note, was };
+            }
+        }
+        changed
     }
     /// Misses attributed so far.
     pub fn count(&self) -> u64 {
@@ -1356,5 +1423,42 @@ mod tests {
             (a.at.as_str(), a.evidence.as_str()),
             ("estimator", "estimator, mpc-inner slept an injected delay or stall in this cycle")
         );
+    }
+
+    #[test]
+    fn a_stall_known_only_once_its_status_came_turns_the_misses_it_covered_into_fault() {
+        // Cycles 200-203 at 100 Hz: mpc-inner asleep in an injection from 1 ms into cycle 200 to
+        // 5 ms into 202 publishes nothing until then, so 200 and 201 were judged machine (not
+        // running) and 202 transport before its status came.
+        const P100: u64 = 10_000_000;
+        let mut m = Misses::default();
+        let miss = |k: u64, cause: Cause| Miss {
+            cycle: k,
+            deadline_ns: (k + 1) * P100,
+            cause,
+            at: "mpc-inner",
+            evidence: Evidence::NoMessage,
+            segments_us: [None; 9],
+        };
+        m.push(miss(150, Cause::Machine));
+        m.push(miss(200, Cause::Machine));
+        m.push(miss(201, Cause::Machine));
+        m.push(miss(202, Cause::Transport));
+        m.push(miss(203, Cause::Machine));
+        let (from, to) = (200 * P100 + 1_000_000, 202 * P100 + 5_000_000);
+        assert_eq!(m.rejudge_injected("mpc-inner", 200, from, to, P100), 3);
+        assert_eq!((m.of(Cause::Fault), m.of(Cause::Machine), m.of(Cause::Transport)), (3, 2, 0));
+        assert_eq!(m.stack_attributed(), 0);
+        let r = m.report(&|i| format!("plan entry {i}"));
+        assert_eq!(r.count, 5);
+        let causes: Vec<Cause> = r.list.iter().map(|a| a.cause).collect();
+        assert_eq!(causes, [Cause::Machine, Cause::Fault, Cause::Fault, Cause::Fault, Cause::Machine]);
+        assert_eq!(r.list[3].at, "injection");
+        assert_eq!(
+            r.list[3].evidence,
+            "mpc-inner's injected delay or stall of cycle 200 ran until 5000.0 µs into this cycle (known when its status came, after the cycle had been judged transport)"
+        );
+        // Known again (its status read twice): nothing left to change.
+        assert_eq!(m.rejudge_injected("mpc-inner", 200, from, to, P100), 0);
     }
 }

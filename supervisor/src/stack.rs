@@ -804,7 +804,23 @@ impl<'a> Flight<'a> {
     /// its state as diverged.
     fn collect(&mut self, k: u64, subs: &Subs, pubs: &mut Pubs) -> Result<bool> {
         let slot = |h: &msg::Header| (h.cycle >= k && h.cycle < k + 256).then_some(h.cycle);
-        let Self { recovery, children, pending, sent, sent_by, mission, truth_hop, seen, last_sent, wake, .. } = self;
+        let Self {
+            recovery,
+            children,
+            pending,
+            sent,
+            sent_by,
+            mission,
+            truth_hop,
+            seen,
+            last_sent,
+            wake,
+            injected,
+            misses,
+            opts,
+            ..
+        } = self;
+        let period_ns = opts.realtime_hz.map_or(0, |hz| (1e9 / hz).round() as u64);
         // The fallback answers the newest measurement of the wake, once the truths are in
         // (its command starts from the one the plant applied the cycle before).
         let mut newest_meas: Option<msg::Measurement> = None;
@@ -853,6 +869,20 @@ impl<'a> Flight<'a> {
             }
             // (A stage announcing itself in flight is a restarted one.)
             stage_up |= s.is_announcement() && s.header.source != Source::Plant as u32;
+            // A stage that slept an injection publishes nothing until it wakes: its cycle and the
+            // ones after may have been judged already, and are judged again on its span.
+            let stage = [Source::Estimator, Source::MpcOuter, Source::MpcInner]
+                .iter()
+                .position(|x| *x as u32 == s.header.source);
+            if let Some(i) = stage.filter(|_| s.header.flags & msg::flags::INJECTED != 0 && !s.is_announcement()) {
+                let t = crate::attribution::StageTiming::of(s);
+                let span = (t.received_ns, s.header.publish_ns.saturating_add(s.held_back_ns), s.header.cycle);
+                if injected[1 + i].is_none_or(|(_, end, _)| end < span.1) {
+                    injected[1 + i] = Some(span);
+                }
+                let name = ["estimator", "mpc-outer", "mpc-inner"][i];
+                misses.rejudge_injected(name, span.2, span.0, span.1, period_ns);
+            }
             let Some(c) = slot(&s.header).filter(|_| !s.is_announcement()) else { return };
             let c = pending.entry(c);
             match s.header.source {
@@ -1044,18 +1074,16 @@ impl<'a> Flight<'a> {
         }
     }
 
-    /// After cycle k is recorded (realtime): each stage's latest window, each process's latest
-    /// injected span, and the plant's lateness at the cycle's end.
+    /// After cycle k is recorded (realtime): each stage's latest window, the plant's latest
+    /// injected span (the stages' are kept as their statuses come), and the plant's lateness at
+    /// the cycle's end.
     fn after_cycle(&mut self, k: u64, c: &Collect, t: &msg::GroundTruth) {
         use crate::attribution::{LastWindow, StageTiming};
         for (i, s) in [c.est_status, c.outer, c.inner].into_iter().enumerate() {
             if let Some(s) = s {
                 let timing = StageTiming::of(&s);
+                // (A stage's injected span is kept as its status comes: `collect`.)
                 self.last_windows[i] = Some(LastWindow { cycle: k, timing });
-                if timing.injected {
-                    self.injected[1 + i] =
-                        Some((timing.received_ns, s.header.publish_ns.saturating_add(s.held_back_ns), k));
-                }
             }
         }
         if let Some(m) = c.meas.filter(|m| m.header.flags & msg::flags::INJECTED != 0) {
