@@ -787,7 +787,7 @@ fn tune(a: TuneArgs) -> Result<()> {
     anyhow::ensure!(!seeds.is_empty(), "--seeds is empty: give at least one seed, e.g. --seeds 101,102");
     anyhow::ensure!(
         !tie_seeds.is_empty(),
-        "--tie-seeds is empty: give at least one seed apart from --seeds, e.g. --tie-seeds 104,105"
+        "--tie-seeds is empty: give at least one seed apart from --seeds, e.g. --tie-seeds 107,108"
     );
     if let Some(s) = tie_seeds.iter().find(|s| seeds.contains(s)) {
         anyhow::bail!(

@@ -66,8 +66,12 @@ use flight::summary::Summary;
 use runfile::cascade::CascadeConfig;
 use runfile::{Disturbance, SimConfig};
 
-/// [default training seeds] disjoint from `compare`'s default held-out seeds.
-pub const TRAINING_SEEDS: [u64; 3] = [101, 102, 103];
+/// [default training seeds] disjoint from `compare`'s default held-out seeds. Six since
+/// 2026-12-21 (three before): a flight that fails its outcome counts as ln 1000, so on three seeds
+/// (54 flights per law and step) one failed flight moved a score by about 0.15, more than the
+/// differences the steps decide, and the choice of an integral weight followed one or two
+/// training vehicles (docs/control.md, Tuning).
+pub const TRAINING_SEEDS: [u64; 6] = [101, 102, 103, 104, 105, 106];
 
 /// The disturbance sets of steps 1-3, both of `compare`'s: scored on the wind set alone, the
 /// procedure took the largest weights the nominal vehicle flies (position x4, input x0.5 at hover)
@@ -268,7 +272,7 @@ fn shared_sweep(
 
 /// Seeds a tie is settled on ([`settle`]): disjoint from the training seeds and from `compare`'s
 /// held-out seeds, so that the verdict is still decided on seeds no step looked at.
-pub const TIE_SEEDS: [u64; 3] = [104, 105, 106];
+pub const TIE_SEEDS: [u64; 3] = [107, 108, 109];
 
 /// A tie settled on the tie seeds: the candidates within [`TIE`] of the best training score, each
 /// rescored on the tie seeds.
