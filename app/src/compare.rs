@@ -330,13 +330,10 @@ impl PairedRatio {
     }
 
     fn shown(&self) -> String {
-        format!(
-            "ratio {:.3}, 95 % CI {:.3}-{:.3} over {} seeds",
-            self.mean.exp(),
-            (self.mean - self.half).exp(),
-            (self.mean + self.half).exp(),
-            self.n
-        )
+        // Four decimals where the interval is narrower than 1 %: laws that fly alike differ there.
+        let (lo, hi) = ((self.mean - self.half).exp(), (self.mean + self.half).exp());
+        let d = if hi - lo < 0.01 { 4 } else { 3 };
+        format!("ratio {:.d$}, 95 % CI {lo:.d$}-{hi:.d$} over {} seeds", self.mean.exp(), self.n)
     }
 }
 

@@ -424,13 +424,20 @@ pub fn tune(seeds: &[u64], tie_seeds: &[u64], jobs: usize) -> Result<Tuned> {
     // Then, from the best of those, integral action (the LQTI's integrator in the MPC's model,
     // `mpc_integral`) over the LQTI's q_int grid, in the position loop alone first, then in both
     // loops; without it (the paper's offset-free MPC, the disturbance estimate alone) stays the
-    // choice on a tie.
+    // choice on a tie. In both loops also without the vane authority (`vane_authority = 0`: the
+    // MPC's only rows the LQTI lacks, a knob of the MPC's own like its horizon).
     let first = settle_law("Step 2, MPC (horizon, r_delta)", Law::Mpc, &mpc, seeds, tie_seeds, jobs, &mut ties)?;
     let (base, what) = (mpc[first].cascade.clone(), mpc[first].what.clone());
-    for both in [false, true] {
+    for (both, authority) in [(false, true), (true, true), (true, false)] {
         for k in Q_INT {
             let mut c = base.clone();
             (c.outer.mpc_integral, c.inner.mpc_integral) = (true, both);
+            let what = if authority {
+                what.clone()
+            } else {
+                c.outer.vane_authority = 0.0;
+                format!("{what}, no vane authority")
+            };
             for q in c.outer.q_int.iter_mut() {
                 *q *= k;
             }
