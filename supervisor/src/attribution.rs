@@ -1077,7 +1077,7 @@ impl Misses {
     }
     /// Of `cause`.
     pub fn of(&self, cause: Cause) -> u64 {
-        self.counts[Cause::ALL.iter().position(|c| *c == cause).expect("a cause")]
+        self.counts[cause_index(cause)]
     }
     /// The report, every listed miss in words; `plan` describes an entry of the supervisor's fault plan.
     pub fn report(&self, plan: &dyn Fn(usize) -> String) -> MissReport {
