@@ -229,6 +229,11 @@ fn join_recording(out: &Path) -> Result<RecordingReport> {
     Ok(report)
 }
 
+/// [ns] the realtime schedule's period (0 in lockstep).
+fn period_ns(realtime_hz: Option<f64>) -> u64 {
+    realtime_hz.map_or(0, |hz| (1e9 / hz).round() as u64)
+}
+
 /// Options of a stack run.
 #[derive(Debug, Clone)]
 pub struct StackOptions {
@@ -820,7 +825,7 @@ impl<'a> Flight<'a> {
             opts,
             ..
         } = self;
-        let period_ns = opts.realtime_hz.map_or(0, |hz| (1e9 / hz).round() as u64);
+        let period_ns = period_ns(opts.realtime_hz);
         // The fallback answers the newest measurement of the wake, once the truths are in
         // (its command starts from the one the plant applied the cycle before).
         let mut newest_meas: Option<msg::Measurement> = None;
@@ -1025,7 +1030,7 @@ impl<'a> Flight<'a> {
     /// Why cycle k missed its deadline ([`crate::attribution`]).
     fn attribute(&self, k: u64, c: &Collect, t: &msg::GroundTruth) -> crate::attribution::Miss {
         use crate::attribution::{CycleTiming, FaultNote, NoGaps, StageTiming, assess};
-        let period_ns = self.opts.realtime_hz.map_or(0, |hz| (1e9 / hz).round() as u64);
+        let period_ns = period_ns(self.opts.realtime_hz);
         let timing = CycleTiming {
             cycle: k,
             period_ns,
@@ -1087,7 +1092,7 @@ impl<'a> Flight<'a> {
             }
         }
         if let Some(m) = c.meas.filter(|m| m.header.flags & msg::flags::INJECTED != 0) {
-            let period_ns = self.opts.realtime_hz.map_or(0, |hz| (1e9 / hz).round() as u64);
+            let period_ns = period_ns(self.opts.realtime_hz);
             self.injected[0] = Some((t.deadline_ns.saturating_sub(period_ns), m.header.publish_ns, k));
         }
         self.last_lateness_ns = t.lateness_ns;
