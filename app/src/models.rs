@@ -3,8 +3,12 @@
 use std::fmt::Write as _;
 
 use anyhow::{Context, Result};
+use dfuav::feedforward::{
+    AUTHORITY_SEARCH_MAX_M_S2, FEEDFORWARD_THROTTLE_MAX, FEEDFORWARD_VANE_MARGIN, level_acceleration_authority,
+};
 use dfuav::linear::{INPUT_NAMES, LinearModel, NU, NX, STATE_NAMES, linearise, zoh};
-use dfuav::trim::{FlightMode, Trim, TrimTable, trim_mode};
+use dfuav::trajectory::{TRANSITION_RAMP_S, TRANSITION_TOP_SPEED_M_S};
+use dfuav::trim::{FlightMode, Trim, TrimError, TrimTable, trim_mode};
 use dfuav::{TailSitterAngles, Vehicle};
 use nalgebra::DMatrix;
 use serde_json::{Value, json};
@@ -133,6 +137,36 @@ impl ModeReport {
     }
 }
 
+/// [s] The quickest level speed change between hover and `top_m_s` that the authority allows: ∫
+/// dv / a_max(v) by the trapezoid rule over the hover branch of `points` (from hover up to the
+/// first speed fold, ordered as the trim table is) with `a_max` the acceleration
+/// (`speeding_up`) or deceleration authority of each point (quasi-steady: without the
+/// rotation the change of tilt takes). `None` when the branch does not reach `top_m_s` or the
+/// authority vanishes on it.
+fn quickest_level_change_s(points: &[Trim], authority: &[(f64, f64)], top_m_s: f64, speeding_up: bool) -> Option<f64> {
+    let pick = |a: &(f64, f64)| if speeding_up { a.0 } else { a.1 };
+    let mut t = 0.0;
+    for i in 1..points.len() {
+        let (v0, v1) = (points[i - 1].speed_m_s, points[i].speed_m_s);
+        if v1 <= v0 {
+            return None;
+        }
+        let (a0, a1) = (pick(&authority[i - 1]), pick(&authority[i]));
+        if a0 <= 0.0 || a1 <= 0.0 {
+            return None;
+        }
+        // The last interval is cut at top_m_s (1/a interpolated linearly in speed).
+        let v_end = v1.min(top_m_s);
+        let w = (v_end - v0) / (v1 - v0);
+        let inv_end = 1.0 / a0 + w * (1.0 / a1 - 1.0 / a0);
+        t += 0.5 * (1.0 / a0 + inv_end) * (v_end - v0);
+        if v1 >= top_m_s {
+            return Some(t);
+        }
+    }
+    None
+}
+
 /// The trim table from hover to cruise.
 pub fn trims(v: &Vehicle, step_deg: f64, format: Format) -> Result<String> {
     anyhow::ensure!(
@@ -145,37 +179,107 @@ pub fn trims(v: &Vehicle, step_deg: f64, format: Format) -> Result<String> {
     let folds: Vec<(f64, f64)> =
         fine.speed_folds().into_iter().map(|(i, sp)| (fine.points[i].alpha_rad.to_degrees(), sp)).collect();
     let feasible = table.feasible(v).count();
+    // What a reference may ask of the vehicle at each point: the level acceleration and
+    // deceleration whose accelerated trims stay within the feedforward's margins.
+    let authority = table
+        .points
+        .iter()
+        .map(|t| {
+            let along = |up| level_acceleration_authority(v, t, up);
+            Ok((along(true)?, along(false)?))
+        })
+        .collect::<Result<Vec<(f64, f64)>, TrimError>>()
+        .context("computing the level acceleration authority")?;
+    let top = TRANSITION_TOP_SPEED_M_S;
+    let [up, down] = [true, false].map(|up| quickest_level_change_s(&table.points, &authority, top, up));
     Ok(match format {
         Format::Json => serde_json::to_string_pretty(&json!({
-            "format": "dfuav.trims.v1",
-            "points": table.points.iter().map(trim_json).collect::<Vec<_>>(),
+            "format": "dfuav.trims.v2",
+            "points": table.points.iter().zip(&authority).map(|(t, (up, down))| {
+                let mut p = trim_json(t);
+                p["accel_max_m_s2"] = json!(up);
+                p["decel_max_m_s2"] = json!(down);
+                p
+            }).collect::<Vec<_>>(),
             "speed_folds": folds.iter().map(|f| json!({ "alpha_deg": f.0, "speed_m_s": f.1 })).collect::<Vec<_>>(),
             "feasible_points": feasible,
+            "quickest_level_transition_s": { "to_speed_m_s": top, "speeding_up": up, "slowing_down": down },
         }))?,
         Format::Text => {
             let mut s = String::new();
             let _ = writeln!(
                 s,
-                "{:>9} {:>9} {:>10} {:>11} {:>9} {:>10}",
-                "alpha_deg", "speed_m_s", "pitch_deg", "paper_pitch", "throttle", "elev_deg"
+                "{:>9} {:>9} {:>10} {:>11} {:>9} {:>10} {:>10} {:>10}",
+                "alpha_deg", "speed_m_s", "pitch_deg", "paper_pitch", "throttle", "elev_deg", "accel_max", "decel_max"
             );
-            for t in &table.points {
+            for (t, (up, down)) in table.points.iter().zip(&authority) {
+                let at_least = |a: f64| {
+                    if a >= AUTHORITY_SEARCH_MAX_M_S2 { format!(">={a:.0}") } else { format!("{a:.3}") }
+                };
                 let _ = writeln!(
                     s,
-                    "{:9.2} {:9.3} {:10.3} {:11.3} {:9.4} {:10.3}",
+                    "{:9.2} {:9.3} {:10.3} {:11.3} {:9.4} {:10.3} {:>10} {:>10}",
                     t.alpha_rad.to_degrees(),
                     t.speed_m_s,
                     t.body_pitch_rad.to_degrees(),
                     t.body_pitch_rad.to_degrees() + 90.0,
                     t.inputs.throttle,
-                    t.inputs.elevator_rad.to_degrees()
+                    t.inputs.elevator_rad.to_degrees(),
+                    at_least(*up),
+                    at_least(*down)
                 );
             }
+            let _ = writeln!(
+                s,
+                "accel_max, decel_max [m/s²]: the level acceleration and deceleration along the path whose \
+                 accelerated trim stays within {:.0} % of the vane travel and throttle {FEEDFORWARD_THROTTLE_MAX} \
+                 (what a reference may ask before its feedforward is cut; searched up to {AUTHORITY_SEARCH_MAX_M_S2} m/s²)",
+                100.0 * FEEDFORWARD_VANE_MARGIN
+            );
             let _ = writeln!(s, "{feasible} of {} trims within the actuator limits", table.points.len());
+            let secs = |t: Option<f64>| t.map_or("-".to_owned(), |t| format!("{t:.1} s"));
+            let _ = writeln!(
+                s,
+                "quickest level transition between hover and {top} m/s within those margins (quasi-steady, no \
+                 rotation): speeding up {}, slowing down {} (htol's and ltoh's speed ramp: {TRANSITION_RAMP_S} s)",
+                secs(up),
+                secs(down)
+            );
             for (alpha_deg, sp) in folds {
                 let _ = writeln!(s, "speed fold at alpha {alpha_deg:.2} deg: {sp:.3} m/s (0.25 deg grid)");
             }
             s
         }
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ltohs_level_ramp_is_quicker_than_the_quickest_deceleration_the_elevator_allows() {
+        // docs/control.md, Scenarios: why ltoh's goal is out of reach in still air.
+        let v = Vehicle::nominal();
+        let table = TrimTable::compute(&v, 1f64.to_radians()).unwrap();
+        let authority: Vec<(f64, f64)> = table
+            .points
+            .iter()
+            .map(|t| {
+                (
+                    level_acceleration_authority(&v, t, true).unwrap(),
+                    level_acceleration_authority(&v, t, false).unwrap(),
+                )
+            })
+            .collect();
+        let top = TRANSITION_TOP_SPEED_M_S;
+        let down = quickest_level_change_s(&table.points, &authority, top, false).unwrap();
+        let up = quickest_level_change_s(&table.points, &authority, top, true).unwrap();
+        assert!(down > TRANSITION_RAMP_S, "slowing down from {top} m/s takes at least {down:.2} s");
+        assert!(up < TRANSITION_RAMP_S, "speeding up takes at least {up:.2} s: htol is within the authority");
+        // The trapezoid rule on a constant authority is distance over rate.
+        let flat = vec![(2.0, 0.5); table.points.len()];
+        let t = quickest_level_change_s(&table.points, &flat, 5.0, false).unwrap();
+        assert!((t - 10.0).abs() < 1e-9, "{t}");
+    }
 }

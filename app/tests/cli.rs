@@ -83,6 +83,9 @@ fn trims_table_reports_the_speed_folds() {
     assert!(folds[0]["speed_m_s"].as_f64().unwrap() > folds[1]["speed_m_s"].as_f64().unwrap());
     let pts = doc["points"].as_array().unwrap();
     assert_eq!(pts[0]["speed_m_s"], 0.0);
+    assert!(pts.iter().all(|p| p["decel_max_m_s2"].as_f64().is_some_and(|a| a >= 0.0)));
+    let quickest = &doc["quickest_level_transition_s"];
+    assert!(quickest["slowing_down"].as_f64().unwrap() > quickest["speeding_up"].as_f64().unwrap());
 }
 
 #[test]

@@ -249,6 +249,51 @@ pub fn steady_trim(v: &Vehicle, base: &Trim, vel_ned_m_s: Vector3<f64>) -> Resul
     })
 }
 
+/// [m/s²] the upper end of [`level_acceleration_authority`]'s search.
+pub const AUTHORITY_SEARCH_MAX_M_S2: f64 = 10.0;
+
+/// [m/s²] The largest acceleration along the flight path (`speeding_up`) or deceleration (not)
+/// that the nominal vehicle `v` can hold in level flight at `level`'s velocity, in still air and
+/// without rotation, with its accelerated trim within the feedforward's margins
+/// ([`FEEDFORWARD_VANE_MARGIN`] of the vane travel, throttle up to [`FEEDFORWARD_THROTTLE_MAX`]):
+/// what a reference may ask of the vehicle there before its feedforward is cut. At hover (no
+/// velocity) the path is north. Bisection on [0, [`AUTHORITY_SEARCH_MAX_M_S2`]] to 1e-3 m/s²,
+/// each step's Newton warm-started from the last trim within the margins; a step whose trim does
+/// not converge counts as beyond the authority; [`AUTHORITY_SEARCH_MAX_M_S2`] itself when no step
+/// was beyond it (the authority is at least that). Errors only when `level` itself is not a trim.
+pub fn level_acceleration_authority(v: &Vehicle, level: &Trim, speeding_up: bool) -> Result<f64, TrimError> {
+    let vel_ned = level.state.vel_ned_m_s();
+    let path = if vel_ned.norm() > 1e-9 { vel_ned.normalize() } else { Vector3::x() };
+    let point = |a: f64| Point {
+        v,
+        base_ned: level.state.att_ned_from_body,
+        vel_ned,
+        acc_ned: path * if speeding_up { a } else { -a },
+        omega: Vector3::zeros(),
+        omega_dot: Vector3::zeros(),
+    };
+    let u = level.inputs;
+    let what = || format!("level flight at {:.3} m/s", level.speed_m_s);
+    let mut guess =
+        point(0.0).solve(Z::new(u.throttle, u.aileron_rad, u.elevator_rad, u.rudder_rad, 0.0, 0.0), what)?;
+    if !within_authority(v, &guess) {
+        return Ok(0.0);
+    }
+    let (mut lo, mut hi) = (0.0, AUTHORITY_SEARCH_MAX_M_S2);
+    // 14 halvings of 10 m/s² leave an interval below 1e-3 m/s².
+    for _ in 0..14 {
+        let mid = 0.5 * (lo + hi);
+        match point(mid).solve(guess, what) {
+            Ok(z) if within_authority(v, &z) => {
+                lo = mid;
+                guess = z;
+            }
+            _ => hi = mid,
+        }
+    }
+    Ok(if hi == AUTHORITY_SEARCH_MAX_M_S2 { hi } else { lo })
+}
+
 /// The accelerated trims of a reference on a uniform time grid, built once before a flight.
 #[derive(Debug, Clone)]
 pub struct FeedforwardTable {
@@ -535,6 +580,44 @@ mod tests {
         let a_ned = t.state.att_ned_from_body
             * (Vector3::new(d[3], d[4], d[5]) + t.state.omega_body_rad_s.cross(&t.state.vel_body_m_s));
         assert!((a_ned - ff.acc_ned_m_s2).norm() < 1e-6, "{a_ned:?}");
+    }
+
+    #[test]
+    fn the_level_authority_is_what_separates_htols_feedforward_from_ltohs_cut() {
+        // htol speeds up within the authority at every point (its table is not cut); ltoh slows
+        // down beyond it in the corridor where the level trims already use ~90 % of the elevator,
+        // and its table is cut there (docs/control.md, Scenarios).
+        let v = Vehicle::nominal();
+        let speed = trim_mode(&v, FlightMode::Cruise).unwrap().speed_m_s;
+        let sched = Schedule::new(&v, FlightMode::Hover).unwrap();
+        let hover = trim_mode(&v, FlightMode::Hover).unwrap();
+        let at_hover = [true, false].map(|up| level_acceleration_authority(&v, &hover, up).unwrap());
+        assert!(at_hover.iter().all(|a| *a > 2.0), "hover tilts freely either way: {at_hover:?}");
+        for sc in [Scenario::Htol, Scenario::Ltoh] {
+            let tab =
+                FeedforwardTable::new(&v, |t| sc.reference(t, speed), |r| sched.trim_for(r), 0.01, sc.duration_s())
+                    .unwrap();
+            let mut beyond = Vec::new();
+            for i in 0..=48 {
+                let t = 2.0 + 0.25 * i as f64;
+                let r = sc.reference(t, speed);
+                let h = 0.01;
+                let demand = (sc.reference(t + h, speed).vel_ned_m_s - sc.reference(t - h, speed).vel_ned_m_s).norm()
+                    / (2.0 * h);
+                let auth = level_acceleration_authority(&v, &sched.trim_for(&r), sc == Scenario::Htol).unwrap();
+                assert!(auth < AUTHORITY_SEARCH_MAX_M_S2, "{sc:?} at {t} s: the search never found the edge");
+                if demand > auth {
+                    beyond.push((t, r.speed_m_s, demand, auth, tab.scales[(t / 0.01).round() as usize]));
+                }
+            }
+            if sc == Scenario::Htol {
+                assert_eq!(tab.limited().0, 0);
+                assert!(beyond.is_empty(), "htol beyond its authority at {beyond:?}");
+            } else {
+                assert!(beyond.len() > 10, "ltoh asks beyond the authority at {beyond:?}");
+                assert!(beyond.iter().all(|b| b.4 < 1.0), "ltoh's table is cut where it asks beyond: {beyond:?}");
+            }
+        }
     }
 
     #[test]
