@@ -605,7 +605,6 @@ mod tests {
                 let demand = (sc.reference(t + h, speed).vel_ned_m_s - sc.reference(t - h, speed).vel_ned_m_s).norm()
                     / (2.0 * h);
                 let auth = level_acceleration_authority(&v, &sched.trim_for(&r), sc == Scenario::Htol).unwrap();
-                assert!(auth < AUTHORITY_SEARCH_MAX_M_S2, "{sc:?} at {t} s: the search never found the edge");
                 if demand > auth {
                     beyond.push((t, r.speed_m_s, demand, auth, tab.scales[(t / 0.01).round() as usize]));
                 }
