@@ -141,8 +141,9 @@ impl ModeReport {
 /// dv / a_max(v) by the trapezoid rule over the hover branch of `points` (from hover up to the
 /// first speed fold, ordered as the trim table is) with `a_max` the acceleration
 /// (`speeding_up`) or deceleration authority of each point (quasi-steady: without the
-/// rotation the change of tilt takes). `None` when the branch does not reach `top_m_s` or the
-/// authority vanishes on it.
+/// rotation the change of tilt takes); where the authority is at the search's cap
+/// ([`AUTHORITY_SEARCH_MAX_M_S2`]) the time is an upper bound. `None` when the branch does not
+/// reach `top_m_s` or the authority vanishes on it.
 fn quickest_level_change_s(points: &[Trim], authority: &[(f64, f64)], top_m_s: f64, speeding_up: bool) -> Option<f64> {
     let pick = |a: &(f64, f64)| if speeding_up { a.0 } else { a.1 };
     let mut t = 0.0;
@@ -204,6 +205,7 @@ pub fn trims(v: &Vehicle, step_deg: f64, format: Format) -> Result<String> {
             "speed_folds": folds.iter().map(|f| json!({ "alpha_deg": f.0, "speed_m_s": f.1 })).collect::<Vec<_>>(),
             "feasible_points": feasible,
             "quickest_level_transition_s": { "to_speed_m_s": top, "speeding_up": up, "slowing_down": down },
+            "authority_search_max_m_s2": AUTHORITY_SEARCH_MAX_M_S2,
         }))?,
         Format::Text => {
             let mut s = String::new();
