@@ -137,6 +137,15 @@ impl ModeReport {
     }
 }
 
+/// [m/s²] What a reference may ask of the vehicle at each level trim of `points`: the level
+/// (acceleration, deceleration) whose accelerated trims stay within the feedforward's margins.
+fn level_authority(v: &Vehicle, points: &[Trim]) -> Result<Vec<(f64, f64)>, TrimError> {
+    points
+        .iter()
+        .map(|t| Ok((level_acceleration_authority(v, t, true)?, level_acceleration_authority(v, t, false)?)))
+        .collect()
+}
+
 /// [s] The quickest level speed change between hover and `top_m_s` that the authority allows: ∫
 /// dv / a_max(v) by the trapezoid rule over the hover branch of `points` (from hover up to the
 /// first speed fold, ordered as the trim table is) with `a_max` the acceleration
@@ -180,17 +189,7 @@ pub fn trims(v: &Vehicle, step_deg: f64, format: Format) -> Result<String> {
     let folds: Vec<(f64, f64)> =
         fine.speed_folds().into_iter().map(|(i, sp)| (fine.points[i].alpha_rad.to_degrees(), sp)).collect();
     let feasible = table.feasible(v).count();
-    // What a reference may ask of the vehicle at each point: the level acceleration and
-    // deceleration whose accelerated trims stay within the feedforward's margins.
-    let authority = table
-        .points
-        .iter()
-        .map(|t| {
-            let along = |up| level_acceleration_authority(v, t, up);
-            Ok((along(true)?, along(false)?))
-        })
-        .collect::<Result<Vec<(f64, f64)>, TrimError>>()
-        .context("computing the level acceleration authority")?;
+    let authority = level_authority(v, &table.points).context("computing the level acceleration authority")?;
     let top = TRANSITION_TOP_SPEED_M_S;
     let [up, down] = [true, false].map(|up| quickest_level_change_s(&table.points, &authority, top, up));
     Ok(match format {
@@ -264,16 +263,7 @@ mod tests {
         // docs/control.md, Scenarios: why ltoh's goal is out of reach in still air.
         let v = Vehicle::nominal();
         let table = TrimTable::compute(&v, 1f64.to_radians()).unwrap();
-        let authority: Vec<(f64, f64)> = table
-            .points
-            .iter()
-            .map(|t| {
-                (
-                    level_acceleration_authority(&v, t, true).unwrap(),
-                    level_acceleration_authority(&v, t, false).unwrap(),
-                )
-            })
-            .collect();
+        let authority = level_authority(&v, &table.points).unwrap();
         let top = TRANSITION_TOP_SPEED_M_S;
         let down = quickest_level_change_s(&table.points, &authority, top, false).unwrap();
         let up = quickest_level_change_s(&table.points, &authority, top, true).unwrap();
