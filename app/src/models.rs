@@ -213,10 +213,10 @@ pub fn trims(v: &Vehicle, step_deg: f64, format: Format) -> Result<String> {
                 "{:>9} {:>9} {:>10} {:>11} {:>9} {:>10} {:>10} {:>10}",
                 "alpha_deg", "speed_m_s", "pitch_deg", "paper_pitch", "throttle", "elev_deg", "accel_max", "decel_max"
             );
+            let at_least = |a: f64| {
+                if a >= AUTHORITY_SEARCH_MAX_M_S2 { format!(">={a:.0}") } else { format!("{a:.3}") }
+            };
             for (t, (up, down)) in table.points.iter().zip(&authority) {
-                let at_least = |a: f64| {
-                    if a >= AUTHORITY_SEARCH_MAX_M_S2 { format!(">={a:.0}") } else { format!("{a:.3}") }
-                };
                 let _ = writeln!(
                     s,
                     "{:9.2} {:9.3} {:10.3} {:11.3} {:9.4} {:10.3} {:>10} {:>10}",
