@@ -50,8 +50,10 @@ pub struct MpcProblem {
     pub output_bounds: Option<OutputBounds>,
 }
 
-/// Soft bounds on the outputs y_k = C x_k + D u_k of the listed steps k of 0..N−1 (x_0 the current
-/// state, x_k the predicted ones, u_k the planned inputs): y_min,k − s ≤ y_k ≤ y_max,k + s with one slack
+/// Soft bounds on the outputs y_k = C x_k + D u_k + D_Δ (u_k − u_j) / (k − j) of the listed steps k
+/// of 0..N−1 (x_0 the current state, x_k the predicted ones, u_k the planned inputs, j the bounded
+/// step before k, or −1 for the first, u_{−1} the previous input: the D_Δ term is the mean input
+/// change per step since the last bounded step): y_min,k − s ≤ y_k ≤ y_max,k + s with one slack
 /// s ≥ 0 for every row, weighed `penalty` s² in the cost. A bound that holds the plan back is
 /// broken by λ / (2 `penalty`), λ its multiplier (a quadratic penalty has no slope at 0): little
 /// for a large penalty (1e-4 in the test below); out of reach, the QP stays feasible and breaks
@@ -62,6 +64,8 @@ pub struct OutputBounds {
     pub C: DMatrix<f64>,
     /// Output map of the input (r × m).
     pub D: DMatrix<f64>,
+    /// Output map of the input's change per step (r × m; zero: the outputs of x and u alone).
+    pub D_delta: DMatrix<f64>,
     /// Weight of the slack's square, finite and positive (output units⁻²).
     pub penalty: f64,
     /// The steps that carry the bounds, increasing, each below N (outputs of neighbouring steps
@@ -136,6 +140,8 @@ pub struct MpcQp {
     outputs: usize,
     psi_x: DMatrix<f64>,
     psi_w: DMatrix<f64>,
+    /// The outputs' map of the previous input (steps r × m; the first bounded step's D_Δ term).
+    psi_up: DMatrix<f64>,
     output_row: usize,
     /// Terminal cost (DARE solution).
     pub terminal: DMatrix<f64>,
@@ -183,15 +189,16 @@ impl MpcQp {
         }
         if let Some(o) = &p.output_bounds {
             let r = o.C.nrows();
-            if r == 0 || o.C.shape() != (r, n) || o.D.shape() != (r, m) {
+            if r == 0 || o.C.shape() != (r, n) || o.D.shape() != (r, m) || o.D_delta.shape() != (r, m) {
                 return bad(format!(
-                    "output bounds: C is {:?} and D is {:?}, need r × {n} and r × {m} with r ≥ 1",
+                    "output bounds: C is {:?}, D is {:?} and D_delta is {:?}, need r × {n}, r × {m} and r × {m} with r ≥ 1",
                     o.C.shape(),
-                    o.D.shape()
+                    o.D.shape(),
+                    o.D_delta.shape()
                 ));
             }
-            if !o.C.iter().chain(o.D.iter()).all(|v| v.is_finite()) {
-                return bad("output bounds: C and D must be finite".into());
+            if !o.C.iter().chain(o.D.iter()).chain(o.D_delta.iter()).all(|v| v.is_finite()) {
+                return bad("output bounds: C, D and D_delta must be finite".into());
             }
             if !(o.penalty.is_finite() && o.penalty > 0.0) {
                 return bad(format!("output bounds: penalty = {} is invalid: must be finite and > 0", o.penalty));
@@ -304,12 +311,22 @@ impl MpcQp {
         let bounded = p.output_bounds.as_ref().map_or(0, |o| o.steps.len());
         let mut psi_x = DMatrix::<f64>::zeros(bounded * outputs, n);
         let mut psi_w = DMatrix::<f64>::zeros(bounded * outputs, nh * n);
+        let mut psi_up = DMatrix::<f64>::zeros(bounded * outputs, m);
         if let Some(o) = &p.output_bounds {
-            // y_k = C x_k + D u_k: x_0 itself at k = 0, row block k − 1 of Φ x0 + Γ U + Λ W after.
+            // y_k = C x_k + D u_k + D_Δ (u_k − u_j) / (k − j): x_0 itself at k = 0, row block k − 1
+            // of Φ x0 + Γ U + Λ W after; u_{−1} the previous input, a parameter.
             let r = outputs;
             let mut psi_u = DMatrix::<f64>::zeros(bounded * r, nh * m);
+            let mut before: Option<usize> = None;
             for (j, &k) in o.steps.iter().enumerate() {
-                psi_u.view_mut((j * r, k * m), (r, m)).copy_from(&o.D);
+                let span = (k as f64) - before.map_or(-1.0, |b| b as f64);
+                let dd = &o.D_delta / span;
+                psi_u.view_mut((j * r, k * m), (r, m)).copy_from(&(&o.D + &dd));
+                match before {
+                    Some(b) => psi_u.view_mut((j * r, b * m), (r, m)).copy_from(&(-&dd)),
+                    None => psi_up.view_mut((j * r, 0), (r, m)).copy_from(&(-&dd)),
+                }
+                before = Some(k);
                 if k == 0 {
                     psi_x.view_mut((0, 0), (r, n)).copy_from(&o.C);
                 } else {
@@ -352,6 +369,7 @@ impl MpcQp {
             outputs,
             psi_x,
             psi_w,
+            psi_up,
             output_row,
             terminal,
             lqr_gain: lqr.k,
@@ -789,6 +807,7 @@ impl MpcSolver {
             let rows = &mut self.y_free;
             rows.gemv(1.0, &qp.psi_x, &p.x0, 0.0);
             rows.gemv(1.0, &qp.psi_w, &p.w, 1.0);
+            rows.gemv(1.0, &qp.psi_up, &p.u_prev, 1.0);
             let o = qp.output_row;
             for i in 0..y {
                 self.b[o + i] = p.y_max[i] - rows[i];
@@ -1438,6 +1457,41 @@ mod tests {
     }
 
     #[test]
+    fn an_output_of_the_inputs_change_bounds_the_mean_move_between_bounded_steps() {
+        // y_k = 10 (u_k − u_j) / (k − j) on every third step, |y| ≤ 1: the plan moves at most 0.1
+        // per step on average between bounded steps, from the previous input 0.2 on.
+        let nh = 12;
+        let mut prob = MpcProblem::double_integrator(nh);
+        let steps: Vec<usize> = (0..nh).step_by(3).collect();
+        prob.output_bounds = Some(OutputBounds {
+            C: DMatrix::zeros(1, 2),
+            D: DMatrix::zeros(1, 1),
+            D_delta: DMatrix::from_element(1, 1, 10.0),
+            penalty: 1e6,
+            steps: steps.clone(),
+        });
+        let qp = MpcQp::condense(&prob).unwrap();
+        let off = MpcSettings { unconstrained_first: false, ..Default::default() };
+        for settings in [MpcSettings::default(), off] {
+            let mut s = MpcSolver::new(qp.clone(), &settings).unwrap();
+            let bounds = (DVector::from_element(1, -1.0), DVector::from_element(1, 1.0));
+            let mut p = MpcParams::zeros(2, 1, nh, bounds.0, bounds.1).with_outputs(steps.len(), 1.0);
+            p.x0 = DVector::from_vec(vec![5.0, 0.0]);
+            p.u_prev[0] = 0.2;
+            s.solve(&p).unwrap();
+            let (active, slack) = s.output_bounds_state();
+            assert!(active && slack < 1e-3, "active {active}, slack {slack}");
+            let plan = s.plan();
+            assert!((plan[0] - 0.2).abs() <= 0.1 + 1e-3, "first move {} from 0.2", plan[0]);
+            assert!(plan[0] < 0.2 - 0.09, "the plan pushes back at its bound: {}", plan[0]);
+            for w in steps.windows(2) {
+                let mean = (plan[w[1]] - plan[w[0]]) / (w[1] - w[0]) as f64;
+                assert!(mean.abs() <= 0.1 + 1e-3, "steps {w:?}: mean move {mean}");
+            }
+        }
+    }
+
+    #[test]
     fn output_bounds_hold_where_they_can_and_bend_by_the_least_where_they_cannot() {
         // Position 5 m out: the unconstrained plan comes back faster than the 0.3 m/s the
         // velocity output y = [0 1] x is bounded to at every step.
@@ -1446,6 +1500,7 @@ mod tests {
         prob.output_bounds = Some(OutputBounds {
             C: DMatrix::from_row_slice(1, 2, &[0.0, 1.0]),
             D: DMatrix::zeros(1, 1),
+            D_delta: DMatrix::zeros(1, 1),
             penalty: 1e6,
             steps: (0..nh).collect(),
         });

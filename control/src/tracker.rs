@@ -159,6 +159,48 @@ pub fn step_response_lag(
         .collect()
 }
 
+/// The input need of following a ramp: the unconstrained LQR tracker of (A, B, Q, R) with target
+/// calculator on H follows a reference ramping at 1 unit per second on each of the first
+/// `outputs` tracked outputs, from rest; column j is the input's deviation from the steady input
+/// of the ramp's current value (ū of r(t)), each entry at its largest magnitude over `steps`
+/// samples of `ts_s`, with its sign. Linear in the rate: a ramp at ρ needs ρ times it.
+#[allow(clippy::too_many_arguments)]
+pub fn ramp_input_need(
+    A: &DMatrix<f64>,
+    B: &DMatrix<f64>,
+    H: &DMatrix<f64>,
+    Q: &DMatrix<f64>,
+    R: &DMatrix<f64>,
+    ts_s: f64,
+    steps: usize,
+    outputs: usize,
+) -> Result<DMatrix<f64>, DareError> {
+    let k = crate::dare::dare(A, B, Q, R)?.k;
+    let mut target = TargetCalculator::new(A, B, H).map_err(DareError::Eigen)?;
+    let (n, m) = (A.nrows(), B.ncols());
+    let w = vec![0.0; n];
+    let mut need = DMatrix::<f64>::zeros(m, outputs.min(H.nrows()));
+    for j in 0..need.ncols() {
+        let mut r = vec![0.0; H.nrows()];
+        r[j] = 1.0;
+        // Targets are linear in r: those of r(t) = t e_j are t times those of e_j.
+        let (xt, ut) = target.targets(&w, &r);
+        let (xt, ut) = (DVector::from_column_slice(xt), DVector::from_column_slice(ut));
+        let mut x = DVector::<f64>::zeros(n);
+        for i in 0..steps {
+            let t = i as f64 * ts_s;
+            let dev = -&k * (&x - &xt * t);
+            for v in 0..m {
+                if dev[v].abs() > need[(v, j)].abs() {
+                    need[(v, j)] = dev[v];
+                }
+            }
+            x = A * &x + B * (&ut * t + dev);
+        }
+    }
+    Ok(need)
+}
+
 /// Why a loop could not be designed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum TrackerError {

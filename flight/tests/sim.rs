@@ -418,6 +418,30 @@ fn the_mpc_keeps_its_attitude_through_the_level_deceleration_by_its_vane_authori
     }
 }
 
+#[test]
+fn the_rotations_vane_need_in_the_mpcs_bounds_keeps_the_attitude_the_steady_need_alone_loses() {
+    // Wind ltoh seed 22, default tuning: with the steady vane need alone bounded the MPC plans
+    // tilt changes whose rotation the elevator cannot start, and the attitude error passes 30°;
+    // with the rotation's need in the same rows it stays below 10°. In still air the rotation
+    // halves the largest attitude error (15.3° → 6.5°).
+    let fly = |d: Disturbance, seed: u64, rotation: bool| {
+        let mut k = cfg(Scenario::Ltoh, ControllerKind::Mpc, d, seed);
+        k.cascade.outer.vane_rotation = rotation;
+        run(&k).unwrap().summary
+    };
+    let (with, without) = (fly(Disturbance::Wind, 22, true), fly(Disturbance::Wind, 22, false));
+    assert!(with.outcome.max_attitude_error_deg < 10.0, "with {}", with.outcome.max_attitude_error_deg);
+    assert!(without.outcome.max_attitude_error_deg > 30.0, "without {}", without.outcome.max_attitude_error_deg);
+    assert!(with.max_constraint_violation <= 1e-9, "violation {}", with.max_constraint_violation);
+    let (with, without) = (fly(Disturbance::None, 1, true), fly(Disturbance::None, 1, false));
+    assert!(
+        with.outcome.max_attitude_error_deg < 0.5 * without.outcome.max_attitude_error_deg,
+        "still air: {} with, {} without",
+        with.outcome.max_attitude_error_deg,
+        without.outcome.max_attitude_error_deg
+    );
+}
+
 /// ltoh's level deceleration asks more of the elevator than the nominal airframe has between 13
 /// and 9 m/s: in still air both laws fail it (the elevator on its bound; the LQTI's attitude error past the
 /// criterion). Climbing 10 m over the same deceleration (`ltoh-climb`) turns the relative wind up

@@ -67,6 +67,11 @@ pub struct OuterConfig {
     /// [`VANE_BOUND_PENALTY`]); 0 = none. What only a constrained law can do: the LQTI has no
     /// such rows and flies the same loop without them.
     pub vane_authority: f64,
+    /// With the vane authority: add the vane need of the attitude loop's rotation to its steady
+    /// need, the peak vane deviation of that loop (unconstrained) following a ramp of the tilt
+    /// command, per unit rate, times the plan's mean tilt rate between bounded steps. Off: the
+    /// steady need alone.
+    pub vane_rotation: bool,
 }
 
 /// [rad⁻²] weight of the square of the vane bounds' slack in the position loop's cost: a vane
@@ -103,6 +108,7 @@ impl Default for OuterConfig {
             q_tilt: 0.0,
             // What the feedforward may use of the vanes: the loop plans within the same margin.
             vane_authority: dfuav::feedforward::FEEDFORWARD_VANE_MARGIN,
+            vane_rotation: true,
         }
     }
 }
@@ -155,12 +161,15 @@ struct VaneMap {
 impl VaneMap {
     /// The attitude loop's target map at one operating point: its target calculator (tracking
     /// the attitude, as `mpc-inner` builds it) probed with each coupling, disturbance and
-    /// reference input. Returns the map and the output bounds' (C, D) on this loop's `n` states.
+    /// reference input. Returns the map and the output bounds' (C, D) on this loop's `n` states;
+    /// with `rotation` (vanes × tilt axes, [rad per rad/s]: the rotation's vane need per unit
+    /// tilt rate) also D_Δ, that need per tilt change of one step of `ts_s`.
     fn of_attitude_loop(
         inner: &DiscreteLoop,
         n: usize,
         horizon: usize,
         limit_rad: f64,
+        rotation: Option<(&DMatrix<f64>, f64)>,
     ) -> Result<(Self, OutputBounds), TrackerError> {
         let mut h = DMatrix::<f64>::zeros(3, inner.A.nrows());
         h.view_mut((0, 0), (3, 3)).fill_with_identity();
@@ -188,8 +197,12 @@ impl VaneMap {
         if steps.last() != Some(&(horizon - 1)) {
             steps.push(horizon - 1);
         }
+        let mut d_delta = DMatrix::<f64>::zeros(3, 3);
+        if let Some((need, ts_s)) = rotation {
+            d_delta.view_mut((0, 1), (3, 2)).copy_from(&(need / ts_s));
+        }
         let map = Self { steps: steps.clone(), g_d, limit_rad, d_m: DVector::zeros(3), offset: DVector::zeros(3) };
-        Ok((map, OutputBounds { C: c, D: d, penalty: VANE_BOUND_PENALTY, steps }))
+        Ok((map, OutputBounds { C: c, D: d, D_delta: d_delta, penalty: VANE_BOUND_PENALTY, steps }))
     }
 }
 
@@ -207,24 +220,28 @@ impl OuterLoop {
 
     /// As [`OuterLoop::new`], with the MPC's vane authority (`cfg.vane_authority` > 0) taken from
     /// the attitude loop's model `inner` at the same operating point and the vane limit
-    /// `vane_limit_rad`; the LQTI is the same loop as [`OuterLoop::new`]'s.
+    /// `vane_limit_rad`, and with `rotation` (3 × 2, [rad per rad/s]: the attitude loop's vane
+    /// need per unit tilt rate, [`stage::AttitudeLoopDesign::ramp_vane_need`]) the need of its
+    /// rotation too; the LQTI is the same loop as [`OuterLoop::new`]'s.
+    #[allow(clippy::too_many_arguments)]
     pub fn with_vane_authority(
         kind: ControllerKind,
         trim: &Trim,
         m: &DiscreteLoop,
         inner: &DiscreteLoop,
         vane_limit_rad: f64,
+        rotation: Option<&DMatrix<f64>>,
         cfg: &OuterConfig,
         settings: &MpcSettings,
     ) -> Result<Self, TrackerError> {
-        Self::design(kind, trim, m, Some((inner, vane_limit_rad)), cfg, settings)
+        Self::design(kind, trim, m, Some((inner, vane_limit_rad, rotation)), cfg, settings)
     }
 
     fn design(
         kind: ControllerKind,
         trim: &Trim,
         m: &DiscreteLoop,
-        vanes: Option<(&DiscreteLoop, f64)>,
+        vanes: Option<(&DiscreteLoop, f64, Option<&DMatrix<f64>>)>,
         cfg: &OuterConfig,
         settings: &MpcSettings,
     ) -> Result<Self, TrackerError> {
@@ -246,8 +263,10 @@ impl OuterLoop {
         );
         design.mpc_integral = cfg.mpc_integral;
         let vanes = match vanes {
-            Some((inner, limit)) if kind == ControllerKind::Mpc && cfg.vane_authority > 0.0 => {
-                let (map, bounds) = VaneMap::of_attitude_loop(inner, n, cfg.horizon, limit * cfg.vane_authority)?;
+            Some((inner, limit, rotation)) if kind == ControllerKind::Mpc && cfg.vane_authority > 0.0 => {
+                let rotation = rotation.filter(|_| cfg.vane_rotation).map(|r| (r, cfg.ts_s));
+                let (map, bounds) =
+                    VaneMap::of_attitude_loop(inner, n, cfg.horizon, limit * cfg.vane_authority, rotation)?;
                 design.output_bounds = Some(bounds);
                 Some(map)
             }

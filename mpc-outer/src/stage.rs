@@ -60,6 +60,20 @@ impl AttitudeLoopDesign<'_> {
         let r = control::tracker::diag(self.r);
         Ok(control::tracker::step_response_lag(&m.A, &m.B, &h, &q, &r, self.ts_s, (3.0 / self.ts_s) as usize)?)
     }
+
+    /// [rad per rad/s] the vane need of the attitude loop's rotation at the operating point of
+    /// `models` (vanes × tilt axes x, y): the unconstrained LQR of its model and weights follows a
+    /// tilt command ramping at 1 rad/s from rest, and each entry is the vane's deviation from the
+    /// steady need of the commanded attitude at its largest over 3 s (the start of the rotation,
+    /// where the loop accelerates the body; the loop's own damping after).
+    pub fn ramp_vane_need(&self, models: &LoopModels) -> Result<nalgebra::DMatrix<f64>, TrackerError> {
+        let m = &models.inner;
+        let mut h = nalgebra::DMatrix::<f64>::zeros(3, 6);
+        h.view_mut((0, 0), (3, 3)).fill_with_identity();
+        let q = control::tracker::diag(self.q);
+        let r = control::tracker::diag(self.r);
+        Ok(control::tracker::ramp_input_need(&m.A, &m.B, &h, &q, &r, self.ts_s, (3.0 / self.ts_s) as usize, 2)?)
+    }
 }
 
 /// The scheduled position loop.
@@ -148,12 +162,18 @@ impl OuterStage {
             } else {
                 models.outer.clone()
             };
+            let rotation = if kind == ControllerKind::Mpc && cfg.vane_authority > 0.0 && cfg.vane_rotation {
+                Some(point_inner.ramp_vane_need(&models)?)
+            } else {
+                None
+            };
             points.push(OuterLoop::with_vane_authority(
                 kind,
                 t,
                 &outer,
                 &models.inner,
                 v.vane_limit_rad,
+                rotation.as_ref(),
                 &point_cfg,
                 settings,
             )?);
@@ -421,6 +441,37 @@ mod tests {
                     use bus::msg::Validate;
                     assert!(sp.check().is_ok(), "{kind:?}: cycle {k}: {sp:?}");
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn the_rotations_vane_need_is_what_the_attitude_loop_spends_to_start_turning() {
+        // At every level point of the schedule: a tilt ramp about an axis needs that axis's vane
+        // (elevator for pitch, aileron for roll) and little of the other; the need is that of
+        // accelerating the body, of the order of the rate reached over the loop's lag times the
+        // inverse of the vane's angular authority 1 / (τ b) (0.70 of it with the default weights:
+        // the loop's response is not first order).
+        let v = Vehicle::nominal();
+        let inner = InnerConfig::default();
+        let design = AttitudeLoopDesign { ts_s: inner.ts_s, q: &inner.q, r: &inner.r };
+        let schedule = Schedule::on_grid(&v, FlightMode::Hover, &PointsConfig::default()).unwrap();
+        for t in schedule.level_points() {
+            let models = LoopModels::new(&v, &linearise(&v, t), inner.ts_s, 0.02);
+            let need = design.ramp_vane_need(&models).unwrap();
+            let lag = design.lag(&models).unwrap();
+            for (axis, vane) in [(0, 0), (1, 1)] {
+                // Rate row 3 + axis of the attitude model: the vane's angular acceleration per rad.
+                let b = models.inner.B[(3 + axis, vane)] / inner.ts_s;
+                let first_order = 1.0 / (lag[axis] * b);
+                let ratio = need[(vane, axis)] / first_order;
+                assert!((0.5..=1.0).contains(&ratio), "{} m/s, axis {axis}: {ratio}\n{need}", t.speed_m_s);
+                let other = need[(1 - vane, axis)].abs();
+                assert!(
+                    other < 0.2 * need[(vane, axis)].abs(),
+                    "{} m/s, axis {axis}: cross {other}\n{need}",
+                    t.speed_m_s
+                );
             }
         }
     }
