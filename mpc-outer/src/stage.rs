@@ -22,6 +22,10 @@ pub enum StageError {
     /// A loop design or solve failed.
     #[error(transparent)]
     Loop(#[from] TrackerError),
+    /// The attitude loop's response, which the position loop is designed from (its lag, the vane
+    /// need of its rotation), cannot be computed from the attitude loop's weights.
+    #[error("the attitude loop's response it is designed from: {0}")]
+    AttitudeResponse(TrackerError),
     /// An input that is not finite: the stage does not step on it, and its state is untouched.
     #[error(transparent)]
     NotFinite(#[from] msg::NotFiniteInput),
@@ -157,13 +161,13 @@ impl OuterStage {
             let lin = linearise(v, t);
             let models = LoopModels::new(v, &lin, inner_ts_s, cfg.ts_s);
             let outer = if cfg.inner_lag {
-                let lag = point_inner.lag(&models)?;
+                let lag = point_inner.lag(&models).map_err(StageError::AttitudeResponse)?;
                 outer_with_lag(v, &lin, cfg.ts_s, [lag[0], lag[1]])
             } else {
                 models.outer.clone()
             };
             let rotation = if kind == ControllerKind::Mpc && cfg.vane_authority > 0.0 && cfg.vane_rotation {
-                Some(point_inner.ramp_vane_need(&models)?)
+                Some(point_inner.ramp_vane_need(&models).map_err(StageError::AttitudeResponse)?)
             } else {
                 None
             };

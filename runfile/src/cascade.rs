@@ -278,6 +278,12 @@ impl CascadeConfig {
             mpc_outer::stage::StageError::Loop(e) => {
                 CascadeError::Design { stage: "position loop", cause: e.to_string(), keys: self.keys("outer", kind) }
             }
+            e @ mpc_outer::stage::StageError::AttitudeResponse(_) => CascadeError::Design {
+                stage: "position loop",
+                cause: e.to_string(),
+                keys: "the attitude loop's weights `cascade.inner.q`, `cascade.inner.r` and `cascade.inner.ts_s`"
+                    .into(),
+            },
             e => e.into(),
         })
     }
