@@ -420,13 +420,15 @@ fn the_mpc_keeps_its_attitude_through_the_level_deceleration_by_its_vane_authori
 
 #[test]
 fn the_rotations_vane_need_in_the_mpcs_bounds_keeps_the_attitude_the_steady_need_alone_loses() {
-    // Wind ltoh seed 22, default tuning: with the steady vane need alone bounded the MPC plans
+    // Wind ltoh seed 22, default tuning (no measured bias): with the steady vane need alone bounded the MPC plans
     // tilt changes whose rotation the elevator cannot start, and the attitude error passes 30°;
     // with the rotation's need in the same rows it stays below 10°. In still air the rotation
     // halves the largest attitude error (15.3° → 6.5°).
     let fly = |d: Disturbance, seed: u64, rotation: bool| {
         let mut k = cfg(Scenario::Ltoh, ControllerKind::Mpc, d, seed);
         k.cascade.outer.vane_rotation = rotation;
+        // The rotation alone: without the measured bias, which takes up part of what it misses.
+        k.cascade.outer.vane_bias_tau_s = 0.0;
         run(&k).unwrap().summary
     };
     let (with, without) = (fly(Disturbance::Wind, 22, true), fly(Disturbance::Wind, 22, false));
@@ -440,6 +442,29 @@ fn the_rotations_vane_need_in_the_mpcs_bounds_keeps_the_attitude_the_steady_need
         with.outcome.max_attitude_error_deg,
         without.outcome.max_attitude_error_deg
     );
+}
+
+#[test]
+fn the_vane_needs_measured_bias_turns_a_flight_on_the_elevators_bound_into_a_pass() {
+    // Wind ltoh seed 22, default tuning: with the modelled need alone (steady and rotation) the
+    // elevator rides its bound for more than 80 % of 2 s with the attitude held, and the flight
+    // fails on it; with the attitude loop's command beyond its target (its integral share: what
+    // the model misses in this air) filtered into the bounds, the plan leaves the margin and passes.
+    let fly = |tau: f64| {
+        let mut k = cfg(Scenario::Ltoh, ControllerKind::Mpc, Disturbance::Wind, 22);
+        k.cascade.outer.vane_bias_tau_s = tau;
+        run(&k).unwrap().summary
+    };
+    let without = fly(0.0);
+    assert!(!without.outcome.passed, "without the bias the flight passed");
+    assert!(
+        without.outcome.failures.iter().all(|f| f.reason == flight::summary::FailureReason::ActuatorSaturated),
+        "{:?}",
+        without.outcome.failures
+    );
+    let with = fly(mpc_outer::VANE_BIAS_TAU_S);
+    assert!(with.outcome.passed, "{:?}", with.outcome.failures);
+    assert!(with.max_constraint_violation <= 1e-9, "violation {}", with.max_constraint_violation);
 }
 
 /// ltoh's level deceleration asks more of the elevator than the nominal airframe has between 13

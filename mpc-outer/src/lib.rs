@@ -72,12 +72,22 @@ pub struct OuterConfig {
     /// command, per unit rate, times the plan's mean tilt rate between bounded steps. Off: the
     /// steady need alone.
     pub vane_rotation: bool,
+    /// [s] with the vane authority: the time constant of a low-pass filter on the attitude loop's
+    /// vane command beyond its steady target (its integral action and persistent feedback: what
+    /// the model's steady need misses on this vehicle in this air), whose output is added to the
+    /// bounded need; 0 = none. The default is of the order of the attitude loop's lag, so the
+    /// transient of each rotation (counted by `vane_rotation`) is mostly filtered out.
+    pub vane_bias_tau_s: f64,
 }
 
 /// [rad⁻²] weight of the square of the vane bounds' slack in the position loop's cost: a vane
 /// need 1° beyond its bound costs as much as 3 m of position error held over the 0.3 s horizon
 /// (q = 2 m⁻²), so the loop breaks it only when it cannot be kept.
 pub const VANE_BOUND_PENALTY: f64 = 1e6;
+
+/// [s] default time constant of the vane need's measured bias ([`OuterConfig::vane_bias_tau_s`]):
+/// the attitude loop's lag, 0.22-0.25 s over the operating points with the default weights.
+pub const VANE_BIAS_TAU_S: f64 = 0.25;
 
 /// The vane authority bounds every this many steps of the horizon (and its last step): the
 /// steady vane need varies slowly along it, and the bounds of neighbouring steps are
@@ -109,6 +119,7 @@ impl Default for OuterConfig {
             // What the feedforward may use of the vanes: the loop plans within the same margin.
             vane_authority: dfuav::feedforward::FEEDFORWARD_VANE_MARGIN,
             vane_rotation: true,
+            vane_bias_tau_s: VANE_BIAS_TAU_S,
         }
     }
 }
@@ -156,6 +167,7 @@ struct VaneMap {
     limit_rad: f64,
     d_m: DVector<f64>,
     offset: DVector<f64>,
+    bias: Vector3<f64>,
 }
 
 impl VaneMap {
@@ -201,7 +213,14 @@ impl VaneMap {
         if let Some((need, ts_s)) = rotation {
             d_delta.view_mut((0, 1), (3, 2)).copy_from(&(need / ts_s));
         }
-        let map = Self { steps: steps.clone(), g_d, limit_rad, d_m: DVector::zeros(3), offset: DVector::zeros(3) };
+        let map = Self {
+            steps: steps.clone(),
+            g_d,
+            limit_rad,
+            d_m: DVector::zeros(3),
+            offset: DVector::zeros(3),
+            bias: Vector3::zeros(),
+        };
         Ok((map, OutputBounds { C: c, D: d, D_delta: d_delta, penalty: VANE_BOUND_PENALTY, steps }))
     }
 }
@@ -370,6 +389,14 @@ impl OuterLoop {
         self.vanes.is_some()
     }
 
+    /// [rad] the attitude loop's vane command beyond its steady target, filtered: added to the
+    /// bounded need from the next step on (no effect without the vane authority).
+    pub fn set_vane_bias(&mut self, bias: &Vector3<f64>) {
+        if let Some(v) = &mut self.vanes {
+            v.bias = *bias;
+        }
+    }
+
     /// One tick from the estimate (x̂ 12, d̂ 6), the known terms k of the coming steps (reference
     /// preview; `known[0]` is now, the last one is held to the end of the horizon), the inner
     /// loop's target vanes and the trim vanes [rad] of the coming steps (absolute; the last one
@@ -388,6 +415,9 @@ impl OuterLoop {
             // |trim_k + ū_k| ≤ L with ū_k = C x_k + D u_k + G d̂_M: bounds on C x_k + D u_k.
             v.d_m.copy_from_slice(&d_hat[3..6]);
             v.offset.gemv(1.0, &v.g_d, &v.d_m, 0.0);
+            for i in 0..3 {
+                v.offset[i] += v.bias[i];
+            }
             let (lo, hi) = self.tracker.output_limits_mut();
             for (j, &k) in v.steps.iter().enumerate() {
                 let t = trim_vanes[k.min(trim_vanes.len() - 1)];

@@ -93,6 +93,11 @@ pub struct OuterStage {
     /// [rad] the trim vanes of the coming steps (the vane authority's bounds; preallocated).
     trim_vanes_seq: Vec<Vector3<f64>>,
     vanes_target: Vector3<f64>,
+    /// [rad] the attitude loop's last vane command beyond its target, and its filtered value.
+    vanes_excess: Vector3<f64>,
+    vane_bias: Vector3<f64>,
+    /// [-] the filter's gain per position-loop tick (0: no bias).
+    vane_bias_gain: f64,
     failures: u64,
     /// The previous command handed from one operating point's loop to the next (preallocated).
     handover: nalgebra::DVector<f64>,
@@ -194,6 +199,9 @@ impl OuterStage {
             known_seq: Vec::with_capacity(cfg.horizon + 1),
             trim_vanes_seq: Vec::with_capacity(cfg.horizon + 1),
             vanes_target: Vector3::zeros(),
+            vanes_excess: Vector3::zeros(),
+            vane_bias: Vector3::zeros(),
+            vane_bias_gain: if cfg.vane_bias_tau_s > 0.0 { cfg.ts_s / (cfg.vane_bias_tau_s + cfg.ts_s) } else { 0.0 },
             failures: 0,
             handover: nalgebra::DVector::zeros(3),
             seed_throttle: None,
@@ -207,9 +215,15 @@ impl OuterStage {
         &self.points
     }
 
-    /// The attitude loop's last command: its steady-state vane target enters this loop's coupling term.
+    /// The attitude loop's last command: its steady-state vane target enters this loop's coupling
+    /// term, and its vanes beyond that target the vane need's measured bias
+    /// ([`OuterConfig::vane_bias_tau_s`]).
     pub fn on_command(&mut self, cmd: &msg::ActuatorCmd) {
         self.vanes_target = Vector3::from(cmd.vanes_target_dev_rad);
+        let excess = Vector3::new(cmd.dev[1], cmd.dev[2], cmd.dev[3]) - self.vanes_target;
+        if excess.iter().all(|x| x.is_finite()) {
+            self.vanes_excess = excess;
+        }
     }
 
     /// The command the plant applied over the cycle before (throttle, aileron, elevator, rudder
@@ -294,6 +308,10 @@ impl OuterStage {
                     .extend(r.preview[..r.preview_len as usize].iter().skip(1).map(|p| vanes_of(&p.trim(&level))));
             }
             let lp = &mut self.points[active];
+            if self.vane_bias_gain > 0.0 {
+                self.vane_bias += (self.vanes_excess - self.vane_bias) * self.vane_bias_gain;
+                lp.set_vane_bias(&self.vane_bias);
+            }
             lp.set_landing(r.header.landing());
             let (sp, out) = lp.step(&est.x, &est.d, &self.known_seq, &self.vanes_target, &self.trim_vanes_seq)?;
             status.compute_ns = msg::monotonic_ns().saturating_sub(t0);

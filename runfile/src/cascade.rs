@@ -182,6 +182,12 @@ impl CascadeConfig {
             (0.0..=1.0).contains(&o.vane_authority),
             "use a fraction of the vane limit in (0, 1], or 0 for none",
         );
+        c.scalar(
+            "cascade.outer.vane_bias_tau_s",
+            o.vane_bias_tau_s,
+            o.vane_bias_tau_s.is_finite() && (0.0..=100.0).contains(&o.vane_bias_tau_s),
+            "use a filter time constant in (0, 100] s, or 0 for none",
+        );
         c.weights(
             "cascade.outer.q_int",
             &o.q_int,

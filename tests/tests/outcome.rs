@@ -115,6 +115,7 @@ fn every_tuning_that_no_design_can_use_is_refused_naming_its_key() {
         ("mpc", "[cascade.inner]\nr_delta = [-5.0, 5.0, 5.0]", "cascade.inner.r_delta"),
         ("mpc", "[cascade.outer]\nq_tilt = nan", "cascade.outer.q_tilt"),
         ("mpc", "[cascade.outer]\nvane_authority = 1.5", "cascade.outer.vane_authority"),
+        ("mpc", "[cascade.outer]\nvane_bias_tau_s = -1.0", "cascade.outer.vane_bias_tau_s"),
         // Valid entries, no stabilising terminal LQR: caught by the design, which names its keys.
         ("mpc", "[cascade.inner]\nq = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]", "cascade.inner.q"),
         ("mpc", "[cascade.outer]\nhorizon = 0", "cascade.outer.horizon"),
