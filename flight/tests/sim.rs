@@ -468,16 +468,24 @@ fn the_vane_needs_measured_bias_turns_a_flight_on_the_elevators_bound_into_a_pas
 }
 
 /// ltoh's level deceleration asks more of the elevator than the nominal airframe has between 13
-/// and 9 m/s: in still air both laws fail it (the elevator on its bound; the LQTI's attitude error past the
-/// criterion). Climbing 10 m over the same deceleration (`ltoh-climb`) turns the relative wind up
-/// at the duct, as the wind set's downdraft does, and both laws fly it (docs/control.md, Scenarios).
+/// and 9 m/s: in still air the LQTI and the MPC without its vane authority fail it (the elevator on
+/// its bound; the LQTI's attitude error past the criterion). Climbing 10 m over the same
+/// deceleration (`ltoh-climb`) turns the relative wind up at the duct, as the wind set's downdraft
+/// does, and both laws fly it (docs/control.md, Scenarios). The MPC with its vane authority (the
+/// default: steady need, rotation and measured bias within the margin) flies the level one too, by
+/// planning within the elevator's margin and lagging the reference within the error bound.
 #[test]
 fn a_climbing_deceleration_is_flown_in_still_air_where_the_level_one_is_not() {
     for c in [ControllerKind::Mpc, ControllerKind::Lqti] {
-        let level = run(&cfg(Scenario::Ltoh, c, Disturbance::None, 1)).unwrap().summary;
+        let mut level = cfg(Scenario::Ltoh, c, Disturbance::None, 1);
+        level.cascade.outer.vane_authority = 0.0;
+        let level = run(&level).unwrap().summary;
         assert!(!level.outcome.passed, "{c:?}: the level ltoh passed in still air");
         let climb = run(&cfg(Scenario::LtohClimb, c, Disturbance::None, 1)).unwrap().summary;
         assert!(climb.outcome.passed, "{c:?}: {:?}", climb.outcome.failures);
         assert!(climb.position_mse() < 0.1, "{c:?}: position MSE {} m²", climb.position_mse());
     }
+    let level = run(&cfg(Scenario::Ltoh, ControllerKind::Mpc, Disturbance::None, 1)).unwrap().summary;
+    assert!(level.outcome.passed, "the MPC with its vane authority: {:?}", level.outcome.failures);
+    assert!(level.outcome.max_position_error_m > 1.0, "it lags: {} m", level.outcome.max_position_error_m);
 }
