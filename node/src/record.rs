@@ -106,7 +106,9 @@ mod tests {
             if comm.trim() != name {
                 continue;
             }
-            let stat = std::fs::read_to_string(t.path().join("stat")).ok()?;
+            // A thread of that name may end between the listing and this read (another test's
+            // recorder): look on rather than answer "none".
+            let Ok(stat) = std::fs::read_to_string(t.path().join("stat")) else { continue };
             // Fields after the command's closing parenthesis, the state (field 3) first.
             let rest: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
             return Some((rest[41 - 3].parse().ok()?, rest[40 - 3].parse().ok()?));
@@ -126,7 +128,7 @@ mod tests {
         // (The new thread names itself when it first runs: on a loaded machine, a while after
         // the spawn.)
         let start = std::time::Instant::now();
-        while policy_of(&name).is_none() && start.elapsed() < std::time::Duration::from_secs(5) {
+        while policy_of(&name).is_none() && start.elapsed() < std::time::Duration::from_secs(20) {
             std::thread::sleep(std::time::Duration::from_millis(1));
         }
         assert_eq!(policy_of(&name), Some((0, 0)), "the writer starts SCHED_OTHER");
