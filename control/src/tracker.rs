@@ -123,82 +123,85 @@ impl TrackerDesign {
     }
 }
 
-/// [s] equivalent first-order lag of each tracked output of the unconstrained LQR tracker of
-/// (A, B, Q, R) with target calculator on H: the area above its unit step response,
-/// τ_i = Σ_k (1 − y_i(k)) · ts over `steps` samples (exactly τ for a first-order response; an
-/// overshooting response counts its overshoot against its rise). What an outer loop sees of this one.
-pub fn step_response_lag(
-    A: &DMatrix<f64>,
-    B: &DMatrix<f64>,
-    H: &DMatrix<f64>,
-    Q: &DMatrix<f64>,
-    R: &DMatrix<f64>,
-    ts_s: f64,
-    steps: usize,
-) -> Result<Vec<f64>, DareError> {
-    let k = crate::dare::dare(A, B, Q, R)?.k;
-    let mut target = TargetCalculator::new(A, B, H).map_err(DareError::Eigen)?;
-    let n = A.nrows();
-    let outputs = H.nrows();
-    let w = vec![0.0; n];
-    (0..outputs)
-        .map(|i| {
-            let mut r = vec![0.0; outputs];
-            r[i] = 1.0;
-            let (xt, ut) = target.targets(&w, &r);
-            let (xt, ut) = (DVector::from_column_slice(xt), DVector::from_column_slice(ut));
-            let mut x = DVector::<f64>::zeros(n);
-            let mut area = 0.0;
-            for _ in 0..steps {
-                area += (1.0 - (H.row(i) * &x)[0]) * ts_s;
-                let u = &ut - &k * (&x - &xt);
-                x = A * &x + B * u;
-            }
-            Ok(area)
-        })
-        .collect()
+/// The unconstrained LQR tracker of (A, B, Q, R) with target calculator on H (u = ū − K (x − x̄)),
+/// designed once, and the responses an outer loop needs of it: its lag and the input need of
+/// following a ramp.
+pub struct UnconstrainedTracker<'a> {
+    a: &'a DMatrix<f64>,
+    b: &'a DMatrix<f64>,
+    h: &'a DMatrix<f64>,
+    k: DMatrix<f64>,
+    target: TargetCalculator,
 }
 
-/// The input need of following a ramp: the unconstrained LQR tracker of (A, B, Q, R) with target
-/// calculator on H follows a reference ramping at 1 unit per second on each of the first
-/// `outputs` tracked outputs, from rest; column j is the input's deviation from the steady input
-/// of the ramp's current value (ū of r(t)), each entry at its largest magnitude over `steps`
-/// samples of `ts_s`, with its sign. Linear in the rate: a ramp at ρ needs ρ times it.
-#[allow(clippy::too_many_arguments)]
-pub fn ramp_input_need(
-    A: &DMatrix<f64>,
-    B: &DMatrix<f64>,
-    H: &DMatrix<f64>,
-    Q: &DMatrix<f64>,
-    R: &DMatrix<f64>,
-    ts_s: f64,
-    steps: usize,
-    outputs: usize,
-) -> Result<DMatrix<f64>, DareError> {
-    let k = crate::dare::dare(A, B, Q, R)?.k;
-    let mut target = TargetCalculator::new(A, B, H).map_err(DareError::Eigen)?;
-    let (n, m) = (A.nrows(), B.ncols());
-    let w = vec![0.0; n];
-    let mut need = DMatrix::<f64>::zeros(m, outputs.min(H.nrows()));
-    for j in 0..need.ncols() {
-        let mut r = vec![0.0; H.nrows()];
-        r[j] = 1.0;
-        // Targets are linear in r: those of r(t) = t e_j are t times those of e_j.
-        let (xt, ut) = target.targets(&w, &r);
-        let (xt, ut) = (DVector::from_column_slice(xt), DVector::from_column_slice(ut));
-        let mut x = DVector::<f64>::zeros(n);
-        for i in 0..steps {
-            let t = i as f64 * ts_s;
-            let dev = -&k * (&x - &xt * t);
-            for v in 0..m {
-                if dev[v].abs() > need[(v, j)].abs() {
-                    need[(v, j)] = dev[v];
-                }
-            }
-            x = A * &x + B * (&ut * t + dev);
-        }
+impl<'a> UnconstrainedTracker<'a> {
+    /// Designs the tracker; fails when the DARE has no stabilising solution or the target
+    /// calculator's system is singular.
+    pub fn new(
+        A: &'a DMatrix<f64>,
+        B: &'a DMatrix<f64>,
+        H: &'a DMatrix<f64>,
+        Q: &DMatrix<f64>,
+        R: &DMatrix<f64>,
+    ) -> Result<Self, DareError> {
+        let k = crate::dare::dare(A, B, Q, R)?.k;
+        let target = TargetCalculator::new(A, B, H).map_err(DareError::Eigen)?;
+        Ok(Self { a: A, b: B, h: H, k, target })
     }
-    Ok(need)
+
+    /// The targets (x̄, ū) of a unit reference on output `i`.
+    fn unit_targets(&mut self, i: usize) -> (DVector<f64>, DVector<f64>) {
+        let mut r = vec![0.0; self.h.nrows()];
+        r[i] = 1.0;
+        let w = vec![0.0; self.a.nrows()];
+        let (xt, ut) = self.target.targets(&w, &r);
+        (DVector::from_column_slice(xt), DVector::from_column_slice(ut))
+    }
+
+    /// [s] equivalent first-order lag of each tracked output: the area above its unit step
+    /// response, τ_i = Σ_k (1 − y_i(k)) · ts over `steps` samples (exactly τ for a first-order
+    /// response; an overshooting response counts its overshoot against its rise). What an outer
+    /// loop sees of this one.
+    pub fn step_lag(&mut self, ts_s: f64, steps: usize) -> Vec<f64> {
+        (0..self.h.nrows())
+            .map(|i| {
+                let (xt, ut) = self.unit_targets(i);
+                let mut x = DVector::<f64>::zeros(self.a.nrows());
+                let mut area = 0.0;
+                for _ in 0..steps {
+                    area += (1.0 - (self.h.row(i) * &x)[0]) * ts_s;
+                    let u = &ut - &self.k * (&x - &xt);
+                    x = self.a * &x + self.b * u;
+                }
+                area
+            })
+            .collect()
+    }
+
+    /// The input need of following a ramp: a reference ramping at 1 unit per second on each of
+    /// the first `outputs` tracked outputs, from rest; column j is the input's deviation from the
+    /// steady input of the ramp's current value (ū of r(t)), each entry at its largest magnitude
+    /// over `steps` samples of `ts_s`, with its sign. Linear in the rate: a ramp at ρ needs ρ
+    /// times it.
+    pub fn ramp_need(&mut self, ts_s: f64, steps: usize, outputs: usize) -> DMatrix<f64> {
+        let mut need = DMatrix::<f64>::zeros(self.b.ncols(), outputs.min(self.h.nrows()));
+        for j in 0..need.ncols() {
+            // Targets are linear in r: those of r(t) = t e_j are t times those of e_j.
+            let (xt, ut) = self.unit_targets(j);
+            let mut x = DVector::<f64>::zeros(self.a.nrows());
+            for i in 0..steps {
+                let t = i as f64 * ts_s;
+                let dev = -&self.k * (&x - &xt * t);
+                for v in 0..need.nrows() {
+                    if dev[v].abs() > need[(v, j)].abs() {
+                        need[(v, j)] = dev[v];
+                    }
+                }
+                x = self.a * &x + self.b * (&ut * t + dev);
+            }
+        }
+        need
+    }
 }
 
 /// Why a loop could not be designed.
@@ -680,7 +683,8 @@ mod tests {
         // so the area above it is ts / (1 - p).
         let (a, b, ts) = (0.98, 0.05, 0.01);
         let m = |v: f64| DMatrix::from_element(1, 1, v);
-        let lag = step_response_lag(&m(a), &m(b), &m(1.0), &m(3.0), &m(0.5), ts, 20_000).unwrap();
+        let (am, bm, hm) = (m(a), m(b), m(1.0));
+        let lag = UnconstrainedTracker::new(&am, &bm, &hm, &m(3.0), &m(0.5)).unwrap().step_lag(ts, 20_000);
         let k = crate::dare::dare(&m(a), &m(b), &m(3.0), &m(0.5)).unwrap().k[(0, 0)];
         let p = a - b * k;
         assert!((lag[0] - ts / (1.0 - p)).abs() < 1e-9, "{} vs {}", lag[0], ts / (1.0 - p));

@@ -200,7 +200,7 @@ impl LoopModels {
 /// The position loop's model with the attitude loop's response in it: states (δξ, δV, e_x, e_y),
 /// inputs (δ_t, e_x command, e_y command), the tilt following its command as a first-order lag of
 /// `lag_s` [s] per axis (the attitude loop's closed-loop response, see
-/// `control::tracker::step_response_lag`); disturbance, known and coupling inputs as
+/// `control::tracker::UnconstrainedTracker::step_lag`); disturbance, known and coupling inputs as
 /// [`LoopModels`]' outer model. Exact ZOH at `ts_outer_s`.
 pub fn outer_with_lag(v: &Vehicle, model: &LinearModel, ts_outer_s: f64, lag_s: [f64; 2]) -> DiscreteLoop {
     let a = model.a_dyn();

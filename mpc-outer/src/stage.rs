@@ -57,12 +57,7 @@ impl AttitudeLoopDesign<'_> {
     /// [s] the equivalent first-order lag of each attitude axis (x, y, z) at the operating point
     /// of `models`: the unconstrained LQR of the attitude loop's model and weights, stepped.
     pub fn lag(&self, models: &LoopModels) -> Result<Vec<f64>, TrackerError> {
-        let m = &models.inner;
-        let mut h = nalgebra::DMatrix::<f64>::zeros(3, 6);
-        h.view_mut((0, 0), (3, 3)).fill_with_identity();
-        let q = control::tracker::diag(self.q);
-        let r = control::tracker::diag(self.r);
-        Ok(control::tracker::step_response_lag(&m.A, &m.B, &h, &q, &r, self.ts_s, (3.0 / self.ts_s) as usize)?)
+        self.with_tracker(models, |t, ts, steps| t.step_lag(ts, steps))
     }
 
     /// [rad per rad/s] the vane need of the attitude loop's rotation at the operating point of
@@ -71,12 +66,22 @@ impl AttitudeLoopDesign<'_> {
     /// steady need of the commanded attitude at its largest over 3 s (the start of the rotation,
     /// where the loop accelerates the body; the loop's own damping after).
     pub fn ramp_vane_need(&self, models: &LoopModels) -> Result<nalgebra::DMatrix<f64>, TrackerError> {
+        self.with_tracker(models, |t, ts, steps| t.ramp_need(ts, steps, 2))
+    }
+
+    /// `f` of the attitude loop's unconstrained tracker (attitude tracked), its period and 3 s of
+    /// its steps.
+    fn with_tracker<T>(
+        &self,
+        models: &LoopModels,
+        f: impl FnOnce(&mut control::tracker::UnconstrainedTracker, f64, usize) -> T,
+    ) -> Result<T, TrackerError> {
         let m = &models.inner;
         let mut h = nalgebra::DMatrix::<f64>::zeros(3, 6);
         h.view_mut((0, 0), (3, 3)).fill_with_identity();
-        let q = control::tracker::diag(self.q);
-        let r = control::tracker::diag(self.r);
-        Ok(control::tracker::ramp_input_need(&m.A, &m.B, &h, &q, &r, self.ts_s, (3.0 / self.ts_s) as usize, 2)?)
+        let (q, r) = (control::tracker::diag(self.q), control::tracker::diag(self.r));
+        let mut t = control::tracker::UnconstrainedTracker::new(&m.A, &m.B, &h, &q, &r)?;
+        Ok(f(&mut t, self.ts_s, (3.0 / self.ts_s) as usize))
     }
 }
 
@@ -308,7 +313,7 @@ impl OuterStage {
                     .extend(r.preview[..r.preview_len as usize].iter().skip(1).map(|p| vanes_of(&p.trim(&level))));
             }
             let lp = &mut self.points[active];
-            if self.vane_bias_gain > 0.0 {
+            if self.vane_bias_gain > 0.0 && lp.has_vane_authority() {
                 self.vane_bias += (self.vanes_excess - self.vane_bias) * self.vane_bias_gain;
                 lp.set_vane_bias(&self.vane_bias);
             }
